@@ -1,0 +1,42 @@
+"""The tables `dslp-agent` reads: `[agent.*]`, `[bus]`, `[replay]`, `[viz]`.
+
+Each stage's section model lives beside the stage; this module only composes them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field
+
+from agent.sources.sim.config import SimConfig
+from replay.config import BusConfig, ReplayConfig, Section, load
+
+
+class VizConfig(Section):
+    """`[viz]`: the rerun dashboard."""
+
+    rerun: Literal["off", "save", "serve", "connect"] = "off"
+
+
+class AgentSection(Section):
+    """`[agent]`: the robot process."""
+
+    robot_id: str = Field("r1", pattern=r"^[A-Za-z0-9_\-]+$")
+    source: Literal["sim"] = "sim"
+    sim: SimConfig = SimConfig()
+
+
+class AgentSettings(Section):
+    """Everything `dslp-agent` reads from config.toml."""
+
+    agent: AgentSection = AgentSection()
+    bus: BusConfig = BusConfig()
+    replay: ReplayConfig = ReplayConfig()
+    viz: VizConfig = VizConfig()
+
+
+def load_agent_settings(path: Path | None, overrides: dict[str, Any] | None = None) -> AgentSettings:
+    """Load config.toml (or defaults) for the agent; `overrides` are dotted keys from the CLI."""
+    return load(AgentSettings, path, overrides)

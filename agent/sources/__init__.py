@@ -1,0 +1,1 @@
+"""Frame sources behind one protocol: `sim` (default), `zenoh` (a live robot), `kitti` (recorded)."""

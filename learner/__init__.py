@@ -1,0 +1,1 @@
+"""dslp learner: datasets from the replay, augmentation, objectives, training, evaluation, weights."""

@@ -1,0 +1,130 @@
+"""Every record that crosses a process boundary, and the key expressions they travel on.
+
+Records are frozen dataclasses whose array fields are annotated with `Array(dtype, shape)`;
+`replay/codec.py` is the only serialiser and checks every array against its annotation. Poses are
+`(4, 4) float64` named after the frames they map (`T_world_base` takes base points to the world).
+Bump `SCHEMA_VERSION` whenever a field changes meaning, type or shape.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+
+
+@dataclass(frozen=True, slots=True)
+class Array:
+    """Annotation of an ndarray field: its exact dtype and shape (None = any length on that axis)."""
+
+    dtype: str
+    shape: tuple[int | None, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Sweep:
+    """One lidar revolution; each point in the lidar frame at its own firing time (not deskewed)."""
+
+    stamp_ns: int  # end-of-sweep time; kiss-icp deskews to it
+    points: Annotated[np.ndarray, Array("float64", (None, 3))]  # (N, 3) m, lidar frame at firing time
+    point_time_s: Annotated[np.ndarray, Array("float64", (None,))]  # (N,) s since sweep start
+    intensity: Annotated[np.ndarray, Array("float32", (None,))]  # (N,) 0..1
+    ring: Annotated[np.ndarray, Array("uint8", (None,))]  # (N,) beam index, 0 = lowest
+    rgb: Annotated[np.ndarray, Array("uint8", (None, 3))]  # (N, 3) camera colour; 0 where no camera sees it
+    road_prob: Annotated[np.ndarray, Array("float32", (None,))]  # (N,) segmenter P(road); NaN where unseen
+
+
+@dataclass(frozen=True, slots=True)
+class Detection:
+    """One 3D box from the detector: no identity, the tracker assigns those."""
+
+    center_m: Annotated[np.ndarray, Array("float64", (3,))]  # box centre, lidar frame at stamp_ns
+    size_m: Annotated[np.ndarray, Array("float64", (3,))]  # length, width, height
+    yaw_rad: float  # lidar frame, CCW from +x
+    label: str  # "car" | "truck" | "bus" | "motorcycle"
+    score: float  # 0..1
+
+
+@dataclass(frozen=True, slots=True)
+class SimTruth:
+    """Simulation ground truth of one frame, for evaluation only (never for training)."""
+
+    T_world_base: Annotated[np.ndarray, Array("float64", (4, 4))]  # ego base pose at stamp_ns
+    vehicle_ids: tuple[str, ...]  # other vehicles in the world, moving or parked
+    vehicle_pose: Annotated[np.ndarray, Array("float64", (None, 3))]  # (K, 3) world x, y (m), yaw (rad)
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """What a source yields: one sweep, its detections, the lidar mount and (sim only) ground truth."""
+
+    seq: int  # frame counter of the source, from 0
+    stamp_ns: int  # end-of-sweep time
+    sweep: Sweep
+    detections: tuple[Detection, ...]
+    T_base_lidar: Annotated[np.ndarray, Array("float64", (4, 4))]  # lidar mount on the robot base
+    truth: SimTruth | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Pose:
+    """A robot pose in the run's world frame (the robot's first pose)."""
+
+    stamp_ns: int
+    T_world_base: Annotated[np.ndarray, Array("float64", (4, 4))]
+
+
+@dataclass(frozen=True, slots=True)
+class Trajectory:
+    """A tracked agent's path inside one sample, in the sample's metric frame (METHOD.md section 1)."""
+
+    track_id: int  # tracker id; -1 is the ego
+    label: str  # "ego" | "car" | "truck" | "bus" | "motorcycle"
+    xy_m: Annotated[np.ndarray, Array("float32", (None, 2))]  # (K, 2) x right, y = ego heading at t_s
+    t_s: Annotated[np.ndarray, Array("float32", (None,))]  # (K,) seconds relative to the sample time
+    heading_rad: Annotated[np.ndarray, Array("float32", (None,))]  # (K,) CCW from +x of the sample frame
+
+
+@dataclass(frozen=True, slots=True)
+class Sample:
+    """One training sample: present and full BEV crops around the ego at t_s, and the trajectories."""
+
+    robot_id: str
+    seq: int  # per-robot sample counter; (robot_id, seq) is the replay key
+    stamp_ns: int  # sample time t_s
+    region: str  # spatial region key, for held-out splits and eviction
+    resolution_m: float  # m/px
+    T_world_sample: Annotated[np.ndarray, Array("float64", (4, 4))]  # sample frame in the world
+    present: Annotated[np.ndarray, Array("float16", (5, None, None))]  # (5, N, N) METHOD.md 2, seen up to t_s
+    full: Annotated[np.ndarray, Array("float16", (5, None, None))]  # (5, N, N) past and future window
+    present_count: Annotated[np.ndarray, Array("uint16", (None, None))]  # (N, N) lidar points per cell
+    full_count: Annotated[np.ndarray, Array("uint16", (None, None))]  # (N, N)
+    static_vehicles: Annotated[np.ndarray, Array("float16", (None, None))]  # (N, N) P(static vehicle)
+    trajectories: tuple[Trajectory, ...]
+
+
+RECORDS: dict[str, type] = {
+    cls.__name__: cls for cls in (Sweep, Detection, SimTruth, Frame, Pose, Trajectory, Sample)
+}
+
+
+def key(template: str, **parts: str) -> str:
+    """A key expression from one of the templates below, e.g. key(POSE, robot="r1")."""
+    return template.format(**parts)
+
+
+SENSORS_LIDAR = "dslp/{robot}/sensors/lidar"
+SENSORS_DETECTIONS = "dslp/{robot}/sensors/detections"
+POSE = "dslp/{robot}/pose"
+LANE_GRAPH = "dslp/{robot}/lane_graph"
+LANE_MAP = "dslp/{robot}/lane_map"
+FIELD = "dslp/{robot}/field"
+STATUS = "dslp/{robot}/status"
+REPLAY_SAMPLES = "dslp/replay/samples/{robot}"
+REPLAY_ACK = "dslp/replay/ack/{robot}"
+REPLAY_STATS = "dslp/replay/stats"
+MODEL_ANNOUNCE = "dslp/model/announce"
+MODEL_WEIGHTS = "dslp/model/weights/{version}"

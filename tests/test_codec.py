@@ -1,0 +1,155 @@
+"""Codec round trips for every record, and refusal of bad input."""
+
+import dataclasses
+
+import msgpack
+import numpy as np
+import pytest
+
+from replay import codec, schema
+from replay.errors import CodecError
+
+
+def make_sweep(n: int = 7) -> schema.Sweep:
+    rng = np.random.default_rng(0)
+    return schema.Sweep(
+        stamp_ns=123_456_789,
+        points=rng.normal(size=(n, 3)),
+        point_time_s=np.linspace(0, 0.1, n),
+        intensity=rng.random(n).astype(np.float32),
+        ring=np.arange(n, dtype=np.uint8),
+        rgb=rng.integers(0, 255, (n, 3), dtype=np.uint8),
+        road_prob=np.where(np.arange(n) % 2 == 0, 0.9, np.nan).astype(np.float32),
+    )
+
+
+def make_frame() -> schema.Frame:
+    det = schema.Detection(np.array([5.0, 1.0, 0.8]), np.array([4.5, 1.8, 1.5]), 0.3, "car", 0.8)
+    truth = schema.SimTruth(np.eye(4), ("v1", "v2"), np.array([[1.0, 2.0, 0.5], [3.0, 4.0, 1.0]]))
+    return schema.Frame(seq=3, stamp_ns=10, sweep=make_sweep(), detections=(det, det), T_base_lidar=np.eye(4),
+                        truth=truth)
+
+
+def make_sample(n: int = 8) -> schema.Sample:
+    traj = schema.Trajectory(-1, "ego", np.zeros((4, 2), np.float32), np.arange(4, dtype=np.float32),
+                             np.zeros(4, np.float32))
+    return schema.Sample(
+        robot_id="r1", seq=9, stamp_ns=5, region="0_0", resolution_m=0.2, T_world_sample=np.eye(4),
+        present=np.full((5, n, n), 0.5, np.float16), full=np.zeros((5, n, n), np.float16),
+        present_count=np.ones((n, n), np.uint16), full_count=np.ones((n, n), np.uint16),
+        static_vehicles=np.zeros((n, n), np.float16), trajectories=(traj,),
+    )
+
+
+RECORDS = [
+    make_sweep(),
+    make_frame(),
+    dataclasses.replace(make_frame(), truth=None, detections=()),
+    schema.Pose(1, np.eye(4)),
+    make_sample(),
+]
+
+
+def assert_same(a, b) -> None:
+    assert type(a) is type(b)
+    if dataclasses.is_dataclass(a):
+        for f in dataclasses.fields(a):
+            assert_same(getattr(a, f.name), getattr(b, f.name))
+    elif isinstance(a, np.ndarray):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        np.testing.assert_array_equal(a, b)
+    elif isinstance(a, tuple):
+        assert len(a) == len(b)
+        for x, y in zip(a, b, strict=True):
+            assert_same(x, y)
+    else:
+        assert a == b
+
+
+@pytest.mark.parametrize("record", RECORDS, ids=lambda r: type(r).__name__)
+def test_round_trip(record) -> None:
+    assert_same(record, codec.decode(codec.encode(record), type(record)))
+
+
+def test_every_schema_record_has_a_round_trip() -> None:
+    assert {type(r) for r in RECORDS} == set(schema.RECORDS.values()) - {schema.Detection, schema.SimTruth,
+                                                                            schema.Trajectory}
+
+
+def test_truncated_message_is_refused() -> None:
+    blob = codec.encode(make_frame())
+    for cut in (1, 10, len(blob) // 2, len(blob) - 1):
+        with pytest.raises(CodecError):
+            codec.decode(blob[:cut])
+
+
+def test_garbage_is_refused() -> None:
+    for blob in (b"", b"\x00\x01\x02", b"hello world", msgpack.packb([1, 2, 3])):
+        with pytest.raises(CodecError):
+            codec.decode(blob)
+
+
+def _rewrite(blob: bytes, **header) -> bytes:
+    msg = msgpack.unpackb(blob, raw=False, ext_hook=lambda c, d: msgpack.ExtType(c, d))
+    msg.update(header)
+    return msgpack.packb(msg, use_bin_type=True)
+
+
+def test_other_versions_are_refused_with_the_fix() -> None:
+    blob = codec.encode(schema.Pose(1, np.eye(4)))
+    for header in ({"schema": schema.SCHEMA_VERSION + 1}, {"codec": codec.CODEC_VERSION + 1}):
+        with pytest.raises(CodecError, match="same dslp version"):
+            codec.decode(_rewrite(blob, **header))
+
+
+def test_unknown_or_unexpected_type_is_refused() -> None:
+    blob = codec.encode(schema.Pose(1, np.eye(4)))
+    with pytest.raises(CodecError, match="unknown record type"):
+        codec.decode(_rewrite(blob, type="Mystery"))
+    with pytest.raises(CodecError, match="expected a Frame"):
+        codec.decode(blob, schema.Frame)
+
+
+def test_wrong_dtype_is_refused_both_ways() -> None:
+    bad = dataclasses.replace(make_sweep(), intensity=np.zeros(7, np.float64))
+    with pytest.raises(CodecError, match="dtype"):
+        codec.encode(bad)
+    # A float64 array smuggled into a float32 field on the wire.
+    good = codec.encode(make_sweep())
+    msg = msgpack.unpackb(good, raw=False, ext_hook=lambda c, d: msgpack.ExtType(c, d))
+    msg["body"]["intensity"] = codec._pack_array(np.zeros(7, np.float64))
+    with pytest.raises(CodecError, match="dtype"):
+        codec.decode(msgpack.packb(msg, use_bin_type=True))
+
+
+def test_object_arrays_and_bad_shapes_are_refused() -> None:
+    with pytest.raises(CodecError):
+        codec._pack_array(np.array([object()]))
+    with pytest.raises(CodecError, match="shape"):
+        codec.encode(dataclasses.replace(make_sweep(), points=np.zeros((7, 2))))
+    head = msgpack.packb(["float32", [4]])
+    with pytest.raises(CodecError, match="needs 16 bytes"):
+        codec._unpack_array(1, head + b"\x00" * 12)
+    with pytest.raises(CodecError, match="refused"):
+        codec._unpack_array(1, msgpack.packb(["object", [1]]) + b"\x00" * 8)
+
+
+def test_oversize_is_refused(monkeypatch) -> None:
+    monkeypatch.setattr(codec, "MAX_MESSAGE_BYTES", 1000)
+    with pytest.raises(CodecError, match="limit"):
+        codec.encode(make_sample(16))
+    with pytest.raises(CodecError, match="limit"):
+        codec.decode(b"\x00" * 1001)
+
+
+def test_missing_field_is_refused() -> None:
+    blob = codec.encode(schema.Pose(1, np.eye(4)))
+    msg = msgpack.unpackb(blob, raw=False, ext_hook=lambda c, d: msgpack.ExtType(c, d))
+    del msg["body"]["stamp_ns"]
+    with pytest.raises(CodecError, match="missing"):
+        codec.decode(msgpack.packb(msg, use_bin_type=True))
+
+
+def test_decoded_arrays_are_zero_copy_views() -> None:
+    frame = codec.decode(codec.encode(make_frame()), schema.Frame)
+    assert not frame.sweep.points.flags.writeable
