@@ -94,8 +94,8 @@ class NetgenConfig(Section):
 
     max_lanes: int = Field(3, ge=1, le=4)
     turn_lanes: int = Field(1, ge=0, le=2)
-    grid_junctions: int = Field(7, ge=2)
-    grid_block_m: float = Field(180.0, gt=30)
+    grid_junctions: int = Field(8, ge=2)
+    grid_block_m: float = Field(200.0, gt=30)
     block_jitter_m: float = Field(40.0, ge=0)
     spider_arms: int = Field(8, ge=3)
     spider_circles: int = Field(6, ge=1)

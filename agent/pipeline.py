@@ -1,0 +1,114 @@
+"""The agent's frame loop: build the stages from their config sections, call them in order, shut down cleanly.
+
+Stages slot in between the source and the bookkeeping (DESIGN.md "The agent, stage by stage").
+SIGINT and SIGTERM set the shutdown Event; a second signal exits at once.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from agent.config import AgentSettings
+from agent.run_dir import MetricsLog, create_run_dir, write_json
+from agent.sources.sim.source import SimSource
+from replay.errors import DslpError
+
+log = logging.getLogger(__name__)
+
+
+def default_cache_dir(configured: str) -> Path:
+    """Where built worlds are cached."""
+    return Path(configured).expanduser() if configured else Path.home() / ".cache" / "dslp" / "worlds"
+
+
+class Timings:
+    """Per-stage timings (ms) of the frames since the last flush, and of the whole run."""
+
+    def __init__(self) -> None:
+        self.window: dict[str, list[float]] = {}
+        self.total: dict[str, list[float]] = {}
+
+    def add(self, timing_ms: dict[str, float]) -> None:
+        """Record one frame's stage timings."""
+        for k, v in timing_ms.items():
+            self.window.setdefault(k, []).append(v)
+            self.total.setdefault(k, []).append(v)
+
+    def flush(self) -> dict[str, float]:
+        """Medians of the window, then start a new window."""
+        out = {f"{k}_ms": round(float(np.median(v)), 3) for k, v in self.window.items() if v}
+        self.window = {}
+        return out
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        """Median and p95 per stage over the run."""
+        return {k: {"median_ms": round(float(np.median(v)), 3), "p95_ms": round(float(np.percentile(v, 95)), 3)}
+                for k, v in self.total.items() if v}
+
+
+def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | None) -> Path:
+    """Drive until `duration_s` of simulated time (or a signal); returns the run directory."""
+    run_dir = create_run_dir(out, settings)
+    stop = threading.Event()
+    restore = _install_signal_handlers(stop)
+    sim_cfg = settings.agent.sim
+    log.info("run directory %s; world %s, seed %d, %s pacing", run_dir, sim_cfg.world, sim_cfg.seed, sim_cfg.pace)
+    source = SimSource(sim_cfg, default_cache_dir(sim_cfg.cache_dir), gt_dir=run_dir / "gt")
+    metrics = MetricsLog(run_dir / "metrics.jsonl")
+    timings = Timings()
+    points: list[int] = []
+    wall_start = time.monotonic()
+    sim_s = 0.0
+    error: str | None = None
+    try:
+        for frame in source:
+            # stage order (DESIGN.md): odometry -> pose graph -> tracker -> BEV -> samples -> inference
+            timings.add(source.stats.timing_ms)
+            points.append(len(frame.sweep.ring))
+            sim_s = frame.stamp_ns * 1e-9
+            if metrics.due():
+                metrics.write({"wall_s": round(time.monotonic() - wall_start, 3), "sim_s": round(sim_s, 3),
+                               "frames": source.stats.frames, "dropped": source.stats.dropped,
+                               "points": source.stats.points_last, **timings.flush()})
+            if stop.is_set() or (duration_s is not None and sim_s >= duration_s - 1e-9):
+                break
+    except DslpError as e:
+        error = str(e)
+        raise
+    finally:
+        source.close()
+        metrics.close()
+        restore()
+        write_json(run_dir / "summary.json", {
+            "world": source.world.name, "world_key": source.world.key, "seed": sim_cfg.seed,
+            "pace": sim_cfg.pace, "frames": source.stats.frames, "dropped_frames": source.stats.dropped,
+            "sim_time_s": round(sim_s, 3), "wall_time_s": round(time.monotonic() - wall_start, 3),
+            "points_per_sweep_median": int(np.median(points)) if points else 0,
+            "ego_loop_m": round(source.ego_loop_m, 1), "gt_lanes": len(source.net.lanes),
+            "buildings": source.scene.building_count, "timings": timings.summary(),
+            "stopped_by": "error" if error else ("signal" if stop.is_set() else "duration"), "error": error,
+        })
+    log.info("done: %d frames (%d dropped), %.1f s simulated -> %s", source.stats.frames, source.stats.dropped,
+             sim_s, run_dir)
+    return run_dir
+
+
+def _install_signal_handlers(stop: threading.Event):
+    """SIGINT/SIGTERM set `stop`; a second one raises KeyboardInterrupt. Returns a function that restores."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def handler(signum, _frame):
+        if stop.is_set():
+            raise KeyboardInterrupt
+        log.info("signal %d: stopping after this frame (again to exit at once)", signum)
+        stop.set()
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    return lambda: [signal.signal(s, h) for s, h in previous.items()]

@@ -1,0 +1,50 @@
+"""Ground truth for evaluation (never for training): lanes with successors and the drivable area.
+
+Everything is exported in the run's world frame (the robot's first pose), DESIGN.md "Contracts".
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import shapely
+from shapely import affinity
+from shapely.geometry import mapping
+
+from agent.sources.sim.network import RoadNetwork
+
+
+def to_world(xy: np.ndarray, T_world_net: np.ndarray) -> np.ndarray:
+    """(K, 2) network-frame points -> (K, 2) world frame."""
+    return xy @ T_world_net[:2, :2].T + T_world_net[:2, 3]
+
+
+def lanes_geojson(net: RoadNetwork, T_world_net: np.ndarray) -> dict:
+    """Every drivable lane and junction connection as a directed LineString with id, successors, width."""
+    features = []
+    for lane in net.lanes.values():
+        coords = np.round(to_world(lane.shape, T_world_net), 3).tolist()
+        features.append({
+            "type": "Feature",
+            "geometry": {"type": "LineString", "coordinates": coords},
+            "properties": {"id": lane.id, "successors": list(lane.successors), "width": lane.width_m,
+                           "edge": lane.edge_id, "internal": lane.internal, "speed_mps": lane.speed_mps},
+        })
+    return {"type": "FeatureCollection", "features": features}
+
+
+def drivable_geojson(road_area: shapely.Geometry, T_world_net: np.ndarray) -> dict:
+    """The road surface (lanes and junctions) as one (Multi)Polygon."""
+    a, b, c, d = T_world_net[0, 0], T_world_net[0, 1], T_world_net[1, 0], T_world_net[1, 1]
+    world = affinity.affine_transform(road_area, [a, b, c, d, T_world_net[0, 3], T_world_net[1, 3]])
+    return {"type": "FeatureCollection",
+            "features": [{"type": "Feature", "geometry": mapping(world), "properties": {"kind": "drivable"}}]}
+
+
+def write_ground_truth(gt_dir: Path, net: RoadNetwork, road_area: shapely.Geometry, T_world_net: np.ndarray) -> None:
+    """Write gt/lanes.geojson and gt/drivable.geojson."""
+    gt_dir.mkdir(parents=True, exist_ok=True)
+    (gt_dir / "lanes.geojson").write_text(json.dumps(lanes_geojson(net, T_world_net)))
+    (gt_dir / "drivable.geojson").write_text(json.dumps(drivable_geojson(road_area, T_world_net)))

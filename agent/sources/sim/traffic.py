@@ -1,0 +1,240 @@
+"""SUMO traffic stepped in-process with libsumo: the ego on a closed loop, and a steady crowd around it.
+
+Positions are the vehicle centres in the network frame with a smooth lateral wander inside the lane
+added on top of SUMO's centreline driving (SUMO trajectories lie exactly on centrelines,
+LIBRARIES.md section 8, which would make the learning task trivial).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import math
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+
+import networkx as nx
+import numpy as np
+
+from agent.sources.sim.config import TrafficConfig
+from agent.sources.sim.materials import VEHICLES
+from agent.sources.sim.network import RoadNetwork
+from agent.sources.sim.worlds import World
+from replay.errors import SensorError
+
+log = logging.getLogger(__name__)
+
+EGO = "ego"
+# length, width, height (m), max speed (m/s)
+CLASSES = {"car": (4.5, 1.8, 1.5, 50.0), "truck": (8.5, 2.5, 3.4, 25.0), "bus": (12.0, 2.55, 3.1, 20.0),
+           "motorcycle": (2.2, 0.8, 1.4, 40.0)}
+_MAX_INSERT_PER_STEP = 4
+
+
+@dataclass(frozen=True, slots=True)
+class Vehicles:
+    """The other vehicles at one instant, network frame."""
+
+    ids: tuple[str, ...]
+    label: tuple[str, ...]  # "car" | "truck" | "bus" | "motorcycle"
+    center_xy: np.ndarray  # (K, 2) float64, box centre on the ground
+    yaw_rad: np.ndarray  # (K,) float64, CCW from +x
+    size_m: np.ndarray  # (K, 3) float64 length, width, height
+    material: np.ndarray  # (K,) uint8 paint
+
+
+def _import_libsumo():
+    with contextlib.redirect_stdout(io.StringIO()):  # libsumo prints a pyarrow version note on import
+        import libsumo
+    return libsumo
+
+
+class Traffic:
+    """One libsumo simulation (one per process: libsumo is a singleton)."""
+
+    def __init__(self, world: World, net: RoadNetwork, cfg: TrafficConfig, step_s: float, seed: int) -> None:
+        self._sumo = _import_libsumo()
+        self._net, self._cfg, self._dt, self._seed = net, cfg, step_s, seed
+        self._rng = np.random.default_rng([seed, 21])
+        self._t = 0.0
+        self._n_added = 0
+        self._wander: dict[str, np.ndarray] = {}  # vehicle id -> (3, 3) amplitude, angular rate, phase
+        self._label: dict[str, str] = {}
+        self._paint: dict[str, int] = {}
+        self._states: dict[str, tuple] = {}
+        shares = np.array([cfg.car_share, cfg.truck_share, cfg.bus_share, cfg.motorcycle_share])
+        self._mix = shares / shares.sum() if shares.sum() > 0 else np.array([1.0, 0, 0, 0])
+        self._sumo.start(["sumo", "-n", str(world.net_path), "--step-length", f"{step_s:.6f}", "--seed", str(seed),
+                          "--no-step-log", "true", "--no-warnings", "true", "--time-to-teleport",
+                          str(cfg.time_to_teleport_s), "--lanechange.duration", "2.5",
+                          "--collision.action", "warn", "--default.speeddev", "0.1"])
+        self._define_types()
+        self._routes = self._load_routes(world)
+        self.ego_route_m = self._add_ego()
+        self._fill(cfg.vehicles)
+        self.step()  # the ego is on the road after the first step
+
+    def step(self) -> None:
+        """Advance the simulation by one step."""
+        sumo = self._sumo
+        sumo.simulationStep()
+        self._t += self._dt
+        for vid in sumo.simulation.getDepartedIDList():
+            sumo.vehicle.subscribe(vid, [sumo.constants.VAR_POSITION, sumo.constants.VAR_ANGLE,
+                                         sumo.constants.VAR_LANE_ID, sumo.constants.VAR_SPEED])
+        self._states = sumo.vehicle.getAllSubscriptionResults()
+        if EGO not in self._states:
+            raise SensorError("the ego vehicle left the simulation (route ended or it was teleported out of a "
+                              "jam); lower [agent.sim.traffic] vehicles or raise time_to_teleport_s")
+        self._fill(self._cfg.vehicles - len(self._states) + 1 - len(sumo.simulation.getPendingVehicles()))
+
+    @property
+    def time_s(self) -> float:
+        """Simulation time (s)."""
+        return self._t
+
+    def ego_pose(self) -> tuple[float, float, float]:
+        """Ego centre x, y (m) and yaw (rad, CCW from +x), network frame."""
+        c, yaw = self._pose(EGO, CLASSES["car"][0])
+        return float(c[0]), float(c[1]), float(yaw)
+
+    def others(self) -> Vehicles:
+        """Every other vehicle on the road now."""
+        ids = tuple(v for v in self._states if v != EGO)
+        centers = np.zeros((len(ids), 2))
+        yaws = np.zeros(len(ids))
+        for k, vid in enumerate(ids):
+            centers[k], yaws[k] = self._pose(vid, CLASSES[self._label[vid]][0])
+        labels = tuple(self._label[v] for v in ids)
+        size = np.array([CLASSES[lb][:3] for lb in labels], np.float64).reshape(-1, 3)
+        paint = np.array([self._paint[v] for v in ids], np.uint8)
+        return Vehicles(ids, labels, centers, yaws, size, paint)
+
+    def close(self) -> None:
+        """End the libsumo simulation (a new Traffic may start afterwards)."""
+        self._sumo.close()
+
+    def _pose(self, vid: str, length: float) -> tuple[np.ndarray, float]:
+        c = self._sumo.constants
+        state = self._states[vid]
+        x, y = state[c.VAR_POSITION]
+        yaw = math.radians(90.0 - state[c.VAR_ANGLE])  # SUMO angle: compass degrees, 0 = north, clockwise
+        heading = np.array([math.cos(yaw), math.sin(yaw)])
+        centre = np.array([x, y]) - heading * length / 2  # SUMO reports the front bumper
+        lane = self._net.lanes.get(state[c.VAR_LANE_ID])
+        amp, rate, phase = self._wander[vid]
+        off = float(np.sum(amp * np.sin(rate * self._t + phase)))
+        d_off = float(np.sum(amp * rate * np.cos(rate * self._t + phase)))
+        if lane is not None:
+            limit = max(0.0, (lane.width_m - CLASSES[self._label[vid]][1]) / 2 - 0.1)
+            off = float(np.clip(off, -limit, limit))
+        normal = np.array([-heading[1], heading[0]])
+        return centre + normal * off, yaw + math.atan2(d_off, max(state[c.VAR_SPEED], 2.0))
+
+    def _define_types(self) -> None:
+        vt = self._sumo.vehicletype
+        for name, (length, width, height, vmax) in CLASSES.items():
+            vt.copy("DEFAULT_VEHTYPE", name)
+            vt.setLength(name, length)
+            vt.setWidth(name, width)
+            vt.setHeight(name, height)
+            vt.setMaxSpeed(name, vmax)
+            vt.setMinGap(name, 2.0 if name in ("truck", "bus") else 2.5 - 0.5 * (name == "motorcycle"))
+        vt.copy("car", "ego_type")
+
+    def _load_routes(self, world: World) -> list[str]:
+        routes = []
+        for k, el in enumerate(ET.parse(world.routes_path).getroot().iter("route")):
+            edges = el.get("edges", "").split()
+            if len(edges) >= 2 and all(e in self._net.edges for e in edges):
+                self._sumo.route.add(f"pool{k}", edges)
+                routes.append(f"pool{k}")
+        if not routes:
+            raise SensorError(f"world {world.name}: no drivable routes; is the network connected for cars?")
+        return routes
+
+    def _add_ego(self) -> float:
+        edges, length = plan_ego_loop(self._net, self._cfg.ego_loop_length_m, self._rng)
+        self.ego_edges = tuple(edges)
+        repeats = 40  # far longer than any run; the loop comes back over the same streets each lap
+        self._sumo.route.add("ego_route", edges + [e for _ in range(repeats - 1) for e in edges[1:]])
+        self._sumo.vehicle.add(EGO, "ego_route", typeID="ego_type", departLane="best", departSpeed="0")
+        self._sumo.vehicle.setSpeedFactor(EGO, self._cfg.ego_speed_factor)
+        self._sumo.vehicle.setColor(EGO, (255, 0, 255, 255))
+        self._label[EGO] = "car"
+        self._paint[EGO] = int(VEHICLES[0])
+        self._wander[EGO] = self._wander_params()
+        log.info("ego loop: %d edges, %.0f m per lap", len(edges), length)
+        return length
+
+    def _fill(self, missing: int) -> None:
+        for _ in range(min(max(missing, 0), _MAX_INSERT_PER_STEP if self._t > 0 else missing)):
+            vid = f"v{self._n_added}"
+            self._n_added += 1
+            label = str(self._rng.choice(list(CLASSES), p=self._mix))
+            route = self._routes[int(self._rng.integers(len(self._routes)))]
+            depart_pos = "random" if self._t == 0 else "base"
+            self._sumo.vehicle.add(vid, route, typeID=label, departLane="best", departPos=depart_pos,
+                                   departSpeed="max")
+            self._label[vid] = label
+            self._paint[vid] = int(self._rng.choice(VEHICLES))
+            self._wander[vid] = self._wander_params()
+
+    def _wander_params(self) -> np.ndarray:
+        """Three slow sinusoids with random periods and phases; their sum has std lateral_wander_m."""
+        tau = self._cfg.lateral_wander_tau_s
+        amp = np.full(3, self._cfg.lateral_wander_m * math.sqrt(2 / 3))
+        rate = 2 * np.pi / self._rng.uniform(2 * tau, 8 * tau, 3)
+        phase = self._rng.uniform(0, 2 * np.pi, 3)
+        return np.stack([amp, rate, phase])
+
+
+def edge_graph(net: RoadNetwork) -> nx.DiGraph:
+    """Normal edges joined where a lane continues (through junction lanes) into the next edge."""
+    graph = nx.DiGraph()
+    for edge in net.edges.values():
+        length = float(np.sum(np.linalg.norm(np.diff(net.lanes[edge.lane_ids[0]].shape, axis=0), axis=1)))
+        graph.add_node(edge.id, length=length)
+    for edge in net.edges.values():
+        for lane_id in edge.lane_ids:
+            stack, seen = list(net.lanes[lane_id].successors), set()
+            while stack:
+                nxt = net.lanes[stack.pop()]
+                if nxt.id in seen:
+                    continue
+                seen.add(nxt.id)
+                if nxt.internal:
+                    stack += nxt.successors
+                elif nxt.edge_id != edge.id:
+                    graph.add_edge(edge.id, nxt.edge_id, weight=graph.nodes[nxt.edge_id]["length"])
+    return graph
+
+
+def plan_ego_loop(net: RoadNetwork, target_m: float, rng: np.random.Generator) -> tuple[list[str], float]:
+    """A closed route of about `target_m` through three waypoints around a start near the centre."""
+    graph = edge_graph(net)
+    core = max(nx.strongly_connected_components(graph), key=len)
+    ids = sorted(core)
+    mid = np.array([net.lanes[net.edges[e].lane_ids[0]].shape.mean(axis=0) for e in ids])
+    centre = mid.mean(axis=0)
+    long_enough = np.array([graph.nodes[e]["length"] > 25 for e in ids])
+    dist = np.linalg.norm(mid - centre, axis=1) + np.where(long_enough, 0, 1e9)
+    start = ids[int(np.argmin(dist + rng.uniform(0, 50, len(ids))))]
+    best: tuple[list[str], float] | None = None
+    radius = target_m / 5.5
+    theta = rng.uniform(0, 2 * np.pi)
+    for _ in range(6):
+        targets = mid[ids.index(start)] + radius * np.c_[np.cos(theta + np.r_[0, 2, 4] * np.pi / 3),
+                                                         np.sin(theta + np.r_[0, 2, 4] * np.pi / 3)]
+        waypoints = [start] + [ids[int(np.argmin(np.linalg.norm(mid - t, axis=1)))] for t in targets] + [start]
+        route = [start]
+        for a, b in zip(waypoints[:-1], waypoints[1:], strict=True):
+            if a != b:
+                route += nx.shortest_path(graph, a, b, weight="weight")[1:]
+        length = sum(graph.nodes[e]["length"] for e in route[1:]) + graph.nodes[start]["length"]
+        if best is None or abs(length - target_m) < abs(best[1] - target_m):
+            best = (route, length)
+        radius *= (target_m / length) ** 0.7 if length > 0 else 1.5
+    assert best is not None
+    return best

@@ -1,0 +1,72 @@
+"""`dslp-agent run` end to end on the simulated world, as a user runs it (real SUMO, real files)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from agent.config import AgentSettings
+from agent.tum import read_tum
+from replay.config import load
+
+AGENT = [sys.executable, "-c", "from agent.cli import main; main()"]
+
+
+def _env(tmp_path) -> dict:
+    return dict(os.environ, OMP_NUM_THREADS="1", HOME=str(tmp_path / "home"))
+
+
+@pytest.mark.timeout(240)
+def test_run_writes_the_run_directory(tmp_path) -> None:
+    out = tmp_path / "run"
+    proc = subprocess.run([*AGENT, "run", "--world", "grid", "--seed", "1", "--duration", "3s", "--pace",
+                           "lockstep", "--out", str(out)], env=_env(tmp_path), capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    lanes = json.loads((out / "gt" / "lanes.geojson").read_text())["features"]
+    assert len([f for f in lanes if f["properties"]["successors"]]) >= 50
+    stamps, poses = read_tum(out / "gt" / "poses.tum")
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 30 and summary["stopped_by"] == "duration"
+    assert len(stamps) == 30 and np.allclose(np.diff(stamps), 0.1)
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-6)  # the world frame is the first pose
+    assert summary["points_per_sweep_median"] > 10_000
+    assert load(AgentSettings, out / "config.toml").agent.sim.seed == 1
+    lines = (out / "metrics.jsonl").read_text().splitlines()
+    assert all("frame_ms" in json.loads(line) for line in lines)
+
+
+@pytest.mark.timeout(240)
+def test_sigterm_ends_the_run_cleanly(tmp_path) -> None:
+    out = tmp_path / "run"
+    proc = subprocess.Popen([*AGENT, "run", "--world", "grid", "--out", str(out)], env=_env(tmp_path),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 180
+    while not (out / "gt" / "poses.tum").exists() or (out / "gt" / "poses.tum").stat().st_size < 500:
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stopped_by"] == "signal" and summary["frames"] > 0
+
+
+def test_config_typo_exits_2_with_the_key(tmp_path) -> None:
+    bad = tmp_path / "c.toml"
+    bad.write_text("[agent.sim]\nwrold = 'grid'\n")
+    proc = subprocess.run([*AGENT, "run", "--config", str(bad), "--out", str(tmp_path / "r")],
+                          env=_env(tmp_path), capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert "c.toml:2" in proc.stderr and "agent.sim.wrold" in proc.stderr
+
+
+def test_help_of_every_command() -> None:
+    for mod in ("agent", "replay"):
+        proc = subprocess.run([sys.executable, "-c", f"from {mod}.cli import main; main()", "--help"],
+                              capture_output=True, text=True)
+        assert proc.returncode == 0 and "Usage" in proc.stdout, proc.stderr
