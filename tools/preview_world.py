@@ -27,21 +27,26 @@ from agent.sources.sim.config import SimConfig  # noqa: E402
 from agent.sources.sim.source import SimSource  # noqa: E402
 
 
-def _polys(geoms) -> list[np.ndarray]:
+def _polys(geoms, holes: bool = False) -> list[np.ndarray]:
+    """Exterior rings of (multi)polygons, or their holes."""
     out = []
     for g in geoms:
         for p in getattr(g, "geoms", [g]):
             if p.geom_type == "Polygon":
-                out.append(np.asarray(p.exterior.coords))
+                rings = p.interiors if holes else [p.exterior]
+                out += [np.asarray(r.coords) for r in rings]
     return out
 
 
 def draw_map(src: SimSource, ego_xy: np.ndarray, path: Path) -> None:
     """The whole town in the network frame."""
     scene = src.scene
-    fig, ax = plt.subplots(figsize=(12, 12), dpi=150)
+    fig, ax = plt.subplots(figsize=(12, 12), dpi=110)
     ax.set_facecolor(np.array(mat.MATERIALS[mat.ID["terrain"]].rgb) / 255)
+    terrain = np.array(mat.MATERIALS[mat.ID["terrain"]].rgb) / 255
     ax.add_collection(PolyCollection(_polys([scene.ground.sidewalk_zone]), facecolor="#aca8a0", edgecolor="none"))
+    ax.add_collection(PolyCollection(_polys([scene.ground.sidewalk_zone], holes=True), facecolor=terrain,
+                                     edgecolor="none"))
     ax.add_collection(PolyCollection(_polys(scene.ground.road_parts), facecolor="#404042", edgecolor="none"))
     ax.add_collection(PolyCollection(_polys(scene.ground.paint_white), facecolor="white", edgecolor="none"))
     ax.add_collection(PolyCollection(_polys(scene.ground.paint_yellow), facecolor="#e8be2e", edgecolor="none"))
@@ -64,7 +69,7 @@ def draw_map(src: SimSource, ego_xy: np.ndarray, path: Path) -> None:
 
 def draw_bev(points_world: np.ndarray, intensity: np.ndarray, lanes: list[np.ndarray], path: Path) -> None:
     """Accumulated returns in the run's world frame."""
-    fig, ax = plt.subplots(figsize=(12, 12), dpi=150, facecolor="black")
+    fig, ax = plt.subplots(figsize=(12, 12), dpi=110, facecolor="black")
     low = points_world[:, 2] < 2.5  # ground, curbs, cars: what a BEV map keeps
     ax.scatter(points_world[low, 0], points_world[low, 1], c=intensity[low], s=0.05, cmap="gray", vmin=0, vmax=0.5)
     ax.add_collection(LineCollection(lanes, colors="cyan", linewidths=0.4, alpha=0.6))

@@ -45,14 +45,19 @@ class GroundRaster:
     def lookup(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N, 2) world points -> (material (N,) uint8, distance to the nearest road edge (N,) float32 m)."""
         xy = np.asarray(xy, np.float64).reshape(-1, 2)
-        ij = np.floor(xy / self._tile_m).astype(np.int64)
         material = np.empty(len(xy), np.uint8)
         edge_m = np.empty(len(xy), np.float32)
-        keys, inverse = np.unique(ij, axis=0, return_inverse=True)
-        for k, key in enumerate(keys):
-            sel = np.flatnonzero(inverse.ravel() == k)
-            mats, dist = self._tile(int(key[0]), int(key[1]))
-            local = xy[sel] - key * self._tile_m
+        if not len(xy):
+            return material, edge_m
+        ij = np.floor(xy / self._tile_m).astype(np.int64)
+        lo = ij.min(axis=0)
+        span = ij.max(axis=0) - lo + 1
+        key = (ij[:, 0] - lo[0]) * span[1] + (ij[:, 1] - lo[1])  # a sweep touches a handful of tiles
+        for k in np.flatnonzero(np.bincount(key, minlength=int(span[0] * span[1]))):
+            sel = np.flatnonzero(key == k)
+            i, j = int(lo[0] + k // span[1]), int(lo[1] + k % span[1])
+            mats, dist = self._tile(i, j)
+            local = xy[sel] - (i * self._tile_m, j * self._tile_m)
             col = np.clip((local[:, 0] / self._res).astype(np.int64), 0, TILE_PX - 1)
             row = np.clip(TILE_PX - 1 - (local[:, 1] / self._res).astype(np.int64), 0, TILE_PX - 1)
             material[sel] = mats[row, col]

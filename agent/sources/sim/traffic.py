@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
-import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
@@ -96,16 +95,13 @@ class Traffic:
 
     def ego_pose(self) -> tuple[float, float, float]:
         """Ego centre x, y (m) and yaw (rad, CCW from +x), network frame."""
-        c, yaw = self._pose(EGO, CLASSES["car"][0])
-        return float(c[0]), float(c[1]), float(yaw)
+        centre, yaw = self._poses((EGO,))
+        return float(centre[0, 0]), float(centre[0, 1]), float(yaw[0])
 
     def others(self) -> Vehicles:
         """Every other vehicle on the road now."""
         ids = tuple(v for v in self._states if v != EGO)
-        centers = np.zeros((len(ids), 2))
-        yaws = np.zeros(len(ids))
-        for k, vid in enumerate(ids):
-            centers[k], yaws[k] = self._pose(vid, CLASSES[self._label[vid]][0])
+        centers, yaws = self._poses(ids)
         labels = tuple(self._label[v] for v in ids)
         size = np.array([CLASSES[lb][:3] for lb in labels], np.float64).reshape(-1, 3)
         paint = np.array([self._paint[v] for v in ids], np.uint8)
@@ -115,22 +111,24 @@ class Traffic:
         """End the libsumo simulation (a new Traffic may start afterwards)."""
         self._sumo.close()
 
-    def _pose(self, vid: str, length: float) -> tuple[np.ndarray, float]:
+    def _poses(self, ids: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """(K, 2) centres and (K,) yaws of `ids`, wander included, vectorised over vehicles."""
         c = self._sumo.constants
-        state = self._states[vid]
-        x, y = state[c.VAR_POSITION]
-        yaw = math.radians(90.0 - state[c.VAR_ANGLE])  # SUMO angle: compass degrees, 0 = north, clockwise
-        heading = np.array([math.cos(yaw), math.sin(yaw)])
-        centre = np.array([x, y]) - heading * length / 2  # SUMO reports the front bumper
-        lane = self._net.lanes.get(state[c.VAR_LANE_ID])
-        amp, rate, phase = self._wander[vid]
-        off = float(np.sum(amp * np.sin(rate * self._t + phase)))
-        d_off = float(np.sum(amp * rate * np.cos(rate * self._t + phase)))
-        if lane is not None:
-            limit = max(0.0, (lane.width_m - CLASSES[self._label[vid]][1]) / 2 - 0.1)
-            off = float(np.clip(off, -limit, limit))
-        normal = np.array([-heading[1], heading[0]])
-        return centre + normal * off, yaw + math.atan2(d_off, max(state[c.VAR_SPEED], 2.0))
+        states = [self._states[v] for v in ids]
+        xy = np.array([s[c.VAR_POSITION] for s in states], np.float64).reshape(-1, 2)
+        yaw = np.radians(90.0 - np.array([s[c.VAR_ANGLE] for s in states], np.float64))  # SUMO: compass, clockwise
+        speed = np.array([s[c.VAR_SPEED] for s in states], np.float64)
+        dims = np.array([CLASSES[self._label[v]][:2] for v in ids], np.float64).reshape(-1, 2)
+        lane_w = np.array([getattr(self._net.lanes.get(s[c.VAR_LANE_ID]), "width_m", np.inf) for s in states])
+        amp, rate, phase = np.stack([self._wander[v] for v in ids], axis=1) if ids else np.zeros((3, 0, 3))
+        arg = rate * self._t + phase  # (K, 3)
+        limit = np.maximum(0.0, (lane_w - dims[:, 1]) / 2 - 0.1)
+        off = np.clip(np.sum(amp * np.sin(arg), axis=1), -limit, limit)
+        d_off = np.sum(amp * rate * np.cos(arg), axis=1)
+        heading = np.c_[np.cos(yaw), np.sin(yaw)]
+        normal = np.c_[-heading[:, 1], heading[:, 0]]
+        centre = xy - heading * dims[:, :1] / 2 + normal * off[:, None]  # SUMO reports the front bumper
+        return centre, yaw + np.arctan2(d_off, np.maximum(speed, 2.0))
 
     def _define_types(self) -> None:
         vt = self._sumo.vehicletype
@@ -184,7 +182,7 @@ class Traffic:
     def _wander_params(self) -> np.ndarray:
         """Three slow sinusoids with random periods and phases; their sum has std lateral_wander_m."""
         tau = self._cfg.lateral_wander_tau_s
-        amp = np.full(3, self._cfg.lateral_wander_m * math.sqrt(2 / 3))
+        amp = np.full(3, self._cfg.lateral_wander_m * np.sqrt(2 / 3))
         rate = 2 * np.pi / self._rng.uniform(2 * tau, 8 * tau, 3)
         phase = self._rng.uniform(0, 2 * np.pi, 3)
         return np.stack([amp, rate, phase])
