@@ -1,0 +1,91 @@
+"""The tables `dslp-learner` reads: `[learner.*]` (labels, objective, optimiser, augmentation), `[bus]`,
+`[replay]`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field, model_validator
+
+from replay.config import BusConfig, ReplayConfig, Section, load
+
+
+class LabelConfig(Section):
+    """`[learner.labels]`: the training grid and the targets drawn on it (METHOD.md 1, 3, 4)."""
+
+    size_px: int = Field(256, gt=0, multiple_of=128)
+    resolution_m: float = Field(0.2, gt=0)
+    direction_width_m: float = Field(0.4, gt=0)
+    direction_disc_m: float = Field(0.4, gt=0)
+    kappa: float = Field(88.0, gt=0)
+    bins: int = Field(36, gt=1)
+
+
+class ObjectiveConfig(Section):
+    """`[learner.objective]`: L = slp_weight * L_SLP + L_DP and the paper's ablations (METHOD.md 6)."""
+
+    alpha: Literal["ib", "const", "mean", "bce"] = "ib"
+    alpha_value: float = Field(0.1, ge=0, le=1)
+    negative_scope: Literal["frame", "observed"] = "frame"
+    slp_weight: float = Field(300.0, ge=0)
+
+
+class OptimConfig(Section):
+    """`[learner.optim]`: Adam with L2 weight decay, polynomial schedule per round (METHOD.md 7)."""
+
+    batch_size: int = Field(16, gt=0)
+    lr: float = Field(1e-3, gt=0)
+    betas: tuple[float, float] = (0.9, 0.999)
+    weight_decay: float = Field(1e-4, ge=0)
+    grad_clip_norm: float = Field(35.0, gt=0)
+    lr_power: float = Field(0.9, ge=0)
+    lr_floor_ratio: float = Field(0.1, gt=0, le=1)
+
+
+class AugmentConfig(Section):
+    """`[learner.augment]`: one geometric draw per sample plus photometric jitter (METHOD.md 8)."""
+
+    geometric: bool = True
+    rotation: bool = True
+    translation_max_m: float = Field(10.0, ge=0)
+    zoom_sigma: float = Field(0.1, ge=0)
+    zoom_max: float = Field(0.1, ge=0, lt=1)
+    warp_max_ratio: float = Field(0.15, ge=0, lt=0.25)
+    warp_mean_ratio: float = Field(0.15, ge=0)
+    photometric: bool = True
+    intensity_scale_sigma: float = Field(0.2, ge=0)
+    intensity_scale_range: tuple[float, float] = (0.6, 1.4)
+    colour_jitter: float = Field(0.5, ge=0, lt=1)
+    rgb_blur_sigma_max_px: float = Field(2.0, gt=0)
+
+    @model_validator(mode="after")
+    def _ordered_range(self) -> AugmentConfig:
+        lo, hi = self.intensity_scale_range
+        if not 0 < lo <= 1 <= hi:
+            raise ValueError(f"intensity_scale_range {lo}..{hi} must contain 1 with 0 < low (METHOD.md 8)")
+        return self
+
+
+class LearnerConfig(Section):
+    """`[learner]`: training of the DSLP model."""
+
+    seed: int = 0
+    labels: LabelConfig = LabelConfig()
+    objective: ObjectiveConfig = ObjectiveConfig()
+    optim: OptimConfig = OptimConfig()
+    augment: AugmentConfig = AugmentConfig()
+
+
+class LearnerSettings(Section):
+    """Everything `dslp-learner` reads from config.toml."""
+
+    learner: LearnerConfig = LearnerConfig()
+    bus: BusConfig = BusConfig()
+    replay: ReplayConfig = ReplayConfig()
+
+
+def load_learner_settings(path: Path | None, overrides: dict[str, Any] | None = None) -> LearnerSettings:
+    """Load config.toml (or defaults) for the learner; `overrides` are dotted keys from the CLI."""
+    return load(LearnerSettings, path, overrides)
