@@ -1,0 +1,240 @@
+"""Online training augmentation: one geometric draw T per sample, applied to dense maps and polylines alike.
+
+METHOD.md section 8. T maps *output* grid indices to *source* grid indices in four steps: the
+separable quadratic warp f per axis, then zoom, rotation and translation. Dense maps use it
+backward (cv2.remap); polylines use its exact inverse forward, so both land on the same index axes.
+Indices are continuous (row, col) with cell centres at integers, as cv2 uses them; polylines are
+converted from metres by the caller (the one conversion point, agent/lanes/raster.py).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from learner.config import AugmentConfig
+
+log = logging.getLogger(__name__)
+
+DENSIFY_PX = 0.5  # polylines are densified to this spacing before warping (METHOD.md 8)
+
+
+@dataclass(frozen=True, slots=True)
+class Warp:
+    """The quadratic f(x') = a x' + b x'^2 on one axis: f(0) = 0, f(N-1) = N-1, f(centre) = N/2."""
+
+    size_px: int
+    a: float = 1.0
+    b: float = 0.0
+
+    @classmethod
+    def centred_at(cls, size_px: int, centre_px: float) -> Warp:
+        """The warp that moves output index `centre_px` (N/2 + d) to the middle N/2 (METHOD.md 8)."""
+        n1, w = size_px - 1, centre_px
+        a = (size_px / 2 - w * w / n1) / (w * (1 - w / n1))
+        return cls(size_px, a, (1 - a) / n1)
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        """Output index -> source index. Beyond [0, N-1] f continues linearly, so it stays invertible."""
+        n1 = self.size_px - 1
+        inside = self.a * x + self.b * x * x
+        below = self.a * x
+        above = n1 + (self.a + 2 * self.b * n1) * (x - n1)
+        return np.where(x < 0, below, np.where(x > n1, above, inside))
+
+    def invert(self, xi: np.ndarray) -> np.ndarray:
+        """Source index -> output index, the exact inverse of `apply` (the quadratic formula)."""
+        n1 = self.size_px - 1
+        if abs(self.b) < 1e-9:
+            inside = xi / self.a
+        else:
+            disc = np.maximum(self.a * self.a + 4 * self.b * xi, 0.0)
+            inside = (-self.a + np.sqrt(disc)) / (2 * self.b)
+        below = xi / self.a
+        above = n1 + (xi - n1) / (self.a + 2 * self.b * n1)
+        return np.where(xi < 0, below, np.where(xi > n1, above, inside))
+
+
+@dataclass(frozen=True, slots=True)
+class Transform:
+    """One geometric draw T from an output grid onto a source grid, both square and centred on the pose."""
+
+    src_size_px: int
+    src_resolution_m: float
+    out_size_px: int
+    out_resolution_m: float
+    rotation_rad: float = 0.0  # a source heading theta becomes theta + rotation in the output
+    shift_m: tuple[float, float] = (0.0, 0.0)  # output centre in source metres (x right, y up)
+    zoom: float = 1.0  # the output view side becomes out_size * out_resolution * zoom metres
+    warp_row: Warp | None = None  # None = no warp on that axis
+    warp_col: Warp | None = None
+
+    def source_of(self, rc_out: np.ndarray) -> np.ndarray:
+        """(K, 2) output (row, col) -> (K, 2) source (row, col): the backward map of the dense remap."""
+        rc_out = np.asarray(rc_out, dtype=np.float64)
+        row = self.warp_row.apply(rc_out[:, 0]) if self.warp_row else rc_out[:, 0]
+        col = self.warp_col.apply(rc_out[:, 1]) if self.warp_col else rc_out[:, 1]
+        c_out, c_src = (self.out_size_px - 1) / 2, (self.src_size_px - 1) / 2
+        scale = self.out_resolution_m * self.zoom
+        qx, qy = (col - c_out) * scale, (c_out - row) * scale  # view frame, metres
+        # p = R(-phi) q + t
+        cos, sin = math.cos(self.rotation_rad), math.sin(self.rotation_rad)
+        px = cos * qx + sin * qy + self.shift_m[0]
+        py = -sin * qx + cos * qy + self.shift_m[1]
+        return np.stack([c_src - py / self.src_resolution_m, c_src + px / self.src_resolution_m], axis=1)
+
+    def output_of(self, rc_src: np.ndarray) -> np.ndarray:
+        """(K, 2) source (row, col) -> (K, 2) output (row, col): the exact inverse of `source_of`."""
+        rc_src = np.asarray(rc_src, dtype=np.float64)
+        c_out, c_src = (self.out_size_px - 1) / 2, (self.src_size_px - 1) / 2
+        px = (rc_src[:, 1] - c_src) * self.src_resolution_m - self.shift_m[0]
+        py = (c_src - rc_src[:, 0]) * self.src_resolution_m - self.shift_m[1]
+        # q = R(phi) (p - t)
+        cos, sin = math.cos(self.rotation_rad), math.sin(self.rotation_rad)
+        scale = self.out_resolution_m * self.zoom
+        col = c_out + (cos * px - sin * py) / scale
+        row = c_out - (sin * px + cos * py) / scale
+        row = self.warp_row.invert(row) if self.warp_row else row
+        col = self.warp_col.invert(col) if self.warp_col else col
+        return np.stack([row, col], axis=1)
+
+    def remap(self, maps: np.ndarray, fill: np.ndarray | float, *, nearest: bool = False) -> np.ndarray:
+        """(C, Hs, Ws) source maps -> (C, N, N) float32; cells outside the source get `fill` (per channel).
+
+        Bilinear for r, eps and RGB, `nearest` for counts, masks and the object layer (METHOD.md 8).
+        """
+        n = self.out_size_px
+        rr, cc = np.meshgrid(np.arange(n, dtype=np.float64), np.arange(n, dtype=np.float64), indexing="ij")
+        src = self.source_of(np.stack([rr.ravel(), cc.ravel()], axis=1))
+        map_row = src[:, 0].reshape(n, n).astype(np.float32)
+        map_col = src[:, 1].reshape(n, n).astype(np.float32)
+        fills = np.broadcast_to(np.asarray(fill, dtype=np.float64), (maps.shape[0],))
+        interp = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+        out = np.empty((maps.shape[0], n, n), dtype=np.float32)
+        for ch in range(maps.shape[0]):
+            out[ch] = cv2.remap(
+                maps[ch].astype(np.float32), map_col, map_row, interp,
+                borderMode=cv2.BORDER_CONSTANT, borderValue=float(fills[ch]),
+            )
+        return out
+
+    def polyline(self, rc_src: np.ndarray) -> np.ndarray:
+        """(K, 2) source polyline -> (K', 2) output polyline, densified to <= 0.5 px before the warp."""
+        return self.output_of(densify(rc_src, DENSIFY_PX))
+
+
+def identity(
+    src_size_px: int, src_resolution_m: float, out_size_px: int, out_resolution_m: float
+) -> Transform:
+    """The unaugmented crop: centred, heading-up, no zoom or warp (evaluation, and training with it off)."""
+    return Transform(src_size_px, src_resolution_m, out_size_px, out_resolution_m)
+
+
+def draw_transform(
+    rng: np.random.Generator,
+    cfg: AugmentConfig,
+    src_size_px: int,
+    src_resolution_m: float,
+    out_size_px: int,
+    out_resolution_m: float,
+) -> Transform:
+    """One parameter set T per sample, with the draws of METHOD.md section 8."""
+    n = out_size_px
+    rotation = rng.uniform(0.0, 2 * math.pi) if cfg.rotation else 0.0
+    radius, direction = rng.uniform(0.0, cfg.translation_max_m), rng.uniform(0.0, 2 * math.pi)
+    zoom = 1.0 + float(np.clip(rng.normal(0.0, cfg.zoom_sigma), -cfg.zoom_max, cfg.zoom_max))
+    d_max = cfg.warp_max_ratio * n
+
+    def warp() -> Warp | None:
+        # clip |g| to d_max, then a random sign: ~32 % of draws land on +-d_max (METHOD.md 8)
+        g = rng.normal(cfg.warp_mean_ratio * d_max, d_max) if d_max > 0 else 0.0
+        d = min(abs(g), d_max) * rng.choice((-1.0, 1.0))
+        return Warp.centred_at(n, n / 2 + d) if d != 0 else None
+
+    return Transform(
+        src_size_px, src_resolution_m, out_size_px, out_resolution_m,
+        rotation_rad=rotation,
+        shift_m=(radius * math.cos(direction), radius * math.sin(direction)),
+        zoom=zoom, warp_row=warp(), warp_col=warp(),
+    )
+
+
+def densify(rc: np.ndarray, spacing_px: float) -> np.ndarray:
+    """Insert points along each segment so consecutive points are at most `spacing_px` apart."""
+    rc = np.asarray(rc, dtype=np.float64)
+    if len(rc) < 2:
+        return rc.copy()
+    seg = np.diff(rc, axis=0)
+    pieces = np.maximum(np.ceil(np.hypot(seg[:, 0], seg[:, 1]) / spacing_px), 1).astype(np.int64)
+    start = np.repeat(np.arange(len(seg)), pieces)  # segment of each new point
+    first = np.repeat(np.cumsum(pieces) - pieces, pieces)  # index of each segment's first new point
+    frac = (np.arange(pieces.sum()) - first) / np.repeat(pieces, pieces)
+    pts = rc[start] + seg[start] * frac[:, None]
+    return np.concatenate([pts, rc[-1:]], axis=0)
+
+
+def headings(rc: np.ndarray) -> np.ndarray:
+    """(K, 2) polyline -> (K-1,) segment headings in [0, 2 pi): atan2(-d row, d col) (METHOD.md 1)."""
+    d = np.diff(np.asarray(rc, dtype=np.float64), axis=0)
+    return np.mod(np.arctan2(-d[:, 0], d[:, 1]), 2 * math.pi)
+
+
+# unobserved cell values of the five BEV channels: r = 0.5, eps = sigmoid(30 (0 - 0.12)), RGB 0 (METHOD.md 2)
+UNOBSERVED = np.array([0.5, 1 / (1 + math.exp(3.6)), 0.0, 0.0, 0.0], dtype=np.float32)
+# probabilities of sharpen, Gaussian blur + sharpen, box blur + sharpen, scale
+_INTENSITY_OPS = np.array([0.30, 0.15, 0.15, 0.40])
+_SHARPEN = np.array([[0, -1, 0], [-1, 5, -1], [0, -1, 0]], dtype=np.float32)
+_LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
+
+
+def jitter(bev: np.ndarray, observed: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
+    """Photometric augmentation of a (5, N, N) float32 BEV in [0, 1]; the road channel is never touched.
+
+    Intensity: 1-3 operations, then clip; RGB: brightness, contrast, saturation, then a 3-px
+    Gaussian blur; finally unobserved cells get their fill values back (METHOD.md 8).
+    """
+    out = bev.copy()
+    out[1] = _jitter_intensity(out[1], rng, cfg)
+    out[2:5] = _jitter_rgb(out[2:5], observed, rng, cfg)
+    out[:, ~observed] = UNOBSERVED[:, None]
+    return out
+
+
+def _sharpen(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    alpha = rng.uniform(0.0, 1.0)  # blend of the sharpened image into the original
+    return (1 - alpha) * x + alpha * cv2.filter2D(x, -1, _SHARPEN, borderType=cv2.BORDER_REPLICATE)
+
+
+def _jitter_intensity(eps: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
+    for op in rng.choice(4, size=rng.integers(1, 4), p=_INTENSITY_OPS):
+        if op == 0:
+            eps = _sharpen(eps, rng)
+        elif op == 1:
+            eps = _sharpen(cv2.GaussianBlur(eps, (3, 3), rng.uniform(0.1, 1.0)), rng)
+        elif op == 2:
+            eps = _sharpen(cv2.blur(eps, (3, 3)), rng)
+        else:
+            # ours: symmetric around 1; the reference's factor always darkens (METHOD.md 8)
+            lo, hi = cfg.intensity_scale_range
+            eps = eps * float(np.clip(rng.normal(1.0, cfg.intensity_scale_sigma), lo, hi))
+    return np.clip(eps, 0.0, 1.0)
+
+
+def _jitter_rgb(
+    rgb: np.ndarray, observed: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig
+) -> np.ndarray:
+    j = cfg.colour_jitter
+    brightness, contrast, saturation = rng.uniform(1 - j, 1 + j, size=3)
+    rgb = rgb * brightness
+    grey = np.tensordot(_LUMA, rgb, axes=1)  # (N, N)
+    mean = float(grey[observed].mean()) if observed.any() else 0.0  # contrast about the observed mean
+    rgb = (rgb - mean) * contrast + mean
+    grey = np.tensordot(_LUMA, rgb, axes=1)
+    rgb = np.clip(grey + saturation * (rgb - grey), 0.0, 1.0).astype(np.float32)
+    sigma = rng.uniform(0.001, cfg.rgb_blur_sigma_max_px)
+    blurred = cv2.GaussianBlur(np.ascontiguousarray(rgb.transpose(1, 2, 0)), (3, 3), sigma)
+    return np.clip(blurred.transpose(2, 0, 1), 0.0, 1.0)
