@@ -1,0 +1,87 @@
+"""From a stored `Sample` to one training example on the output grid: input, SLP label, DP target and masks.
+
+The thin assembly of METHOD.md sections 3, 4, 6 and 8: draw T (training) or take the centred crop,
+remap the input BEV and the counts, jitter photometrically, carry the trajectories through the
+same T, and only then rasterise the labels with the shared rasteriser (agent/lanes/raster.py).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from agent.lanes.raster import Grid, direction_target, metric_to_pixel, pixel_to_metric, slp_label
+from learner.augment import UNOBSERVED, Transform, draw_transform, identity, jitter
+from learner.config import AugmentConfig, LabelConfig
+from replay.schema import Sample
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class Example:
+    """One training or evaluation example, all on the output grid (heading-up unless augmented)."""
+
+    bev: np.ndarray  # (5, N, N) float32 in [0, 1], METHOD.md 2; the model sees network_input(bev)
+    slp_label: np.ndarray  # (N, N) uint8 {0, 1}, Y of METHOD.md 3
+    dp_target: np.ndarray  # (M, N, N) float32 pmf w on L, 0 elsewhere (METHOD.md 4)
+    dp_mask: np.ndarray  # (N, N) bool L, cells with at least one trajectory angle
+    drivable: np.ndarray  # (N, N) bool D = {m = 1 and r > 0.5}; N_obs = D.sum() (METHOD.md 6)
+
+
+class LabelMaker:
+    """Turns samples into examples; `train` draws augmentation, otherwise the centred crop."""
+
+    def __init__(
+        self,
+        labels: LabelConfig,
+        augment: AugmentConfig,
+        *,
+        train: bool,
+        crop: Literal["present", "full"] = "present",
+    ) -> None:
+        self._labels = labels
+        self._augment = augment
+        self._train = train
+        self._crop = crop
+        self.grid = Grid(size_px=labels.size_px, resolution_m=labels.resolution_m)
+        # label widths come from metres, so the fast profile keeps the method (METHOD.md 13)
+        self._width_px = max(1, round(labels.direction_width_m / labels.resolution_m))
+        self._disc_px = max(1, round(labels.direction_disc_m / labels.resolution_m))
+
+    def transform(self, sample: Sample, rng: np.random.Generator) -> Transform:
+        """The geometric draw for `sample` (identity crop unless training with geometric augmentation)."""
+        src = (sample.present.shape[-1], sample.resolution_m, self.grid.size_px, self.grid.resolution_m)
+        if self._train and self._augment.geometric:
+            return draw_transform(rng, self._augment, *src)
+        return identity(*src)
+
+    def make(self, sample: Sample, rng: np.random.Generator) -> Example:
+        """The example of `sample` under a fresh draw from `rng`."""
+        t = self.transform(sample, rng)
+        maps = sample.present if self._crop == "present" else sample.full
+        counts = sample.present_count if self._crop == "present" else sample.full_count
+        bev = t.remap(maps, UNOBSERVED)
+        observed = t.remap(counts[None], 0.0, nearest=True)[0] > 0  # m from the counts (METHOD.md 2, ours)
+        if self._train and self._augment.photometric:
+            bev = jitter(bev, observed, rng, self._augment)
+        src_grid = Grid(size_px=sample.present.shape[-1], resolution_m=sample.resolution_m)
+        polylines = [
+            pixel_to_metric(t.polyline(metric_to_pixel(tr.xy_m.astype(np.float64), src_grid)), self.grid)
+            for tr in sample.trajectories
+            if len(tr.xy_m) >= 2
+        ]
+        target, mask = direction_target(
+            polylines, self.grid, width_px=self._width_px, disc_px=self._disc_px,
+            kappa=self._labels.kappa, bins=self._labels.bins,
+        )
+        return Example(
+            bev=bev,
+            slp_label=slp_label(polylines, self.grid),
+            dp_target=target.astype(np.float32, copy=False),
+            dp_mask=mask,
+            drivable=observed & (bev[0] > 0.5),
+        )

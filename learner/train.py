@@ -1,0 +1,148 @@
+"""The DSLP trainer: `Learner.step()` takes one Adam step on the next batch (METHOD.md 6 and 7).
+
+Batches come from any iterable: `sample_batches` turns an iterable of replay `Sample`s into them
+(labels and augmentation per sample), so the same trainer runs on a list in a test, on the replay
+reader in the daemon, or on a DataLoader whose workers build the batches.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import time
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from agent.model import DslpNet, ModelArgs, network_input
+from learner.config import LearnerConfig
+from learner.objectives import total_loss
+from replay.errors import ReplayError
+
+if TYPE_CHECKING:  # the trainer needs only their shape, not the rasteriser behind them
+    from learner.labels import Example, LabelMaker
+    from replay.schema import Sample
+
+log = logging.getLogger(__name__)
+
+
+class Batch(NamedTuple):
+    """A stack of examples as tensors; shapes as in `Example` with a leading batch axis B."""
+
+    bev: Tensor  # (B, 5, N, N) float32 in [0, 1]
+    slp_label: Tensor  # (B, N, N) float32 {0, 1}
+    dp_target: Tensor  # (B, M, N, N) float32
+    dp_mask: Tensor  # (B, N, N) bool
+    drivable: Tensor  # (B, N, N) bool
+
+
+@dataclass(frozen=True, slots=True)
+class StepStats:
+    """What one optimiser step did."""
+
+    step: int  # global step after this one
+    loss: float  # 300 * L_SLP + L_DP, before the update
+    slp: float
+    dp: float
+    lr: float
+    grad_norm: float  # global L2 norm before clipping
+    seconds: float
+    samples: int
+
+
+def collate(examples: Sequence[Example]) -> Batch:
+    """Stack examples into a batch (CPU tensors)."""
+    return Batch(
+        bev=torch.from_numpy(np.stack([e.bev for e in examples])),
+        slp_label=torch.from_numpy(np.stack([e.slp_label for e in examples]).astype(np.float32)),
+        dp_target=torch.from_numpy(np.stack([e.dp_target for e in examples])),
+        dp_mask=torch.from_numpy(np.stack([e.dp_mask for e in examples])),
+        drivable=torch.from_numpy(np.stack([e.drivable for e in examples])),
+    )
+
+
+def sample_batches(
+    samples: Iterable[Sample], maker: LabelMaker, batch_size: int, rng: np.random.Generator
+) -> Iterator[Batch]:
+    """Group `samples` into batches of `batch_size` examples (a short last batch is dropped)."""
+    it = iter(samples)
+    while chunk := list(itertools.islice(it, batch_size)):
+        if len(chunk) < batch_size:
+            return
+        yield collate([maker.make(s, rng) for s in chunk])
+
+
+def round_lr(base_lr: float, i: int, steps: int, power: float, floor_ratio: float) -> float:
+    """Polynomial decay over a round's planned steps, never below floor_ratio * base (METHOD.md 7, ours)."""
+    return base_lr * max((1 - min(i, steps) / steps) ** power, floor_ratio)
+
+
+class Learner:
+    """Trains a DSLP net on batches; `step()` once, `run(num_steps)` for a round."""
+
+    def __init__(
+        self,
+        cfg: LearnerConfig,
+        batches: Iterable[Batch],
+        *,
+        model: DslpNet | None = None,
+        device: str = "cpu",
+        step: int = 0,
+        round_steps: int = 1000,
+    ) -> None:
+        self._cfg = cfg
+        self._batches = iter(batches)
+        self._device = torch.device(device)
+        if model is None:
+            torch.manual_seed(cfg.seed)
+            model = DslpNet(ModelArgs())
+        self.model = model.to(self._device)
+        opt = cfg.optim
+        # torch Adam adds weight_decay * w to the gradient: L2, not decoupled (METHOD.md 7)
+        self.optimizer = torch.optim.Adam(
+            self.model.parameters(), lr=opt.lr, betas=opt.betas, weight_decay=opt.weight_decay
+        )
+        self.global_step = step
+        self._round_steps = round_steps
+        self._round_i = 0
+
+    def step(self) -> StepStats:
+        """One optimiser step on the next batch; ReplayError when the batches run out."""
+        t0 = time.perf_counter()
+        try:
+            batch = Batch(*(x.to(self._device, non_blocking=True) for x in next(self._batches)))
+        except StopIteration:
+            raise ReplayError("the batch source ran out: feed the learner an endless sample stream") from None
+        opt, obj = self._cfg.optim, self._cfg.objective
+        lr = round_lr(opt.lr, self._round_i, self._round_steps, opt.lr_power, opt.lr_floor_ratio)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        self.model.train()
+        out = self.model(network_input(batch.bev))
+        parts = total_loss(
+            out.slp, out.dp, batch.slp_label, batch.drivable, batch.dp_target, batch.dp_mask,
+            slp_weight=obj.slp_weight, alpha=obj.alpha, alpha_value=obj.alpha_value, scope=obj.negative_scope,
+        )
+        self.optimizer.zero_grad(set_to_none=True)
+        parts.total.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), opt.grad_clip_norm)
+        self.optimizer.step()
+        self.global_step += 1
+        self._round_i += 1
+        return StepStats(
+            step=self.global_step, loss=parts.total.item(), slp=parts.slp.item(), dp=parts.dp.item(),
+            lr=lr, grad_norm=grad_norm.item(), seconds=time.perf_counter() - t0, samples=len(batch.bev),
+        )
+
+    def run(self, num_steps: int) -> list[StepStats]:
+        """A round of `num_steps` steps, with the schedule planned over exactly that many."""
+        self._round_steps, self._round_i = num_steps, 0
+        stats = [self.step() for _ in range(num_steps)]
+        last = stats[-1] if stats else None
+        if last:
+            log.info("round done: %d steps, step %d, loss %.4f", num_steps, last.step, last.loss)
+        return stats
