@@ -1,0 +1,123 @@
+"""Splits and merges: turn a bag of best paths into a directed graph (METHOD.md 9 (c)).
+
+Paths from one entry share a prefix while they stay closer than `split_distance_m` with headings
+within `split_angle_deg`; the sharing is a complete-linkage dendrogram over the shared prefix
+lengths, so a group's trunk ends where its two most different members part. Each trunk is emitted
+once, as the members' mean polyline, and a split node goes at its end. Merges are the same on
+suffixes into one exit, restricted to what the prefixes left over. Crossings create no node.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.cluster.hierarchy import ClusterNode, linkage, to_tree
+
+from agent.lanes.config import LaneGraphConfig
+from agent.lanes.graph import LaneEdge, LaneNode, LanePath, arc_lengths, cut, resample
+
+log = logging.getLogger(__name__)
+
+EdgeScore = Callable[[np.ndarray], tuple[float, float]]  # (K, 2) metres -> (S, length m)
+ToPixel = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass
+class _Builder:
+    cfg: LaneGraphConfig
+    score: EdgeScore
+    to_pixel: ToPixel
+    nodes: list[LaneNode] = field(default_factory=list)
+    edges: list[LaneEdge] = field(default_factory=list)
+
+    def node(self, kind: str, xy: np.ndarray) -> int:
+        self.nodes.append(LaneNode(len(self.nodes), kind, xy.copy(), self.to_pixel(xy[None])[0]))
+        return len(self.nodes) - 1
+
+    def edge(self, src: int, dst: int, xy: np.ndarray) -> None:
+        xy = np.vstack([self.nodes[src].xy_m, xy[1:-1], self.nodes[dst].xy_m])
+        nll, length = self.score(xy)
+        self.edges.append(
+            LaneEdge(len(self.edges), src, dst, xy, self.to_pixel(xy), length, nll, nll / max(length, 1e-9))
+        )
+
+
+def build_topology(
+    paths: list[LanePath], cfg: LaneGraphConfig, score: EdgeScore, to_pixel: ToPixel
+) -> tuple[tuple[LaneNode, ...], tuple[LaneEdge, ...]]:
+    """Nodes and edges of the kept paths; every path becomes a chain entry -> splits -> merges -> exit."""
+    b = _Builder(cfg, score, to_pixel)
+    step = cfg.edge_step_m
+    fwd = [resample(p.xy_m, step) for p in paths]
+    bwd = [resample(p.xy_m[::-1], step) for p in paths]
+    length = np.array([arc_lengths(p.xy_m)[-1] for p in paths])
+    # prefix trees: where (index into fwd) and from which node each path's rest starts
+    start_idx, start_node = np.zeros(len(paths), int), np.zeros(len(paths), int)
+    for entry in sorted({p.entry for p in paths}):
+        members = [i for i, p in enumerate(paths) if p.entry == entry]
+        root = b.node("entry", fwd[members[0]][0])
+        _grow(b, fwd, members, None, root, "split", start_idx, start_node, reverse=False)
+    end_idx, end_node = np.zeros(len(paths), int), np.zeros(len(paths), int)
+    cap = np.floor(length / step).astype(int) - start_idx - 1  # suffixes stay inside what prefixes left
+    for exit_ in sorted({p.exit for p in paths}):
+        members = [i for i, p in enumerate(paths) if p.exit == exit_]
+        root = b.node("exit", bwd[members[0]][0])
+        _grow(b, bwd, members, np.maximum(cap, 0), root, "merge", end_idx, end_node, reverse=True)
+    for i, p in enumerate(paths):  # the middle of each path is its own
+        s0, s1 = start_idx[i] * step, length[i] - end_idx[i] * step
+        b.edge(start_node[i], end_node[i], cut(p.xy_m, s0, max(s1, s0 + 1e-6)))
+    log.debug("topology: %d paths -> %d nodes, %d edges", len(paths), len(b.nodes), len(b.edges))
+    return tuple(b.nodes), tuple(b.edges)
+
+
+def shared_prefix(a: np.ndarray, b: np.ndarray, max_dist: float, max_angle_rad: float) -> int:
+    """Index of the last point up to which resampled polylines a, b stay together (0 = only the start)."""
+    m = min(len(a), len(b)) - 1
+    if m < 1:
+        return 0
+    da, db = np.diff(a[: m + 1], axis=0), np.diff(b[: m + 1], axis=0)
+    cos = (da * db).sum(1) / np.maximum(np.linalg.norm(da, axis=1) * np.linalg.norm(db, axis=1), 1e-12)
+    ok = (np.linalg.norm(a[:m] - b[:m], axis=1) < max_dist) & (cos > np.cos(max_angle_rad))
+    bad = np.flatnonzero(~ok)
+    return int(bad[0] - 1) if len(bad) else m - 1
+
+
+def _grow(b: _Builder, lines, members, cap, root, kind, out_idx, out_node, *, reverse: bool) -> None:
+    """Emit the shared trunks of `members` (dendrogram of shared prefixes of `lines`) from `root`."""
+    if len(members) == 1:
+        out_idx[members[0]], out_node[members[0]] = 0, root
+        return
+    k = len(members)
+    shared = np.zeros((k, k), dtype=int)
+    for u in range(k):
+        for v in range(u + 1, k):
+            i, j = members[u], members[v]
+            s = shared_prefix(lines[i], lines[j], b.cfg.split_distance_m, np.radians(b.cfg.split_angle_deg))
+            if cap is not None:
+                s = min(s, cap[i], cap[j])
+            shared[u, v] = shared[v, u] = s
+    top = shared.max() + 1
+    condensed = (top - shared)[np.triu_indices(k, 1)].astype(float)
+    tree = to_tree(linkage(condensed, method="complete"))
+
+    def walk(node: ClusterNode, idx: int, parent: int) -> None:
+        if node.is_leaf():
+            out_idx[members[node.id]], out_node[members[node.id]] = idx, parent
+            return
+        h = int(round(top - node.dist))
+        if h > idx:
+            group = [lines[members[m]] for m in node.pre_order()]
+            trunk = np.mean([g[idx : h + 1] for g in group], axis=0)
+            split = b.node(kind, trunk[-1])
+            if reverse:
+                b.edge(split, parent, trunk[::-1])
+            else:
+                b.edge(parent, split, trunk)
+            idx, parent = h, split
+        walk(node.get_left(), idx, parent)
+        walk(node.get_right(), idx, parent)
+
+    walk(tree, 0, root)
