@@ -15,12 +15,14 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import shapely
 
 from learner.config import AugmentConfig
 
 log = logging.getLogger(__name__)
 
-DENSIFY_PX = 0.5  # polylines are densified to this spacing before warping (METHOD.md 8)
+DENSIFY_PX = 0.5  # polylines are densified to this spacing before warping (METHOD.md 8) ...
+SIMPLIFY_PX = 0.1  # ... and simplified back to this tolerance after it
 
 
 @dataclass(frozen=True, slots=True)
@@ -123,8 +125,27 @@ class Transform:
         return out
 
     def polyline(self, rc_src: np.ndarray) -> np.ndarray:
-        """(K, 2) source polyline -> (K', 2) output polyline, densified to <= 0.5 px before the warp."""
-        return self.output_of(densify(rc_src, DENSIFY_PX))
+        """(K, 2) source polyline -> (K', 2) output polyline through the images of all K vertices.
+
+        Under a warp each segment is densified to <= 0.5 px, mapped, and simplified back to within
+        0.1 px (METHOD.md 8): the curve is exact, and the rasteriser does not see a vertex (a disc
+        and integer-step headings, METHOD.md 3) every half pixel. Without a warp T is affine and
+        maps segments to segments exactly.
+        """
+        rc_src = np.asarray(rc_src, dtype=np.float64)
+        if (self.warp_row is None and self.warp_col is None) or len(rc_src) < 2:
+            return self.output_of(rc_src)
+        seg = np.diff(rc_src, axis=0)
+        pieces = np.maximum(np.ceil(np.hypot(seg[:, 0], seg[:, 1]) / DENSIFY_PX), 1).astype(np.int64)
+        dense = self.output_of(densify(rc_src, DENSIFY_PX))
+        # segment i spans dense[first_i : first_i + pieces_i + 1]; simplify each, endpoints kept
+        first = np.cumsum(pieces) - pieces
+        count = pieces + 1
+        idx = np.repeat(first, count) + np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+        lines = shapely.linestrings(dense[idx], indices=np.repeat(np.arange(len(seg)), count))
+        coords, owner = shapely.get_coordinates(shapely.simplify(lines, SIMPLIFY_PX), return_index=True)
+        joint = np.r_[False, owner[1:] != owner[:-1]]  # each segment's start repeats the previous end
+        return coords[~joint]
 
 
 def identity(

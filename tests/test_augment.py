@@ -5,6 +5,7 @@ import math
 import cv2
 import numpy as np
 import pytest
+import shapely
 from scipy.ndimage import map_coordinates
 from scipy.spatial import cKDTree
 
@@ -82,9 +83,7 @@ def test_headings_rotate_with_the_map() -> None:
     poly = np.array([[128.0, 100.0], [100.0, 120.0], [90.0, 160.0], [120.0, 170.0]])
     for phi in (0.3, math.pi / 2, 2.5, 5.9):
         t = Transform(N, 0.2, N, 0.2, rotation_rad=phi, shift_m=(3.0, 4.0), zoom=1.07)
-        got = headings(t.polyline(poly))
-        want = np.repeat(headings(poly), [len(densify(poly[i : i + 2], 0.5)) - 1 for i in range(3)])
-        diff = np.angle(np.exp(1j * (got - want - phi)))
+        diff = np.angle(np.exp(1j * (headings(t.polyline(poly)) - headings(poly) - phi)))
         assert np.abs(diff).max() < 1e-9
 
 
@@ -128,7 +127,7 @@ def test_polyline_drawn_then_warped_overlays_the_warped_polyline_drawn() -> None
     stroke = draw(poly, 512, 3)[None].astype(np.float32)
     checked = 0
     for t in random_transforms(20, src=512, seed=4):
-        line = t.polyline(poly)
+        line = densify(t.polyline(poly), 0.5)
         inside = (line >= 1).all(axis=1) & (line <= N - 2).all(axis=1)
         if inside.sum() < 50:
             continue
@@ -185,3 +184,14 @@ def test_intensity_scale_is_symmetric() -> None:
     assert 0.3 < len(scaled) / len(values) < 0.8
     assert scaled.min() >= 0.6**3 - 1e-6 and scaled.max() <= 1.0 / 0.5 + 1e-6  # <= 3 factors, then clip
     assert np.mean(scaled > 1) == pytest.approx(0.5, abs=0.08)  # the reference always darkened
+
+
+def test_warped_polyline_keeps_its_vertices_and_follows_the_curve() -> None:
+    warps = {"warp_row": Warp.centred_at(N, N / 2 + 38.4), "warp_col": Warp.centred_at(N, N / 2 - 20)}
+    t = Transform(N, 0.2, N, 0.2, **warps)
+    poly = np.array([[10.0, 10.0], [240.0, 200.0], [240.0, 205.0]])  # one long segment, one short
+    out = t.polyline(poly)
+    exact = t.output_of(densify(poly, 0.05))
+    assert all(np.isclose(out, v).all(axis=1).any() for v in t.output_of(poly))
+    assert shapely.distance(shapely.points(exact), shapely.LineString(out)).max() < 0.1 + 1e-9
+    assert len(out) < 40  # not a vertex every half pixel for the rasteriser

@@ -9,7 +9,7 @@ import torch
 from agent.lanes.raster import Grid, bin_centres, direction_target, slp_label
 from agent.model import DslpNet, ModelArgs
 from learner.augment import UNOBSERVED
-from learner.config import AugmentConfig, LabelConfig, LearnerConfig
+from learner.config import AugmentConfig, LabelConfig, LearnerConfig, OptimConfig
 from learner.labels import LabelMaker
 from learner.train import Learner, sample_batches
 from replay.schema import Sample, Trajectory
@@ -17,6 +17,7 @@ from replay.schema import Sample, Trajectory
 torch.set_num_threads(1)
 GRID = Grid(size_px=128, resolution_m=0.2)
 LABELS = LabelConfig(size_px=128, resolution_m=0.2)
+FAST = OptimConfig(lr=0.01)  # a visible drop in a few steps
 ROTATE_ONLY = AugmentConfig(translation_max_m=0.0, zoom_sigma=0.0, warp_max_ratio=0.0, photometric=False)
 
 
@@ -99,10 +100,10 @@ def test_augmented_examples_are_consistent() -> None:
 
 def test_training_on_samples_lowers_the_loss() -> None:
     torch.manual_seed(0)
-    cfg = LearnerConfig(labels=LABELS, augment=AugmentConfig(geometric=False, photometric=False))
+    cfg = LearnerConfig(labels=LABELS, augment=AugmentConfig(geometric=False, photometric=False), optim=FAST)
     samples = itertools.cycle([synthetic_sample(seed=0), synthetic_sample(seed=1)])
     maker = LabelMaker(cfg.labels, cfg.augment, train=True)
     batches = sample_batches(samples, maker, 2, np.random.default_rng(0))
     small = ModelArgs(encoder="1x8,1x8,1x16", decoder="1x8,1x8,1x8", features=8)
-    stats = Learner(cfg, batches, model=DslpNet(small)).run(15)
+    stats = Learner(cfg, batches, model=DslpNet(small)).run(8)
     assert np.mean([s.loss for s in stats[-3:]]) < 0.95 * stats[0].loss
