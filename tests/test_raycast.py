@@ -302,6 +302,7 @@ def test_wall_index_near_equals_brute_force() -> None:
         u = np.clip(np.einsum("ij,ij->i", q, e) / np.einsum("ij,ij->i", e, e), 0, 1)
         brute = np.flatnonzero(np.hypot(*(q - u[:, None] * e).T) <= radius)
         np.testing.assert_array_equal(np.sort(index.near(center, radius).owner), brute)
+    assert len(WallIndex(Walls.concat([])).near(np.zeros(2), 80.0)) == 0
 
 
 def test_wall_builders() -> None:

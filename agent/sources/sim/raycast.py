@@ -12,6 +12,14 @@ Per column the horizontal ray meets walls at horizontal distances t; the beam wi
 horizontal metre) hits a wall where its height o_z + s t lies in [z_min, z_max], so each (wall, column)
 crossing covers a contiguous range of beams. Every beam takes its nearest covering crossing, else the
 ground, else nothing. All crossings are kept (no K-nearest cut), so the result is exact.
+
+Roof trick: a ray that reaches the back face of a closed prism from inside came in through its roof
+(sensor above the prism: car roofs) or its underside (sensor below it: tree canopies), where it crosses
+z_max (z_min) between entering the outline and the back face. A prism is the closed walls that share
+(owner, z_min, z_max); two such prisms must not overlap. The ground is level at 0 (roads) or at the
+height `Ground.sample` gives where the ray meets z = 0 (sidewalks, terrain): one refinement, exact on
+level patches. Walls are vertical: a tilted sensor's beams keep their world elevation but share their
+column's heading.
 """
 
 from __future__ import annotations
@@ -40,7 +48,6 @@ log = logging.getLogger(__name__)
 
 _ROW_STRIDE = 4.0  # > pi: column c's elevations (rad) live in c * 4 + (-pi/2, pi/2) in one sorted key array
 _T_QUANTUM = 2.0**20  # per metre: crossing distances are compared at ~1e-6 m, ties go to the lower pair index
-_PAIR_BITS = 22  # pair index bits in the packed (distance, pair) key; 4 M crossings per sweep at most
 _NONE = np.iinfo(np.int64).max
 _U_SLACK = 1e-9  # fraction of a segment's length
 
@@ -72,11 +79,13 @@ class _Rays:
     """Ray geometry of one sweep: A columns x B beams, world frame."""
 
     origin: np.ndarray  # (A, 3) float64, sensor position at each column's firing time
-    R_world_lidar: np.ndarray  # (A, 3, 3) float64, sensor orientation at each firing time
     heading: np.ndarray  # (A, 2) float64, unit horizontal direction of each column
     azimuth: np.ndarray  # (A,) float64, heading angle (rad), unwrapped so it increases with j
-    slope: np.ndarray  # (A, B) float64, dz per horizontal metre of each ray
+    slope: np.ndarray  # (A * B,) float64, dz per horizontal metre of each ray (column-major cells)
+    range_per_m: np.ndarray  # (A * B,) float64, range per horizontal metre, sqrt(1 + slope^2)
     elevation_key: np.ndarray  # (A * B,) float64, c * _ROW_STRIDE + elevation (rad), sorted
+    heading_lidar: np.ndarray  # (A, 3) float64, (heading, 0) in the lidar frame at the firing time
+    up_lidar: np.ndarray  # (A, 3) float64, world +z in the lidar frame at the firing time
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,15 +110,13 @@ class Lidar:
         azimuth = -np.pi + 2 * np.pi * np.arange(a) / a  # (A,) rad, lidar frame
         elevation = np.deg2rad(np.linspace(cfg.elevation_min_deg, cfg.elevation_max_deg, b))  # (B,)
         cos_el = np.cos(elevation)[None, :]
-        self._dir_lidar = np.stack(  # (A, B, 3) unit ray directions, lidar frame
-            np.broadcast_arrays(
-                cos_el * np.cos(azimuth)[:, None],
-                cos_el * np.sin(azimuth)[:, None],
-                np.sin(elevation)[None, :],
-            ),
-            axis=-1,
+        # (A, B) components of the unit ray directions, lidar frame
+        self._dir_lidar = (
+            cos_el * np.cos(azimuth)[:, None],
+            cos_el * np.sin(azimuth)[:, None],
+            np.sin(elevation),
         )
-        self._heading_lidar = np.stack([np.cos(azimuth), np.sin(azimuth), np.zeros(a)], axis=1)  # (A, 3)
+        self._cos_az, self._sin_az = np.cos(azimuth)[:, None], np.sin(azimuth)[:, None]
 
     def cast(
         self,
@@ -126,7 +133,8 @@ class Lidar:
         wall_t, pair = _first_walls(rays, crossings)  # (A*B,) horizontal distance (m), winning crossing
         ground_t = _ground(rays, ground, cfg.max_range_m)  # (A*B,) horizontal distance (m)
         t = np.minimum(wall_t, ground_t)
-        range_true = t * np.sqrt(1.0 + rays.slope.ravel() ** 2)
+        range_true = t * rays.range_per_m
+        # a first return nearer than min_range_m (the robot's own body) hides what lies behind it
         cell = np.flatnonzero((range_true >= cfg.min_range_m) & (range_true <= cfg.max_range_m))
         cell = cell[rng.random(len(cell)) >= cfg.dropout_rate]  # random dropouts
         pair = np.where(wall_t[cell] <= ground_t[cell], pair[cell], -1)  # -1: the ground is nearer
@@ -139,33 +147,39 @@ class Lidar:
         step = (r0.inv() * Rotation.from_matrix(T_end[:3, :3])).as_rotvec()
         R = (r0 * Rotation.from_rotvec(s[:, None] * step)).as_matrix()  # (A, 3, 3) slerp
         origin = T_start[:3, 3] + s[:, None] * (T_end[:3, 3] - T_start[:3, 3])
-        d = np.einsum("aij,abj->abi", R, self._dir_lidar)  # (A, B, 3) world ray directions
-        horizontal = np.einsum("aij,aj->ai", R, self._heading_lidar)[:, :2]
+        x, y, z = self._dir_lidar
+        up = R[:, 2, :]  # (A, 3) world +z in the lidar frame
+        sin_el = np.clip(x * up[:, :1] + y * up[:, 1:2] + z * up[:, 2:], -1.0, 1.0)  # (A, B) world
+        cos_el = np.sqrt(1.0 - sin_el**2)
+        horizontal = R[:, :2, 0] * self._cos_az + R[:, :2, 1] * self._sin_az  # (A, 2) lidar heading, world
         heading = horizontal / np.linalg.norm(horizontal, axis=1, keepdims=True)
-        # a tilted sensor's beams keep their world elevation but share their column's heading (2.5D)
-        slope = d[..., 2] / np.hypot(d[..., 0], d[..., 1])
-        key = np.arange(len(s))[:, None] * _ROW_STRIDE + np.arctan(slope)
+        key = np.arange(len(s))[:, None] * _ROW_STRIDE + np.arcsin(sin_el)
         return _Rays(
             origin=origin,
-            R_world_lidar=R,
             heading=heading,
             azimuth=np.unwrap(np.arctan2(heading[:, 1], heading[:, 0])),
-            slope=slope,
+            slope=(sin_el / cos_el).ravel(),
+            range_per_m=(1.0 / cos_el).ravel(),
             elevation_key=key.ravel(),
+            heading_lidar=R[:, 0, :] * heading[:, :1] + R[:, 1, :] * heading[:, 1:],  # R^T (heading, 0)
+            up_lidar=up,
         )
 
     def _hits(self, rays, walls, crossings, cell, t, pair, ground, rng) -> Hits:
         """The returns of the kept rays (pair: winning crossing, -1 ground): points, noise, surfaces."""
         col, ring = np.divmod(cell, self._cfg.beams)
-        slope = rays.slope.ravel()[cell]
-        origin = rays.origin[col]
-        world = origin + np.column_stack([t[:, None] * rays.heading[col], t * slope])  # (N, 3)
-        norm = np.sqrt(1.0 + slope**2)  # range per horizontal metre
+        slope, norm = rays.slope[cell], rays.range_per_m[cell]
+        world = np.empty((len(cell), 3))  # (N, 3) world
+        origin = _rows(rays.origin, col)
+        world[:, :2] = origin[:, :2] + t[:, None] * _rows(rays.heading, col)
+        world[:, 2] = origin[:, 2] + t * slope
         range_true = t * norm
         range_m = range_true + rng.normal(0.0, self._cfg.range_noise_m, len(cell))
         # the lidar frame at each point's firing time: R^T (p_world - origin), stretched by the noise
-        p_lidar = np.einsum("nji,nj->ni", rays.R_world_lidar[col], world - origin)
-        p_lidar *= (range_m / range_true)[:, None]
+        stretch = range_m / norm  # noisy horizontal distance
+        p_lidar = stretch[:, None] * (
+            _rows(rays.heading_lidar, col) + slope[:, None] * _rows(rays.up_lidar, col)
+        )
 
         on_ground = np.flatnonzero(pair < 0)
         on_wall = np.flatnonzero(pair >= 0)
@@ -179,8 +193,8 @@ class Lidar:
         # vertical normal for the ground, roofs and undersides; horizontal for wall faces
         cos_incidence = np.abs(slope) / norm
         face = np.isnan(crossings.cap_dz[pair[on_wall]])
-        e = walls.p1[wall[face]] - walls.p0[wall[face]]
-        h = rays.heading[col[on_wall[face]]]
+        e = _rows(walls.p1, wall[face]) - _rows(walls.p0, wall[face])
+        h = _rows(rays.heading, col[on_wall[face]])
         cross = np.abs(h[:, 0] * e[:, 1] - h[:, 1] * e[:, 0]) / np.hypot(e[:, 0], e[:, 1])
         cos_incidence[on_wall[face]] = cross / norm[on_wall[face]]
         return Hits(
@@ -198,9 +212,9 @@ class Lidar:
 def _crossings(rays: _Rays, walls: Walls, reach_m: float) -> _Crossings:
     """Every (wall, column) pair whose horizontal ray meets the wall within `reach_m`."""
     wall, column = _candidates(rays, walls, reach_m)
-    o, h = rays.origin[column], rays.heading[column]
-    p0 = walls.p0[wall]
-    e = walls.p1[wall] - p0
+    o, h = _rows(rays.origin, column), _rows(rays.heading, column)
+    p0 = _rows(walls.p0, wall)
+    e = _rows(walls.p1, wall) - p0
     q = p0 - o[:, :2]
     denom = h[:, 0] * e[:, 1] - h[:, 1] * e[:, 0]  # h x e; > 0 where h leaves a CCW outline through e
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -255,7 +269,7 @@ def _candidates(rays: _Rays, walls: Walls, reach_m: float) -> tuple[np.ndarray, 
     dist = point_segment_distance(mid, walls.p0, walls.p1)
     near = np.flatnonzero(dist <= reach_m + drift)
     dist = dist[near]
-    d0, d1 = walls.p0[near] - mid, walls.p1[near] - mid
+    d0, d1 = _rows(walls.p0, near) - mid, _rows(walls.p1, near) - mid
     a0 = np.arctan2(d0[:, 1], d0[:, 0])
     turn = np.angle(np.exp(1j * (np.arctan2(d1[:, 1], d1[:, 0]) - a0)))  # (-pi, pi], from p0 to p1
     # the sensor drifts from mid during the sweep: widen each span by the most it can shift
@@ -277,7 +291,7 @@ def _candidates(rays: _Rays, walls: Walls, reach_m: float) -> tuple[np.ndarray, 
 
 def _first_walls(rays: _Rays, c: _Crossings) -> tuple[np.ndarray, np.ndarray]:
     """Per ray (A*B,): horizontal distance (m) to the nearest wall it hits (inf if none), that crossing."""
-    n_beams = rays.slope.shape[1]
+    n_beams = rays.slope.size // len(rays.origin)
     # the beams of a crossing's column whose slope lies in [slope_lo, slope_hi]: a contiguous range
     row = c.column * _ROW_STRIDE
     b_lo = np.searchsorted(rays.elevation_key, row + np.arctan(c.slope_lo), "left") - c.column * n_beams
@@ -287,11 +301,12 @@ def _first_walls(rays: _Rays, c: _Crossings) -> tuple[np.ndarray, np.ndarray]:
     cell = c.column[pair] * n_beams + ragged_arange(b_lo, n)
     t = _hit_distance(rays, c, pair, cell)
     # nearest entry per ray: minimum of (quantised distance, crossing) packed into one int64
+    bits = max(len(c.t).bit_length(), 1)
     best = np.full(rays.slope.size, _NONE)
-    np.minimum.at(best, cell, ((t * _T_QUANTUM).astype(np.int64) << _PAIR_BITS) | pair)
+    np.minimum.at(best, cell, ((t * _T_QUANTUM).astype(np.int64) << bits) | pair)
     hit = np.flatnonzero(best != _NONE)
     winner = np.full(rays.slope.size, -1)
-    winner[hit] = best[hit] & ((1 << _PAIR_BITS) - 1)
+    winner[hit] = best[hit] & ((1 << bits) - 1)
     wall_t = np.full(rays.slope.size, np.inf)
     wall_t[hit] = _hit_distance(rays, c, winner[hit], hit)
     return wall_t, winner
@@ -301,14 +316,14 @@ def _hit_distance(rays: _Rays, c: _Crossings, pair: np.ndarray, cell: np.ndarray
     """Horizontal distance (m) at which ray `cell` hits crossing `pair`: its face, or its roof."""
     t = c.t[pair]
     capped = np.flatnonzero(~np.isnan(c.cap_dz[pair]))
-    t[capped] = c.cap_dz[pair[capped]] / rays.slope.ravel()[cell[capped]]
+    t[capped] = c.cap_dz[pair[capped]] / rays.slope[cell[capped]]
     return t
 
 
 def _ground(rays: _Rays, ground: Ground, reach_m: float) -> np.ndarray:
     """Per ray (A*B,): horizontal distance (m) to the ground, inf for rays that miss it within reach."""
-    n_beams = rays.slope.shape[1]
-    slope = rays.slope.ravel()
+    n_beams = rays.slope.size // len(rays.origin)
+    slope = rays.slope
     o_z = np.repeat(rays.origin[:, 2], n_beams)
     t = np.full(slope.size, np.inf)
     with np.errstate(divide="ignore"):
@@ -317,9 +332,14 @@ def _ground(rays: _Rays, ground: Ground, reach_m: float) -> np.ndarray:
     if len(cell) == 0:
         return t
     col = cell // n_beams
-    xy = rays.origin[col, :2] + t_road[cell, None] * rays.heading[col]
+    xy = _rows(rays.origin, col)[:, :2] + t_road[cell, None] * _rows(rays.heading, col)
     # sidewalks and terrain stand at the curb height: recompute the hit at the sampled height
     _, height_m = ground.sample(xy)
     t_ground = (o_z[cell] - height_m) / -slope[cell]
     t[cell] = np.where(t_ground > 0, t_ground, np.inf)
     return t
+
+
+def _rows(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """a[idx] for a 2-D array: np.take gathers rows ~10x faster than fancy indexing here."""
+    return np.take(a, idx, axis=0)

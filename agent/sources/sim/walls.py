@@ -43,7 +43,8 @@ class Walls:
 
     def take(self, idx: np.ndarray) -> Walls:
         """The segments at `idx` (integer indices or a boolean mask)."""
-        return Walls(*(getattr(self, f.name)[idx] for f in fields(self)))
+        idx = np.flatnonzero(idx) if np.asarray(idx).dtype == bool else idx
+        return Walls(*(np.take(getattr(self, f.name), idx, axis=0) for f in fields(self)))  # fast row gathers
 
 
 def box_walls(
@@ -149,7 +150,9 @@ class WallIndex:
         first = np.searchsorted(self._key, keys, "left")
         last = np.searchsorted(self._key, keys, "right")
         cand = np.unique(self._wall[ragged_arange(first, last - first)])
-        d = point_segment_distance(c, self._walls.p0[cand], self._walls.p1[cand])
+        d = point_segment_distance(
+            c, np.take(self._walls.p0, cand, axis=0), np.take(self._walls.p1, cand, axis=0)
+        )
         return self._walls.take(cand[d <= radius_m])
 
 
