@@ -5,7 +5,8 @@ Run from the repository root: python -m tools.bench_raycast [--sweeps 30] [--pro
 The town: streets every 60 m (10 m roads, 2.5 m sidewalks at the curb height, curbs as polylines), box,
 L- and U-shaped buildings around every block, poles along the sidewalks and cars on the streets: about
 3,000 walls within 80 m of the sensor (the cars sit in the static index here, for simplicity). The ego
-drives down a street at 10 m/s; each sweep is timed as `WallIndex.near` and `Lidar.cast` separately.
+drives down a street at 10 m/s; each sweep is timed as `WallIndex.near` and `Lidar.cast` separately,
+the cast also in process CPU time, which a busy shared machine inflates less than wall time.
 """
 
 from __future__ import annotations
@@ -151,7 +152,7 @@ def main() -> None:
     cfg = LidarConfig()
     lidar = Lidar(cfg)
     speed, period = 10.0, 1.0 / cfg.rate_hz
-    near_ms, cast_ms, points, counts = [], [], [], []
+    near_ms, cast_ms, cast_cpu_ms, points, counts = [], [], [], [], []
     profile = cProfile.Profile()
     for k in range(args.sweeps + 3):  # 3 warm-up sweeps
         x = -100.0 + k * speed * period * 7  # a new place every sweep, along the street y = 0
@@ -161,17 +162,21 @@ def main() -> None:
         t1 = time.perf_counter()
         if args.profile and k >= 3:
             profile.enable()
+        c1 = time.process_time()
         hits = lidar.cast(T0, T1, near, ground, rng)
+        c2 = time.process_time()
         profile.disable()
         t2 = time.perf_counter()
         if k >= 3:
             near_ms.append(1e3 * (t1 - t0))
             cast_ms.append(1e3 * (t2 - t1))
+            cast_cpu_ms.append(1e3 * (c2 - c1))
             points.append(len(hits.range_m))
             counts.append(len(near))
     print(f"town: {len(walls)} walls; within reach of the sensor: median {np.median(counts):.0f}")
     print(f"points per sweep: median {np.median(points):.0f} of {cfg.beams * cfg.azimuth_steps} rays")
-    for name, ms in (("WallIndex.near", near_ms), ("Lidar.cast", cast_ms)):
+    timings = (("WallIndex.near", near_ms), ("Lidar.cast", cast_ms), ("Lidar.cast CPU time", cast_cpu_ms))
+    for name, ms in timings:
         print(
             f"{name}: median {np.median(ms):.2f} ms, p95 {np.percentile(ms, 95):.2f} ms over {len(ms)} sweeps"
         )
