@@ -230,8 +230,11 @@ def test_points_follow_the_interpolated_pose() -> None:
     assert np.all(on_surface)
 
 
-def reference_ranges(config: LidarConfig, T0: np.ndarray, T1: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """(A, B) brute-force range per ray against every face, roof and underside of the boxes and the ground."""
+def reference_ranges(
+    config: LidarConfig, T0: np.ndarray, T1: np.ndarray, walls: Walls, prisms: list
+) -> np.ndarray:
+    """(A, B) brute-force range per ray: every wall face from both sides, every prism's roof and underside
+    ((ring, z_min, z_max) each), and the road, for the 3D ray of each beam at its firing pose."""
     a, b = config.azimuth_steps, config.beams
     s = np.arange(a) / a
     rot = Slerp([0, 1], Rotation.from_matrix([T0[:3, :3], T1[:3, :3]]))(s)
@@ -245,19 +248,18 @@ def reference_ranges(config: LidarConfig, T0: np.ndarray, T1: np.ndarray, boxes:
     d = np.einsum("aij,abj->abi", rot.as_matrix(), d)  # (A, B, 3) world
     o = origin[:, None, :]
     best = np.where(d[..., 2] < 0, -o[..., 2] / d[..., 2], np.inf)  # the road
-    for cx, cy, length, width, yaw, z0, z1 in boxes:
-        walls = box_walls([[cx, cy]], length, width, yaw, z0, z1, 0, 0)
-        for p0, p1 in zip(walls.p0, walls.p1, strict=True):
-            e = p1 - p0
-            denom = d[..., 0] * e[1] - d[..., 1] * e[0]
-            q = p0 - o[..., :2]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                r = (q[..., 0] * e[1] - q[..., 1] * e[0]) / denom
-                u = (q[..., 0] * d[..., 1] - q[..., 1] * d[..., 0]) / denom
-            z = o[..., 2] + r * d[..., 2]
-            best = np.where((r > 0) & (u >= 0) & (u <= 1) & (z >= z0) & (z <= z1) & (r < best), r, best)
-        outline = shapely.Polygon(np.vstack([walls.p0, walls.p0[:1]]))
-        for z_cap in (z0, z1):  # the roof and the underside
+    for p0, p1, z0, z1 in zip(walls.p0, walls.p1, walls.z_min, walls.z_max, strict=True):
+        e = p1 - p0
+        denom = d[..., 0] * e[1] - d[..., 1] * e[0]
+        q = p0 - o[..., :2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = (q[..., 0] * e[1] - q[..., 1] * e[0]) / denom
+            u = (q[..., 0] * d[..., 1] - q[..., 1] * d[..., 0]) / denom
+        z = o[..., 2] + r * d[..., 2]
+        best = np.where((r > 0) & (u >= 0) & (u <= 1) & (z >= z0) & (z <= z1) & (r < best), r, best)
+    for ring, z0, z1 in prisms:
+        outline = shapely.Polygon(ring)
+        for z_cap in (z0, z1):  # the underside and the roof
             with np.errstate(divide="ignore", invalid="ignore"):
                 r = (z_cap - o[..., 2]) / d[..., 2]
             xy = o[..., :2] + r[..., None] * d[..., :2]
@@ -266,26 +268,41 @@ def reference_ranges(config: LidarConfig, T0: np.ndarray, T1: np.ndarray, boxes:
     return best
 
 
-def test_matches_brute_force_on_random_boxes_while_turning() -> None:
-    rng = np.random.default_rng(11)
+def random_scene(rng: np.random.Generator) -> tuple[Walls, list]:
+    """Boxes and canopies, low and high L-shaped prisms, and open walls around the origin."""
     n = 40
     ang, dist = rng.uniform(-np.pi, np.pi, n), rng.uniform(4, 40, n)
-    z0 = np.where(rng.random(n) < 0.3, rng.uniform(2.0, 3.0, n), 0.0)  # some canopies
-    boxes = np.column_stack(
-        [dist * np.cos(ang), dist * np.sin(ang), rng.uniform(0.3, 6, n), rng.uniform(0.3, 3, n),
-         rng.uniform(-np.pi, np.pi, n), z0, z0 + rng.uniform(0.5, 6, n)]
-    )  # fmt: skip
-    boxes[:, 5:] = boxes[:, 5:].astype(np.float32)  # walls store their heights as float32
-    scene = box_walls(boxes[:, :2], *boxes[:, 2:7].T, 1, np.arange(n))
+    z0 = np.where(rng.random(n) < 0.3, rng.uniform(2.0, 3.0, n), 0.0).astype(np.float32)  # some canopies
+    z1 = (z0 + rng.uniform(0.5, 6, n)).astype(np.float32)
+    length, width, yaw = rng.uniform(0.3, 6, n), rng.uniform(0.3, 3, n), rng.uniform(-np.pi, np.pi, n)
+    centers = np.column_stack([dist * np.cos(ang), dist * np.sin(ang)])
+    boxes = box_walls(centers, length, width, yaw, z0, z1, 1, np.arange(n))
+    prisms = [(boxes.p0[4 * i : 4 * i + 4], z0[i], z1[i]) for i in range(n)]
+    l_shape = np.array([[0, 0], [6, 0], [6, 2], [2, 2], [2, 6], [0, 6]], float)
+    rings, lz0, lz1 = [], [], []
+    for i in range(10):
+        c, s = np.cos(i), np.sin(i)
+        rings.append((l_shape @ [[c, s], [-s, c]])[::-1] + rng.uniform(-16, 16, 2))  # clockwise
+        lz0.append(np.float32(2.5 if i % 3 == 0 else 0.0))
+        lz1.append(np.float32(lz0[-1] + rng.uniform(0.5, 1.5)))  # low ones lie under the sensor
+    l_walls = polygon_walls(rings, np.array(lz0), np.array(lz1), 2, 100 + np.arange(10))
+    prisms += [(ring, z_lo, z_hi) for ring, z_lo, z_hi in zip(rings, lz0, lz1, strict=True)]
+    starts = rng.uniform(-30, 30, (10, 2))
+    fences = polyline_walls(list(np.stack([starts, starts + rng.normal(0, 8, (10, 2))], 1)), 0.0, 1.0, 3, -1)
+    return Walls.concat([boxes, l_walls, fences]), prisms
+
+
+def test_matches_brute_force_on_a_random_scene_while_turning() -> None:
+    scene, prisms = random_scene(np.random.default_rng(11))
     T0, T1 = pose(-1.5, 0.3, 0.2), pose(1.5, -0.3, 0.6)  # 30 m/s while turning 4 rad/s
     config = LidarConfig(**EXACT, beams=16, azimuth_steps=256, elevation_max_deg=25.0)
     hits = Lidar(config).cast(T0, T1, scene, FlatGround(), np.random.default_rng(0))
-    expected = reference_ranges(config, T0, T1, boxes)
+    expected = reference_ranges(config, T0, T1, scene, prisms)
     got = np.full(expected.shape, np.inf)
     column = np.rint(hits.point_time_s * config.rate_hz * config.azimuth_steps).astype(int)
     got[column, hits.ring] = np.linalg.norm(hits.points_lidar, axis=1)
     expected[expected > config.max_range_m] = np.inf
-    assert np.isfinite(expected).sum() > 2000
+    assert np.isfinite(expected).sum() > 3000
     np.testing.assert_allclose(got, expected, rtol=1e-9)
 
 
