@@ -1,0 +1,74 @@
+"""Lidar odometry: kiss-icp on each sweep, deskewed with per-point times (DESIGN.md stage 2)."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from kiss_icp.config import KISSConfig
+from kiss_icp.kiss_icp import KissICP
+from kiss_icp.preprocess import Preprocessor
+from pydantic import Field
+
+from replay.config import Section
+from replay.errors import SensorError
+from replay.schema import Frame
+
+log = logging.getLogger(__name__)
+
+
+class OdometryConfig(Section):
+    """`[agent.odometry]`: kiss-icp settings (LIBRARIES.md section 4)."""
+
+    voxel_size_m: float = Field(1.0, gt=0)
+    max_range_m: float = Field(80.0, gt=0)
+    min_range_m: float = Field(2.0, ge=0)
+    deskew: bool = True
+    max_points_per_voxel: int = Field(20, ge=1)
+    threads: int = Field(2, ge=0)
+    min_points: int = Field(500, ge=1)
+
+
+@dataclass(frozen=True, slots=True)
+class OdometryStep:
+    """One registered sweep: the odometry pose and every input point deskewed to the sweep end."""
+
+    stamp_ns: int
+    T_odom_base: np.ndarray  # (4, 4) float64, base at stamp_ns in the odometry frame (first base pose)
+    points_base: np.ndarray  # (N, 3) float64, all sweep points deskewed to stamp_ns, base frame
+
+
+class Odometry:
+    """kiss-icp wrapper; the odometry frame is the robot's first base pose."""
+
+    def __init__(self, cfg: OdometryConfig) -> None:
+        self._cfg = cfg
+        kiss_cfg = KISSConfig(
+            data={"max_range": cfg.max_range_m, "min_range": cfg.min_range_m, "deskew": cfg.deskew},
+            mapping={"voxel_size": cfg.voxel_size_m, "max_points_per_voxel": cfg.max_points_per_voxel},
+            registration={"max_num_threads": cfg.threads},
+        )
+        self._icp = KissICP(config=kiss_cfg)
+        # a range-less twin of kiss-icp's deskew keeps every point, so attributes stay aligned
+        self._deskew = Preprocessor(max_range=np.inf, min_range=0.0, deskew=cfg.deskew,
+                                    max_num_threads=cfg.threads)
+        self._T_base_lidar: np.ndarray | None = None
+
+    def register(self, frame: Frame) -> OdometryStep:
+        """Register one sweep; raises SensorError on a sweep too sparse to register."""
+        sweep = frame.sweep
+        if len(sweep.points) < self._cfg.min_points:
+            raise SensorError(f"sweep {frame.seq} has {len(sweep.points)} points, "
+                              f"fewer than [agent.odometry] min_points = {self._cfg.min_points}")
+        if self._T_base_lidar is None:
+            self._T_base_lidar = np.asarray(frame.T_base_lidar, np.float64)
+        times = sweep.point_time_s if self._cfg.deskew else np.array([])
+        delta = self._icp.last_delta.copy()
+        self._icp.register_frame(np.asarray(sweep.points, np.float64), times)
+        # deskewing maps every point to the end-of-sweep pose (LIBRARIES.md section 4)
+        deskewed = self._deskew.preprocess(np.asarray(sweep.points, np.float64), times, delta)
+        T_bl = self._T_base_lidar
+        T_odom_base = T_bl @ self._icp.last_pose @ np.linalg.inv(T_bl)
+        points_base = deskewed @ T_bl[:3, :3].T + T_bl[:3, 3]
+        return OdometryStep(stamp_ns=frame.stamp_ns, T_odom_base=T_odom_base, points_base=points_base)

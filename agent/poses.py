@@ -1,0 +1,53 @@
+"""Small SE(3)/SE(2) helpers and the TUM pose file format (`t x y z qx qy qz qw`)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+log = logging.getLogger(__name__)
+
+
+def yaw_of(T: np.ndarray) -> float:
+    """Heading of a (4, 4) pose: rotation of its x axis about world z, CCW from +x, rad."""
+    return float(np.arctan2(T[1, 0], T[0, 0]))
+
+
+def planar_pose(x: float, y: float, yaw_rad: float, z: float = 0.0) -> np.ndarray:
+    """(4, 4) float64 pose at (x, y, z) rotated by `yaw_rad` about z."""
+    T = np.eye(4)
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:3, 3] = (x, y, z)
+    return T
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a (4, 4) pose to (N, 3) points."""
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def pose_distance(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """(translation m, rotation rad) of the relative pose between two (4, 4) poses."""
+    D = np.linalg.inv(T_a) @ T_b
+    angle = np.arccos(np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))
+    return float(np.linalg.norm(D[:3, 3])), float(angle)
+
+
+def write_tum(path: Path, stamps_ns: np.ndarray, poses: np.ndarray) -> None:
+    """Write (K,) stamps and (K, 4, 4) poses as a TUM trajectory file."""
+    quat = Rotation.from_matrix(poses[:, :3, :3]).as_quat() if len(poses) else np.zeros((0, 4))
+    rows = np.column_stack([np.asarray(stamps_ns, np.float64) * 1e-9, poses[:, :3, 3], quat])
+    np.savetxt(path, rows, fmt="%.9f", header="t x y z qx qy qz qw")
+
+
+def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a TUM file into ((K,) int64 stamps in ns, (K, 4, 4) float64 poses)."""
+    rows = np.atleast_2d(np.loadtxt(path, comments="#"))
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, :3] = Rotation.from_quat(rows[:, 4:8]).as_matrix()
+    poses[:, :3, 3] = rows[:, 1:4]
+    return np.round(rows[:, 0] * 1e9).astype(np.int64), poses

@@ -1,0 +1,114 @@
+"""Pose graph and loop closure: a drifting loop is corrected; false candidates are rejected."""
+
+import numpy as np
+import pytest
+from map_closures.voxel_map import VoxelMap
+
+from agent.loop_closure import LoopCloser, LoopClosureConfig, LoopResult, verify
+from agent.odometry import OdometryStep
+from agent.pose_graph import PoseGraph, PoseGraphConfig
+from agent.poses import planar_pose
+from tests.synthetic_town import MOUNT_HEIGHT, cast, make_town
+
+SQUARE_M = 100.0
+STEP_M = 2.0
+
+
+def square_loop() -> list[np.ndarray]:
+    """Ground-truth base poses every 2 m around a 100 m square, back to the start."""
+    poses, per_side = [], int(SQUARE_M / STEP_M)
+    for side in range(4):
+        yaw = side * np.pi / 2
+        x0, y0 = [(0, 0), (SQUARE_M, 0), (SQUARE_M, SQUARE_M), (0, SQUARE_M)][side]
+        for i in range(per_side):
+            poses.append(planar_pose(x0 + np.cos(yaw) * i * STEP_M, y0 + np.sin(yaw) * i * STEP_M, yaw))
+    poses.append(planar_pose(0.0, 0.0, 2 * np.pi))
+    return poses
+
+
+def drifting_odometry(truth: list[np.ndarray], yaw_bias_rad: float) -> list[np.ndarray]:
+    """Dead reckoning with a constant yaw error per step."""
+    out = [truth[0]]
+    for a, b in zip(truth[:-1], truth[1:], strict=True):
+        out.append(out[-1] @ np.linalg.inv(a) @ b @ planar_pose(0, 0, yaw_bias_rad))
+    return out
+
+
+def steps(poses: list[np.ndarray]) -> list[OdometryStep]:
+    pts = np.zeros((1, 3))
+    return [OdometryStep(stamp_ns=i * 10**8, T_odom_base=T, points_base=pts) for i, T in enumerate(poses)]
+
+
+def ate(graph: PoseGraph, truth: list[np.ndarray]) -> float:
+    est = graph.world_poses()[:, :2, 3]
+    gt = np.stack(truth)[:, :2, 3]
+    return float(np.sqrt(np.mean(np.sum((est - gt) ** 2, axis=1))))
+
+
+def test_drifting_loop_is_corrected_by_one_closure() -> None:
+    truth = square_loop()
+    graph = PoseGraph(PoseGraphConfig(node_spacing_m=20.0), closer=None)
+    for s in steps(drifting_odometry(truth, yaw_bias_rad=0.001)):
+        graph.add(s)
+    before = ate(graph, truth)
+    last = graph.num_nodes - 1
+    first = next(i for i, a in enumerate(graph.anchors) if a.node_id == last)
+    T_ref_query = np.linalg.inv(truth[0]) @ truth[first]
+    moved = graph.close_loops([LoopResult(0, last, T_ref_query, 20, 0.9, True, "")])
+    after = ate(graph, truth)
+    assert graph.num_nodes == 20 and len(graph.accepted) == 1
+    assert before > 2.0 and after < 0.15 * before
+    assert last in moved and 0 not in moved
+
+
+def test_wrong_closure_is_gated_and_counted() -> None:
+    truth = square_loop()
+    graph = PoseGraph(PoseGraphConfig(node_spacing_m=20.0), closer=None)
+    for s in steps(drifting_odometry(truth, yaw_bias_rad=0.001)):
+        graph.add(s)
+    wrong = planar_pose(40.0, 0.0, 0.5)  # claims the end lies 40 m from where the loop closes
+    assert graph.close_loops([LoopResult(0, graph.num_nodes - 1, wrong, 20, 0.9, True, "")]) == {}
+    assert graph.rejected == 1 and graph.accepted == []
+
+
+def local_map(town, T_world_node: np.ndarray, xs: list[float], seed: int = 0) -> np.ndarray:
+    """A node-frame local map, built as the pose graph builds it, from static sweeps at (x, node y)."""
+    vmap = VoxelMap(0.5, 100.0)
+    for i, x in enumerate(xs):
+        T = planar_pose(x, T_world_node[1, 3], 0.0)
+        sweep, _ = cast(town, lambda t, T=T: T, 0.0, seed=seed + i)
+        vmap.integrate_frame(sweep.points + [0, 0, MOUNT_HEIGHT], np.linalg.inv(T_world_node) @ T)
+    return vmap.point_cloud()
+
+
+@pytest.fixture(scope="module")
+def town():
+    return make_town(seed=3)
+
+
+def test_true_candidate_verified_false_candidate_rejected(town) -> None:
+    cfg = LoopClosureConfig()
+    T_a, T_b = planar_pose(10.0, 0.0, 0.0), planar_pose(11.5, 0.0, 0.0)
+    ref = local_map(town, T_a, [10.0, 14.0, 18.0])
+    query = local_map(town, T_b, [11.5, 15.5], seed=7)
+    T_true = np.linalg.inv(T_a) @ T_b
+    T, overlap, reason = verify(cfg, ref, query, planar_pose(1.0, 0.3, 0.02))
+    assert reason == "" and overlap > 0.6
+    assert np.linalg.norm(T[:2, 3] - T_true[:2, 3]) < 0.2
+    far = local_map(town, planar_pose(250.0, 0.0, 0.0), [250.0, 254.0])  # another street
+    _, overlap_far, reason_far = verify(cfg, ref, far, np.eye(4))
+    assert reason_far != "" and overlap_far < cfg.min_overlap
+
+
+def test_detector_process_finds_a_revisit(town) -> None:
+    closer = LoopCloser(LoopClosureConfig())
+    try:
+        for i, x in enumerate((0.0, 20.0, 40.0, 60.0, 80.0, 1.0)):  # the last map revisits the first
+            xs = [x + 2.0 * k for k in range(5)]
+            closer.submit(i, local_map(town, planar_pose(x, 0.0, 0.0), xs, seed=i))
+        results = closer.drain(timeout_s=60.0)
+    finally:
+        closer.close()
+    found = [r for r in results if r.accepted]
+    assert [(r.ref_id, r.query_id) for r in found] == [(0, 5)]
+    assert abs(found[0].T_ref_query[0, 3] - 1.0) < 0.3
