@@ -1,0 +1,232 @@
+"""The BEV map: world-frame tiles of per-cell sums, re-rendered from node rasters after a closure.
+
+Cells hold sums (`SUMS`); the five channels of METHOD.md section 2 are derived only when cropping:
+r = (n_road + 1)/(n + 2), eps = sigmoid(a (i_bar - b)) with i_bar = sum intensity / (n_road + 1),
+RGB = running mean / 255; plus the observation count n = n_road + n_other and the static-vehicle
+layer n_static / (n_static + n). Every sweep also goes into its pose-graph node's raster (node frame,
+half the cell size), from which the tiles a closure moved are rebuilt (DESIGN.md stage 5).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+
+from agent.bev_store import SpillStore
+from agent.pose_graph import Anchor
+from replay.config import Section
+from replay.schema import Detection, Sweep
+
+log = logging.getLogger(__name__)
+
+SUMS = ("n_road", "n_other", "intensity_road", "red", "green", "blue", "n_static")
+KEEP, STATIC, MOVING = 0, 1, 2
+
+
+class BevConfig(Section):
+    """`[agent.bev]`."""
+
+    resolution_m: float = Field(0.2, gt=0)
+    tile_px: int = Field(256, ge=16)
+    max_height_m: float = 3.0
+    road_threshold: float = Field(0.5, gt=0, lt=1)
+    # recalibrated for the simulated lidar: asphalt returns ~0.02-0.07, paint ~0.3-0.8; slope x
+    # midpoint stays 3.6 so that i_bar = 0 still gives 0.027 (METHOD.md section 2)
+    intensity_slope: float = Field(24.0, gt=0)
+    intensity_midpoint: float = Field(0.15, gt=0)
+    box_margin_m: float = Field(0.3, ge=0)
+    keep_radius_m: float = Field(250.0, gt=0)
+    spill: Literal["disk", "drop"] = "disk"
+
+
+@dataclass(frozen=True, slots=True)
+class BevCrop:
+    """A heading-up crop: the five channels, the observation count and the static-vehicle layer."""
+
+    channels: np.ndarray  # (5, H, W) float32: r, eps, R, G, B in [0, 1]
+    count: np.ndarray  # (H, W) float32, road + other points per cell
+    static: np.ndarray  # (H, W) float32, P(static vehicle)
+
+
+def classify_points(points_lidar: np.ndarray, detections: tuple[Detection, ...], moving: np.ndarray,
+                    margin_m: float) -> np.ndarray:
+    """(N,) KEEP / STATIC / MOVING per point, from this sweep's boxes and their tracks' motion."""
+    cls = np.full(len(points_lidar), KEEP, np.int8)
+    for det, mov in zip(detections, moving, strict=True):
+        d = points_lidar - det.center_m
+        c, s = np.cos(det.yaw_rad), np.sin(det.yaw_rad)
+        local = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], 1)
+        inside = np.all(np.abs(local) <= np.asarray(det.size_m) / 2 + margin_m, axis=1)
+        cls[inside] = np.maximum(cls[inside], MOVING if mov else STATIC)
+    return cls
+
+
+class BevMap:
+    """Verbs: `accumulate` a sweep, `reanchor` after a closure, `crop` around any pose."""
+
+    def __init__(self, cfg: BevConfig, spill_dir: Path | None) -> None:
+        self._cfg = cfg
+        on_disk = spill_dir if cfg.spill == "disk" else None
+        self.tiles = SpillStore(on_disk / "tiles" if on_disk else None, "tile")
+        self.nodes = SpillStore(on_disk / "nodes" if on_disk else None, "node")
+        self._pending: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+        self._node_tiles: dict[int, set[tuple[int, int]]] = {}
+
+    def accumulate(self, sweep: Sweep, points_base: np.ndarray, point_class: np.ndarray,
+                   T_world_base: np.ndarray, anchor: Anchor) -> None:
+        """Add one deskewed sweep (base frame) to the tiles and to its node's raster."""
+        keep = np.isfinite(sweep.road_prob) & (points_base[:, 2] <= self._cfg.max_height_m)
+        keep &= point_class != MOVING  # moving vehicles never enter the map (METHOD.md section 2)
+        p, vals = points_base[keep], self._point_sums(sweep, keep, point_class[keep])
+        xy_world = p[:, :2] @ T_world_base[:2, :2].T + T_world_base[:2, 3]
+        self._splat(xy_world, vals, self._node_tiles.setdefault(anchor.node_id, set()))
+        # node raster: half-size cells in the node frame, summed per sweep
+        xy_node = p[:, :2] @ anchor.T_node_base[:2, :2].T + anchor.T_node_base[:2, 3]
+        keys, sums = _cell_sums(np.floor(xy_node / (self._cfg.resolution_m / 2)).astype(np.int64), vals)
+        self._pending.setdefault(anchor.node_id, []).append((keys, sums))
+
+    def reanchor(self, moved: Iterable[int], T_world_node: Callable[[int], np.ndarray]) -> int:
+        """Rebuild every tile that a moved node touched before or touches now; returns their number."""
+        moved = set(moved)
+        affected: set[tuple[int, int]] = set()
+        for n in moved:
+            affected |= self._node_tiles.get(n, set())
+            cells = self._node_cells(n)
+            if cells is not None:
+                affected |= set(self._tiles_of(self._cells_to_world(cells[0], T_world_node(n))))
+        for t in affected:
+            self.tiles.drop(t)
+        for n, footprint in list(self._node_tiles.items()):
+            if n not in moved and not footprint & affected:
+                continue
+            cells = self._node_cells(n)
+            if cells is None:
+                continue
+            xy = self._cells_to_world(cells[0], T_world_node(n))
+            new_footprint: set[tuple[int, int]] = set()
+            self._splat(xy, cells[1], new_footprint, only=affected)
+            self._node_tiles[n] = new_footprint if n in moved else footprint
+        return len(affected)
+
+    def crop(self, T_world_center: np.ndarray, size_px: int, res_m: float) -> np.ndarray:
+        """(5, size_px, size_px) heading-up channels around a pose (METHOD.md section 1)."""
+        return self.crop_layers(T_world_center, size_px, res_m).channels
+
+    def crop_layers(self, T_world_center: np.ndarray, size_px: int, res_m: float) -> BevCrop:
+        """Channels, counts and static layer of a heading-up crop; row 0 is ahead of the pose."""
+        sums = self._sample(self._crop_xy(T_world_center, size_px, res_m))  # (7, H, W)
+        return self._channels(sums)
+
+    def evict(self, xy_robot: np.ndarray, T_world_node: Callable[[int], np.ndarray]) -> int:
+        """Push tiles and node rasters beyond keep_radius_m out of memory; returns how many."""
+        r, side = self._cfg.keep_radius_m, self._cfg.tile_px * self._cfg.resolution_m
+
+        def far_tile(k: tuple[int, int]) -> bool:
+            return bool(np.hypot((k[0] + 0.5) * side - xy_robot[0], (k[1] + 0.5) * side - xy_robot[1]) > r)
+
+        def far_node(n: int) -> bool:
+            return bool(np.hypot(*(T_world_node(n)[:2, 3] - xy_robot[:2])) > r)
+
+        for n in [n for n in self._pending if far_node(n)]:
+            self._node_cells(n)  # fold pending sweeps in before the raster leaves memory
+        return self.tiles.evict(far_tile) + self.nodes.evict(lambda n: n not in self._pending and far_node(n))
+
+    def _point_sums(self, sweep: Sweep, keep: np.ndarray, cls: np.ndarray) -> np.ndarray:
+        road = (sweep.road_prob[keep] >= self._cfg.road_threshold) & (cls == KEEP)
+        other = ~road & (cls == KEEP)
+        rgb = sweep.rgb[keep].astype(np.float32) * (cls == KEEP)[:, None]
+        cols = [road, other, sweep.intensity[keep] * road, rgb, cls == STATIC]
+        return np.column_stack(cols).astype(np.float32)
+
+    def _splat(self, xy_world: np.ndarray, vals: np.ndarray, footprint: set, only: set | None = None) -> None:
+        T = self._cfg.tile_px
+        keys, sums = _cell_sums(np.floor(xy_world / self._cfg.resolution_m).astype(np.int64), vals)
+        i, j = keys[:, 0], keys[:, 1]
+        tile_ij = np.stack([i // T, j // T], 1)
+        utiles, inv = np.unique(tile_ij, axis=0, return_inverse=True)
+        for t_idx, (ti, tj) in enumerate(utiles):
+            key = (int(ti), int(tj))
+            if only is not None and key not in only:
+                continue
+            footprint.add(key)
+            sel = inv == t_idx
+            entry = self.tiles.get(key)
+            if entry is None:
+                entry = {"sums": np.zeros((len(SUMS), T, T), np.float32)}
+                self.tiles.put(key, entry)
+            entry["sums"][:, i[sel] - ti * T, j[sel] - tj * T] += sums[sel].T
+
+    def _node_cells(self, n: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """(keys (K, 2), sums (K, 7)) of node n in its own frame, folding in pending sweeps."""
+        entry = self.nodes.get(n)
+        parts = self._pending.pop(n, [])
+        if entry is not None:
+            parts.insert(0, (entry["keys"], entry["sums"]))
+        if not parts:
+            return None
+        keys, sums = _cell_sums(np.vstack([k for k, _ in parts]), np.vstack([s for _, s in parts]))
+        self.nodes.put(n, {"keys": keys, "sums": sums})
+        return keys, sums
+
+    def _cells_to_world(self, keys: np.ndarray, T_world_node: np.ndarray) -> np.ndarray:
+        xy = (keys + 0.5) * (self._cfg.resolution_m / 2)
+        return xy @ T_world_node[:2, :2].T + T_world_node[:2, 3]
+
+    def _tiles_of(self, xy_world: np.ndarray) -> set[tuple[int, int]]:
+        t = np.floor(xy_world / (self._cfg.resolution_m * self._cfg.tile_px)).astype(np.int64)
+        return {(int(a), int(b)) for a, b in np.unique(t, axis=0)}
+
+    def _crop_xy(self, T_world_center: np.ndarray, size_px: int, res_m: float) -> np.ndarray:
+        """(2, H, W) world x, y of each crop cell centre: p = p_e + R(psi - pi/2) (x, y)."""
+        u = np.arange(size_px) + 0.5
+        x = res_m * (u - size_px / 2)  # columns, to the right
+        y = res_m * (size_px / 2 - u)  # rows, row 0 ahead
+        X, Y = np.meshgrid(x, y)
+        R = T_world_center[:2, :2] @ np.array([[0.0, 1.0], [-1.0, 0.0]])  # heading-up -> world
+        return np.stack([R[0, 0] * X + R[0, 1] * Y + T_world_center[0, 3],
+                         R[1, 0] * X + R[1, 1] * Y + T_world_center[1, 3]])
+
+    def _sample(self, xy: np.ndarray) -> np.ndarray:
+        """(7, H, W) sums of the world cells under each crop cell (nearest), 0 where unmapped."""
+        T = self._cfg.tile_px
+        ij = np.floor(xy / self._cfg.resolution_m).astype(np.int64)
+        t0 = ij.reshape(2, -1).min(1) // T
+        t1 = ij.reshape(2, -1).max(1) // T
+        mosaic = np.zeros((len(SUMS), (t1[0] - t0[0] + 1) * T, (t1[1] - t0[1] + 1) * T), np.float32)
+        for ti in range(t0[0], t1[0] + 1):
+            for tj in range(t0[1], t1[1] + 1):
+                if (ti, tj) in self.tiles:
+                    a, b = (ti - t0[0]) * T, (tj - t0[1]) * T
+                    mosaic[:, a:a + T, b:b + T] = self.tiles.get((ti, tj))["sums"]
+        return mosaic[:, ij[0] - t0[0] * T, ij[1] - t0[1] * T]
+
+    def _channels(self, s: np.ndarray) -> BevCrop:
+        n_road, n_other, i_sum, rgb, n_static = s[0], s[1], s[2], s[3:6], s[6]
+        n = n_road + n_other
+        r = (n_road + 1.0) / (n + 2.0)
+        i_bar = i_sum / (n_road + 1.0)
+        eps = 1.0 / (1.0 + np.exp(-self._cfg.intensity_slope * (i_bar - self._cfg.intensity_midpoint)))
+        colour = rgb / np.maximum(n, 1.0) / 255.0
+        static = np.where(n_static > 0, n_static / np.maximum(n_static + n, 1.0), 0.0)
+        return BevCrop(np.concatenate([r[None], eps[None], colour]).astype(np.float32), n.astype(np.float32),
+                       static.astype(np.float32))
+
+
+_OFFSET = 1 << 28  # cells of up to ±2.7e8 px; (2 * _OFFSET) << 32 stays below 2**63
+
+
+def _cell_sums(cells: np.ndarray, vals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sum (N, C) values per unique (N, 2) integer cell; returns ((K, 2) cells, (K, C) sums)."""
+    if not len(cells):
+        return np.zeros((0, 2), np.int64), np.zeros((0, vals.shape[1]), np.float32)
+    flat = (cells[:, 0] + _OFFSET) << 32 | (cells[:, 1] + _OFFSET)  # one int64 key: a 1-D unique is fast
+    keys, inv = np.unique(flat, return_inverse=True)
+    sums = np.stack([np.bincount(inv, weights=v, minlength=len(keys)) for v in vals.T], 1)
+    cells_out = np.stack([(keys >> 32) - _OFFSET, (keys & 0xFFFFFFFF) - _OFFSET], 1)
+    return cells_out, sums.astype(np.float32)

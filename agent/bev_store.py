@@ -1,0 +1,76 @@
+"""Bounded storage for the BEV map: world tiles and per-node rasters, spilled to disk or dropped.
+
+Both are dicts of numpy arrays keyed by a small tuple; entries far from the robot leave memory
+(`evict`), and with a spill directory they come back from disk when asked for again.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Hashable
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+class SpillStore:
+    """A dict of arrays with disk spill; `get` reloads a spilled entry, `evict` pushes entries out."""
+
+    def __init__(self, spill_dir: Path | None, prefix: str) -> None:
+        self._dir = spill_dir
+        self._prefix = prefix
+        self._mem: dict[Hashable, dict[str, np.ndarray]] = {}
+        self._on_disk: set[Hashable] = set()
+        if spill_dir is not None:
+            spill_dir.mkdir(parents=True, exist_ok=True)
+
+    def __contains__(self, key: Hashable) -> bool:
+        return key in self._mem or key in self._on_disk
+
+    def keys(self) -> set[Hashable]:
+        """Every key, in memory or on disk."""
+        return set(self._mem) | self._on_disk
+
+    def in_memory(self) -> int:
+        """Entries held in memory."""
+        return len(self._mem)
+
+    def get(self, key: Hashable) -> dict[str, np.ndarray] | None:
+        """The entry (loaded back from disk if spilled), or None."""
+        if key in self._mem:
+            return self._mem[key]
+        if key in self._on_disk:
+            with np.load(self._path(key)) as z:
+                entry = {k: z[k] for k in z.files}
+            self._on_disk.discard(key)
+            self._mem[key] = entry
+            return entry
+        return None
+
+    def put(self, key: Hashable, entry: dict[str, np.ndarray]) -> None:
+        """Store or replace an entry in memory."""
+        self._mem[key] = entry
+        self._on_disk.discard(key)
+
+    def drop(self, key: Hashable) -> None:
+        """Forget an entry everywhere."""
+        self._mem.pop(key, None)
+        if key in self._on_disk:
+            self._on_disk.discard(key)
+            self._path(key).unlink(missing_ok=True)
+
+    def evict(self, far: Callable[[Hashable], bool]) -> int:
+        """Move (or drop, without a spill directory) every in-memory entry for which far(key) holds."""
+        gone = [k for k in self._mem if far(k)]
+        for k in gone:
+            entry = self._mem.pop(k)
+            if self._dir is not None:
+                np.savez(self._path(k), **entry)
+                self._on_disk.add(k)
+        return len(gone)
+
+    def _path(self, key: Hashable) -> Path:
+        name = "_".join(str(int(p)) for p in (key if isinstance(key, tuple) else (key,)))
+        return self._dir / f"{self._prefix}_{name}.npz"

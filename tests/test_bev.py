@@ -1,0 +1,106 @@
+"""BEV map: channel values on a known cloud, crop geometry, re-render after a closure, disk spill."""
+
+import numpy as np
+import pytest
+
+from agent.bev import KEEP, MOVING, STATIC, BevConfig, BevMap, classify_points
+from agent.pose_graph import Anchor
+from agent.poses import planar_pose
+from replay.schema import Detection, Sweep
+
+N = 256
+RES = 0.2
+
+
+def sweep_of(points: np.ndarray, road: np.ndarray, intensity: np.ndarray, rgb: np.ndarray) -> Sweep:
+    n = len(points)
+    return Sweep(stamp_ns=0, points=points, point_time_s=np.zeros(n), intensity=intensity.astype(np.float32),
+                 ring=np.zeros(n, np.uint8), rgb=rgb.astype(np.uint8), road_prob=road.astype(np.float32))
+
+
+def known_cloud() -> tuple[Sweep, np.ndarray]:
+    """Cell x in [1.0, 1.2), y in [0.0, 0.2): 3 road points and 1 other; one point too high; one unseen."""
+    pts = np.array([[1.05, 0.05, 0.0], [1.1, 0.1, 0.0], [1.15, 0.15, 0.0], [1.1, 0.05, 0.5],
+                    [1.1, 0.1, 3.5], [1.1, 0.1, 0.2]])
+    road = np.array([1.0, 0.9, 0.8, 0.1, 1.0, np.nan])
+    intensity = np.array([0.3, 0.6, 0.6, 0.9, 0.9, 0.9])
+    rgb = np.array([[60, 60, 60], [60, 60, 60], [60, 60, 60], [200, 100, 0], [0, 0, 0], [0, 0, 0]])
+    return sweep_of(pts, road, intensity, rgb), pts
+
+
+def sigmoid(x: float) -> float:
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+def test_channel_values_on_a_known_cloud() -> None:
+    cfg = BevConfig()
+    bev = BevMap(cfg, spill_dir=None)
+    sweep, pts = known_cloud()
+    bev.accumulate(sweep, pts, np.full(len(pts), KEEP, np.int8), np.eye(4), Anchor(0, np.eye(4)))
+    crop = bev.crop_layers(planar_pose(0.0, 0.0, np.pi / 2), N, RES)  # heading up = world +y
+    # the cell's centre (1.1, 0.1) is 5.5 px right of and 0.5 px above the centre
+    row, col = N // 2 - 1, N // 2 + 5
+    assert crop.count[row, col] == 4 and crop.count.sum() == 4
+    np.testing.assert_allclose(crop.channels[0, row, col], 4 / 6, rtol=1e-6)
+    np.testing.assert_allclose(crop.channels[1, row, col], sigmoid(24.0 * (1.5 / 4 - 0.15)), rtol=1e-5)
+    np.testing.assert_allclose(crop.channels[2:, row, col], np.array([380, 280, 180]) / 4 / 255, rtol=1e-5)
+    empty = np.ones((N, N), bool)
+    empty[row, col] = False
+    assert np.all(crop.channels[0][empty] == 0.5)
+    np.testing.assert_allclose(crop.channels[1][empty], sigmoid(-24.0 * 0.15), rtol=1e-5)  # 0.027
+    assert np.all(crop.channels[2:][:, empty] == 0)
+
+
+def test_moving_points_are_dropped_and_static_ones_form_the_layer() -> None:
+    pts = np.array([[5.0, 0.0, 0.5], [5.5, 0.3, 1.0], [-5.0, 0.0, 0.5], [0.0, 8.0, 0.0]])
+    boxes = (Detection(np.array([5.0, 0.0, 0.8]), np.array([4.5, 1.9, 1.6]), 0.0, "car", 0.9),
+             Detection(np.array([-5.0, 0.0, 0.8]), np.array([4.5, 1.9, 1.6]), 0.0, "car", 0.9))
+    cls = classify_points(pts, boxes, np.array([True, False]), margin_m=0.3)
+    assert cls.tolist() == [MOVING, MOVING, STATIC, KEEP]
+    bev = BevMap(BevConfig(), spill_dir=None)
+    sweep = sweep_of(pts, np.ones(4), np.zeros(4), np.zeros((4, 3)))
+    bev.accumulate(sweep, pts, cls, np.eye(4), Anchor(0, np.eye(4)))
+    crop = bev.crop_layers(planar_pose(0.0, 0.0, np.pi / 2), N, RES)
+    assert crop.count.sum() == 1
+    assert crop.static.max() == 1.0 and np.count_nonzero(crop.static) == 1
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.5, np.pi / 2, 2.8, -2.0])
+def test_a_world_point_lands_at_the_expected_pixel(yaw: float) -> None:
+    bev = BevMap(BevConfig(), spill_dir=None)
+    T_center = planar_pose(37.3, -12.1, yaw)
+    local = np.array([2.1, 4.1])  # 2.1 m right of and 4.1 m ahead of the centre pose
+    fwd, left = np.array([np.cos(yaw), np.sin(yaw)]), np.array([-np.sin(yaw), np.cos(yaw)])
+    p = T_center[:2, 3] + local[1] * fwd - local[0] * left
+    # snap to the centre of its world cell so that nearest sampling picks it from every rotation
+    p = (np.floor(p / RES) + 0.5) * RES
+    sweep = sweep_of(np.array([[p[0], p[1], 0.0]]), np.ones(1), np.zeros(1), np.zeros((1, 3)))
+    bev.accumulate(sweep, sweep.points, np.zeros(1, np.int8), np.eye(4), Anchor(0, np.eye(4)))
+    count = bev.crop_layers(T_center, N, RES).count
+    rows, cols = np.nonzero(count)
+    d = p - T_center[:2, 3]
+    x, y = -d @ left, d @ fwd  # exact local coordinates of the snapped point
+    expect_row, expect_col = N / 2 - y / RES, N / 2 + x / RES  # continuous pixel position
+    assert len(rows) >= 1
+    assert np.all(np.abs(rows + 0.5 - expect_row) < 1.0) and np.all(np.abs(cols + 0.5 - expect_col) < 1.0)
+
+
+def test_reanchor_moves_the_map_with_its_node(tmp_path) -> None:
+    bev = BevMap(BevConfig(), spill_dir=tmp_path)
+    sweep, pts = known_cloud()
+    nodes = {0: np.eye(4), 1: planar_pose(30.0, 0.0, 0.0)}
+    bev.accumulate(sweep, pts, np.zeros(len(pts), np.int8), nodes[0], Anchor(0, np.eye(4)))
+    bev.accumulate(sweep, pts, np.zeros(len(pts), np.int8), nodes[1], Anchor(1, np.eye(4)))
+    view = planar_pose(15.0, 0.0, np.pi / 2)
+    before = bev.crop_layers(view, N, RES).count
+    nodes[1] = planar_pose(31.0, 0.0, 0.0)  # the closure moves node 1 by 1 m east
+    assert bev.reanchor([1], nodes.__getitem__) >= 1
+    after = bev.crop_layers(view, N, RES).count
+    assert before.sum() == after.sum() == 8
+    (r0, r1), (c0, c1) = np.nonzero(before)  # node 0's cell west of node 1's
+    assert after[r0, c0] == before[r0, c0] == 4  # node 0 stays
+    assert after[r1, c1 + 5] == before[r1, c1] == 4 and after[r1, c1] == 0  # node 1 moved 5 px east
+    # far tiles go to disk and come back unchanged
+    assert bev.evict(np.array([5000.0, 0.0]), nodes.__getitem__) > 0
+    assert bev.tiles.in_memory() == 0
+    np.testing.assert_array_equal(bev.crop_layers(view, N, RES).count, after)
