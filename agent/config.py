@@ -10,7 +10,13 @@ from typing import Any, Literal
 
 from pydantic import Field
 
+from agent.bev import BevConfig
+from agent.odometry import OdometryConfig
+from agent.pose_graph import PoseGraphConfig
+from agent.samples import SamplesConfig
+from agent.sources.kitti import KittiConfig
 from agent.sources.sim.config import SimConfig
+from agent.tracker import TrackerConfig
 from replay.config import BusConfig, ReplayConfig, Section, load
 
 
@@ -24,8 +30,14 @@ class AgentSection(Section):
     """`[agent]`: the robot process."""
 
     robot_id: str = Field("r1", pattern=r"^[A-Za-z0-9_\-]+$")
-    source: Literal["sim"] = "sim"
+    source: Literal["sim", "kitti"] = "sim"
     sim: SimConfig = SimConfig()
+    kitti: KittiConfig = KittiConfig()
+    odometry: OdometryConfig = OdometryConfig()
+    pose_graph: PoseGraphConfig = PoseGraphConfig()
+    tracker: TrackerConfig = TrackerConfig()
+    bev: BevConfig = BevConfig()
+    samples: SamplesConfig = SamplesConfig()
 
 
 class AgentSettings(Section):

@@ -1,0 +1,144 @@
+"""The SLAM front end: source frame -> odometry -> pose graph -> tracker -> BEV map -> samples.
+
+`agent/pipeline.py` owns the frame loop and calls `step` once per frame and `finish` at the end;
+this class only chains the stages (DESIGN.md stages 2-6) and keeps their timings and outputs.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from agent.bev import BevMap, classify_points
+from agent.evaluation import ate_rmse, false_closures, tracker_metrics
+from agent.loop_closure import LoopCloser
+from agent.odometry import Odometry
+from agent.pose_graph import PoseGraph
+from agent.poses import write_tum
+from agent.samples import SampleBuilder, SampleSink
+from agent.tracker import Tracker
+from agent.trajectories import WorldPath, ego_path, track_path
+from replay.errors import SensorError
+from replay.schema import Frame
+
+log = logging.getLogger(__name__)
+
+STAGES = ("odometry", "pose_graph", "tracker", "bev", "samples")
+EVICT_EVERY = 10  # frames between BEV memory checks
+
+
+class Frontend:
+    """Verbs: `step` one frame, `finish` the run (closures drained, poses and summary written)."""
+
+    def __init__(self, cfg, robot_id: str, sink: SampleSink, run_dir: Path) -> None:
+        """cfg is the `[agent]` section; each stage gets only its own sub-table."""
+        loops = cfg.pose_graph.loop_closure
+        self._closer = LoopCloser(loops) if loops.enabled else None
+        self._box_margin_m = cfg.bev.box_margin_m
+        self.odometry = Odometry(cfg.odometry)
+        self.graph = PoseGraph(cfg.pose_graph, self._closer)
+        self.tracker = Tracker(cfg.tracker)
+        self.bev = BevMap(cfg.bev, run_dir / "bev_spill")
+        self.samples = SampleBuilder(cfg.samples, robot_id, sink)
+        self._run_dir = run_dir
+        self.timings_s: dict[str, list[float]] = {s: [] for s in STAGES}
+        self.skipped = 0
+        self._truth: list = []
+
+    def step(self, frame: Frame) -> dict[str, float]:
+        """Process one frame; returns the seconds each stage took (empty if the frame was skipped)."""
+        t = {s: 0.0 for s in STAGES}
+        t0 = time.perf_counter()
+        try:
+            odom = self.odometry.register(frame)
+        except SensorError as e:
+            log.warning("frame %d skipped: %s", frame.seq, e)
+            self.skipped += 1
+            return {}
+        t1 = time.perf_counter()
+        anchor = self.graph.add(odom)
+        idx = len(self.graph.anchors) - 1
+        T_before = self.graph.world_pose(anchor)
+        moved = self.graph.close_loops()
+        if moved:
+            self.bev.reanchor(moved, self.graph.T_world_node)
+            self.tracker.shift(self.graph.world_pose(anchor) @ np.linalg.inv(T_before))
+        T_world_base = self.graph.world_pose(anchor)
+        t2 = time.perf_counter()
+        step = self.tracker.update(idx, frame.stamp_ns, frame.detections, T_world_base @ frame.T_base_lidar,
+                                   frame.T_base_lidar)
+        t3 = time.perf_counter()
+        tracked = [i for i, tid in enumerate(step.track_ids) if tid >= 0]
+        T_lidar_base = np.linalg.inv(frame.T_base_lidar)
+        p_lidar = odom.points_base @ T_lidar_base[:3, :3].T + T_lidar_base[:3, 3]
+        cls = classify_points(p_lidar, tuple(frame.detections[i] for i in tracked), step.moving[tracked],
+                              self._box_margin_m)
+        self.bev.accumulate(frame.sweep, odom.points_base, cls, T_world_base, anchor)
+        if idx % EVICT_EVERY == 0:
+            self.bev.evict(T_world_base[:2, 3], self.graph.T_world_node)
+        t4 = time.perf_counter()
+        self.samples.advance(idx, frame.stamp_ns, self.graph.odometer_m, T_world_base, self.bev,
+                             self._frame_pose, self.paths)
+        t5 = time.perf_counter()
+        if frame.truth is not None:
+            self._truth.append(frame.truth)
+        for name, dt in zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True):
+            t[name] = dt
+            self.timings_s[name].append(dt)
+        return t
+
+    def paths(self, t0_ns: int, t1_ns: int) -> list[WorldPath]:
+        """Ego and confirmed tracks overlapping [t0, t1], resolved through the current poses."""
+        poses = self.graph.world_poses()
+        stamps = np.asarray(self.graph.stamps_ns)
+        out = [ego_path(stamps, poses)]
+        for tr in self.tracker.all_tracks():
+            if tr.moving and tr.stamps_ns[-1] >= t0_ns and tr.stamps_ns[0] <= t1_ns:
+                out.append(track_path(tr.track_id, tr.label, tr.stamps_ns, tr.frames, tr.p_base, poses))
+        return out
+
+    def finish(self, closure_timeout_s: float = 60.0) -> dict:
+        """Apply the last closures, write poses_odom.tum / poses.tum; return the summary entries."""
+        moved = self.graph.finish(closure_timeout_s)
+        if moved:
+            self.bev.reanchor(moved, self.graph.T_world_node)
+        if self._closer is not None:
+            self._closer.close()
+        stamps = np.asarray(self.graph.stamps_ns)
+        est = self.graph.world_poses()
+        odom = np.stack(self.graph.T_odom_base) if stamps.size else np.zeros((0, 4, 4))
+        self._run_dir.mkdir(parents=True, exist_ok=True)
+        write_tum(self._run_dir / "poses_odom.tum", stamps, odom)
+        write_tum(self._run_dir / "poses.tum", stamps, est)
+        summary = {
+            "frames": len(stamps), "frames_skipped": self.skipped,
+            "distance_m": round(self.graph.odometer_m, 1),
+            "pose_graph_nodes": self.graph.num_nodes, "loop_closures_accepted": len(self.graph.accepted),
+            "loop_closures_rejected": self.graph.rejected, "samples": self.samples.finalised,
+            "samples_rejected": self.samples.rejected, "tracks": len(self.tracker.all_tracks()),
+            "stage_median_ms": {s: round(1e3 * float(np.median(v)), 2)
+                                for s, v in self.timings_s.items() if v},
+        }
+        if len(self._truth) == len(stamps) and len(stamps) > 1:
+            summary |= self._against_truth(stamps, est, odom)
+        (self._run_dir / "slam_summary.json").write_text(json.dumps(summary, indent=2))
+        return summary
+
+    def _against_truth(self, stamps: np.ndarray, est: np.ndarray, odom: np.ndarray) -> dict:
+        gt = np.stack([t.T_world_base for t in self._truth])
+        first = {}
+        for i, a in enumerate(self.graph.anchors):
+            first.setdefault(a.node_id, gt[i])
+        tracks = [p for p in self.paths(int(stamps[0]), int(stamps[-1])) if p.track_id >= 0]
+        metrics = tracker_metrics(tracks, stamps, gt[:, :2, 3], [t.vehicle_ids for t in self._truth],
+                                  [t.vehicle_pose for t in self._truth])
+        return {"ate_alignment": "SE(3) Umeyama, no scale", "ate_rmse_m": round(ate_rmse(est, gt), 3),
+                "ate_rmse_odom_m": round(ate_rmse(odom, gt), 3),
+                "loop_closures_false": false_closures(self.graph.accepted, first), **metrics}
+
+    def _frame_pose(self, idx: int) -> np.ndarray:
+        return self.graph.world_pose(self.graph.anchors[idx])

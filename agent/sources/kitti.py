@@ -1,0 +1,93 @@
+"""A source for the KITTI odometry layout: velodyne/*.bin sweeps, times.txt, poses.txt, calib.txt.
+
+For measuring odometry and loop closures on public data a user has. The base frame is the lidar
+frame; KITTI's camera-frame ground truth is moved into it with calib.txt's `Tr` (identity without
+the file) and expressed relative to the first pose, the run's world frame (DESIGN.md, run directory).
+Per-point times come from the azimuth, as the sweep is cut behind the sensor.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+from pydantic import Field
+
+from replay.config import Section
+from replay.errors import SensorError
+from replay.schema import Frame, SimTruth, Sweep
+
+log = logging.getLogger(__name__)
+
+
+class KittiConfig(Section):
+    """`[agent.kitti]`."""
+
+    sequence_dir: str = ""
+    scan_period_s: float = Field(0.1, gt=0)
+
+
+class KittiSource:
+    """Verb: iterate `Frame`s of one sequence, in order."""
+
+    def __init__(self, cfg: KittiConfig) -> None:
+        self._dir = Path(cfg.sequence_dir)
+        self._period_s = cfg.scan_period_s
+        self._scans = sorted((self._dir / "velodyne").glob("*.bin"))
+        if not self._scans:
+            raise SensorError(f"no velodyne/*.bin under {self._dir}: set [agent.kitti] sequence_dir to a "
+                              "KITTI odometry sequence folder")
+        times = self._dir / "times.txt"
+        if not times.is_file():
+            raise SensorError(f"{times} is missing: the KITTI layout needs one time (s) per scan")
+        self._times_s = np.atleast_1d(np.loadtxt(times))
+        if len(self._times_s) != len(self._scans):
+            raise SensorError(f"{times} has {len(self._times_s)} lines for {len(self._scans)} scans")
+        self._gt = self._ground_truth()
+
+    def __len__(self) -> int:
+        return len(self._scans)
+
+    def __iter__(self) -> Iterator[Frame]:
+        for k, path in enumerate(self._scans):
+            yield self._frame(k, np.fromfile(path, dtype=np.float32).reshape(-1, 4))
+
+    def _frame(self, k: int, raw: np.ndarray) -> Frame:
+        pts = raw[:, :3].astype(np.float64)
+        # the scan starts and ends behind the sensor (azimuth +-pi) and turns counter-clockwise
+        frac = (np.arctan2(pts[:, 1], pts[:, 0]) + np.pi) / (2 * np.pi)
+        stamp_ns = int(round((self._times_s[k] + self._period_s / 2) * 1e9))  # times.txt marks mid-sweep
+        n = len(pts)
+        sweep = Sweep(stamp_ns=stamp_ns, points=pts, point_time_s=frac * self._period_s,
+                      intensity=np.clip(raw[:, 3], 0, 1).astype(np.float32), ring=np.zeros(n, np.uint8),
+                      rgb=np.zeros((n, 3), np.uint8), road_prob=np.full(n, np.nan, np.float32))
+        truth = None
+        if self._gt is not None:
+            truth = SimTruth(T_world_base=self._gt[k], vehicle_ids=(), vehicle_pose=np.zeros((0, 3)))
+        return Frame(seq=k, stamp_ns=stamp_ns, sweep=sweep, detections=(), T_base_lidar=np.eye(4),
+                     truth=truth)
+
+    def _ground_truth(self) -> np.ndarray | None:
+        poses = self._dir / "poses.txt"
+        if not poses.is_file():
+            return None
+        rows = np.atleast_2d(np.loadtxt(poses))
+        if rows.shape != (len(self._scans), 12):
+            raise SensorError(f"{poses}: expected {len(self._scans)} lines of 12 numbers, got {rows.shape}")
+        T_cam = np.tile(np.eye(4), (len(rows), 1, 1))
+        T_cam[:, :3, :4] = rows.reshape(-1, 3, 4)
+        Tr = self._calibration()
+        T_lidar = np.linalg.inv(Tr) @ T_cam @ Tr
+        return np.linalg.inv(T_lidar[0]) @ T_lidar
+
+    def _calibration(self) -> np.ndarray:
+        """calib.txt's `Tr` (velodyne -> camera 0), or identity without the file."""
+        Tr = np.eye(4)
+        calib = self._dir / "calib.txt"
+        if calib.is_file():
+            for line in calib.read_text().splitlines():
+                if line.startswith("Tr:"):
+                    Tr[:3, :4] = np.array(line.split()[1:], np.float64).reshape(3, 4)
+        return Tr
