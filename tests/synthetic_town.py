@@ -159,3 +159,38 @@ def straight(speed_mps: float = 8.0, y: float = 0.0, yaw_rate: float = 0.0) -> C
         T[:2, 3] = (x, yy)
         return T
     return pose_at
+
+
+def block_loop(side_m: float = ROAD_SPACING, speed_mps: float = 8.0, turn_radius_m: float = 8.0,
+               laps: float = 1.0) -> Callable[[float], np.ndarray]:
+    """Pose function: laps around one block along the road centre lines, rounded corners, from (0, 0)
+    heading +x; the first lap maps the loop, the rest revisits it."""
+    corners = np.array([[0, 0], [side_m, 0], [side_m, side_m], [0, side_m]], float)
+    pts = []
+    for k in range(4):
+        a, b, c = corners[k - 1], corners[k], corners[(k + 1) % 4]
+        d_in, d_out = (b - a) / side_m, (c - b) / side_m
+        centre = b - d_in * turn_radius_m + d_out * turn_radius_m
+        ang0 = np.arctan2(*(b - d_out * 0 - d_in * turn_radius_m - centre)[::-1])
+        for th in np.linspace(0, np.pi / 2, 12):
+            pts.append(centre + turn_radius_m * np.array([np.cos(ang0 + th), np.sin(ang0 + th)]))
+    pts = np.array(pts)
+    start = np.argmin(np.hypot(pts[:, 0] - side_m / 2, pts[:, 1]))  # start mid-way along the first side
+    pts = np.vstack([pts, pts[:1]])
+    seg = np.hypot(*np.diff(pts, axis=0).T)
+    s = np.r_[0, np.cumsum(seg)]
+    length = s[-1]
+    s0 = s[start] if start < len(s) else 0.0
+
+    def pose_at(t: float) -> np.ndarray:
+        u = (s0 + speed_mps * t) % length
+        x, y = np.interp(u, s, pts[:, 0]), np.interp(u, s, pts[:, 1])
+        i = min(np.searchsorted(s, u, side="right") - 1, len(seg) - 1)
+        dx, dy = pts[i + 1] - pts[i]
+        T = np.eye(4)
+        yaw = np.arctan2(dy, dx)
+        T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+        T[:2, 3] = (x, y)
+        return T
+    pose_at.length_m = length * laps  # type: ignore[attr-defined]
+    return pose_at

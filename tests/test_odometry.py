@@ -1,0 +1,63 @@
+"""Odometry on synthetic sweeps, and the whole front end on a short drive with a tracked car."""
+
+import json
+
+import numpy as np
+
+from agent.config import AgentSection
+from agent.frontend import Frontend
+from agent.odometry import Odometry, OdometryConfig
+from agent.poses import pose_distance, read_tum
+from replay.schema import Detection, Frame, SimTruth
+from tests.synthetic_town import frames_along, make_town, straight
+
+
+def relative_to_first(frames: list[Frame]) -> list[Frame]:
+    """The run's world frame is the first pose (DESIGN.md): re-express the synthetic truth so."""
+    T0 = np.linalg.inv(frames[0].truth.T_world_base)
+    return [Frame(f.seq, f.stamp_ns, f.sweep, f.detections, f.T_base_lidar,
+                  SimTruth(T0 @ f.truth.T_world_base, f.truth.vehicle_ids, f.truth.vehicle_pose))
+            for f in frames]
+
+
+def test_odometry_follows_a_curved_drive() -> None:
+    frames = relative_to_first(frames_along(make_town(seed=2), straight(8.0, yaw_rate=0.1), 30))
+    odom = Odometry(OdometryConfig())
+    steps = [odom.register(f) for f in frames]
+    err_m, err_rad = pose_distance(steps[-1].T_odom_base, frames[-1].truth.T_world_base)
+    # 23 m driven; the synthetic street is near-degenerate along the road (LIBRARIES.md section 4)
+    assert err_m < 0.06 * 23.0 and err_rad < 0.02
+    assert steps[-1].points_base.shape == frames[-1].sweep.points.shape  # every point kept, deskewed
+
+
+class ListSink:
+    def __init__(self) -> None:
+        self.samples = []
+
+    def put(self, sample) -> None:
+        self.samples.append(sample)
+
+
+def test_front_end_writes_poses_and_summary(tmp_path) -> None:
+    def car(i: int, T_world_base: np.ndarray) -> tuple[Detection, ...]:
+        p_world = np.array([30.0 + 10.0 * (i + 1) * 0.1, -2.5, 0.8, 1.0])
+        c = (np.linalg.inv(T_world_base) @ p_world)[:3] - [0, 0, 1.9]
+        return (Detection(c, np.array([4.5, 1.9, 1.6]), 0.0, "car", 0.9),)
+    frames = relative_to_first(frames_along(make_town(seed=4), straight(8.0), 40, detections=car))
+    cfg = AgentSection.model_validate({"pose_graph": {"loop_closure": {"enabled": False}}})
+    sink = ListSink()
+    fe = Frontend(cfg, "r1", sink, tmp_path)
+    for f in frames:
+        assert set(fe.step(f)) == {"odometry", "pose_graph", "tracker", "bev", "samples"}
+    summary = fe.finish()
+    stamps, poses = read_tum(tmp_path / "poses.tum")
+    assert len(stamps) == 40 and stamps[0] == frames[0].stamp_ns
+    assert summary["frames"] == 40 and summary["pose_graph_nodes"] == 2
+    assert summary["ate_rmse_m"] < 0.5 and summary["loop_closures_accepted"] == 0
+    assert summary["tracks"] == 1
+    (track,) = fe.tracker.all_tracks()
+    assert track.moving and len(track.frames) == 40
+    # 32 m driven: samples opened from 10 m on and finalised 10 m later, each with the ego and the car
+    assert len(sink.samples) >= 5 and summary["samples"] == len(sink.samples)
+    assert all({t.track_id for t in s.trajectories} == {-1, track.track_id} for s in sink.samples)
+    assert json.loads((tmp_path / "slam_summary.json").read_text())["frames"] == 40
