@@ -161,7 +161,7 @@ def straight(speed_mps: float = 8.0, y: float = 0.0, yaw_rate: float = 0.0) -> C
     return pose_at
 
 
-def block_loop(side_m: float = ROAD_SPACING, speed_mps: float = 8.0, turn_radius_m: float = 8.0,
+def block_loop(side_m: float = ROAD_SPACING, speed_mps: float = 8.0, turn_radius_m: float = 15.0,
                laps: float = 1.0) -> Callable[[float], np.ndarray]:
     """Pose function: laps around one block along the road centre lines, rounded corners, from (0, 0)
     heading +x; the first lap maps the loop, the rest revisits it."""
@@ -172,7 +172,7 @@ def block_loop(side_m: float = ROAD_SPACING, speed_mps: float = 8.0, turn_radius
         d_in, d_out = (b - a) / side_m, (c - b) / side_m
         centre = b - d_in * turn_radius_m + d_out * turn_radius_m
         ang0 = np.arctan2(*(b - d_out * 0 - d_in * turn_radius_m - centre)[::-1])
-        for th in np.linspace(0, np.pi / 2, 12):
+        for th in np.linspace(0, np.pi / 2, 40):
             pts.append(centre + turn_radius_m * np.array([np.cos(ang0 + th), np.sin(ang0 + th)]))
     pts = np.array(pts)
     start = np.argmin(np.hypot(pts[:, 0] - side_m / 2, pts[:, 1]))  # start mid-way along the first side

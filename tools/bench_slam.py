@@ -23,6 +23,7 @@ import numpy as np  # noqa: E402
 
 from agent.config import AgentSection  # noqa: E402
 from agent.frontend import Frontend  # noqa: E402
+from replay.codec import encode  # noqa: E402
 from replay.schema import Detection  # noqa: E402
 from tests.synthetic_town import block_loop, frames_along, make_town  # noqa: E402
 
@@ -30,12 +31,15 @@ SPEED_MPS = 8.0
 
 
 class CountingSink:
-    """Counts samples (the replay client is not part of this benchmark)."""
+    """Counts samples and keeps every 50th encoded (the replay client is not part of this benchmark)."""
 
-    def __init__(self) -> None:
+    def __init__(self, out: Path) -> None:
         self.n = 0
+        self._out = out
 
     def put(self, sample) -> None:
+        if self.n % 50 == 0:
+            (self._out / f"sample_{self.n:04d}.bin").write_bytes(encode(sample))
         self.n += 1
 
 
@@ -69,7 +73,8 @@ def main() -> None:
     T0 = np.linalg.inv(frames[0].truth.T_world_base)
     frames = [f.__class__(f.seq, f.stamp_ns, f.sweep, f.detections, f.T_base_lidar,
                           f.truth.__class__(T0 @ f.truth.T_world_base, (), np.zeros((0, 3)))) for f in frames]
-    fe = Frontend(AgentSection(), "bench", CountingSink(), out)
+    out.mkdir(parents=True, exist_ok=True)
+    fe = Frontend(AgentSection(), "bench", CountingSink(out), out)
     per_frame = []
     for f in frames:
         st = fe.step(f)
