@@ -18,10 +18,10 @@ from agent.evaluation import ate_rmse, false_closures, tracker_metrics
 from agent.loop_closure import LoopCloser
 from agent.odometry import Odometry
 from agent.pose_graph import PoseGraph
-from agent.poses import write_tum
 from agent.samples import SampleBuilder, SampleSink
 from agent.tracker import Tracker
 from agent.trajectories import WorldPath, ego_path, track_path
+from agent.tum import TumWriter
 from replay.errors import SensorError
 from replay.schema import Frame
 
@@ -112,8 +112,11 @@ class Frontend:
         est = self.graph.world_poses()
         odom = np.stack(self.graph.T_odom_base) if stamps.size else np.zeros((0, 4, 4))
         self._run_dir.mkdir(parents=True, exist_ok=True)
-        write_tum(self._run_dir / "poses_odom.tum", stamps, odom)
-        write_tum(self._run_dir / "poses.tum", stamps, est)
+        for name, poses in (("poses_odom.tum", odom), ("poses.tum", est)):
+            tum = TumWriter(self._run_dir / name)
+            for s, T in zip(stamps.tolist(), poses, strict=True):
+                tum.write(s, T)
+            tum.close()
         summary = {
             "frames": len(stamps), "frames_skipped": self.skipped,
             "distance_m": round(self.graph.odometer_m, 1),

@@ -15,7 +15,9 @@ from pathlib import Path
 import numpy as np
 
 from agent.config import AgentSettings
+from agent.frontend import Frontend
 from agent.run_dir import MetricsLog, create_run_dir, write_json
+from agent.samples import CountingSink
 from agent.sources.sim.source import SimSource
 from replay.errors import DslpError
 
@@ -61,6 +63,8 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
     log.info("run directory %s; world %s, seed %d, %s pacing", run_dir, sim_cfg.world, sim_cfg.seed, sim_cfg.pace)
     source = SimSource(sim_cfg, default_cache_dir(sim_cfg.cache_dir), gt_dir=run_dir / "gt")
     metrics = MetricsLog(run_dir / "metrics.jsonl")
+    frontend = Frontend(settings.agent, settings.agent.robot_id, CountingSink(), run_dir)
+    slam: dict = {}
     timings = Timings()
     points: list[int] = []
     wall_start = time.monotonic()
@@ -69,7 +73,8 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
     try:
         for frame in source:
             # stage order (DESIGN.md): odometry -> pose graph -> tracker -> BEV -> samples -> inference
-            timings.add(source.stats.timing_ms)
+            stage_s = frontend.step(frame)
+            timings.add({**source.stats.timing_ms, **{k: v * 1e3 for k, v in stage_s.items()}})
             points.append(len(frame.sweep.ring))
             sim_s = frame.stamp_ns * 1e-9
             if metrics.due():
@@ -84,6 +89,7 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
     finally:
         source.close()
         metrics.close()
+        slam = frontend.finish()
         restore()
         write_json(run_dir / "summary.json", {
             "world": source.world.name, "world_key": source.world.key, "seed": sim_cfg.seed,
@@ -93,6 +99,7 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
             "ego_loop_m": round(source.ego_loop_m, 1), "gt_lanes": len(source.net.lanes),
             "buildings": source.scene.building_count, "timings": timings.summary(),
             "stopped_by": "error" if error else ("signal" if stop.is_set() else "duration"), "error": error,
+            **{k: v for k, v in slam.items() if k != "frames"},
         })
     log.info("done: %d frames (%d dropped), %.1f s simulated -> %s", source.stats.frames, source.stats.dropped,
              sim_s, run_dir)

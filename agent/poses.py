@@ -1,12 +1,10 @@
-"""Small SE(3)/SE(2) helpers and the TUM pose file format (`t x y z qx qy qz qw`)."""
+"""Small SE(3)/SE(2) helpers for poses named after the frames they map."""
 
 from __future__ import annotations
 
 import logging
-from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 log = logging.getLogger(__name__)
 
@@ -35,19 +33,3 @@ def pose_distance(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     D = np.linalg.inv(T_a) @ T_b
     angle = np.arccos(np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))
     return float(np.linalg.norm(D[:3, 3])), float(angle)
-
-
-def write_tum(path: Path, stamps_ns: np.ndarray, poses: np.ndarray) -> None:
-    """Write (K,) stamps and (K, 4, 4) poses as a TUM trajectory file."""
-    quat = Rotation.from_matrix(poses[:, :3, :3]).as_quat() if len(poses) else np.zeros((0, 4))
-    rows = np.column_stack([np.asarray(stamps_ns, np.float64) * 1e-9, poses[:, :3, 3], quat])
-    np.savetxt(path, rows, fmt="%.9f", header="t x y z qx qy qz qw")
-
-
-def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a TUM file into ((K,) int64 stamps in ns, (K, 4, 4) float64 poses)."""
-    rows = np.atleast_2d(np.loadtxt(path, comments="#"))
-    poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    poses[:, :3, :3] = Rotation.from_quat(rows[:, 4:8]).as_matrix()
-    poses[:, :3, 3] = rows[:, 1:4]
-    return np.round(rows[:, 0] * 1e9).astype(np.int64), poses

@@ -50,6 +50,17 @@ class SampleSink(Protocol):
         """Take one finalised sample."""
 
 
+class CountingSink:
+    """Null sink until the replay client exists (the next issue plugs it in here): counts and drops."""
+
+    def __init__(self) -> None:
+        self.count = 0
+
+    def put(self, sample: Sample) -> None:
+        """Count one sample."""
+        self.count += 1
+
+
 @dataclass(frozen=True, slots=True)
 class _Pending:
     frame_idx: int

@@ -7,7 +7,8 @@ import numpy as np
 from agent.config import AgentSection
 from agent.frontend import Frontend
 from agent.odometry import Odometry, OdometryConfig
-from agent.poses import pose_distance, read_tum
+from agent.poses import pose_distance
+from agent.tum import read_tum
 from replay.schema import Detection, Frame, SimTruth
 from tests.synthetic_town import frames_along, make_town, straight
 
@@ -51,7 +52,7 @@ def test_front_end_writes_poses_and_summary(tmp_path) -> None:
         assert set(fe.step(f)) == {"odometry", "pose_graph", "tracker", "bev", "samples"}
     summary = fe.finish()
     stamps, poses = read_tum(tmp_path / "poses.tum")
-    assert len(stamps) == 40 and stamps[0] == frames[0].stamp_ns
+    assert len(stamps) == 40 and abs(stamps[0] - frames[0].stamp_ns * 1e-9) < 1e-6
     assert summary["frames"] == 40 and summary["pose_graph_nodes"] == 2
     assert summary["ate_rmse_m"] < 0.5 and summary["loop_closures_accepted"] == 0
     assert summary["tracks"] == 1
