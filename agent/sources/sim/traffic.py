@@ -210,7 +210,11 @@ def edge_graph(net: RoadNetwork) -> nx.DiGraph:
 
 
 def plan_ego_loop(net: RoadNetwork, target_m: float, rng: np.random.Generator) -> tuple[list[str], float]:
-    """A closed route of about `target_m` through three waypoints around a start near the centre."""
+    """A figure-eight of about `target_m`: two petals of two waypoints each, joined at a start near the centre.
+
+    Each lap passes the start street twice and the whole loop once more on the next lap, so the
+    robot keeps revisiting what it mapped (loop closures) well within a kilometre.
+    """
     graph = edge_graph(net)
     core = max(nx.strongly_connected_components(graph), key=len)
     ids = sorted(core)
@@ -219,13 +223,14 @@ def plan_ego_loop(net: RoadNetwork, target_m: float, rng: np.random.Generator) -
     long_enough = np.array([graph.nodes[e]["length"] > 25 for e in ids])
     dist = np.linalg.norm(mid - centre, axis=1) + np.where(long_enough, 0, 1e9)
     start = ids[int(np.argmin(dist + rng.uniform(0, 50, len(ids))))]
-    best: tuple[list[str], float] | None = None
-    radius = target_m / 5.5
     theta = rng.uniform(0, 2 * np.pi)
+    angles = theta + np.radians([-35.0, 35.0, 145.0, 215.0])  # petal one, then petal two opposite it
+    best: tuple[list[str], float] | None = None
+    radius = target_m / 8.0
     for _ in range(6):
-        targets = mid[ids.index(start)] + radius * np.c_[np.cos(theta + np.r_[0, 2, 4] * np.pi / 3),
-                                                         np.sin(theta + np.r_[0, 2, 4] * np.pi / 3)]
-        waypoints = [start] + [ids[int(np.argmin(np.linalg.norm(mid - t, axis=1)))] for t in targets] + [start]
+        targets = mid[ids.index(start)] + radius * np.c_[np.cos(angles), np.sin(angles)]
+        near = [ids[int(np.argmin(np.linalg.norm(mid - t, axis=1)))] for t in targets]
+        waypoints = [start, near[0], near[1], start, near[2], near[3], start]
         route = [start]
         for a, b in zip(waypoints[:-1], waypoints[1:], strict=True):
             if a != b:
@@ -233,6 +238,6 @@ def plan_ego_loop(net: RoadNetwork, target_m: float, rng: np.random.Generator) -
         length = sum(graph.nodes[e]["length"] for e in route[1:]) + graph.nodes[start]["length"]
         if best is None or abs(length - target_m) < abs(best[1] - target_m):
             best = (route, length)
-        radius *= (target_m / length) ** 0.7 if length > 0 else 1.5
+        radius *= (target_m / length) ** 0.8 if length > 0 else 1.5
     assert best is not None
     return best
