@@ -144,9 +144,9 @@ class PathSearch:
             for lo in range(0, len(idx), self._chunk):
                 sl = slice(lo, lo + self._chunk)
                 r, c = points(level, idx[sl])
-                keep[sl] = _all_feasible(r, c, costs)
+                ok = keep[sl] = _all_feasible(r, c, costs)
                 if last:
-                    s[sl], ln[sl] = self._score(r, c, costs)
+                    s[sl][ok], ln[sl][ok] = self._score(r[ok], c[ok], costs)
             idx, scores, lengths = idx[keep], s[keep], ln[keep]
         return idx, scores, lengths
 

@@ -103,7 +103,8 @@ def t_junction(**kw) -> Lanes:
 
 SCENES = {
     "straight": straight,
-    "straight_2lane": lambda: straight(lanes_per_dir=2, angle_deg=30.0),
+    "straight_2lane": lambda: straight(lanes_per_dir=2),
+    "straight_30deg": lambda: straight(angle_deg=30.0),
     "curve": curve,
     "four_way": four_way,
     "four_way_2lane": lambda: four_way(lanes_per_dir=2),

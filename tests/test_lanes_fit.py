@@ -1,0 +1,118 @@
+"""The maximum-likelihood lane graph on synthetic and ground-truth-derived fields (METHOD.md 9)."""
+
+import numpy as np
+import pytest
+import shapely
+
+from agent.lanes import synthetic
+from agent.lanes.baselines import gt_field
+from agent.lanes.config import LaneGraphConfig, PixelParams
+from agent.lanes.entries import find_border_points
+from agent.lanes.fit import LaneGraphFitter
+from agent.lanes.graph import Lanes
+from agent.lanes.metrics import graph_scores
+from agent.lanes.paths import cubic
+from agent.lanes.raster import Grid, metric_to_pixel
+
+GRID = Grid()
+CFG = LaneGraphConfig()
+FITTER = LaneGraphFitter(CFG, GRID)
+
+
+def one_way(*polylines: np.ndarray) -> Lanes:
+    return Lanes(tuple(polylines), tuple(() for _ in polylines))
+
+
+def max_deviation_m(xy: np.ndarray, truth: np.ndarray) -> float:
+    return float(shapely.distance(shapely.points(xy), shapely.LineString(truth)).max())
+
+
+def test_entries_and_exits_of_a_two_way_road() -> None:
+    f = gt_field(synthetic.straight(), GRID)
+    border = find_border_points(np.where(f.feasible, f.slp, 0), f.dp, CFG, PixelParams.of(CFG, GRID))
+    # eastbound lane at y = -1.6 m enters on the left, westbound at y = +1.6 m enters on the right
+    want_entries = metric_to_pixel(np.array([[-25.5, -1.6], [25.5, 1.6]]), GRID)
+    want_exits = metric_to_pixel(np.array([[25.5, -1.6], [-25.5, 1.6]]), GRID)
+    for got, want in ((border.entries_rc, want_entries), (border.exits_rc, want_exits)):
+        assert len(got) == 2
+        got = got[np.argsort(got[:, 1])]
+        want = want[np.argsort(want[:, 1])]
+        np.testing.assert_allclose(got[:, 0], want[:, 0], atol=2.0)  # along the border: one search cell
+        np.testing.assert_allclose(got[:, 1], want[:, 1], atol=4.0)  # across it: inside the 0.8 m strip
+
+
+def test_a_border_point_can_be_both_entry_and_exit() -> None:
+    east = np.array([[-40.0, 0.0], [40.0, 0.0]])
+    f = gt_field(Lanes((east, east[::-1]), ((), ())), GRID)  # one line driven both ways
+    border = find_border_points(np.where(f.feasible, f.slp, 0), f.dp, CFG, PixelParams.of(CFG, GRID))
+    assert len(border.entries_rc) == 2 and len(border.exits_rc) == 2
+    np.testing.assert_allclose(np.sort(border.entries_rc[:, 1]), np.sort(border.exits_rc[:, 1]))
+
+
+def test_a_known_curve_is_recovered_within_half_a_metre() -> None:
+    truth = cubic(
+        np.array([[-12.0, -40.0], [20.0, -10.0], [18.0, 10.0], [-8.0, 40.0]]), np.linspace(0, 1, 200)
+    )
+    graph = FITTER.fit(*_arrays(gt_field(one_way(truth), GRID)))
+    assert len(graph.paths) == 1
+    assert max_deviation_m(graph.paths[0].xy_m, truth) < 0.5
+
+
+def test_the_fit_is_seeded_and_exact() -> None:
+    f = gt_field(synthetic.t_junction(), GRID)
+    a, b = FITTER.fit(*_arrays(f)), LaneGraphFitter(CFG, GRID).fit(*_arrays(f))
+    assert [p.nll for p in a.paths] == [p.nll for p in b.paths]
+    assert all(np.array_equal(p.xy_m, q.xy_m) for p, q in zip(a.paths, b.paths, strict=True))
+
+
+def test_u_turns_between_neighbouring_lanes_are_removed() -> None:
+    # a hairpin: in along y = 0 from the left border, back out along y = 14 m (ends 14 m apart)
+    road = cubic(np.array([[-40.0, 0.0], [0.0, 0.0], [0.0, 14.0], [-40.0, 14.0]]), np.linspace(0, 1, 300))
+    f = gt_field(one_way(road), GRID)
+    assert FITTER.fit(*_arrays(f)).paths == ()
+    keep_u_turns = LaneGraphFitter(CFG.model_copy(update={"u_turn_angle_deg": 180.0}), GRID)
+    (path,) = keep_u_turns.fit(*_arrays(f)).paths
+    assert path.xy_m[0, 0] < -25 and path.xy_m[-1, 0] < -25  # in and out through the left border
+
+
+def test_connections_are_rejected_by_nll_per_metre() -> None:
+    f = gt_field(synthetic.straight(), GRID)
+    scale = np.where(np.arange(256)[:, None] < 128, 0.1, 0.2)  # westbound (top) lane weaker than eastbound
+    weak = ((f.slp * scale).astype(np.float32), f.dp, f.feasible)
+    paths = LaneGraphFitter(CFG.model_copy(update={"max_nll_per_m": 10.0}), GRID).fit(*weak).paths
+    east, west = sorted(paths, key=lambda p: p.xy_m[0, 0])  # eastbound starts on the left
+    assert east.nll_per_m < CFG.max_nll_per_m < west.nll_per_m
+    assert [p.nll_per_m for p in FITTER.fit(*weak).paths] == [east.nll_per_m]  # S-bar <= tau_m is kept
+    strict = LaneGraphFitter(CFG.model_copy(update={"max_nll_per_m": east.nll_per_m - 1e-6}), GRID)
+    assert strict.fit(*weak).paths == ()
+
+
+def test_splits_and_merges_form_a_directed_graph() -> None:
+    graph = FITTER.fit(*_arrays(gt_field(synthetic.t_junction(), GRID)))
+    kinds = [n.kind for n in graph.nodes]
+    assert kinds.count("entry") == 3 and kinds.count("exit") == 3
+    assert (
+        kinds.count("split") == 3 and kinds.count("merge") == 3
+    )  # per arm: 1 in -> 2 ways, 2 ways -> 1 out
+    succ = graph.successors()
+    for e in graph.edges:  # every edge continues unless it ends at an exit, and edges join end to start
+        end = graph.nodes[e.dst]
+        assert (end.kind == "exit") == (succ[e.id] == ())
+        for s in succ[e.id]:
+            np.testing.assert_allclose(graph.edges[s].xy_m[0], e.xy_m[-1])
+    assert all(e.length_m > 0 and np.isfinite(e.nll_per_m) for e in graph.edges)
+
+
+@pytest.mark.parametrize("scene", sorted(synthetic.SCENES))
+def test_gt_fields_meet_the_acceptance_bar(scene: str) -> None:
+    lanes = synthetic.SCENES[scene]()
+    f = gt_field(lanes, GRID)
+    got = graph_scores(FITTER.fit(*_arrays(f)).edge_polylines_m(), lanes.xy_m, f.feasible, GRID)
+    ceiling = graph_scores(lanes.xy_m, lanes.xy_m, f.feasible, GRID)  # the GT itself, drawn as a prediction
+    # IoU >= 0.8 and F1 >= 0.85 (issue 6), or near the protocol's own ceiling on diagonal roads
+    assert got.iou >= min(0.8, 0.97 * ceiling.iou)
+    assert got.f1 >= min(0.85, 0.97 * ceiling.f1)
+
+
+def _arrays(f):
+    return f.slp, f.dp, f.feasible
