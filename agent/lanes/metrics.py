@@ -115,16 +115,26 @@ def graph_scores(
     drivable: np.ndarray,
     grid: Grid,
 ) -> GraphScores:
-    """IoU over the frame, F1 standard and F1 paper protocol inside D, for one sample (METHOD.md 10)."""
+    """IoU, F1 and paper-protocol F1 of one sample's graph edges against its GT lanes (METHOD.md 10).
+
+    P: the edges drawn with opencv thickness 7 px (1.4 m; about 9 px across, as the reference draws);
+    G: the GT raster (1 px + 3x3) dilated 3 more times with 3x3, about 9 px.
+    """
     _check_hw("drivable", drivable, grid)
     p = draw_polylines(pred_polylines_m, grid, width_px=max(1, round(PRED_WIDTH_M / grid.resolution_m)))
     g = cv2.dilate(gt_raster(gt_polylines_m, grid), np.ones((3, 3), np.uint8), iterations=GT_EXTRA_DILATIONS)
-    g = g.astype(bool)
-    d = np.asarray(drivable, dtype=bool)
+    return raster_scores(p, g.astype(bool), np.asarray(drivable, dtype=bool))
+
+
+def raster_scores(p: np.ndarray, g: np.ndarray, d: np.ndarray) -> GraphScores:
+    """Scores of (H, W) bool rasters P, G, D: IoU over the frame, F1 inside D with and without TN as TP."""
+    if not p.shape == g.shape == d.shape or p.ndim != 2:
+        raise ValueError(f"rasters must all be (H, W): got {p.shape}, {g.shape}, {d.shape}")
     union = int((p | g).sum())
     iou = float((p & g).sum() / union) if union else float("nan")
     tp, fp, fn = int((p & g & d).sum()), int((p & ~g & d).sum()), int((~p & g & d).sum())
     tn = int((~p & ~g & d).sum())
     f1 = 2 * tp / (2 * tp + fp + fn) if tp + fp + fn else float("nan")
+    # the reference counts true negatives inside D as true positives (METHOD.md 10, comparison only)
     f1_paper = 2 * (tp + tn) / (2 * (tp + tn) + fp + fn) if d.any() else float("nan")
     return GraphScores(iou=iou, f1=float(f1), f1_paper=float(f1_paper))
