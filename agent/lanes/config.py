@@ -61,7 +61,7 @@ class LaneMapConfig(Section):
     id_match_m: float = Field(
         1.0, gt=0
     )  # a refitted lane keeps the id of an old one within this mean distance
-    min_weight: float = Field(0.5, gt=0)  # cells with less accumulated weight count as unseen (not feasible)
+    min_weight: float = Field(0.1, gt=0)  # cells with less accumulated weight count as unseen (not feasible)
 
 
 class LanesSection(Section):

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.ndimage import distance_transform_edt
 
 from agent.lanes.config import LaneGraphConfig, PixelParams
 from agent.lanes.raster import bin_centres
@@ -60,18 +61,54 @@ def direction_flags(
     return entry, exit_
 
 
-def find_border_points(
-    slp: np.ndarray, dp: np.ndarray, cfg: LaneGraphConfig, px: PixelParams
-) -> BorderPoints:
-    """Entries and exits of one masked field: NMS peaks plus region centroids (METHOD.md 9)."""
-    slp_s, dp_s = search_fields(slp, dp, px.search_factor)
-    n, strip = slp_s.shape[0], px.strip_px
+def evidence_flags(
+    slp_s: np.ndarray, dp_s: np.ndarray, known_s: np.ndarray, strip: int, min_mass: float
+) -> tuple[np.ndarray, ...]:
+    """(border, entry, exit) maps where the field's known part ends inside the frame (ours, lane map).
+
+    A known cell within `strip` of an unknown one is a border cell; its outward normal points to the
+    nearest unknown cell, and the direction test is the frame's with that normal.
+    """
+    dist, (rows, cols) = distance_transform_edt(known_s, return_indices=True)
+    border = known_s & (dist <= strip) & ~_frame_strip(known_s.shape[0], strip)
+    r, c = np.nonzero(border)
+    normal = np.arctan2(-(rows[r, c] - r), cols[r, c] - c)
+    outward = np.cos(bin_centres(dp_s.shape[0])[:, None] - normal[None, :]) > 0  # (M, K)
+    w = dp_s[:, r, c]
+    p_out = (w * outward).sum(axis=0)
+    p_in = w.sum(axis=0) - p_out
+    entry, exit_ = np.zeros_like(border), np.zeros_like(border)
+    seen = slp_s[r, c] > 0
+    exit_[r, c], entry[r, c] = seen & (p_out > min_mass), seen & (p_in > min_mass)
+    return border, entry, exit_
+
+
+def _frame_strip(n: int, strip: int) -> np.ndarray:
     border = np.ones((n, n), dtype=bool)
     border[strip : n - strip, strip : n - strip] = False
+    return border
+
+
+def find_border_points(
+    slp: np.ndarray, dp: np.ndarray, cfg: LaneGraphConfig, px: PixelParams, known: np.ndarray | None = None
+) -> BorderPoints:
+    """Entries and exits of one masked field: NMS peaks plus region centroids (METHOD.md 9).
+
+    `known` (N, N) bool marks where the field is defined (default: everywhere); where it ends inside
+    the frame, that edge is searched like the frame border (ours, for the lane map's windows).
+    """
+    slp_s, dp_s = search_fields(slp, dp, px.search_factor)
+    n, strip = slp_s.shape[0], px.strip_px
+    border = _frame_strip(n, strip)
+    entry, exit_ = direction_flags(np.where(border, slp_s, 0), dp_s, strip, cfg.min_direction_mass)
+    if known is not None:
+        known_s = known[: n * px.search_factor, : n * px.search_factor]
+        known_s = known_s.reshape(n, px.search_factor, n, px.search_factor).all(axis=(1, 3))
+        inner, e_in, x_in = evidence_flags(slp_s, dp_s, known_s, strip, cfg.min_direction_mass)
+        border, entry, exit_ = (border & known_s) | inner, (entry & known_s) | e_in, (exit_ & known_s) | x_in
     slp_b = np.where(border, slp_s, 0).astype(np.float32)  # the interior is zeroed before NMS
     window = np.ones((2 * px.nms_half_px + 1,) * 2, np.uint8)  # centred window, ties survive
     peaks = (slp_b == cv2.dilate(slp_b, window)) & (slp_b > cfg.min_slp)
-    entry, exit_ = direction_flags(slp_b, dp_s, strip, cfg.min_direction_mass)
     out = []
     for flags in (entry, exit_):
         typed = _break_ties(peaks & flags, slp_s, px.nms_half_px)

@@ -24,11 +24,17 @@ class LaneGraphFitter:
         self._px = PixelParams.of(cfg, grid)
         self._search = PathSearch(cfg, grid)
 
-    def fit(self, slp: np.ndarray, dp: np.ndarray, feasible: np.ndarray) -> LaneGraph:
-        """Graph of one field: SLP (N, N) float32 probabilities, DP (M, N, N) float32 pmf, F (N, N) bool."""
+    def fit(
+        self, slp: np.ndarray, dp: np.ndarray, feasible: np.ndarray, known: np.ndarray | None = None
+    ) -> LaneGraph:
+        """Graph of one field: SLP (N, N) float32 probabilities, DP (M, N, N) float32 pmf, F (N, N) bool.
+
+        `known` (N, N) bool, where given, marks the part of the frame the field covers; its edge is
+        searched for entries and exits like the frame border (the lane map's windows).
+        """
         costs = self.costs(slp, dp, feasible)
         slp_f = costs.slp.reshape(slp.shape)
-        border = find_border_points(slp_f, dp, self.cfg, self._px)
+        border = find_border_points(slp_f, dp, self.cfg, self._px, known)
         border = _snap(border, slp_f, self._px.search_factor)
         paths = self._best_paths(border, dp, costs)
         nodes, edges = build_topology(paths, self.cfg, lambda xy: self.score(xy, costs), self.to_pixel)

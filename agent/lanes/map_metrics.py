@@ -72,8 +72,9 @@ def point_graph(lanes: Lanes, step_m: float) -> PointGraph:
     return PointGraph(pts, np.concatenate(heading) if heading else np.zeros(0), g)
 
 
-def greedy_match(a: PointGraph, ia: np.ndarray, b: PointGraph, ib: np.ndarray, radius_m: float,
-                 max_angle_rad: float) -> list[tuple[int, int]]:  # fmt: skip
+def greedy_match(
+    a: PointGraph, ia: np.ndarray, b: PointGraph, ib: np.ndarray, radius_m: float, max_angle_rad: float
+) -> list[tuple[int, int]]:
     """One-to-one pairs (point of a, point of b) within radius and heading, nearest first (ULG order)."""
     if len(ia) == 0 or len(ib) == 0:
         return []

@@ -1,0 +1,53 @@
+"""Lane maps and lane graphs as GeoJSON text: what `dslp/<robot>/lane_map` and `lane_map.geojson` carry.
+
+Directed LineStrings in the run's world frame (ENU metres from the robot's first pose, DESIGN.md,
+Run directory), with properties id, successors, nll_per_m and model_version. Coordinates are local
+metres, not WGS84; the collection says so in its foreign member `frame`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Sequence
+
+import numpy as np
+
+from agent.lanes.graph import Lanes
+from agent.lanes.lane_map import MapLane
+from replay.errors import CodecError
+
+log = logging.getLogger(__name__)
+
+FRAME = "world: ENU metres from the run's first robot pose"
+
+
+def lanes_to_geojson(lanes: Sequence[MapLane]) -> str:
+    """A FeatureCollection of the lanes, one LineString each, rounded to the millimetre."""
+    features = [
+        {
+            "type": "Feature",
+            "geometry": {"type": "LineString", "coordinates": np.round(lane.xy_m, 3).tolist()},
+            "properties": {
+                "id": lane.id,
+                "successors": list(lane.successors),
+                "nll_per_m": round(float(lane.nll_per_m), 4),
+                "model_version": lane.model_version,
+            },
+        }
+        for lane in lanes
+    ]
+    return json.dumps({"type": "FeatureCollection", "frame": FRAME, "features": features})
+
+
+def geojson_to_lanes(text: str) -> Lanes:
+    """Directed lanes (and successor indices) from lane-map or ground-truth GeoJSON with id/successors."""
+    try:
+        features = json.loads(text)["features"]
+        ids = [f["properties"]["id"] for f in features]
+        index = {lane_id: i for i, lane_id in enumerate(ids)}
+        xy = tuple(np.asarray(f["geometry"]["coordinates"], dtype=np.float64)[:, :2] for f in features)
+        succ = tuple(tuple(index[s] for s in f["properties"]["successors"] if s in index) for f in features)
+    except (KeyError, TypeError, ValueError, IndexError) as e:
+        raise CodecError(f"not a lane GeoJSON (LineStrings with properties id and successors): {e}") from None
+    return Lanes(xy, succ)

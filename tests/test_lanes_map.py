@@ -1,0 +1,120 @@
+"""The global lane map: fusion of overlapping fields, stable ids, loop closures, GeoJSON (issue 6)."""
+
+import json
+
+import numpy as np
+import pytest
+import shapely
+
+from agent.lanes.baselines import gt_field
+from agent.lanes.config import LaneGraphConfig, LaneMapConfig
+from agent.lanes.fit import LaneGraphFitter
+from agent.lanes.geojson import geojson_to_lanes, lanes_to_geojson
+from agent.lanes.graph import Lanes
+from agent.lanes.lane_map import LaneMap
+from agent.lanes.map_metrics import map_scores
+from agent.lanes.raster import Grid
+from agent.lanes.world_field import rotate_bins
+from replay.errors import ConfigError
+
+GRID = Grid()
+FITTER = LaneGraphFitter(LaneGraphConfig(), GRID)
+ROAD = np.array([[-200.0, 3.0], [200.0, 3.0]])  # one eastbound lane along world y = 3 m
+
+
+def pose(x: float, y: float, heading_rad: float) -> np.ndarray:
+    """T_world_sample of an ego at (x, y) heading `heading_rad`: the sample frame's y axis points ahead."""
+    a = heading_rad - np.pi / 2
+    T = np.eye(4)
+    T[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    T[:2, 3] = [x, y]
+    return T
+
+
+def field_at(T_world_sample: np.ndarray, world_lanes: Lanes | None = None):
+    """The GT field of world lanes (default: ROAD) seen from a sample pose."""
+    world_lanes = world_lanes or Lanes((ROAD,), ((),))
+    inv = np.linalg.inv(T_world_sample)
+    local = tuple(p @ inv[:2, :2].T + inv[:2, 3] for p in world_lanes.xy_m)
+    f = gt_field(Lanes(local, world_lanes.successors), GRID)
+    return f.slp, f.dp, f.feasible
+
+
+def lanes_near(lane_map: LaneMap, point: np.ndarray, radius_m: float = 1.0) -> int:
+    return sum(shapely.distance(shapely.Point(point), shapely.LineString(lane.xy_m)) < radius_m
+               for lane in lane_map.lanes())  # fmt: skip
+
+
+def fused_map(*poses) -> LaneMap:
+    lane_map = LaneMap(LaneMapConfig(), FITTER)
+    for T in poses:
+        lane_map.accumulate(*field_at(T), T, anchor=0, T_world_anchor=np.eye(4), model_version="v1")
+    lane_map.update()
+    return lane_map
+
+
+def test_rotate_bins_turns_headings() -> None:
+    dp = np.zeros(36)
+    dp[3] = 1.0
+    np.testing.assert_allclose(rotate_bins(dp, np.radians(20), axis=0)[5], 1.0)
+    half = rotate_bins(dp, np.radians(15), axis=0)
+    np.testing.assert_allclose(half[[4, 5]], [0.5, 0.5])
+
+
+def test_two_overlapping_frames_give_one_lane_not_two() -> None:
+    # two views of the road from 6 m apart, one driving east and one turned 30 deg
+    lane_map = fused_map(pose(0.0, 0.0, 0.0), pose(6.0, 1.0, np.radians(30)))
+    lanes = lane_map.lanes()
+    assert lanes
+    for lane in lanes:  # every lane lies on the road and runs east
+        assert shapely.distance(shapely.points(lane.xy_m), shapely.LineString(ROAD)).max() < 0.5
+        assert lane.xy_m[-1, 0] > lane.xy_m[0, 0]
+        assert lane.model_version == "v1"
+    for x in np.arange(-15.0, 20.0, 2.5) + 1.25:  # exactly one lane at every point of the overlap
+        assert lanes_near(lane_map, np.array([x, 3.0])) == 1  # (x stays 1 m off the tile border at 0)
+    xs = np.concatenate([lane.xy_m[:, 0] for lane in lanes])
+    seen = Lanes((np.array([[xs.min(), 3.0], [xs.max(), 3.0]]),), ((),))  # the part of the road in view
+    scores = map_scores(lane_map.as_lanes(), seen)
+    assert scores.geo_precision > 0.97 and scores.geo_recall > 0.97  # piece ends double up at tile borders
+    assert scores.topo_precision > 0.95 and scores.topo_recall > 0.95  # tile pieces are joined
+
+
+def test_lane_ids_are_stable_across_updates() -> None:
+    T = pose(0.0, 0.0, 0.0)
+    lane_map = fused_map(T)
+    ids = [lane.id for lane in lane_map.lanes()]
+    assert lane_map.update() is False  # nothing new: no refit
+    lane_map.accumulate(*field_at(T), T)  # the same view again: refit, same lanes
+    assert lane_map.update() is True
+    assert [lane.id for lane in lane_map.lanes()] == ids
+
+
+def test_a_loop_closure_moves_lanes_and_keeps_their_ids() -> None:
+    lane_map = fused_map(pose(0.0, 0.0, 0.0))
+    before = {lane.id: lane.xy_m for lane in lane_map.lanes()}
+    shift = np.eye(4)
+    shift[1, 3] = 2.0  # the pose graph moves anchor 0 two metres north
+    lane_map.reanchor({0: shift})
+    assert lane_map.update() is True
+    after = lane_map.lanes()
+    moved = shapely.LineString(ROAD + [0.0, 2.0])
+    assert all(shapely.distance(shapely.points(lane.xy_m), moved).max() < 0.5 for lane in after)
+    kept = {lane.id for lane in after} & set(before)
+    assert len(kept) >= len(before) - 1  # tile borders move too: at most one piece is new
+
+
+def test_geojson_round_trip() -> None:
+    lane_map = fused_map(pose(0.0, 0.0, 0.0))
+    text = lanes_to_geojson(lane_map.lanes())
+    doc = json.loads(text)
+    assert doc["type"] == "FeatureCollection"
+    props = doc["features"][0]["properties"]
+    assert set(props) == {"id", "successors", "nll_per_m", "model_version"}
+    back = geojson_to_lanes(text)
+    assert back.successors == lane_map.as_lanes().successors
+    np.testing.assert_allclose(back.xy_m[0], lane_map.lanes()[0].xy_m, atol=1e-3)
+
+
+def test_tiles_larger_than_half_a_field_are_refused() -> None:
+    with pytest.raises(ConfigError, match="tile_m"):
+        LaneMap(LaneMapConfig(tile_m=30.0), FITTER)
