@@ -7,11 +7,14 @@ Every length is in metres; `PixelParams` derives the pixel values for a grid, so
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from pydantic import Field, model_validator
 
-from agent.lanes.raster import Grid
 from replay.config import Section
+
+if TYPE_CHECKING:  # the config stays importable without opencv and shapely
+    from agent.lanes.raster import Grid
 
 
 class LaneGraphConfig(Section):
