@@ -116,3 +116,17 @@ def test_gt_fields_meet_the_acceptance_bar(scene: str) -> None:
 
 def _arrays(f):
     return f.slp, f.dp, f.feasible
+
+
+def test_the_fast_profile_keeps_the_method() -> None:
+    # 128 px at 0.4 m/px: every pixel constant comes from metres, and edges are scored at 256 px
+    fast = Grid(size_px=128, resolution_m=0.4)
+    px = PixelParams.of(CFG, fast)
+    assert (px.search_factor, px.strip_px, px.nms_half_px) == (1, 2, 6)
+    assert px.pair_distance_px == pytest.approx(24.0) and px.sigma_px == pytest.approx(38.4)
+    lanes = synthetic.four_way()
+    f = gt_field(lanes, fast)
+    graph = LaneGraphFitter(CFG, fast).fit(*_arrays(f))
+    assert len(graph.paths) == 12
+    full = gt_field(lanes, GRID)
+    assert graph_scores(graph.edge_polylines_m(), lanes.xy_m, full.feasible, GRID).iou > 0.8

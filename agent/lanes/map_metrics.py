@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import networkx as nx
 import numpy as np
+import shapely
 from scipy.spatial import cKDTree
 
 from agent.lanes.graph import Lanes, resample
@@ -121,6 +122,25 @@ def map_scores(
     return MapScores(
         geo_p, geo_r, _f1(geo_p, geo_r), topo_p, topo_r, _f1(topo_p, topo_r), len(pairs), n_p, n_g
     )
+
+
+def crop_lanes(lanes: Lanes, lo_xy: np.ndarray, hi_xy: np.ndarray) -> Lanes:
+    """The parts of `lanes` inside the box [lo, hi] (e.g. one sample's frame), successors kept."""
+    parts: list[list[np.ndarray]] = []
+    for poly in lanes.xy_m:
+        clipped = shapely.clip_by_rect(shapely.LineString(poly), lo_xy[0], lo_xy[1], hi_xy[0], hi_xy[1])
+        parts.append(
+            [shapely.get_coordinates(p) for p in shapely.get_parts(clipped) if p.geom_type == "LineString"]
+        )
+    first, xy, succ = {}, [], []
+    for i, ps in enumerate(parts):
+        first[i] = len(xy)
+        xy += ps
+        succ += [[len(xy) - len(ps) + k + 1] for k in range(len(ps) - 1)] + ([[]] if ps else [])
+    for i, ps in enumerate(parts):
+        if ps:
+            succ[first[i] + len(ps) - 1] = [first[j] for j in lanes.successors[i] if parts[j]]
+    return Lanes(tuple(xy), tuple(tuple(s) for s in succ))
 
 
 def _f1(p: float, r: float) -> float:

@@ -50,7 +50,7 @@ class PairPaths:
 def cubic(ctrl: np.ndarray, t: np.ndarray) -> np.ndarray:
     """(..., T, 2) points of the cubic Bezier with (..., 4, 2) control polygons at parameters t (T,)."""
     basis = np.stack([(1 - t) ** 3, 3 * t * (1 - t) ** 2, 3 * t**2 * (1 - t), t**3])  # (4, T)
-    return np.einsum("...kd,kt->...td", ctrl, basis)
+    return np.swapaxes(np.swapaxes(ctrl, -1, -2) @ basis, -1, -2)
 
 
 def quadratic_as_cubic(p0: np.ndarray, c: np.ndarray, p2: np.ndarray) -> np.ndarray:
@@ -118,7 +118,7 @@ class PathSearch:
             (pr, pc), (cr, cc) = terms[level], self._ctrl[level]
             return pr[pi] + cr[si], pc[pi] + cc[si]
 
-        idx, scores, lengths = self._cascade(len(p0) * n_ctrl, points, costs)
+        idx, scores, lengths = self._cascade(len(p0) * n_ctrl, points, costs, inside=True)
         pi, c = idx // n_ctrl, self.control_rc[idx % n_ctrl]
         inner = quadratic_as_cubic(p0[pi], c, p3[pi])[:, 1:3]
         return pi, inner, scores, lengths
@@ -135,8 +135,13 @@ class PathSearch:
         idx, scores, lengths = self._cascade(len(pair), points, costs)
         return pair[idx], inner[idx], scores, lengths
 
-    def _cascade(self, n: int, points: PointsFn, costs: FieldCosts) -> tuple[np.ndarray, ...]:
-        """Indices of candidates feasible on every t subset, with S and length (m) from the last."""
+    def _cascade(
+        self, n: int, points: PointsFn, costs: FieldCosts, *, inside: bool = False
+    ) -> tuple[np.ndarray, ...]:
+        """Indices of candidates feasible on every t subset, with S and length (m) from the last.
+
+        `inside`: every point is known to lie in the frame (quadratics: the convex hull property).
+        """
         idx, scores, lengths = np.arange(n), np.empty(0), np.empty(0)
         for level in range(len(self._t)):
             last = level == len(self._t) - 1
@@ -144,7 +149,7 @@ class PathSearch:
             for lo in range(0, len(idx), self._chunk):
                 sl = slice(lo, lo + self._chunk)
                 r, c = points(level, idx[sl])
-                ok = keep[sl] = _all_feasible(r, c, costs)
+                ok = keep[sl] = _in_f(r, c, costs) if inside else _all_feasible(r, c, costs)
                 if last:
                     s[sl][ok], ln[sl][ok] = self._score(r[ok], c[ok], costs)
             idx, scores, lengths = idx[keep], s[keep], ln[keep]
@@ -212,6 +217,11 @@ def _fine_feasible(ctrl: np.ndarray, costs: FieldCosts) -> np.ndarray:
 def _cells(r: np.ndarray, c: np.ndarray, n: int) -> np.ndarray:
     """Flat cell index of pixel coordinates in [0, N - 1] (truncation of x + 0.5 rounds)."""
     return (r + 0.5).astype(np.int32) * n + (c + 0.5).astype(np.int32)
+
+
+def _in_f(r: np.ndarray, c: np.ndarray, costs: FieldCosts) -> np.ndarray:
+    """(K,) True where every one of the (K, T) points, all inside the frame, lies in F."""
+    return costs.feasible[_cells(r, c, costs.n)].all(axis=-1)
 
 
 def _all_feasible(r: np.ndarray, c: np.ndarray, costs: FieldCosts) -> np.ndarray:

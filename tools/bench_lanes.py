@@ -1,0 +1,108 @@
+"""Benchmark: lane graph fit time per 256^2 field on four-way intersections (median, p95).
+
+Also times a reference-style fit on the same field (a Python loop over pairs and control points,
+one curve at a time, as the reference code does) and prints the ratio. Run on an idle machine for
+numbers to quote: `python tools/bench_lanes.py --runs 30`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+from agent.lanes import synthetic  # noqa: E402
+from agent.lanes.baselines import LaneField, gt_field  # noqa: E402
+from agent.lanes.config import LaneGraphConfig, PixelParams  # noqa: E402
+from agent.lanes.entries import find_border_points  # noqa: E402
+from agent.lanes.fit import LaneGraphFitter  # noqa: E402
+from agent.lanes.paths import EPS, PathSearch  # noqa: E402
+from agent.lanes.raster import Grid, heading_to_bin  # noqa: E402
+
+
+def fields(grid: Grid) -> dict[str, LaneField]:
+    """The benchmark fields: GT fields of four-way junctions, F = the roads or (open) everywhere."""
+    one, two = synthetic.four_way(), synthetic.four_way(lanes_per_dir=2)
+    open_f = gt_field(one, grid)
+    return {
+        "four_way 1 lane/dir": gt_field(one, grid),
+        "four_way 2 lanes/dir": gt_field(two, grid),
+        "four_way 1 lane/dir, F = frame": LaneField(open_f.slp, open_f.dp, np.ones_like(open_f.feasible)),
+    }
+
+
+def time_fit(fitter: LaneGraphFitter, f: LaneField, runs: int) -> np.ndarray:
+    fitter.fit(f.slp, f.dp, f.feasible)  # warm-up
+    out = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        fitter.fit(f.slp, f.dp, f.feasible)
+        out.append(time.perf_counter() - t0)
+    return np.array(out) * 1e3
+
+
+def reference_style_fit(f: LaneField, cfg: LaneGraphConfig, grid: Grid) -> tuple[float, int]:
+    """Seconds and pairs of the reference's loop: per pair, per control point, one curve at a time."""
+    px = PixelParams.of(cfg, grid)
+    slp = np.where(f.feasible, f.slp, 0)
+    border = find_border_points(slp, f.dp, cfg, px)
+    control = PathSearch(cfg, grid).control_rc
+    t = np.linspace(0, 1, cfg.bezier_steps)[:, None]
+    n = grid.size_px
+    t0 = time.perf_counter()
+    pairs = 0
+    for p0 in border.entries_rc:
+        for p2 in border.exits_rc:
+            if np.linalg.norm(p0 - p2) < px.pair_distance_px:
+                continue
+            pairs += 1
+            best = np.inf
+            for c in control:
+                pts = (1 - t) ** 2 * p0 + 2 * t * (1 - t) * c + t**2 * p2
+                seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+                cum = np.concatenate([[0], np.cumsum(seg)])
+                k = max(2, int(cum[-1] * grid.resolution_m / cfg.resample_step_m))
+                s = np.linspace(0, cum[-1], k)
+                q = np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], axis=1)
+                cells = np.clip(np.rint(q).astype(int), 0, n - 1)
+                if not f.feasible[cells[:, 0], cells[:, 1]].all():
+                    continue
+                uniq = np.unique(cells, axis=0)
+                score = -np.log(slp[uniq[:, 0], uniq[:, 1]] + EPS).sum()
+                d = np.diff(q, axis=0)
+                b = heading_to_bin(np.arctan2(-d[:, 0], d[:, 1]))
+                score += -np.log(f.dp[b, cells[:-1, 0], cells[:-1, 1]] + EPS).sum()
+                best = min(best, score)
+    return time.perf_counter() - t0, pairs
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=20, help="timed fits per field")
+    args = parser.parse_args()
+    grid, cfg = Grid(), LaneGraphConfig()
+    fitter = LaneGraphFitter(cfg, grid)
+    print(f"lane graph fit, {grid.size_px}^2 at {grid.resolution_m} m/px, {args.runs} runs, 1 thread")
+    for name, f in fields(grid).items():
+        ms = time_fit(fitter, f, args.runs)
+        graph = fitter.fit(f.slp, f.dp, f.feasible)
+        print(
+            f"  {name:32s} median {np.median(ms):6.1f} ms  p95 {np.percentile(ms, 95):6.1f} ms"
+            f"  ({len(graph.paths)} paths, {len(graph.edges)} edges)"
+        )
+    f = fields(grid)["four_way 1 lane/dir"]
+    ref_s, pairs = reference_style_fit(f, cfg, grid)
+    ours = np.median(time_fit(fitter, f, max(3, args.runs // 4)))
+    print(
+        f"reference-style loop on four_way 1 lane/dir: {ref_s * 1e3:.0f} ms for {pairs} pairs"
+        f" ({ref_s * 1e3 / max(pairs, 1):.0f} ms per pair); ours {ours:.1f} ms,"
+        f" {ref_s * 1e3 / ours:.0f}x faster"
+    )
+
+
+if __name__ == "__main__":
+    main()
