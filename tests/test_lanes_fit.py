@@ -91,9 +91,7 @@ def test_splits_and_merges_form_a_directed_graph() -> None:
     graph = FITTER.fit(*_arrays(gt_field(synthetic.t_junction(), GRID)))
     kinds = [n.kind for n in graph.nodes]
     assert kinds.count("entry") == 3 and kinds.count("exit") == 3
-    assert (
-        kinds.count("split") == 3 and kinds.count("merge") == 3
-    )  # per arm: 1 in -> 2 ways, 2 ways -> 1 out
+    assert kinds.count("split") == 3 and kinds.count("merge") == 3  # per arm: 1 in -> 2 ways, 2 ways -> 1 out
     succ = graph.successors()
     for e in graph.edges:  # every edge continues unless it ends at an exit, and edges join end to start
         end = graph.nodes[e.dst]

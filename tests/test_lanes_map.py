@@ -118,3 +118,20 @@ def test_geojson_round_trip() -> None:
 def test_tiles_larger_than_half_a_field_are_refused() -> None:
     with pytest.raises(ConfigError, match="tile_m"):
         LaneMap(LaneMapConfig(tile_m=30.0), FITTER)
+
+
+def test_fusion_weighs_observation_and_recency() -> None:
+    cfg = LaneMapConfig(half_life_updates=1.0, unobserved_weight=0.25)  # old evidence halves per update
+    lane_map = LaneMap(cfg, FITTER)
+    n = GRID.size_px
+    dp = np.full((36, n, n), 1 / 36, np.float32)
+    ones, zeros = np.ones((n, n), np.float32), np.zeros((n, n), np.float32)
+    observed = np.zeros((n, n), bool)
+    observed[:, n // 2 :] = True  # the east half was seen, the west half predicted
+    T = pose(0.0, 0.0, np.pi / 2)  # heading north: the sample frame is the world frame
+    lane_map.accumulate(ones, dp, ones > 0, T, observed=observed)
+    lane_map.accumulate(zeros, dp, ones > 0, T, observed=observed)
+    slp, _, _, weight = lane_map.field.fused(np.array([-25.6, 25.6]), n)
+    # SLP = (0.5 w * 1 + w * 0) / (0.5 w + w) = 1/3 for any cell weight w
+    np.testing.assert_allclose(slp[10:-10, 10:-10], 1 / 3, atol=1e-5)
+    np.testing.assert_allclose(weight[100, [60, 200]], [1.5 * 0.25, 1.5], atol=1e-5)

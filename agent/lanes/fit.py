@@ -32,15 +32,15 @@ class LaneGraphFitter:
         `known` (N, N) bool, where given, marks the part of the frame the field covers; its edge is
         searched for entries and exits like the frame border (the lane map's windows).
         """
-        costs = self.costs(slp, dp, feasible)
+        costs = self._costs(slp, dp, feasible)
         slp_f = costs.slp.reshape(slp.shape)
         border = find_border_points(slp_f, dp, self.cfg, self._px, known)
         border = _snap(border, slp_f, self._px.search_factor)
         paths = self._best_paths(border, dp, costs)
-        nodes, edges = build_topology(paths, self.cfg, lambda xy: self.score(xy, costs), self.to_pixel)
+        nodes, edges = build_topology(paths, self.cfg, lambda xy: self._score(xy, costs), self._to_pixel)
         return LaneGraph(grid=self.grid, nodes=nodes, edges=edges, paths=tuple(paths))
 
-    def costs(self, slp: np.ndarray, dp: np.ndarray, feasible: np.ndarray) -> FieldCosts:
+    def _costs(self, slp: np.ndarray, dp: np.ndarray, feasible: np.ndarray) -> FieldCosts:
         """Check the shapes and mask the SLP outside F (METHOD.md 9, Pre-processing)."""
         n = self.grid.size_px
         if slp.shape != (n, n) or feasible.shape != (n, n) or dp.ndim != 3 or dp.shape[1:] != (n, n):
@@ -52,14 +52,14 @@ class LaneGraphFitter:
         dp = np.ascontiguousarray(dp, dtype=np.float32)
         return FieldCosts(masked.ravel(), dp.ravel(), feasible.ravel(), n, dp.shape[0])
 
-    def score(self, xy_m: np.ndarray, costs: FieldCosts) -> tuple[float, float]:
+    def _score(self, xy_m: np.ndarray, costs: FieldCosts) -> tuple[float, float]:
         """(S, length m) of one sample-frame polyline, scored like a path (METHOD.md 9, Path score)."""
-        rc = np.clip(self.to_pixel(xy_m), 0, self.grid.size_px - 1).astype(np.float32)
+        rc = np.clip(self._to_pixel(xy_m), 0, self.grid.size_px - 1).astype(np.float32)
         res, step = self.grid.resolution_m, self.cfg.resample_step_m
         qr, qc, valid, length_px = resample_equal_arc(rc[None, :, 0], rc[None, :, 1], res, step)
         return float(score_points(qr, qc, valid, costs)[0]), float(length_px[0] * res)
 
-    def to_pixel(self, xy_m: np.ndarray) -> np.ndarray:
+    def _to_pixel(self, xy_m: np.ndarray) -> np.ndarray:
         """Sample-frame metres -> (row, col) on this fitter's grid."""
         return metric_to_pixel(xy_m, self.grid)
 
