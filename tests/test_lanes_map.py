@@ -9,7 +9,7 @@ import shapely
 from agent.lanes.baselines import gt_field
 from agent.lanes.config import LaneGraphConfig, LaneMapConfig
 from agent.lanes.fit import LaneGraphFitter
-from agent.lanes.geojson import geojson_to_lanes, lanes_to_geojson
+from agent.lanes.geojson import geojson_to_lanes, graph_lanes, lanes_to_geojson
 from agent.lanes.graph import Lanes
 from agent.lanes.lane_map import LaneMap
 from agent.lanes.map_metrics import map_scores
@@ -135,3 +135,12 @@ def test_fusion_weighs_observation_and_recency() -> None:
     # SLP = (0.5 w * 1 + w * 0) / (0.5 w + w) = 1/3 for any cell weight w
     np.testing.assert_allclose(slp[10:-10, 10:-10], 1 / 3, atol=1e-5)
     np.testing.assert_allclose(weight[100, [60, 200]], [1.5 * 0.25, 1.5], atol=1e-5)
+
+
+def test_a_local_graph_goes_to_world_geojson() -> None:
+    T = pose(10.0, 0.0, 0.0)  # heading east
+    graph = FITTER.fit(*field_at(T))
+    lanes = geojson_to_lanes(lanes_to_geojson(graph_lanes(graph, T, "v7")))
+    assert len(lanes.xy_m) == len(graph.edges) == 1
+    assert shapely.distance(shapely.points(lanes.xy_m[0]), shapely.LineString(ROAD)).max() < 0.5
+    assert lanes.xy_m[0][-1, 0] > lanes.xy_m[0][0, 0]  # still eastbound in the world

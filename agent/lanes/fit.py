@@ -72,7 +72,7 @@ class LaneGraphFitter:
         p0, p3 = border.entries_rc[ei], border.exits_rc[xi]
         far = np.linalg.norm(p0 - p3, axis=1) >= self._px.pair_distance_px  # the reference's only pruning
         ei, xi, p0, p3 = ei[far], xi[far], p0[far], p3[far]
-        u0, u3 = _dp_heading(dp, p0), _dp_heading(dp, p3)
+        u0, u3 = _dp_heading(dp, p0, inward=True), _dp_heading(dp, p3, inward=False)
         found = self._search.search(p0, p3, u0, u3, costs)
         keep = np.isfinite(found.nll) & (found.nll <= self.cfg.max_nll_per_m * found.length_m)
         paths = []
@@ -119,11 +119,18 @@ def _close(a: np.ndarray, b: np.ndarray, dist_m: float) -> bool:
     return bool(np.linalg.norm(a - b) < dist_m)
 
 
-def _dp_heading(dp: np.ndarray, rc: np.ndarray) -> np.ndarray:
-    """(K, 2) unit pixel directions (d_row, d_col) of the DP's circular mean at cells rc (K, 2)."""
+def _dp_heading(dp: np.ndarray, rc: np.ndarray, *, inward: bool) -> np.ndarray:
+    """(K, 2) unit pixel directions (d_row, d_col): the DP's circular mean at cells rc (K, 2).
+
+    Only the bins pointing into the frame (entries) or out of it (exits) count, so a cell that is
+    both an entry and an exit gets the right one of its two modes.
+    """
     cells = np.clip(np.rint(rc).astype(int), 0, dp.shape[1] - 1)
     w = dp[:, cells[:, 0], cells[:, 1]]  # (M, K)
     c = bin_centres(dp.shape[0])
+    to_centre = pixel_heading((dp.shape[1] - 1) / 2 - rc)  # (K,)
+    half = (np.cos(c[:, None] - to_centre[None, :]) > 0) == inward
+    w = np.where(half, w, 0.0)
     theta = np.arctan2(np.sin(c) @ w, np.cos(c) @ w)
     return np.stack([-np.sin(theta), np.cos(theta)], axis=1)
 
