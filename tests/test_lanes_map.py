@@ -84,9 +84,13 @@ def test_lane_ids_are_stable_across_updates() -> None:
     lane_map = fused_map(T)
     ids = [lane.id for lane in lane_map.lanes()]
     assert lane_map.update() is False  # nothing new: no refit
-    lane_map.accumulate(*field_at(T), T)  # the same view again: refit, same lanes
+    lane_map.accumulate(*field_at(T), T)  # the same view again: the fused field does not move
+    assert lane_map.update() is False
+    ahead = pose(8.0, 0.0, 0.0)  # 8 m further east: new ground ahead, the tiles there are refitted
+    lane_map.accumulate(*field_at(ahead), ahead)
     assert lane_map.update() is True
-    assert [lane.id for lane in lane_map.lanes()] == ids
+    kept = [lane.id for lane in lane_map.lanes() if lane.id in ids]
+    assert kept == ids  # every lane still there keeps its id; new ground gets new ones
 
 
 def test_a_loop_closure_moves_lanes_and_keeps_their_ids() -> None:

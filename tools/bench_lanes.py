@@ -17,9 +17,15 @@ import numpy as np  # noqa: E402
 
 from agent.lanes import synthetic  # noqa: E402
 from agent.lanes.baselines import LaneField, gt_field  # noqa: E402
-from agent.lanes.config import LaneGraphConfig, PixelParams  # noqa: E402
+from agent.lanes.config import (  # noqa: E402
+    LaneGraphConfig,
+    LaneMapConfig,  # noqa: E402
+    PixelParams,
+)
 from agent.lanes.entries import find_border_points  # noqa: E402
 from agent.lanes.fit import LaneGraphFitter  # noqa: E402
+from agent.lanes.graph import Lanes  # noqa: E402
+from agent.lanes.lane_map import LaneMap  # noqa: E402
 from agent.lanes.paths import EPS, PathSearch  # noqa: E402
 from agent.lanes.raster import Grid, heading_to_bin  # noqa: E402
 
@@ -80,6 +86,26 @@ def reference_style_fit(f: LaneField, cfg: LaneGraphConfig, grid: Grid) -> tuple
     return time.perf_counter() - t0, pairs
 
 
+def time_lane_map(fitter: LaneGraphFitter, steps: int) -> np.ndarray:
+    """ms per accumulate + update of one new field while driving east along a two-way road, 2 m a step."""
+    road = synthetic.straight()
+    lane_map = LaneMap(LaneMapConfig(), fitter)
+    out = []
+    for k in range(steps):
+        T = np.eye(4)
+        T[:2, :2] = [[0.0, 1.0], [-1.0, 0.0]]  # heading east: the sample frame's y axis is world x
+        T[0, 3] = 2.0 * k
+        inv = np.linalg.inv(T)
+        f = gt_field(
+            Lanes(tuple(p @ inv[:2, :2].T + inv[:2, 3] for p in road.xy_m), road.successors), fitter.grid
+        )
+        t0 = time.perf_counter()
+        lane_map.accumulate(f.slp, f.dp, f.feasible, T)
+        lane_map.update()
+        out.append(time.perf_counter() - t0)
+    return np.array(out[1:]) * 1e3
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=20, help="timed fits per field")
@@ -94,6 +120,11 @@ def main() -> None:
             f"  {name:32s} median {np.median(ms):6.1f} ms  p95 {np.percentile(ms, 95):6.1f} ms"
             f"  ({len(graph.paths)} paths, {len(graph.edges)} edges)"
         )
+    ms = time_lane_map(fitter, max(4, args.runs // 2))
+    print(
+        f"lane map, one new field + update (4-6 tiles refitted): median {np.median(ms):.0f} ms, p95"
+        f" {np.percentile(ms, 95):.0f} ms"
+    )
     f = fields(grid)["four_way 1 lane/dir"]
     ref_s, pairs = reference_style_fit(f, cfg, grid)
     ours = np.median(time_fit(fitter, f, max(3, args.runs // 4)))

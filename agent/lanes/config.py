@@ -64,6 +64,7 @@ class LaneMapConfig(Section):
     id_match_m: float = Field(
         1.0, gt=0
     )  # a refitted lane keeps the id of an old one within this mean distance
+    refit_change: float = Field(0.05, ge=0)  # a tile is refitted once its fused SLP moved this much
     min_weight: float = Field(0.1, gt=0)  # cells with less accumulated weight count as unseen (not feasible)
 
 

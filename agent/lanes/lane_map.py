@@ -50,7 +50,7 @@ class LaneMap:
                 f"[agent.lanes.map] tile_m = {cfg.tile_m} m is more than half the {fitter.grid.extent_m} m"
                 " field: lanes need a margin around each tile; set tile_m to at most half the field extent"
             )
-        self._fitted: dict[Tile, int] = {}  # tile -> field version at its last fit
+        self._fitted: dict[Tile, np.ndarray] = {}  # tile -> its fused SLP at the last fit (NaN: unknown)
         self._lanes: dict[Tile, list[MapLane]] = {}
         self._stale: dict[Tile, list[MapLane]] = {}  # moved lanes waiting to hand their ids on
         self._version: dict[Tile, str] = {}
@@ -87,7 +87,7 @@ class LaneMap:
 
     def update(self) -> bool:
         """Refit every tile whose evidence changed, then relink; True if any lane changed."""
-        dirty = [k for k, d in self.field.tiles.items() if self._fitted.get(k) != d.version]
+        dirty = [k for k in self.field.tiles if self._changed(k)]
         dirty += [k for k in self._stale if k not in self.field.tiles]  # moved away: lanes vanish
         if not dirty:
             return False
@@ -96,7 +96,7 @@ class LaneMap:
             new = self._fit_tile(key) if key in self.field.tiles else []
             self._lanes[key] = self._keep_ids(new, old)
             if key in self.field.tiles:
-                self._fitted[key] = self.field.tiles[key].version
+                self._fitted[key] = self._snapshot(key)
         self._link()
         log.debug("lane map: %d tiles refitted, %d lanes", len(dirty), len(self.lanes()))
         return True
@@ -113,6 +113,20 @@ class LaneMap:
             tuple(lane.xy_m for lane in lanes),
             tuple(tuple(index[s] for s in lane.successors) for lane in lanes),
         )
+
+    def _snapshot(self, key: Tile) -> np.ndarray:
+        sums = self.field.tiles[key].sums
+        known = sums[..., 0] >= self.cfg.min_weight
+        return np.where(known, sums[..., 1] / np.maximum(sums[..., 0], 1e-12), np.nan)
+
+    def _changed(self, key: Tile) -> bool:
+        """A tile is refitted when its known area changed or its fused SLP moved by > refit_change."""
+        if key in self._stale or key not in self._fitted:
+            return True
+        now, then = self._snapshot(key), self._fitted[key]
+        if not np.array_equal(np.isnan(now), np.isnan(then)):
+            return True
+        return bool(np.nanmax(np.abs(now - then), initial=0.0) > self.cfg.refit_change)
 
     def _tile_of(self, xy: np.ndarray) -> Tile:
         i, j = np.floor(xy / self.field.tile_m).astype(int)
