@@ -122,7 +122,7 @@ def main() -> None:
         )
     ms = time_lane_map(fitter, max(4, args.runs // 2))
     print(
-        f"lane map, one new field + update (4-6 tiles refitted): median {np.median(ms):.0f} ms, p95"
+        f"lane map, one new field + update (frontier tiles refitted): median {np.median(ms):.0f} ms, p95"
         f" {np.percentile(ms, 95):.0f} ms"
     )
     f = fields(grid)["four_way 1 lane/dir"]
