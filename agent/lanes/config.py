@@ -40,7 +40,7 @@ class LaneGraphConfig(Section):
     split_distance_m: float = Field(1.0, gt=0)
     split_angle_deg: float = Field(30.0, gt=0, le=180)
     u_turn_angle_deg: float = Field(150.0, gt=90, le=180)
-    lane_change_m: float = Field(4.0, ge=0)  # ours: of two paths from one entry to exits this close, keep one
+    lane_change_m: float = Field(4.0, ge=0)  # ours: paths sharing one end, other ends this close: keep one
     edge_step_m: float = Field(0.5, gt=0)  # vertex spacing of output polylines
     seed: int = 0  # control points are drawn once per fitter from this seed
     chunk_mib: float = Field(64.0, gt=0)  # working-memory bound of the vectorised path search
