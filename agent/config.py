@@ -14,6 +14,7 @@ from agent.bev import BevConfig
 from agent.odometry import OdometryConfig
 from agent.pose_graph import PoseGraphConfig
 from agent.samples import SamplesConfig
+from agent.lanes.config import LanesSection
 from agent.sources.kitti import KittiConfig
 from agent.sources.sim.config import SimConfig
 from agent.tracker import TrackerConfig
@@ -38,6 +39,7 @@ class AgentSection(Section):
     tracker: TrackerConfig = TrackerConfig()
     bev: BevConfig = BevConfig()
     samples: SamplesConfig = SamplesConfig()
+    lanes: LanesSection = LanesSection()
 
 
 class AgentSettings(Section):

@@ -7,11 +7,14 @@ Every length is in metres; `PixelParams` derives the pixel values for a grid, so
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from pydantic import Field, model_validator
 
-from agent.lanes.raster import Grid
 from replay.config import Section
+
+if TYPE_CHECKING:  # the config stays importable without opencv and shapely
+    from agent.lanes.raster import Grid
 
 
 class LaneGraphConfig(Section):
@@ -37,7 +40,7 @@ class LaneGraphConfig(Section):
     split_distance_m: float = Field(1.0, gt=0)
     split_angle_deg: float = Field(30.0, gt=0, le=180)
     u_turn_angle_deg: float = Field(150.0, gt=90, le=180)
-    lane_change_m: float = Field(4.0, ge=0)  # ours: of two paths from one entry to exits this close, keep one
+    lane_change_m: float = Field(4.0, ge=0)  # ours: paths sharing one end, other ends this close: keep one
     edge_step_m: float = Field(0.5, gt=0)  # vertex spacing of output polylines
     seed: int = 0  # control points are drawn once per fitter from this seed
     chunk_mib: float = Field(64.0, gt=0)  # working-memory bound of the vectorised path search
@@ -61,7 +64,8 @@ class LaneMapConfig(Section):
     id_match_m: float = Field(
         1.0, gt=0
     )  # a refitted lane keeps the id of an old one within this mean distance
-    min_weight: float = Field(0.5, gt=0)  # cells with less accumulated weight count as unseen (not feasible)
+    refit_change: float = Field(0.05, ge=0)  # a tile is refitted once its fused SLP moved this much
+    min_weight: float = Field(0.1, gt=0)  # cells with less accumulated weight count as unseen (not feasible)
 
 
 class LanesSection(Section):

@@ -24,17 +24,23 @@ class LaneGraphFitter:
         self._px = PixelParams.of(cfg, grid)
         self._search = PathSearch(cfg, grid)
 
-    def fit(self, slp: np.ndarray, dp: np.ndarray, feasible: np.ndarray) -> LaneGraph:
-        """Graph of one field: SLP (N, N) float32 probabilities, DP (M, N, N) float32 pmf, F (N, N) bool."""
-        costs = self.costs(slp, dp, feasible)
+    def fit(
+        self, slp: np.ndarray, dp: np.ndarray, feasible: np.ndarray, known: np.ndarray | None = None
+    ) -> LaneGraph:
+        """Graph of one field: SLP (N, N) float32 probabilities, DP (M, N, N) float32 pmf, F (N, N) bool.
+
+        `known` (N, N) bool, where given, marks the part of the frame the field covers; its edge is
+        searched for entries and exits like the frame border (the lane map's windows).
+        """
+        costs = self._costs(slp, dp, feasible)
         slp_f = costs.slp.reshape(slp.shape)
-        border = find_border_points(slp_f, dp, self.cfg, self._px)
+        border = find_border_points(slp_f, dp, self.cfg, self._px, known)
         border = _snap(border, slp_f, self._px.search_factor)
         paths = self._best_paths(border, dp, costs)
-        nodes, edges = build_topology(paths, self.cfg, lambda xy: self.score(xy, costs), self.to_pixel)
+        nodes, edges = build_topology(paths, self.cfg, lambda xy: self._score(xy, costs), self._to_pixel)
         return LaneGraph(grid=self.grid, nodes=nodes, edges=edges, paths=tuple(paths))
 
-    def costs(self, slp: np.ndarray, dp: np.ndarray, feasible: np.ndarray) -> FieldCosts:
+    def _costs(self, slp: np.ndarray, dp: np.ndarray, feasible: np.ndarray) -> FieldCosts:
         """Check the shapes and mask the SLP outside F (METHOD.md 9, Pre-processing)."""
         n = self.grid.size_px
         if slp.shape != (n, n) or feasible.shape != (n, n) or dp.ndim != 3 or dp.shape[1:] != (n, n):
@@ -46,14 +52,14 @@ class LaneGraphFitter:
         dp = np.ascontiguousarray(dp, dtype=np.float32)
         return FieldCosts(masked.ravel(), dp.ravel(), feasible.ravel(), n, dp.shape[0])
 
-    def score(self, xy_m: np.ndarray, costs: FieldCosts) -> tuple[float, float]:
+    def _score(self, xy_m: np.ndarray, costs: FieldCosts) -> tuple[float, float]:
         """(S, length m) of one sample-frame polyline, scored like a path (METHOD.md 9, Path score)."""
-        rc = np.clip(self.to_pixel(xy_m), 0, self.grid.size_px - 1).astype(np.float32)
+        rc = np.clip(self._to_pixel(xy_m), 0, self.grid.size_px - 1).astype(np.float32)
         res, step = self.grid.resolution_m, self.cfg.resample_step_m
         qr, qc, valid, length_px = resample_equal_arc(rc[None, :, 0], rc[None, :, 1], res, step)
         return float(score_points(qr, qc, valid, costs)[0]), float(length_px[0] * res)
 
-    def to_pixel(self, xy_m: np.ndarray) -> np.ndarray:
+    def _to_pixel(self, xy_m: np.ndarray) -> np.ndarray:
         """Sample-frame metres -> (row, col) on this fitter's grid."""
         return metric_to_pixel(xy_m, self.grid)
 
@@ -66,7 +72,7 @@ class LaneGraphFitter:
         p0, p3 = border.entries_rc[ei], border.exits_rc[xi]
         far = np.linalg.norm(p0 - p3, axis=1) >= self._px.pair_distance_px  # the reference's only pruning
         ei, xi, p0, p3 = ei[far], xi[far], p0[far], p3[far]
-        u0, u3 = _dp_heading(dp, p0), _dp_heading(dp, p3)
+        u0, u3 = _dp_heading(dp, p0, inward=True), _dp_heading(dp, p3, inward=False)
         found = self._search.search(p0, p3, u0, u3, costs)
         keep = np.isfinite(found.nll) & (found.nll <= self.cfg.max_nll_per_m * found.length_m)
         paths = []
@@ -113,11 +119,18 @@ def _close(a: np.ndarray, b: np.ndarray, dist_m: float) -> bool:
     return bool(np.linalg.norm(a - b) < dist_m)
 
 
-def _dp_heading(dp: np.ndarray, rc: np.ndarray) -> np.ndarray:
-    """(K, 2) unit pixel directions (d_row, d_col) of the DP's circular mean at cells rc (K, 2)."""
+def _dp_heading(dp: np.ndarray, rc: np.ndarray, *, inward: bool) -> np.ndarray:
+    """(K, 2) unit pixel directions (d_row, d_col): the DP's circular mean at cells rc (K, 2).
+
+    Only the bins pointing into the frame (entries) or out of it (exits) count, so a cell that is
+    both an entry and an exit gets the right one of its two modes.
+    """
     cells = np.clip(np.rint(rc).astype(int), 0, dp.shape[1] - 1)
     w = dp[:, cells[:, 0], cells[:, 1]]  # (M, K)
     c = bin_centres(dp.shape[0])
+    to_centre = pixel_heading((dp.shape[1] - 1) / 2 - rc)  # (K,)
+    half = (np.cos(c[:, None] - to_centre[None, :]) > 0) == inward
+    w = np.where(half, w, 0.0)
     theta = np.arctan2(np.sin(c) @ w, np.cos(c) @ w)
     return np.stack([-np.sin(theta), np.cos(theta)], axis=1)
 
