@@ -89,6 +89,14 @@ class Trajectory:
 
 
 @dataclass(frozen=True, slots=True)
+class LanePolyline:
+    """A ground-truth lane centreline inside one sample (simulation only; evaluation, never a label)."""
+
+    lane_id: str  # the SUMO lane id (gt/lanes.geojson)
+    xy_m: Annotated[np.ndarray, Array("float32", (None, 2))]  # (K, 2) sample metric frame, driving direction
+
+
+@dataclass(frozen=True, slots=True)
 class Sample:
     """One training sample: present and full BEV crops around the ego at t_s, and the trajectories."""
 
@@ -104,10 +112,11 @@ class Sample:
     full_count: Annotated[np.ndarray, Array("uint16", (None, None))]  # (N, N)
     static_vehicles: Annotated[np.ndarray, Array("float16", (None, None))]  # (N, N) P(static vehicle)
     trajectories: tuple[Trajectory, ...]
+    gt_lanes: tuple[LanePolyline, ...] = ()  # simulation only, for evaluation
 
 
 RECORDS: dict[str, type] = {
-    cls.__name__: cls for cls in (Sweep, Detection, SimTruth, Frame, Pose, Trajectory, Sample)
+    cls.__name__: cls for cls in (Sweep, Detection, SimTruth, Frame, Pose, Trajectory, LanePolyline, Sample)
 }
 
 

@@ -38,6 +38,7 @@ def make_sample(n: int = 8) -> schema.Sample:
         present=np.full((5, n, n), 0.5, np.float16), full=np.zeros((5, n, n), np.float16),
         present_count=np.ones((n, n), np.uint16), full_count=np.ones((n, n), np.uint16),
         static_vehicles=np.zeros((n, n), np.float16), trajectories=(traj,),
+        gt_lanes=(schema.LanePolyline("e1_0", np.ones((3, 2), np.float32)),),
     )
 
 
@@ -73,7 +74,7 @@ def test_round_trip(record) -> None:
 
 def test_every_schema_record_has_a_round_trip() -> None:
     assert {type(r) for r in RECORDS} == set(schema.RECORDS.values()) - {schema.Detection, schema.SimTruth,
-                                                                            schema.Trajectory}
+                                                                            schema.Trajectory, schema.LanePolyline}
 
 
 def test_truncated_message_is_refused() -> None:
