@@ -39,9 +39,27 @@ class BusConfig(Section):
 
 
 class ReplayConfig(Section):
-    """`[replay]`: where the replay buffer lives."""
+    """`[replay]`: the replay buffer: its LMDB store, capacity and eviction, and the agent's spool."""
 
     path: str = ""
+    capacity_samples: int = Field(50_000, ge=1)
+    capacity_gib: float = Field(64.0, gt=0)
+    recent_share: float = Field(0.2, ge=0, lt=1)
+    region_floor_samples: int = Field(32, ge=0)
+    batch_samples: int = Field(32, ge=1)
+    initial_map_mib: int = Field(1024, ge=1)
+    min_free_disk_mib: int = Field(1024, ge=0)
+    max_message_mib: float = Field(8.0, gt=0)
+    spool_path: str = ""
+    spool_max_samples: int = Field(256, ge=1)
+    resend_after_s: float = Field(5.0, gt=0)
+
+
+class ReplaySettings(Section):
+    """Everything `dslp-replay` reads from config.toml."""
+
+    replay: ReplayConfig = ReplayConfig()
+    bus: BusConfig = BusConfig()
 
 
 def load_toml(path: Path | None) -> tuple[dict[str, Any], str]:

@@ -106,8 +106,16 @@ class Sample:
     trajectories: tuple[Trajectory, ...]
 
 
+@dataclass(frozen=True, slots=True)
+class Ack:
+    """The replay daemon's receipt to one robot: these of its samples are committed to the store."""
+
+    robot_id: str
+    seqs: Annotated[np.ndarray, Array("int64", (None,))]  # (K,) Sample.seq values stored (or already there)
+
+
 RECORDS: dict[str, type] = {
-    cls.__name__: cls for cls in (Sweep, Detection, SimTruth, Frame, Pose, Trajectory, Sample)
+    cls.__name__: cls for cls in (Sweep, Detection, SimTruth, Frame, Pose, Trajectory, Sample, Ack)
 }
 
 
@@ -126,5 +134,6 @@ STATUS = "dslp/{robot}/status"
 REPLAY_SAMPLES = "dslp/replay/samples/{robot}"
 REPLAY_ACK = "dslp/replay/ack/{robot}"
 REPLAY_STATS = "dslp/replay/stats"
+REPLAY_ALIVE = "dslp/alive/replay"  # liveliness token of the replay daemon
 MODEL_ANNOUNCE = "dslp/model/announce"
 MODEL_WEIGHTS = "dslp/model/weights/{version}"

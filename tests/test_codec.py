@@ -47,6 +47,7 @@ RECORDS = [
     dataclasses.replace(make_frame(), truth=None, detections=()),
     schema.Pose(1, np.eye(4)),
     make_sample(),
+    schema.Ack("r1", np.array([3, 4, 9], np.int64)),
 ]
 
 
