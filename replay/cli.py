@@ -2,9 +2,24 @@
 
 from __future__ import annotations
 
+import json
+import logging
+import signal
+import threading
+from pathlib import Path
+from typing import Annotated
+
 import typer
 
+from replay.cliutil import exit_on_errors, setup_logging
+from replay.errors import ReplayError
+
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split(":")[1].strip())
+log = logging.getLogger(__name__)
+
+StorePath = Annotated[Path, typer.Argument(help="the replay store (an LMDB directory)")]
+ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="config.toml ([replay] and [bus] tables)")]
+Verbose = Annotated[bool, typer.Option("--verbose", "-v")]
 
 
 @app.callback()
@@ -12,6 +27,92 @@ def _root() -> None:
     """The replay buffer daemon and tools for its LMDB store."""
 
 
+@app.command()
+def serve(path: Annotated[Path, typer.Option(help="the replay store to serve (created if missing)")],
+          config: ConfigOpt = None, verbose: Verbose = False) -> None:
+    """Run the replay daemon: store samples from the bus, ack them, answer stats (until SIGTERM)."""
+    setup_logging(verbose)
+    with exit_on_errors("dslp-replay"):
+        from replay.bus import open_session
+        from replay.config import ReplaySettings, dump_toml, load
+        from replay.daemon import ReplayDaemon
+
+        settings = load(ReplaySettings, config)
+        path.mkdir(parents=True, exist_ok=True)
+        (path / "config.toml").write_text(dump_toml(settings))  # the resolved config, beside the store
+        stop = threading.Event()
+        _on_signals(stop)
+        with open_session(settings.bus) as session:
+            ReplayDaemon(session, path, settings.replay).serve(stop)
+
+
+@app.command()
+def stats(path: StorePath) -> None:
+    """Print the store's counts, size, oldest and newest sample, per robot and region (JSON)."""
+    with exit_on_errors("dslp-replay"):
+        from replay.store import ReplayReader
+
+        typer.echo(json.dumps(ReplayReader(path).stats(), indent=2))
+
+
+@app.command()
+def verify(path: StorePath) -> None:
+    """Scan the whole store: every record decodes, indexes and counts agree (exit 1 if not)."""
+    with exit_on_errors("dslp-replay"):
+        from replay.verify import verify as scan
+
+        problems = scan(path)
+        for line in problems:
+            typer.echo(line)
+        if problems:
+            raise ReplayError(f"{path}: {len(problems)} problem(s) found")
+        typer.echo(f"{path}: ok")
+
+
+@app.command()
+def export(path: StorePath, out: Annotated[Path, typer.Option(help="directory for the .npz files")]) -> None:
+    """Write every stored sample to OUT as one .npz file each."""
+    with exit_on_errors("dslp-replay"):
+        from replay.npz import export_store
+        from replay.store import ReplayReader
+
+        typer.echo(f"exported {export_store(ReplayReader(path), out)} samples to {out}")
+
+
+@app.command("import")
+def import_(path: StorePath, src: Annotated[Path, typer.Argument(help="directory of .npz files from export")],
+            config: ConfigOpt = None) -> None:
+    """Append the .npz samples in SRC to the store at PATH (created if missing); stop its daemon first."""
+    with exit_on_errors("dslp-replay"):
+        from replay.config import ReplaySettings, load
+        from replay.npz import import_dir
+        from replay.store import ReplayWriter
+
+        writer = ReplayWriter(path, load(ReplaySettings, config).replay)
+        try:
+            stored, known = import_dir(writer, src)
+        finally:
+            writer.close()
+        typer.echo(f"imported {stored} samples into {path} ({known} were already there)")
+
+
+def _on_signals(stop: threading.Event) -> None:
+    """SIGINT and SIGTERM set `stop`; a second one exits at once (STYLE.md)."""
+
+    def handler(signum: int, _frame: object) -> None:
+        if stop.is_set():
+            raise SystemExit(128 + signum)
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
 def main() -> None:
     """Console-script entry point."""
     app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,133 @@
+"""The agent's side of the replay daemon: send samples, spool them until acked, re-send what is missing.
+
+`send` spools and publishes at once and never blocks on the daemon (congestion control DROP: a
+lost message is re-sent). A worker thread applies acks, watches the daemon's liveliness token and
+re-sends pending samples when the daemon (re)appears or a sample stays unacked for
+`resend_after_s`. The daemon stores each (robot_id, seq) once, so re-sending is always safe.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from replay import codec
+from replay.config import ReplayConfig
+from replay.errors import CodecError, ReplayError
+from replay.schema import REPLAY_ACK, REPLAY_ALIVE, REPLAY_SAMPLES, REPLAY_STATS, Ack, Sample, key
+from replay.spool import Spool
+
+log = logging.getLogger(__name__)
+
+_TICK_S = 0.05  # worker period
+_RESEND_PER_TICK = 16  # re-sends per tick, so a reconnect does not flood the bus
+
+
+class ReplayClient:
+    """Delivers one robot's samples to the replay daemon, exactly once in the store."""
+
+    def __init__(self, session: zenoh.Session, robot_id: str, spool_path: Path, cfg: ReplayConfig) -> None:
+        self.robot_id = robot_id
+        self._session = session
+        self._resend_after_s = cfg.resend_after_s
+        self._spool = Spool(spool_path, cfg.spool_max_samples, int(cfg.max_message_mib * 2**20))
+        self._pub = session.declare_publisher(key(REPLAY_SAMPLES, robot=robot_id),
+                                              encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM,
+                                              congestion_control=zenoh.CongestionControl.DROP)
+        self._acks = session.declare_subscriber(key(REPLAY_ACK, robot=robot_id))
+        self._alive = session.liveliness().declare_subscriber(REPLAY_ALIVE, history=True)
+        self._lock = threading.Lock()  # the spool and _sent_s are shared with the worker
+        self._sent_s: dict[int, float] = {}  # seq -> monotonic time it was last published
+        self.daemon_up = False
+        self.acked = 0  # samples acked by the daemon
+        self.resent = 0  # re-sends
+        self._stop = threading.Event()
+        self._worker = threading.Thread(target=self._run, name="replay-client", daemon=True)
+        self._worker.start()
+
+    @property
+    def pending(self) -> int:
+        """Samples sent and not yet acked (all in the spool)."""
+        with self._lock:
+            return len(self._spool)
+
+    @property
+    def dropped(self) -> int:
+        """Unacked samples given up because the spool was full."""
+        return self._spool.dropped
+
+    def send(self, sample: Sample) -> None:
+        """Spool a finalised sample and publish it; returns at once."""
+        if sample.robot_id != self.robot_id:
+            raise ReplayError(f"sample of robot {sample.robot_id!r} sent through the client of {self.robot_id!r}")
+        blob = codec.encode(sample)
+        with self._lock:
+            self._spool.add(sample.seq, blob)
+            self._publish(sample.seq, blob)
+
+    def resume_seq(self, timeout_s: float = 2.0) -> int:
+        """The first seq this robot may use: above everything spooled and everything the daemon has seen."""
+        with self._lock:
+            spooled = self._spool.pending()
+        highest = spooled[-1] if spooled else -1
+        for reply in self._session.get(REPLAY_STATS, timeout=timeout_s):
+            if reply.ok is not None:
+                robot = json.loads(reply.ok.payload.to_string())["robots"].get(self.robot_id)
+                highest = max(highest, robot["max_seq"] if robot else -1)
+        return highest + 1
+
+    def close(self) -> None:
+        """Stop the worker; pending samples stay in the spool for the next run."""
+        self._stop.set()
+        self._worker.join()
+        for entity in (self._alive, self._acks, self._pub):
+            entity.undeclare()
+        self._spool.close()
+
+    def _publish(self, seq: int, blob: bytes) -> None:
+        self._pub.put(blob)
+        self._sent_s[seq] = time.monotonic()
+
+    def _run(self) -> None:
+        while not self._stop.wait(_TICK_S):
+            self._take_acks()
+            self._watch_daemon()
+            if self.daemon_up:
+                self._resend_due()
+
+    def _take_acks(self) -> None:
+        while (smp := self._acks.try_recv()) is not None:
+            try:
+                ack = codec.decode(smp.payload.to_bytes(), Ack)
+            except CodecError as e:
+                log.warning("replay client: bad ack on %s dropped: %s", smp.key_expr, e)
+                continue
+            seqs = [int(s) for s in np.asarray(ack.seqs)]
+            with self._lock:
+                self.acked += self._spool.remove(seqs)
+                for s in seqs:
+                    self._sent_s.pop(s, None)
+
+    def _watch_daemon(self) -> None:
+        while (smp := self._alive.try_recv()) is not None:
+            self.daemon_up = smp.kind == zenoh.SampleKind.PUT
+            log.info("replay daemon %s", "is up" if self.daemon_up else "went away")
+            if self.daemon_up:
+                with self._lock:
+                    self._sent_s.clear()  # a (re)started daemon: everything pending is due now
+
+    def _resend_due(self) -> None:
+        now = time.monotonic()
+        with self._lock:
+            due = [s for s in self._spool.pending() if now - self._sent_s.get(s, -np.inf) >= self._resend_after_s]
+            for seq in due[:_RESEND_PER_TICK]:
+                blob = self._spool.get(seq)
+                if blob is not None:
+                    self._publish(seq, blob)
+                    self.resent += 1

@@ -1,0 +1,71 @@
+"""The agent's spool: samples sent to the replay daemon and not yet acked, in one bounded LMDB file.
+
+It outlives the agent process, so samples pending at a crash are re-sent by the next run with the
+same spool path. Past `max_samples` the oldest pending sample is dropped, with a counter and a
+warning: a daemon that stays away (or a full disk behind it) costs the oldest data, never the agent.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+from pathlib import Path
+
+import lmdb
+
+from replay.errors import ReplayError
+from replay.layout import from_u64, u64
+
+log = logging.getLogger(__name__)
+
+
+class Spool:
+    """Pending samples by seq, at most `max_samples` of at most `max_sample_bytes` each."""
+
+    def __init__(self, path: Path, max_samples: int, max_sample_bytes: int) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._max = max_samples
+        self.dropped = 0  # pending samples given up because the spool was full
+        try:
+            # the file grows with data; the map only bounds it (twice the payload leaves room for page churn)
+            map_size = 2 * max_samples * max_sample_bytes + (16 << 20)
+            self._env = lmdb.open(str(self.path), subdir=False, map_size=map_size, lib_version=0)
+            self._db = self._env.open_db()
+        except lmdb.Error as e:
+            raise ReplayError(f"cannot open spool {self.path}: {e}; check [replay] spool_path") from None
+
+    def __len__(self) -> int:
+        return self._env.stat()["entries"]
+
+    def add(self, seq: int, blob: bytes) -> None:
+        """Keep a sample until it is acked; drop the oldest pending one if the spool is full."""
+        with self._env.begin(write=True) as txn:
+            txn.put(u64(seq), blob)
+            over = txn.stat(self._db)["entries"] - self._max
+            gone = [from_u64(k) for k in itertools.islice(txn.cursor().iternext(values=False), max(over, 0))]
+            for s in gone:
+                txn.delete(u64(s))
+        if over > 0:
+            self.dropped += over
+            log.warning("replay spool full (%d samples): dropped unacked sample(s) %s; %d dropped so far",
+                        self._max, gone, self.dropped)
+
+    def remove(self, seqs: list[int]) -> int:
+        """Forget acked samples; returns how many were pending."""
+        with self._env.begin(write=True) as txn:
+            return sum(txn.delete(u64(s)) for s in seqs)
+
+    def pending(self) -> list[int]:
+        """Seqs of the pending samples, oldest first."""
+        with self._env.begin() as txn:
+            return [from_u64(k) for k in txn.cursor().iternext(values=False)]
+
+    def get(self, seq: int) -> bytes | None:
+        """The codec bytes of a pending sample (None once acked or dropped)."""
+        with self._env.begin() as txn:
+            return txn.get(u64(seq))
+
+    def close(self) -> None:
+        """Close the file; what is pending stays for the next run."""
+        self._env.close()
