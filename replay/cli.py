@@ -18,7 +18,7 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split
 log = logging.getLogger(__name__)
 
 StorePath = Annotated[Path, typer.Argument(help="the replay store (an LMDB directory)")]
-ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="config.toml ([replay] and [bus] tables)")]
+ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="config.toml: [replay], [bus]")]
 Verbose = Annotated[bool, typer.Option("--verbose", "-v")]
 
 

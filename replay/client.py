@@ -65,7 +65,7 @@ class ReplayClient:
     def send(self, sample: Sample) -> None:
         """Spool a finalised sample and publish it; returns at once."""
         if sample.robot_id != self.robot_id:
-            raise ReplayError(f"sample of robot {sample.robot_id!r} sent through the client of {self.robot_id!r}")
+            raise ReplayError(f"a sample of {sample.robot_id!r} sent through the client of {self.robot_id!r}")
         blob = codec.encode(sample)
         with self._lock:
             self._spool.add(sample.seq, blob)
@@ -125,7 +125,8 @@ class ReplayClient:
     def _resend_due(self) -> None:
         now = time.monotonic()
         with self._lock:
-            due = [s for s in self._spool.pending() if now - self._sent_s.get(s, -np.inf) >= self._resend_after_s]
+            due = [s for s in self._spool.pending()
+                   if now - self._sent_s.get(s, -np.inf) >= self._resend_after_s]
             for seq in due[:_RESEND_PER_TICK]:
                 blob = self._spool.get(seq)
                 if blob is not None:

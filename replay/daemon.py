@@ -49,7 +49,8 @@ class ReplayDaemon:
     def serve(self, stop: threading.Event) -> None:
         """Run until `stop` is set."""
         writer = ReplayWriter(self._path, self._cfg)
-        sub = self._session.declare_subscriber(key(REPLAY_SAMPLES, robot="**"), zenoh.handlers.FifoChannel(_QUEUE))
+        sub = self._session.declare_subscriber(key(REPLAY_SAMPLES, robot="**"),
+                                               zenoh.handlers.FifoChannel(_QUEUE))
         qbl = self._session.declare_queryable(REPLAY_STATS, self._on_stats, complete=True)
         self._refresh_stats(writer)
         token = self._session.liveliness().declare_token(REPLAY_ALIVE)  # last: up means ready
@@ -101,7 +102,8 @@ class ReplayDaemon:
         free_mib = shutil.disk_usage(self._path).free >> 20
         try:
             if free_mib < self._cfg.min_free_disk_mib:
-                raise ReplayError(f"{free_mib} MiB free on the disk of {self._path}, under [replay] min_free_disk_mib")
+                raise ReplayError(f"{free_mib} MiB free on the disk of {self._path}, "
+                                  "under [replay] min_free_disk_mib")
             writer.append(batch)
         except ReplayError as e:
             if not self.disk_full:
@@ -115,13 +117,15 @@ class ReplayDaemon:
         for item in batch:
             seqs[item.sample.robot_id].append(item.sample.seq)
         for robot, robot_seqs in seqs.items():
-            self._session.put(key(REPLAY_ACK, robot=robot), codec.encode(Ack(robot, np.array(robot_seqs, np.int64))))
+            ack = Ack(robot, np.array(robot_seqs, np.int64))
+            self._session.put(key(REPLAY_ACK, robot=robot), codec.encode(ack))
             self.acked += len(robot_seqs)
 
     def _refresh_stats(self, writer: ReplayWriter) -> None:
-        stats = writer.stats() | {"acked": self.acked, "bad_messages": dict(self.bad), "disk_full": self.disk_full,
-                                  "capacity_samples": self._cfg.capacity_samples,
-                                  "capacity_gib": self._cfg.capacity_gib}
+        stats = writer.stats() | {
+            "acked": self.acked, "bad_messages": dict(self.bad), "disk_full": self.disk_full,
+            "capacity_samples": self._cfg.capacity_samples, "capacity_gib": self._cfg.capacity_gib,
+        }
         self._stats_json = json.dumps(stats)
 
     def _on_stats(self, query: zenoh.Query) -> None:

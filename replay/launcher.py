@@ -53,7 +53,7 @@ def ensure_daemon(bus_cfg: BusConfig, replay_path: Path, replay_cfg: ReplayConfi
             if child.poll() is not None or time.monotonic() > deadline:
                 stop_daemon(child)
                 raise ReplayError(f"the replay daemon child for {replay_path} did not come up (exit code "
-                                  f"{child.returncode}); run `dslp-replay serve --path {replay_path}` to see why")
+                                  f"{child.returncode}): run `dslp-replay serve --path {replay_path}`")
     return child
 
 

@@ -25,8 +25,9 @@ _SCALARS = ("robot_id", "seq", "stamp_ns", "region", "resolution_m")
 def to_npz(s: Sample) -> dict[str, np.ndarray]:
     """The arrays of one .npz file."""
     t = s.trajectories
-    out = {name: getattr(s, name) for name in _ARRAYS} | {name: np.array(getattr(s, name)) for name in _SCALARS}
-    return out | {
+    arrays = {name: getattr(s, name) for name in _ARRAYS}
+    scalars = {name: np.array(getattr(s, name)) for name in _SCALARS}
+    return arrays | scalars | {
         "schema": np.array(SCHEMA_VERSION),
         "traj_id": np.array([x.track_id for x in t], np.int64),
         "traj_label": np.array([x.label for x in t], np.str_),

@@ -1,4 +1,4 @@
-"""The daemon as a real process on a private loopback bus: client -> daemon -> LMDB -> reader, and its faults."""
+"""The daemon as a real process on a private loopback bus: client -> daemon -> LMDB -> reader; faults."""
 
 import json
 import signal
@@ -66,7 +66,8 @@ def test_client_daemon_store_reader_end_to_end(tmp_path, bus, session) -> None:
         wait_for(lambda: client.pending == 0, what="all acks")
         assert client.acked == 40
         stats = query_stats(session)
-        assert (stats["count"], stats["acked"], stats["robots"]) == (40, 40, {"r1": {"count": 40, "max_seq": 39}})
+        assert (stats["count"], stats["acked"]) == (40, 40)
+        assert stats["robots"] == {"r1": {"count": 40, "max_seq": 39}}
         assert client.resume_seq() == 40
     finally:
         client.close()
@@ -105,9 +106,12 @@ def test_a_daemon_restart_mid_stream_loses_nothing_and_duplicates_nothing(tmp_pa
 def test_kill_9_at_any_moment_keeps_every_acked_sample(tmp_path, bus, session) -> None:
     store = tmp_path / "store"
     acked: set[int] = set()
-    acks = session.declare_subscriber(key(REPLAY_ACK, robot="r1"),
-                                      lambda smp: acked.update(codec.decode(smp.payload.to_bytes(), Ack).seqs.tolist()))
-    client = ReplayClient(session, "r1", tmp_path / "spool.lmdb", FAST.model_copy(update={"spool_max_samples": 400}))
+    def observe(smp) -> None:  # an ack observer of the test's own, beside the client
+        acked.update(codec.decode(smp.payload.to_bytes(), Ack).seqs.tolist())
+
+    acks = session.declare_subscriber(key(REPLAY_ACK, robot="r1"), observe)
+    roomy = FAST.model_copy(update={"spool_max_samples": 500})
+    client = ReplayClient(session, "r1", tmp_path / "spool.lmdb", roomy)
     done = threading.Event()
     N = 400
 
@@ -204,12 +208,13 @@ def test_two_agents_feed_one_daemon_at_once(tmp_path, bus, session) -> None:
 def test_a_full_disk_stops_the_acks_and_the_spool_drops_its_oldest(tmp_path, bus, session) -> None:
     store = tmp_path / "store"
     proc = start_daemon(store, bus, ReplayConfig(min_free_disk_mib=2**40))
-    client = ReplayClient(session, "r1", tmp_path / "spool.lmdb", FAST.model_copy(update={"spool_max_samples": 5}))
+    tiny = FAST.model_copy(update={"spool_max_samples": 5})
+    client = ReplayClient(session, "r1", tmp_path / "spool.lmdb", tiny)
     try:
         up(proc, session)
         for i in range(8):
             client.send(make_sample("r1", i))
-        wait_for(lambda: "min_free_disk_mib" in query_stats(session)["disk_full"], what="disk full in the stats")
+        wait_for(lambda: "min_free_disk_mib" in query_stats(session)["disk_full"], what="disk full in stats")
         assert query_stats(session)["count"] == 0 and query_stats(session)["acked"] == 0
         assert (client.pending, client.dropped, client.acked) == (5, 3, 0)
     finally:
