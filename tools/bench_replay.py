@@ -1,0 +1,181 @@
+"""Benchmark of the replay store with 256 x 256 samples (issue 4): inserts/s and random reads/s.
+
+    python tools/bench_replay.py [--runs 3] [--inserts 640] [--readers 2] [--e2e 300]
+
+1. Compression: codec bytes of one realistic sample raw vs zlib (levels 1 and 6), and the cost.
+2. Store: one writer process appends pre-encoded samples exactly as the daemon does (decode to check,
+   then LMDB, 32 per transaction, eviction active at capacity) while `--readers` reader processes do
+   random `ReplayReader.get(i)` (decode included). Medians over `--runs`.
+3. End to end: a `ReplayClient` sends samples to a real `dslp-replay serve` child over loopback
+   zenoh; the rate at which they are acked.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import multiprocessing as mp
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from replay import codec  # noqa: E402
+from replay.config import BusConfig, ReplayConfig, ReplaySettings, dump_toml  # noqa: E402
+from replay.schema import Sample, Trajectory  # noqa: E402
+from replay.store import Encoded, ReplayReader, ReplayWriter  # noqa: E402
+
+N_PX = 256
+
+
+def bev_sample(seq: int, rng: np.random.Generator) -> Sample:
+    """A 256 x 256 sample that looks like a BEV crop: a curved road, ~60 % of a disc observed, noisy values."""
+    yy, xx = np.mgrid[0:N_PX, 0:N_PX]
+    road = np.abs(xx - N_PX / 2 - 10 * np.sin(yy / 40 + seq)) < 25
+    seen = ((xx - N_PX / 2) ** 2 + (yy - N_PX / 2) ** 2 < (0.45 * N_PX) ** 2) & (rng.random((N_PX, N_PX)) < 0.6)
+
+    def bev(mask: np.ndarray) -> np.ndarray:
+        b = np.zeros((5, N_PX, N_PX), np.float32)
+        b[0] = np.where(mask, np.clip(0.8 * road + 0.1 + rng.normal(0, 0.05, mask.shape), 0, 1), 0.5)
+        b[1] = np.where(mask, 0.3 * rng.random(mask.shape) + 0.2 * road, 0)
+        b[2:] = np.where(mask, np.clip(0.4 + rng.normal(0, 0.05, (3, *mask.shape)), 0, 1), 0)
+        return b.astype(np.float16)
+
+    count = np.where(seen, rng.integers(1, 20, seen.shape), 0).astype(np.uint16)
+    trajs = tuple(Trajectory(i, "car", rng.random((40, 2), dtype=np.float32), np.arange(40, dtype=np.float32),
+                             np.zeros(40, np.float32)) for i in range(10))
+    return Sample("r1", seq, seq * 100_000_000, f"g{seq % 7}", 0.2, np.eye(4), bev(seen), bev(seen | road),
+                  count, count, np.zeros((N_PX, N_PX), np.float16), trajs)
+
+
+def median_ms(fn, reps: int = 20) -> float:
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return 1e3 * statistics.median(times)
+
+
+def bench_compression(blob: bytes) -> None:
+    print(f"\n1. compression of one sample ({len(blob) / 2**20:.2f} MiB raw codec bytes)")
+    print(f"   raw   decode {median_ms(lambda: codec.decode(blob, Sample)):.2f} ms")
+    for level in (1, 6):
+        packed = zlib.compress(blob, level)
+        comp = median_ms(lambda level=level: zlib.compress(blob, level), 5)
+        dec = median_ms(lambda packed=packed: zlib.decompress(packed), 10)
+        print(f"   zlib-{level} {len(packed) / 2**20:.2f} MiB (x{len(blob) / len(packed):.2f}), "
+              f"compress {comp:.1f} ms, decompress {dec:.1f} ms")
+
+
+def _reader(path: str, ready, start, stop, out) -> None:
+    reader = ReplayReader(Path(path))  # opened in this process, as a DataLoader worker would
+    rng = np.random.default_rng()
+    len(reader)
+    ready.put(True)
+    start.wait()
+    n, t = 0, time.perf_counter()
+    while not stop.is_set():
+        s = reader.get(int(rng.integers(len(reader))))
+        n += s.present.shape[0] > 0
+    out.put(n / (time.perf_counter() - t))
+
+
+def _writer(path: str, samples: list[Sample], n: int, ready, start, out) -> None:
+    writer = ReplayWriter(Path(path), ReplayConfig(capacity_samples=400))
+    blobs = [codec.encode(dataclasses.replace(samples[i % len(samples)], seq=1000 + i)) for i in range(n)]
+    ready.put(True)
+    start.wait()
+    t = time.perf_counter()
+    for i in range(0, n, 32):  # as the daemon does: check by decoding, then one transaction per 32
+        writer.append([Encoded.parse(b) for b in blobs[i : i + 32]])
+    out.put(n / (time.perf_counter() - t))
+    writer.close()
+
+
+def bench_store(samples: list[Sample], inserts: int, readers: int, runs: int) -> None:
+    print(f"\n2. store: 1 writer ({inserts} inserts, capacity 400, eviction on) + {readers} random readers")
+    ctx = mp.get_context("spawn")
+    ins, reads = [], []
+    for run in range(runs):
+        with tempfile.TemporaryDirectory() as tmp:
+            writer = ReplayWriter(Path(tmp), ReplayConfig(capacity_samples=400))
+            writer.append([Encoded.of(s) for s in samples])  # something to read from the start
+            writer.close()
+            ready, start, stop, out_w, out_r = ctx.Queue(), ctx.Event(), ctx.Event(), ctx.Queue(), ctx.Queue()
+            procs = [ctx.Process(target=_reader, args=(tmp, ready, start, stop, out_r)) for _ in range(readers)]
+            procs.append(ctx.Process(target=_writer, args=(tmp, samples, inserts, ready, start, out_w)))
+            for p in procs:
+                p.start()
+            for _ in procs:
+                ready.get()  # all imported, opened, encoded
+            start.set()
+            ins.append(out_w.get())
+            stop.set()
+            reads.append(sum(out_r.get() for _ in range(readers)))
+            for p in procs:
+                p.join()
+            print(f"   run {run + 1}: {ins[-1]:.0f} inserts/s, {reads[-1]:.0f} reads/s (all readers)")
+    print(f"   median: {statistics.median(ins):.0f} inserts/s, {statistics.median(reads):.0f} reads/s")
+
+
+def bench_end_to_end(samples: list[Sample], n: int) -> None:
+    import socket
+
+    from replay.bus import open_session
+    from replay.client import ReplayClient
+
+    print(f"\n3. end to end: ReplayClient -> zenoh loopback -> dslp-replay serve, {n} samples")
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        bus = BusConfig(hub_endpoint=f"tcp/127.0.0.1:{sock.getsockname()[1]}")
+    cfg = ReplayConfig(resend_after_s=1.0, spool_max_samples=n)
+    with tempfile.TemporaryDirectory() as tmp, open_session(bus) as session:
+        conf = Path(tmp) / "c.toml"
+        conf.write_text(dump_toml(ReplaySettings(replay=cfg, bus=bus)))
+        child = subprocess.Popen([sys.executable, "-m", "replay.cli", "serve", "--path", f"{tmp}/store",
+                                  "--config", str(conf)], cwd=Path(__file__).resolve().parents[1])
+        client = ReplayClient(session, "r1", Path(tmp) / "spool.lmdb", cfg)
+        while not client.daemon_up:
+            time.sleep(0.05)
+        t = time.perf_counter()
+        for i in range(n):
+            client.send(dataclasses.replace(samples[i % len(samples)], seq=i))
+        sent = time.perf_counter() - t
+        while client.pending:
+            time.sleep(0.01)
+        total = time.perf_counter() - t
+        print(f"   send() {1e3 * sent / n:.2f} ms each; all acked after {total:.1f} s = {n / total:.0f} samples/s "
+              f"({client.resent} re-sends)")
+        client.close()
+        child.terminate()
+        child.wait()
+
+
+def main() -> None:
+    """Run the three benchmarks and print their numbers."""
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--inserts", type=int, default=640)
+    ap.add_argument("--readers", type=int, default=2)
+    ap.add_argument("--e2e", type=int, default=300, help="samples for the end-to-end run (0 = skip)")
+    args = ap.parse_args()
+    rng = np.random.default_rng(0)
+    samples = [bev_sample(i, rng) for i in range(64)]
+    blobs = [codec.encode(s) for s in samples]
+    print(f"encode one sample: {median_ms(lambda: codec.encode(samples[0])):.2f} ms")
+    bench_compression(blobs[0])
+    bench_store(samples, args.inserts, args.readers, args.runs)
+    if args.e2e:
+        bench_end_to_end(samples, args.e2e)
+
+
+if __name__ == "__main__":
+    main()
