@@ -72,10 +72,19 @@ class ReplayClient:
             self._publish(sample.seq, blob)
 
     def resume_seq(self, timeout_s: float = 2.0) -> int:
-        """The first seq this robot may use: above everything spooled and everything the daemon has seen."""
+        """The first seq this robot may use: above everything spooled and everything the daemon has seen.
+
+        Waits up to `timeout_s` for the daemon; without one, only the spool counts.
+        """
+        deadline = time.monotonic() + timeout_s
+        while not self.daemon_up and time.monotonic() < deadline:
+            time.sleep(_TICK_S)
         with self._lock:
             spooled = self._spool.pending()
         highest = spooled[-1] if spooled else -1
+        if not self.daemon_up:
+            log.warning("no replay daemon within %.1f s: seq resumes after the spool", timeout_s)
+            return highest + 1
         for reply in self._session.get(REPLAY_STATS, timeout=timeout_s):
             if reply.ok is not None:
                 robot = json.loads(reply.ok.payload.to_string())["robots"].get(self.robot_id)

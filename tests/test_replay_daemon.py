@@ -7,6 +7,7 @@ import threading
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 from replay_support import bus_config, make_sample, start_daemon, stop, wait_for
 from test_codec import assert_same
 
@@ -148,6 +149,9 @@ def test_kill_9_at_any_moment_keeps_every_acked_sample(tmp_path, bus, session) -
     assert verify(store) == []
 
 
+BLOCK = zenoh.CongestionControl.BLOCK  # the test's own puts must not be dropped under load
+
+
 def _rewrite(blob: bytes, **header) -> bytes:
     msg = msgpack.unpackb(blob, raw=False, ext_hook=lambda c, d: msgpack.ExtType(c, d))
     return msgpack.packb(msg | header, use_bin_type=True)
@@ -166,7 +170,7 @@ def test_bad_messages_are_counted_and_dropped_and_the_daemon_keeps_going(tmp_pat
         }
         for robot, blobs in bad.items():
             for blob in blobs:
-                session.put(key(REPLAY_SAMPLES, robot=robot), blob)
+                session.put(key(REPLAY_SAMPLES, robot=robot), blob, congestion_control=BLOCK)
         wait_for(lambda: sum(query_stats(session)["bad_messages"].values()) == 7, what="7 bad messages")
         assert query_stats(session)["bad_messages"] == {"undecodable": 5, "oversize": 1, "bad_key": 1}
         client = ReplayClient(session, "r1", tmp_path / "spool.lmdb", FAST)
@@ -221,3 +225,20 @@ def test_a_full_disk_stops_the_acks_and_the_spool_drops_its_oldest(tmp_path, bus
         client.close()
         assert stop(proc) == 0
 
+
+
+def test_an_agent_restart_resends_its_spool(tmp_path, bus, session) -> None:
+    client = ReplayClient(session, "r1", tmp_path / "spool.lmdb", FAST)
+    for i in range(5):
+        client.send(make_sample("r1", i))  # no daemon yet
+    client.close()
+    proc = start_daemon(tmp_path / "store", bus)
+    client = ReplayClient(session, "r1", tmp_path / "spool.lmdb", FAST)  # the next run, same spool
+    try:
+        assert client.pending == 5
+        wait_for(lambda: client.pending == 0, what="the old spool to drain")
+        assert client.resume_seq() == 5
+    finally:
+        client.close()
+        stop(proc)
+    assert stored_seqs(tmp_path / "store") == list(range(5))

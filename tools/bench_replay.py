@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import multiprocessing as mp
+import os
 import statistics
 import subprocess
 import sys
@@ -35,11 +36,12 @@ from replay.store import Encoded, ReplayReader, ReplayWriter  # noqa: E402
 N_PX = 256
 
 
-def bev_sample(seq: int, rng: np.random.Generator) -> Sample:
-    """A 256 x 256 sample that looks like a BEV crop: a curved road, ~60 % of a disc observed, noisy values."""
+def bev_sample(seq: int, rng: np.random.Generator, n_traj: int = 10) -> Sample:
+    """A 256 x 256 sample like a BEV crop: a curved road, ~60 % of a disc observed, noisy values."""
     yy, xx = np.mgrid[0:N_PX, 0:N_PX]
     road = np.abs(xx - N_PX / 2 - 10 * np.sin(yy / 40 + seq)) < 25
-    seen = ((xx - N_PX / 2) ** 2 + (yy - N_PX / 2) ** 2 < (0.45 * N_PX) ** 2) & (rng.random((N_PX, N_PX)) < 0.6)
+    disc = (xx - N_PX / 2) ** 2 + (yy - N_PX / 2) ** 2 < (0.45 * N_PX) ** 2
+    seen = disc & (rng.random((N_PX, N_PX)) < 0.6)
 
     def bev(mask: np.ndarray) -> np.ndarray:
         b = np.zeros((5, N_PX, N_PX), np.float32)
@@ -50,7 +52,7 @@ def bev_sample(seq: int, rng: np.random.Generator) -> Sample:
 
     count = np.where(seen, rng.integers(1, 20, seen.shape), 0).astype(np.uint16)
     trajs = tuple(Trajectory(i, "car", rng.random((40, 2), dtype=np.float32), np.arange(40, dtype=np.float32),
-                             np.zeros(40, np.float32)) for i in range(10))
+                             np.zeros(40, np.float32)) for i in range(n_traj))
     return Sample("r1", seq, seq * 100_000_000, f"g{seq % 7}", 0.2, np.eye(4), bev(seen), bev(seen | road),
                   count, count, np.zeros((N_PX, N_PX), np.float16), trajs)
 
@@ -73,6 +75,20 @@ def bench_compression(blob: bytes) -> None:
         dec = median_ms(lambda packed=packed: zlib.decompress(packed), 10)
         print(f"   zlib-{level} {len(packed) / 2**20:.2f} MiB (x{len(blob) / len(packed):.2f}), "
               f"compress {comp:.1f} ms, decompress {dec:.1f} ms")
+
+
+def bench_disk(sample_bytes: int) -> None:
+    """The disk's bandwidth with fsync: what bounds fully durable inserts."""
+    chunk = np.random.default_rng(1).integers(0, 255, 32 << 20, dtype=np.uint8).tobytes()
+    with tempfile.TemporaryDirectory() as tmp, open(Path(tmp) / "f", "wb") as f:
+        t = time.perf_counter()
+        for _ in range(8):
+            f.write(chunk)
+            f.flush()
+            os.fsync(f.fileno())
+        rate = 8 * len(chunk) / (time.perf_counter() - t)
+    print(f"   disk: {rate / 2**20:.0f} MiB/s written with fsync: at most {rate / sample_bytes:.0f} "
+          "samples/s fully durable")
 
 
 def _reader(path: str, ready, start, stop, out) -> None:
@@ -110,7 +126,8 @@ def bench_store(samples: list[Sample], inserts: int, readers: int, runs: int) ->
             writer.append([Encoded.of(s) for s in samples])  # something to read from the start
             writer.close()
             ready, start, stop, out_w, out_r = ctx.Queue(), ctx.Event(), ctx.Event(), ctx.Queue(), ctx.Queue()
-            procs = [ctx.Process(target=_reader, args=(tmp, ready, start, stop, out_r)) for _ in range(readers)]
+            args = (tmp, ready, start, stop, out_r)
+            procs = [ctx.Process(target=_reader, args=args) for _ in range(readers)]
             procs.append(ctx.Process(target=_writer, args=(tmp, samples, inserts, ready, start, out_w)))
             for p in procs:
                 p.start()
@@ -152,8 +169,8 @@ def bench_end_to_end(samples: list[Sample], n: int) -> None:
         while client.pending:
             time.sleep(0.01)
         total = time.perf_counter() - t
-        print(f"   send() {1e3 * sent / n:.2f} ms each; all acked after {total:.1f} s = {n / total:.0f} samples/s "
-              f"({client.resent} re-sends)")
+        print(f"   send() {1e3 * sent / n:.2f} ms each; all acked after {total:.1f} s = "
+              f"{n / total:.0f} samples/s ({client.resent} re-sends)")
         client.close()
         child.terminate()
         child.wait()
@@ -166,12 +183,15 @@ def main() -> None:
     ap.add_argument("--inserts", type=int, default=640)
     ap.add_argument("--readers", type=int, default=2)
     ap.add_argument("--e2e", type=int, default=300, help="samples for the end-to-end run (0 = skip)")
+    ap.add_argument("--trajectories", type=int, default=10, help="vehicle tracks per sample")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
-    samples = [bev_sample(i, rng) for i in range(64)]
-    blobs = [codec.encode(s) for s in samples]
-    print(f"encode one sample: {median_ms(lambda: codec.encode(samples[0])):.2f} ms")
-    bench_compression(blobs[0])
+    samples = [bev_sample(i, rng, args.trajectories) for i in range(64)]
+    blob = codec.encode(samples[0])
+    encode_ms = median_ms(lambda: codec.encode(samples[0]))
+    print(f"encode one sample ({args.trajectories} tracks): {encode_ms:.2f} ms")
+    bench_compression(blob)
+    bench_disk(len(blob))
     bench_store(samples, args.inserts, args.readers, args.runs)
     if args.e2e:
         bench_end_to_end(samples, args.e2e)
