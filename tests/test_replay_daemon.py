@@ -67,7 +67,7 @@ def test_client_daemon_store_reader_end_to_end(tmp_path, bus, session) -> None:
         wait_for(lambda: client.pending == 0, what="all acks")
         assert client.acked == 40
         stats = query_stats(session)
-        assert (stats["count"], stats["acked"]) == (40, 40)
+        assert stats["count"] == 40 and stats["acked"] == 40 + stats["duplicates"]  # re-sends are acked again
         assert stats["robots"] == {"r1": {"count": 40, "max_seq": 39}}
         assert client.resume_seq() == 40
     finally:
