@@ -97,11 +97,11 @@ def _reader(path: str, ready, start, stop, out) -> None:
     len(reader)
     ready.put(True)
     start.wait()
-    n, t = 0, time.perf_counter()
+    n, t, cpu = 0, time.perf_counter(), time.process_time()
     while not stop.is_set():
         s = reader.get(int(rng.integers(len(reader))))
         n += s.present.shape[0] > 0
-    out.put(n / (time.perf_counter() - t))
+    out.put((n / (time.perf_counter() - t), n / (time.process_time() - cpu)))
 
 
 def _writer(path: str, samples: list[Sample], n: int, ready, start, out) -> None:
@@ -109,17 +109,17 @@ def _writer(path: str, samples: list[Sample], n: int, ready, start, out) -> None
     blobs = [codec.encode(dataclasses.replace(samples[i % len(samples)], seq=1000 + i)) for i in range(n)]
     ready.put(True)
     start.wait()
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     for i in range(0, n, 32):  # as the daemon does: check by decoding, then one transaction per 32
         writer.append([Encoded.parse(b) for b in blobs[i : i + 32]])
-    out.put(n / (time.perf_counter() - t))
+    out.put((n / (time.perf_counter() - t), n / (time.process_time() - cpu)))
     writer.close()
 
 
 def bench_store(samples: list[Sample], inserts: int, readers: int, runs: int) -> None:
     print(f"\n2. store: 1 writer ({inserts} inserts, capacity 400, eviction on) + {readers} random readers")
     ctx = mp.get_context("spawn")
-    ins, reads = [], []
+    ins, reads, ins_cpu, reads_cpu = [], [], [], []
     for run in range(runs):
         with tempfile.TemporaryDirectory() as tmp:
             writer = ReplayWriter(Path(tmp), ReplayConfig(capacity_samples=400))
@@ -134,13 +134,20 @@ def bench_store(samples: list[Sample], inserts: int, readers: int, runs: int) ->
             for _ in procs:
                 ready.get()  # all imported, opened, encoded
             start.set()
-            ins.append(out_w.get())
+            wall, cpu = out_w.get()
+            ins.append(wall)
+            ins_cpu.append(cpu)
             stop.set()
-            reads.append(sum(out_r.get() for _ in range(readers)))
+            rates = [out_r.get() for _ in range(readers)]
+            reads.append(sum(r[0] for r in rates))
+            reads_cpu.append(statistics.mean(r[1] for r in rates))
             for p in procs:
                 p.join()
-            print(f"   run {run + 1}: {ins[-1]:.0f} inserts/s, {reads[-1]:.0f} reads/s (all readers)")
-    print(f"   median: {statistics.median(ins):.0f} inserts/s, {statistics.median(reads):.0f} reads/s")
+            print(f"   run {run + 1}: {ins[-1]:.0f} inserts/s, {reads[-1]:.0f} reads/s (all readers); "
+                  f"per CPU second: {ins_cpu[-1]:.0f} inserts, {reads_cpu[-1]:.0f} reads (one reader)")
+    print(f"   median: {statistics.median(ins):.0f} inserts/s, {statistics.median(reads):.0f} reads/s; "
+          f"per CPU second: {statistics.median(ins_cpu):.0f} inserts, "
+          f"{statistics.median(reads_cpu):.0f} reads")
 
 
 def bench_end_to_end(samples: list[Sample], n: int) -> None:
