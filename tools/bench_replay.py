@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import multiprocessing as mp
-import os
 import statistics
 import subprocess
 import sys
@@ -77,30 +76,18 @@ def bench_compression(blob: bytes) -> None:
               f"compress {comp:.1f} ms, decompress {dec:.1f} ms")
 
 
-def bench_disk(sample_bytes: int) -> None:
-    """The disk's bandwidth with fsync: what bounds fully durable inserts."""
-    chunk = np.random.default_rng(1).integers(0, 255, 32 << 20, dtype=np.uint8).tobytes()
-    with tempfile.TemporaryDirectory() as tmp, open(Path(tmp) / "f", "wb") as f:
-        t = time.perf_counter()
-        for _ in range(8):
-            f.write(chunk)
-            f.flush()
-            os.fsync(f.fileno())
-        rate = 8 * len(chunk) / (time.perf_counter() - t)
-    print(f"   disk: {rate / 2**20:.0f} MiB/s written with fsync: at most {rate / sample_bytes:.0f} "
-          "samples/s fully durable")
-
-
 def _reader(path: str, ready, start, stop, out) -> None:
     reader = ReplayReader(Path(path))  # opened in this process, as a DataLoader worker would
     rng = np.random.default_rng()
-    len(reader)
     ready.put(True)
     start.wait()
     n, t, cpu = 0, time.perf_counter(), time.process_time()
+    size = len(reader)
     while not stop.is_set():
-        s = reader.get(int(rng.integers(len(reader))))
+        s = reader.get(int(rng.integers(size)))
         n += s.present.shape[0] > 0
+        if n % 100 == 0:
+            size = len(reader)  # eviction keeps it at capacity; a learner reads it once per epoch
     out.put((n / (time.perf_counter() - t), n / (time.process_time() - cpu)))
 
 
@@ -198,7 +185,6 @@ def main() -> None:
     encode_ms = median_ms(lambda: codec.encode(samples[0]))
     print(f"encode one sample ({args.trajectories} tracks): {encode_ms:.2f} ms")
     bench_compression(blob)
-    bench_disk(len(blob))
     bench_store(samples, args.inserts, args.readers, args.runs)
     if args.e2e:
         bench_end_to_end(samples, args.e2e)
