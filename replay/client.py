@@ -1,15 +1,17 @@
 """The agent's side of the replay daemon: send samples, spool them until acked, re-send what is missing.
 
-`send` spools and publishes at once and never blocks on the daemon (congestion control DROP: a
-lost message is re-sent). A worker thread applies acks, watches the daemon's liveliness token and
-re-sends pending samples when the daemon (re)appears or a sample stays unacked for
-`resend_after_s`. The daemon stores each (robot_id, seq) once, so re-sending is always safe.
+`send` publishes at once and never blocks on the daemon (congestion control DROP: a lost message
+is re-sent) nor on the disk. A worker thread writes sent samples to the spool (one fsync per batch),
+applies acks, watches the daemon's liveliness token and re-sends pending samples when the daemon
+(re)appears or a sample stays unacked for `resend_after_s`. The daemon stores each
+(robot_id, seq) once, so re-sending is always safe.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import queue
 import threading
 import time
 from pathlib import Path
@@ -42,6 +44,7 @@ class ReplayClient:
                                               congestion_control=zenoh.CongestionControl.DROP)
         self._acks = session.declare_subscriber(key(REPLAY_ACK, robot=robot_id))
         self._alive = session.liveliness().declare_subscriber(REPLAY_ALIVE, history=True)
+        self._outbox: queue.SimpleQueue[tuple[int, bytes]] = queue.SimpleQueue()  # sent, not yet spooled
         self._lock = threading.Lock()  # the spool and _sent_s are shared with the worker
         self._sent_s: dict[int, float] = {}  # seq -> monotonic time it was last published
         self.daemon_up = False
@@ -53,9 +56,9 @@ class ReplayClient:
 
     @property
     def pending(self) -> int:
-        """Samples sent and not yet acked (all in the spool)."""
+        """Samples sent and not yet acked."""
         with self._lock:
-            return len(self._spool)
+            return len(self._spool) + self._outbox.qsize()
 
     @property
     def dropped(self) -> int:
@@ -63,13 +66,12 @@ class ReplayClient:
         return self._spool.dropped
 
     def send(self, sample: Sample) -> None:
-        """Spool a finalised sample and publish it; returns at once."""
+        """Publish a finalised sample; the worker spools it until acked. Returns at once."""
         if sample.robot_id != self.robot_id:
             raise ReplayError(f"a sample of {sample.robot_id!r} sent through the client of {self.robot_id!r}")
         blob = codec.encode(sample)
-        with self._lock:
-            self._spool.add(sample.seq, blob)
-            self._publish(sample.seq, blob)
+        self._pub.put(blob)
+        self._outbox.put((sample.seq, blob))
 
     def resume_seq(self, timeout_s: float = 2.0) -> int:
         """The first seq this robot may use: above everything spooled and everything the daemon has seen.
@@ -105,10 +107,22 @@ class ReplayClient:
 
     def _run(self) -> None:
         while not self._stop.wait(_TICK_S):
+            self._spool_outbox()
             self._take_acks()
             self._watch_daemon()
             if self.daemon_up:
                 self._resend_due()
+        self._spool_outbox()  # closing: everything sent is in the spool
+
+    def _spool_outbox(self) -> None:
+        batch = []
+        while not self._outbox.empty():
+            batch.append(self._outbox.get())
+        if batch:
+            with self._lock:
+                self._spool.add(batch)
+                now = time.monotonic()
+                self._sent_s.update((seq, now) for seq, _ in batch)
 
     def _take_acks(self) -> None:
         while (smp := self._acks.try_recv()) is not None:

@@ -38,10 +38,11 @@ class Spool:
     def __len__(self) -> int:
         return self._env.stat()["entries"]
 
-    def add(self, seq: int, blob: bytes) -> None:
-        """Keep a sample until it is acked; drop the oldest pending one if the spool is full."""
+    def add(self, items: list[tuple[int, bytes]]) -> None:
+        """Keep (seq, codec bytes) until acked, in one transaction; drop the oldest pending if full."""
         with self._env.begin(write=True) as txn:
-            txn.put(u64(seq), blob)
+            for seq, blob in items:
+                txn.put(u64(seq), blob)
             over = txn.stat(self._db)["entries"] - self._max
             gone = [from_u64(k) for k in itertools.islice(txn.cursor().iternext(values=False), max(over, 0))]
             for s in gone:

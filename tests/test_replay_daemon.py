@@ -220,7 +220,8 @@ def test_a_full_disk_stops_the_acks_and_the_spool_drops_its_oldest(tmp_path, bus
             client.send(make_sample("r1", i))
         wait_for(lambda: "min_free_disk_mib" in query_stats(session)["disk_full"], what="disk full in stats")
         assert query_stats(session)["count"] == 0 and query_stats(session)["acked"] == 0
-        assert (client.pending, client.dropped, client.acked) == (5, 3, 0)
+        wait_for(lambda: client.dropped == 3, what="the spool to drop its 3 oldest")
+        assert (client.pending, client.acked) == (5, 0)
     finally:
         client.close()
         assert stop(proc) == 0
