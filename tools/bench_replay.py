@@ -156,6 +156,14 @@ def bench_end_to_end(samples: list[Sample], n: int) -> None:
         client = ReplayClient(session, "r1", Path(tmp) / "spool.lmdb", cfg)
         while not client.daemon_up:
             time.sleep(0.05)
+        paced = []
+        for i in range(40):  # as an agent does: one sample every 50 ms
+            t = time.perf_counter()
+            client.send(dataclasses.replace(samples[i % len(samples)], seq=n + i))
+            paced.append(time.perf_counter() - t)
+            time.sleep(0.05)
+        print(f"   paced at 20/s: send() median {1e3 * statistics.median(paced):.2f} ms, "
+              f"max {1e3 * max(paced):.1f} ms")
         t = time.perf_counter()
         for i in range(n):
             client.send(dataclasses.replace(samples[i % len(samples)], seq=i))
@@ -163,7 +171,7 @@ def bench_end_to_end(samples: list[Sample], n: int) -> None:
         while client.pending:
             time.sleep(0.01)
         total = time.perf_counter() - t
-        print(f"   send() {1e3 * sent / n:.2f} ms each; all acked after {total:.1f} s = "
+        print(f"   burst: send() {1e3 * sent / n:.2f} ms each; all acked after {total:.1f} s = "
               f"{n / total:.0f} samples/s ({client.resent} re-sends)")
         client.close()
         child.terminate()
