@@ -92,3 +92,11 @@ def test_ensure_daemon_starts_a_child_only_when_none_answers(tmp_path) -> None:
     reader = ReplayReader(tmp_path / "replay")
     assert len(reader) == 5 and np.array_equal(reader.load("r1", 4).full, make_sample("r1", 4).full)
     reader.close()
+
+
+def test_the_repo_config_loads_through_the_daemon_model() -> None:
+    from pathlib import Path
+
+    from replay.config import ReplaySettings, load
+
+    assert load(ReplaySettings, Path(__file__).resolve().parents[1] / "config.toml") == ReplaySettings()
