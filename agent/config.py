@@ -11,10 +11,10 @@ from typing import Any, Literal
 from pydantic import Field
 
 from agent.bev import BevConfig
+from agent.lanes.config import LanesSection
 from agent.odometry import OdometryConfig
 from agent.pose_graph import PoseGraphConfig
 from agent.samples import SamplesConfig
-from agent.lanes.config import LanesSection
 from agent.sources.kitti import KittiConfig
 from agent.sources.sim.config import SimConfig
 from agent.tracker import TrackerConfig

@@ -34,7 +34,7 @@ EVICT_EVERY = 10  # frames between BEV memory checks
 class Frontend:
     """Verbs: `step` one frame, `finish` the run (closures drained, poses and summary written)."""
 
-    def __init__(self, cfg, robot_id: str, sink: SampleSink, run_dir: Path) -> None:
+    def __init__(self, cfg, robot_id: str, sink: SampleSink, run_dir: Path, first_seq: int = 0) -> None:
         """cfg is the `[agent]` section; each stage gets only its own sub-table."""
         loops = cfg.pose_graph.loop_closure
         self._closer = LoopCloser(loops) if loops.enabled else None
@@ -43,7 +43,7 @@ class Frontend:
         self.graph = PoseGraph(cfg.pose_graph, self._closer)
         self.tracker = Tracker(cfg.tracker)
         self.bev = BevMap(cfg.bev, run_dir / "bev_spill")
-        self.samples = SampleBuilder(cfg.samples, robot_id, sink)
+        self.samples = SampleBuilder(cfg.samples, robot_id, sink, first_seq)
         self._run_dir = run_dir
         self.timings_s: dict[str, list[float]] = {s: [] for s in STAGES}
         self.skipped = 0

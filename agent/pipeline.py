@@ -16,9 +16,10 @@ import numpy as np
 
 from agent.config import AgentSettings
 from agent.frontend import Frontend
+from agent.replay_link import ReplayLink
 from agent.run_dir import MetricsLog, create_run_dir, write_json
-from agent.samples import CountingSink
 from agent.sources.sim.source import SimSource
+from replay.bus import open_session
 from replay.errors import DslpError
 
 log = logging.getLogger(__name__)
@@ -63,7 +64,9 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
     log.info("run directory %s; world %s, seed %d, %s pacing", run_dir, sim_cfg.world, sim_cfg.seed, sim_cfg.pace)
     source = SimSource(sim_cfg, default_cache_dir(sim_cfg.cache_dir), gt_dir=run_dir / "gt")
     metrics = MetricsLog(run_dir / "metrics.jsonl")
-    frontend = Frontend(settings.agent, settings.agent.robot_id, CountingSink(), run_dir)
+    session = open_session(settings.bus)
+    link = ReplayLink(session, settings.bus, settings.replay, settings.agent.robot_id, run_dir)
+    frontend = Frontend(settings.agent, settings.agent.robot_id, link, run_dir, first_seq=link.first_seq)
     slam: dict = {}
     timings = Timings()
     points: list[int] = []
@@ -90,6 +93,8 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
         source.close()
         metrics.close()
         slam = frontend.finish()
+        slam |= link.close()
+        session.close()
         restore()
         write_json(run_dir / "summary.json", {
             "world": source.world.name, "world_key": source.world.key, "seed": sim_cfg.seed,

@@ -19,7 +19,7 @@ from pydantic import Field, model_validator
 from agent.bev import BevCrop, BevMap
 from agent.trajectories import WorldPath, to_sample
 from replay.config import Section
-from replay.schema import Sample, Trajectory
+from replay.schema import Sample, Trajectory, saturating_u8, to_unit_u8
 
 log = logging.getLogger(__name__)
 
@@ -50,17 +50,6 @@ class SampleSink(Protocol):
         """Take one finalised sample."""
 
 
-class CountingSink:
-    """Null sink until the replay client exists (the next issue plugs it in here): counts and drops."""
-
-    def __init__(self) -> None:
-        self.count = 0
-
-    def put(self, sample: Sample) -> None:
-        """Count one sample."""
-        self.count += 1
-
-
 @dataclass(frozen=True, slots=True)
 class _Pending:
     frame_idx: int
@@ -72,10 +61,11 @@ class _Pending:
 class SampleBuilder:
     """Verb: `advance` once per frame."""
 
-    def __init__(self, cfg: SamplesConfig, robot_id: str, sink: SampleSink) -> None:
+    def __init__(self, cfg: SamplesConfig, robot_id: str, sink: SampleSink, first_seq: int = 0) -> None:
         self._cfg = cfg
         self._robot_id = robot_id
         self._sink = sink
+        self._first_seq = first_seq  # seqs stay unique per robot across runs: (robot_id, seq) is the replay key
         self._pending: list[_Pending] = []
         self._last_open_m = -np.inf
         self._odometer: list[float] = []
@@ -124,12 +114,12 @@ class SampleBuilder:
             trajectories += to_sample(path, T_world_sample, p.stamp_ns, t0_ns, now_ns, half_m)
         x, y = T_world_sample[:2, 3]
         return Sample(
-            robot_id=self._robot_id, seq=self.finalised, stamp_ns=p.stamp_ns,
+            robot_id=self._robot_id, seq=self._first_seq + self.finalised, stamp_ns=p.stamp_ns,
             region=f"{int(np.floor(x / c.region_size_m))}_{int(np.floor(y / c.region_size_m))}",
             resolution_m=c.resolution_m, T_world_sample=T_world_sample,
-            present=p.present.channels.astype(np.float16), full=full.channels.astype(np.float16),
-            present_count=_counts(p.present.count), full_count=_counts(full.count),
-            static_vehicles=full.static.astype(np.float16), trajectories=tuple(trajectories),
+            present=to_unit_u8(p.present.channels), full=to_unit_u8(full.channels),
+            present_count=saturating_u8(p.present.count), full_count=saturating_u8(full.count),
+            static_vehicles=to_unit_u8(full.static), trajectories=tuple(trajectories),
         )
 
     def _observed_enough(self, present_count: np.ndarray, full_count: np.ndarray) -> bool:
@@ -141,7 +131,3 @@ class SampleBuilder:
         future = full_count[grid] > present_count[grid]
         return bool((present_count[grid] > 0).sum() >= need and (full_count[grid] > 0).sum() >= need
                     and future.sum() >= need)
-
-
-def _counts(count: np.ndarray) -> np.ndarray:
-    return np.minimum(count, np.iinfo(np.uint16).max).astype(np.uint16)

@@ -16,7 +16,7 @@ import numpy as np
 from agent.lanes.raster import Grid, direction_target, metric_to_pixel, pixel_to_metric, slp_label
 from learner.augment import UNOBSERVED, Transform, draw_transform, identity, jitter
 from learner.config import AugmentConfig, LabelConfig
-from replay.schema import Sample
+from replay.schema import Sample, from_unit_u8
 
 log = logging.getLogger(__name__)
 
@@ -64,7 +64,9 @@ class LabelMaker:
         t = self.transform(sample, rng)
         maps = sample.present if self._crop == "present" else sample.full
         counts = sample.present_count if self._crop == "present" else sample.full_count
-        bev = t.remap(maps, UNOBSERVED)
+        stored = from_unit_u8(maps)
+        stored[:, counts == 0] = UNOBSERVED[:, None]  # exact fill values where nothing was seen (k/255 has no 0.5)
+        bev = t.remap(stored, UNOBSERVED)
         observed = t.remap(counts[None], 0.0, nearest=True)[0] > 0  # m from the counts (METHOD.md 2, ours)
         if self._train and self._augment.photometric:
             bev = jitter(bev, observed, rng, self._augment)

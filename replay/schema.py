@@ -13,7 +13,7 @@ from typing import Annotated
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: BEV layers and counts stored as uint8 (a 512² sample fell from 6.8 to 3.4 MB)
 
 
 @dataclass(frozen=True, slots=True)
@@ -106,11 +106,11 @@ class Sample:
     region: str  # spatial region key, for held-out splits and eviction
     resolution_m: float  # m/px
     T_world_sample: Annotated[np.ndarray, Array("float64", (4, 4))]  # sample frame in the world
-    present: Annotated[np.ndarray, Array("float16", (5, None, None))]  # (5, N, N) METHOD.md 2, seen up to t_s
-    full: Annotated[np.ndarray, Array("float16", (5, None, None))]  # (5, N, N) past and future window
-    present_count: Annotated[np.ndarray, Array("uint16", (None, None))]  # (N, N) lidar points per cell
-    full_count: Annotated[np.ndarray, Array("uint16", (None, None))]  # (N, N)
-    static_vehicles: Annotated[np.ndarray, Array("float16", (None, None))]  # (N, N) P(static vehicle)
+    present: Annotated[np.ndarray, Array("uint8", (5, None, None))]  # (5, N, N) METHOD.md 2 x 255, seen up to t_s
+    full: Annotated[np.ndarray, Array("uint8", (5, None, None))]  # (5, N, N) x 255, past and future window
+    present_count: Annotated[np.ndarray, Array("uint8", (None, None))]  # (N, N) lidar points per cell, saturating
+    full_count: Annotated[np.ndarray, Array("uint8", (None, None))]  # (N, N)
+    static_vehicles: Annotated[np.ndarray, Array("uint8", (None, None))]  # (N, N) P(static vehicle) x 255
     trajectories: tuple[Trajectory, ...]
     gt_lanes: tuple[LanePolyline, ...] = ()  # simulation only, for evaluation
 
@@ -121,6 +121,21 @@ class Ack:
 
     robot_id: str
     seqs: Annotated[np.ndarray, Array("int64", (None,))]  # (K,) Sample.seq values stored (or already there)
+
+
+def to_unit_u8(x: np.ndarray) -> np.ndarray:
+    """Values in [0, 1] as uint8 k/255 (how samples store BEV layers)."""
+    return np.rint(np.clip(x, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def from_unit_u8(q: np.ndarray) -> np.ndarray:
+    """uint8 k/255 back to float32 in [0, 1]."""
+    return q.astype(np.float32) * np.float32(1.0 / 255.0)
+
+
+def saturating_u8(counts: np.ndarray) -> np.ndarray:
+    """Counts as uint8, clipped at 255 (only m = count > 0 and relative counts are used)."""
+    return np.minimum(counts, 255).astype(np.uint8)
 
 
 RECORDS: dict[str, type] = {

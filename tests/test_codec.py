@@ -35,9 +35,9 @@ def make_sample(n: int = 8) -> schema.Sample:
                              np.zeros(4, np.float32))
     return schema.Sample(
         robot_id="r1", seq=9, stamp_ns=5, region="0_0", resolution_m=0.2, T_world_sample=np.eye(4),
-        present=np.full((5, n, n), 0.5, np.float16), full=np.zeros((5, n, n), np.float16),
-        present_count=np.ones((n, n), np.uint16), full_count=np.ones((n, n), np.uint16),
-        static_vehicles=np.zeros((n, n), np.float16), trajectories=(traj,),
+        present=np.full((5, n, n), 128, np.uint8), full=np.zeros((5, n, n), np.uint8),
+        present_count=np.ones((n, n), np.uint8), full_count=np.ones((n, n), np.uint8),
+        static_vehicles=np.zeros((n, n), np.uint8), trajectories=(traj,),
         gt_lanes=(schema.LanePolyline("e1_0", np.ones((3, 2), np.float32)),),
     )
 

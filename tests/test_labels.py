@@ -12,7 +12,7 @@ from learner.augment import UNOBSERVED
 from learner.config import AugmentConfig, LabelConfig, LearnerConfig, OptimConfig
 from learner.labels import LabelMaker
 from learner.train import Learner, sample_batches
-from replay.schema import Sample, Trajectory
+from replay.schema import Sample, Trajectory, from_unit_u8, to_unit_u8
 
 torch.set_num_threads(1)
 GRID = Grid(size_px=128, resolution_m=0.2)
@@ -34,19 +34,20 @@ def lane(xy: list[tuple[float, float]], track_id: int) -> Trajectory:
 def synthetic_sample(side: int = 128, seed: int = 0) -> Sample:
     """A crossroads seen around the ego: an eastbound lane at y = -2.1 m and a northbound one at x = 2.1 m."""
     rng = np.random.default_rng(seed)
-    maps = np.tile(UNOBSERVED[:, None, None], (1, side, side)).astype(np.float16)
-    count = np.zeros((side, side), np.uint16)
+    maps = np.tile(UNOBSERVED[:, None, None], (1, side, side)).astype(np.float32)
+    count = np.zeros((side, side), np.uint8)
     c = side // 2
     count[c - 40 : c + 40, c - 40 : c + 40] = 3  # observed square, 16 m wide
     obs = count > 0
     maps[0][obs] = 0.2
     maps[0][c : c + 25, :][obs[c : c + 25, :]] = 0.9  # road rows south of the ego
     maps[0][:, c : c + 25][obs[:, c : c + 25]] = 0.9  # road columns east of the ego
-    maps[1:][:, obs] = rng.uniform(0, 1, size=(4, obs.sum())).astype(np.float16)
+    maps[1:][:, obs] = rng.uniform(0, 1, size=(4, obs.sum()))
+    maps = to_unit_u8(maps)
     return Sample(
         robot_id="r1", seq=seed, stamp_ns=0, region="0_0", resolution_m=0.2, T_world_sample=np.eye(4),
         present=maps, full=maps.copy(), present_count=count, full_count=count.copy(),
-        static_vehicles=np.zeros((side, side), np.float16),
+        static_vehicles=np.zeros((side, side), np.uint8),
         trajectories=(
             lane([(-30.0, -2.1), (0.0, -2.1), (30.0, -2.1)], 1),
             lane([(2.1, -30.0), (2.1, 30.0)], -1),
@@ -61,9 +62,11 @@ def test_unaugmented_labels_are_the_rasteriser_of_the_stored_polylines() -> None
     assert np.array_equal(ex.slp_label, slp_label(polylines, GRID))
     w, mask = direction_target(polylines, GRID)
     assert np.array_equal(ex.dp_mask, mask) and np.allclose(ex.dp_target, w, atol=1e-6)
-    assert np.array_equal(ex.bev, sample.present.astype(np.float32))
+    stored = from_unit_u8(sample.present)
+    stored[:, sample.present_count == 0] = UNOBSERVED[:, None]
+    assert np.array_equal(ex.bev, stored)
     observed = sample.present_count > 0
-    assert np.array_equal(ex.drivable, observed & (sample.present[0] > 0.5))
+    assert np.array_equal(ex.drivable, observed & (stored[0] > 0.5))
     # row of y = -2.1 m: 63.5 + 10.5 = 74; its cells point east, bins 35 | 0 (METHOD.md 4)
     assert ex.slp_label[74, 10] == 1 and ex.slp_label[70, 10] == 0
     assert ex.dp_target[:, 74, 10].argmax() in (35, 0)

@@ -135,7 +135,7 @@ def test_verify_catches_flipped_bytes_and_a_garbage_record(tmp_path) -> None:
     samples = [make_sample("r1", i, n=32) for i in range(5)]
     write(tmp_path, samples)
     assert verify(tmp_path) == []
-    # flip one float16 of sample 3 inside the file: the codec cannot see it, the CRC can
+    # flip one byte of sample 3 inside the file: the codec cannot see it, the CRC can
     data = (tmp_path / "data.mdb").read_bytes()
     at = data.index(samples[3].full.tobytes()[:64])
     with open(tmp_path / "data.mdb", "r+b") as f:

@@ -8,7 +8,7 @@ from agent.poses import planar_pose
 from agent.samples import SampleBuilder, SamplesConfig
 from agent.trajectories import WorldPath
 from replay.codec import decode, encode
-from replay.schema import Sample, Sweep
+from replay.schema import Sample, Sweep, from_unit_u8
 
 STEP_NS = 100_000_000
 CANVAS = 512
@@ -79,12 +79,12 @@ def test_finalisation_waits_for_the_horizon_and_holds_past_and_future() -> None:
 def test_polylines_lie_on_the_road_raster() -> None:
     _, sink, _ = drive(26)
     s = sink.samples[-1]
-    road = s.full[0].astype(np.float32)
+    road = from_unit_u8(s.full[0])
     for t in s.trajectories:
         inside = np.all(np.abs(t.xy_m) < CANVAS * RES / 2, axis=1)
         col = np.floor(t.xy_m[inside, 0] / RES + CANVAS / 2).astype(int)
         row = np.floor(CANVAS / 2 - t.xy_m[inside, 1] / RES).astype(int)
         seen = s.full_count[row, col] > 0
         assert seen.any() and np.all(road[row[seen], col[seen]] > 0.5)
-    off_road = s.full[0][CANVAS // 2, CANVAS // 2 + 30]  # 6 m right of the ego: observed, not road
+    off_road = road[CANVAS // 2, CANVAS // 2 + 30]  # 6 m right of the ego: observed, not road
     assert s.full_count[CANVAS // 2, CANVAS // 2 + 30] > 0 and off_road < 0.5

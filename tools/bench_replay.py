@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from replay import codec  # noqa: E402
 from replay.config import BusConfig, ReplayConfig, ReplaySettings, dump_toml  # noqa: E402
-from replay.schema import Sample, Trajectory  # noqa: E402
+from replay.schema import Sample, Trajectory, to_unit_u8  # noqa: E402
 from replay.store import Encoded, ReplayReader, ReplayWriter  # noqa: E402
 
 N_PX = 256
@@ -47,13 +47,13 @@ def bev_sample(seq: int, rng: np.random.Generator, n_traj: int = 10) -> Sample:
         b[0] = np.where(mask, np.clip(0.8 * road + 0.1 + rng.normal(0, 0.05, mask.shape), 0, 1), 0.5)
         b[1] = np.where(mask, 0.3 * rng.random(mask.shape) + 0.2 * road, 0)
         b[2:] = np.where(mask, np.clip(0.4 + rng.normal(0, 0.05, (3, *mask.shape)), 0, 1), 0)
-        return b.astype(np.float16)
+        return to_unit_u8(b)
 
-    count = np.where(seen, rng.integers(1, 20, seen.shape), 0).astype(np.uint16)
+    count = np.where(seen, rng.integers(1, 20, seen.shape), 0).astype(np.uint8)
     trajs = tuple(Trajectory(i, "car", rng.random((40, 2), dtype=np.float32), np.arange(40, dtype=np.float32),
                              np.zeros(40, np.float32)) for i in range(n_traj))
     return Sample("r1", seq, seq * 100_000_000, f"g{seq % 7}", 0.2, np.eye(4), bev(seen), bev(seen | road),
-                  count, count, np.zeros((N_PX, N_PX), np.float16), trajs)
+                  count, count, np.zeros((N_PX, N_PX), np.uint8), trajs)
 
 
 def median_ms(fn, reps: int = 20) -> float:

@@ -20,16 +20,17 @@ from learner.augment import UNOBSERVED
 from learner.config import LearnerConfig
 from learner.labels import LabelMaker
 from learner.train import Learner, collate
-from replay.schema import Sample, Trajectory
+from replay.schema import Sample, Trajectory, to_unit_u8
 
 
 def synthetic_sample(rng: np.random.Generator, side: int = 512, tracks: int = 8) -> Sample:
     """A stored-canvas sample: observed disc of road-ish cells and `tracks` random curved trajectories."""
-    maps = np.tile(UNOBSERVED[:, None, None], (1, side, side)).astype(np.float16)
+    maps = np.tile(UNOBSERVED[:, None, None], (1, side, side)).astype(np.float32)
     rr, cc = np.mgrid[:side, :side]
     observed = np.hypot(rr - side / 2, cc - side / 2) < side * 0.35
-    maps[:, observed] = rng.uniform(0, 1, size=(5, observed.sum())).astype(np.float16)
-    count = (observed * rng.integers(1, 20, size=(side, side))).astype(np.uint16)
+    maps[:, observed] = rng.uniform(0, 1, size=(5, observed.sum()))
+    maps = to_unit_u8(maps)
+    count = (observed * rng.integers(1, 20, size=(side, side))).astype(np.uint8)
     trajectories = []
     for i in range(tracks):
         start, heading = rng.uniform(-40, 40, size=2), rng.uniform(0, 2 * math.pi)
@@ -42,7 +43,7 @@ def synthetic_sample(rng: np.random.Generator, side: int = 512, tracks: int = 8)
     return Sample(
         robot_id="bench", seq=0, stamp_ns=0, region="0_0", resolution_m=0.2, T_world_sample=np.eye(4),
         present=maps, full=maps, present_count=count, full_count=count,
-        static_vehicles=np.zeros((side, side), np.float16), trajectories=tuple(trajectories),
+        static_vehicles=np.zeros((side, side), np.uint8), trajectories=tuple(trajectories),
     )
 
 

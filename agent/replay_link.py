@@ -1,0 +1,48 @@
+"""The agent's link to the replay buffer: a daemon (its own child when none answers) and the client.
+
+DESIGN.md: the agent starts a replay daemon child process when none answers on zenoh, so
+`dslp-agent run` alone works, and a fleet points many agents at one daemon.
+"""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import time
+from pathlib import Path
+
+import zenoh
+
+from replay.client import ReplayClient
+from replay.config import BusConfig, ReplayConfig
+from replay.launcher import ensure_daemon, stop_daemon
+
+log = logging.getLogger(__name__)
+
+
+class ReplayLink:
+    """Owns the bus session, the replay client and, when it started one, the daemon child."""
+
+    def __init__(self, session: zenoh.Session, bus: BusConfig, replay: ReplayConfig, robot_id: str,
+                 run_dir: Path) -> None:
+        store = Path(replay.path) if replay.path else run_dir / "replay"
+        self.child: subprocess.Popen | None = ensure_daemon(bus, store, replay)
+        spool = Path(replay.spool_path) if replay.spool_path else run_dir / "replay_spool.lmdb"
+        self.client = ReplayClient(session, robot_id, spool, replay)
+        self.first_seq = self.client.resume_seq()
+        self.store_path = store if self.child is not None else None
+
+    def put(self, sample) -> None:
+        """The sample builder's sink: publish, spool until acked (returns at once)."""
+        self.client.send(sample)
+
+    def close(self, drain_s: float = 10.0) -> dict:
+        """Wait up to `drain_s` for pending acks, close the client, stop our daemon; returns counters."""
+        deadline = time.monotonic() + drain_s
+        while self.client.pending and time.monotonic() < deadline:
+            time.sleep(0.05)
+        stats = {"samples_unacked": self.client.pending, "samples_dropped": self.client.dropped}
+        self.client.close()
+        if self.child is not None:
+            stop_daemon(self.child)
+        return stats
