@@ -9,6 +9,7 @@ from typing import Annotated
 import typer
 
 from replay.cliutil import exit_on_errors, setup_logging
+from replay.config import default_config
 from replay.errors import ConfigError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split(".")[0])
@@ -25,14 +26,6 @@ def parse_duration_s(text: str) -> float:
         raise ConfigError(f"--duration {text!r}: use seconds or units, e.g. 30s, 10m, 1h30m")
     h, mins, s = (float(g) if g else 0.0 for g in m.groups())
     return h * 3600 + mins * 60 + s
-
-
-def default_config(path: Path | None) -> Path | None:
-    """The config file to read: the given one, else ./config.toml when it exists."""
-    if path is not None:
-        return path
-    here = Path("config.toml")
-    return here if here.is_file() else None
 
 
 @app.command()

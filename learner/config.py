@@ -69,9 +69,21 @@ class AugmentConfig(Section):
 
 
 class LearnerConfig(Section):
-    """`[learner]`: training of the DSLP model."""
+    """`[learner]`: training of the DSLP model, continually, in rounds."""
 
     seed: int = 0
+    retrain_every_samples: int = Field(200, gt=0)
+    retrain_every_s: float = Field(600.0, gt=0)
+    steps_per_round: int = Field(200, gt=0)
+    min_train_samples: int = Field(32, gt=0)
+    new_share: float = Field(0.5, ge=0, le=1)
+    val_region_share: float = Field(0.2, gt=0, lt=1)
+    val_max_samples: int = Field(64, gt=0)
+    gate_tolerance: float = Field(0.02, ge=0)
+    loader_workers: int = Field(1, ge=0)
+    torch_threads: int = Field(1, ge=1)
+    poll_s: float = Field(2.0, gt=0)
+    hmac_key_env: str = "DSLP_WEIGHTS_KEY"
     labels: LabelConfig = LabelConfig()
     objective: ObjectiveConfig = ObjectiveConfig()
     optim: OptimConfig = OptimConfig()

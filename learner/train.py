@@ -10,7 +10,7 @@ from __future__ import annotations
 import itertools
 import logging
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, NamedTuple
 
@@ -110,6 +110,10 @@ class Learner:
         self._round_steps = round_steps
         self._round_i = 0
 
+    def feed(self, batches: Iterable[Batch]) -> None:
+        """Train on `batches` from now on (a new round's sample mix)."""
+        self._batches = iter(batches)
+
     def step(self) -> StepStats:
         """One optimiser step on the next batch; ReplayError when the batches run out."""
         t0 = time.perf_counter()
@@ -138,11 +142,18 @@ class Learner:
             lr=lr, grad_norm=grad_norm.item(), seconds=time.perf_counter() - t0, samples=len(batch.bev),
         )
 
-    def run(self, num_steps: int) -> list[StepStats]:
-        """A round of `num_steps` steps, with the schedule planned over exactly that many."""
+    def start_round(self, num_steps: int) -> None:
+        """Plan the schedule of a round of exactly `num_steps` steps (METHOD.md 7, ours)."""
         self._round_steps, self._round_i = num_steps, 0
-        stats = [self.step() for _ in range(num_steps)]
-        last = stats[-1] if stats else None
-        if last:
-            log.info("round done: %d steps, step %d, loss %.4f", num_steps, last.step, last.loss)
+
+    def run(self, num_steps: int, on_step: Callable[[StepStats], None] | None = None) -> list[StepStats]:
+        """A round of `num_steps` steps; `on_step` sees each step's stats (progress display)."""
+        self.start_round(num_steps)
+        stats = []
+        for _ in range(num_steps):
+            stats.append(self.step())
+            if on_step is not None:
+                on_step(stats[-1])
+        if stats:
+            log.info("round done: %d steps, step %d, loss %.4f", num_steps, stats[-1].step, stats[-1].loss)
         return stats

@@ -62,6 +62,14 @@ class ReplaySettings(Section):
     bus: BusConfig = BusConfig()
 
 
+def default_config(path: Path | None) -> Path | None:
+    """The config file a daemon reads: the given one, else ./config.toml when it exists."""
+    if path is not None:
+        return path
+    here = Path("config.toml")
+    return here if here.is_file() else None
+
+
 def load_toml(path: Path | None) -> tuple[dict[str, Any], str]:
     """Read a TOML file; return its data and text ({} and "" when `path` is None)."""
     if path is None:

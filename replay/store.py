@@ -302,7 +302,7 @@ class ReplayReader:
     def close(self) -> None:
         """Close this process's handle."""
         if self._env is not None and self._pid == os.getpid():
-            self._env.close()
+            _release(self.path)
         self._env = None
 
     def _read(self, fn: Callable[[lmdb.Transaction], T]) -> T:
@@ -317,9 +317,34 @@ class ReplayReader:
 
     def _open(self) -> lmdb.Environment:
         if self._env is None:
-            self._env, self._dbs = open_env(self.path, readonly=True)
+            self._env, self._dbs = _acquire(self.path)
             self._pid = os.getpid()
         elif self._pid != os.getpid():
             raise ReplayError(f"ReplayReader of {self.path} was opened in process {self._pid} and used in "
                               f"forked process {os.getpid()}: open it in each worker, not before forking")
         return self._env
+
+
+# LMDB allows one handle per path and process (LIBRARIES.md 3): readers of the same store in one process
+# (the trainer's, a loader running in-process, the validator) share it, counted.
+_READ_ENVS: dict[tuple[str, int], list] = {}
+
+
+def _acquire(path: Path) -> tuple[lmdb.Environment, dict]:
+    key = (str(Path(path).resolve()), os.getpid())
+    if key not in _READ_ENVS:
+        _READ_ENVS[key] = [*open_env(path, readonly=True), 0]
+    entry = _READ_ENVS[key]
+    entry[2] += 1
+    return entry[0], entry[1]
+
+
+def _release(path: Path) -> None:
+    key = (str(Path(path).resolve()), os.getpid())
+    entry = _READ_ENVS.get(key)
+    if entry is None:
+        return
+    entry[2] -= 1
+    if entry[2] <= 0:
+        entry[0].close()
+        del _READ_ENVS[key]

@@ -7,6 +7,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest  # noqa: E402
 
+from tests.support import private_bus_toml  # noqa: E402
+
 
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption("--runslow", action="store_true", help="also run tests marked slow")
@@ -19,3 +21,25 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if "slow" in item.keywords:
             item.add_marker(skip)
+
+
+@pytest.fixture(scope="session")
+def sim_run(tmp_path_factory):
+    """One real `dslp-agent run` (25 s of simulated driving, lockstep) shared by the tests that need a drive.
+
+    Returns the run directory: gt/, summary.json, metrics.jsonl and the replay store its own daemon wrote.
+    """
+    import subprocess
+    import sys
+
+    root = tmp_path_factory.mktemp("sim_run")
+    config = root / "config.toml"
+    # small regions, so that a 25 s drive spans several and the learner has held-out ones to validate on
+    config.write_text(private_bus_toml() + "\n[agent.samples]\nregion_size_m = 20.0\n")
+    out = root / "run"
+    env = dict(os.environ, HOME=str(root / "home"))
+    cmd = [sys.executable, "-c", "from agent.cli import main; main()", "run", "--config", str(config), "--world",
+           "grid", "--seed", "1", "--duration", "25s", "--pace", "lockstep", "--out", str(out)]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out

@@ -13,6 +13,9 @@ import pytest
 from agent.config import AgentSettings
 from agent.tum import read_tum
 from replay.config import load
+from replay.store import ReplayReader
+from replay.verify import verify
+from tests.support import private_bus_toml
 
 AGENT = [sys.executable, "-c", "from agent.cli import main; main()"]
 
@@ -21,29 +24,44 @@ def _env(tmp_path) -> dict:
     return dict(os.environ, OMP_NUM_THREADS="1", HOME=str(tmp_path / "home"))
 
 
-@pytest.mark.timeout(240)
-def test_run_writes_the_run_directory(tmp_path) -> None:
-    out = tmp_path / "run"
-    proc = subprocess.run([*AGENT, "run", "--world", "grid", "--seed", "1", "--duration", "3s", "--pace",
-                           "lockstep", "--out", str(out)], env=_env(tmp_path), capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr
+def _config(tmp_path):
+    path = tmp_path / "config.toml"
+    path.write_text(private_bus_toml())
+    return path
+
+
+def test_run_writes_the_run_directory(sim_run) -> None:
+    out = sim_run
     lanes = json.loads((out / "gt" / "lanes.geojson").read_text())["features"]
     assert len([f for f in lanes if f["properties"]["successors"]]) >= 50
     stamps, poses = read_tum(out / "gt" / "poses.tum")
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["frames"] == 30 and summary["stopped_by"] == "duration"
-    assert len(stamps) == 30 and np.allclose(np.diff(stamps), 0.1)
+    assert summary["frames"] == 250 and summary["stopped_by"] == "duration"
+    assert len(stamps) == 250 and np.allclose(np.diff(stamps), 0.1)
     np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-6)  # the world frame is the first pose
     assert summary["points_per_sweep_median"] > 10_000
     assert load(AgentSettings, out / "config.toml").agent.sim.seed == 1
     lines = (out / "metrics.jsonl").read_text().splitlines()
     assert all("frame_ms" in json.loads(line) for line in lines)
+    for name in ("poses_odom.tum", "poses.tum"):
+        assert len(read_tum(out / name)[0]) == 250
+
+
+def test_run_stores_its_samples_in_its_own_replay(sim_run) -> None:
+    summary = json.loads((sim_run / "summary.json").read_text())
+    reader = ReplayReader(sim_run / "replay")
+    assert summary["samples"] > 20 and len(reader) == summary["samples"]
+    sample = reader.get(0)
+    assert sample.robot_id == "r1" and sample.trajectories
+    reader.close()  # one LMDB handle per path and process (LIBRARIES.md 3)
+    assert summary["samples_unacked"] == 0 and verify(sim_run / "replay") == []
 
 
 @pytest.mark.timeout(240)
 def test_sigterm_ends_the_run_cleanly(tmp_path) -> None:
     out = tmp_path / "run"
-    proc = subprocess.Popen([*AGENT, "run", "--world", "grid", "--out", str(out)], env=_env(tmp_path),
+    proc = subprocess.Popen([*AGENT, "run", "--config", str(_config(tmp_path)), "--world", "grid", "--out", str(out)],
+                            env=_env(tmp_path),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 180
     while not (out / "gt" / "poses.tum").exists() or (out / "gt" / "poses.tum").stat().st_size < 500:

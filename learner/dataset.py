@@ -1,0 +1,107 @@
+"""Training and validation data from the replay store: a spatial split by region, and a sample stream.
+
+The split is by region key (METHOD.md 13: evaluation regions stay disjoint from training), decided
+by a hash of the key so it never changes as the store grows. Batches mix samples that are new
+since the last round with samples drawn uniformly from all history: the replay is what guards the
+model against forgetting the places it learned first.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from learner.config import LearnerConfig
+from learner.labels import Example, LabelMaker
+from learner.train import Batch, collate
+from replay.store import ReplayReader
+
+log = logging.getLogger(__name__)
+
+Key = tuple[str, int]  # (robot_id, seq)
+
+
+def region_score(region: str) -> float:
+    """A stable pseudo-random number in [0, 1) per region key (the split never moves as the store grows)."""
+    return int.from_bytes(hashlib.sha256(region.encode()).digest()[:8], "big") / 2**64
+
+
+def split_keys(reader: ReplayReader, share: float) -> tuple[list[Key], list[Key]]:
+    """(train keys, validation keys) of every stored sample, split by region (METHOD.md 13).
+
+    Regions scoring below `share` are held out, except that training always keeps at least one
+    region (the highest-scoring), so a robot that has seen one region can still learn.
+    """
+    regions = sorted(reader.state().regions, key=region_score)
+    held = [r for r in regions if region_score(r) < share]
+    if len(held) == len(regions):
+        held = held[:-1]
+    train: list[Key] = []
+    val: list[Key] = []
+    for region in regions:
+        (val if region in held else train).extend(reader.region_keys(region))
+    return train, val
+
+
+class SampleStream(IterableDataset):
+    """Endless augmented training examples: `new_share` from `new`, the rest uniformly from `old`.
+
+    Each DataLoader worker opens its own read-only LMDB handle (LIBRARIES.md 3) and its own RNG.
+    """
+
+    def __init__(self, path: Path, new: Sequence[Key], old: Sequence[Key], cfg: LearnerConfig, seed: int) -> None:
+        self._path, self._new, self._old = Path(path), list(new), list(old)
+        self._cfg, self._seed = cfg, seed
+
+    def __iter__(self) -> Iterator[Example]:
+        info = get_worker_info()
+        rng = np.random.default_rng([self._seed, info.id if info else 0])
+        reader = ReplayReader(self._path)
+        maker = LabelMaker(self._cfg.labels, self._cfg.augment, train=True)
+        try:
+            while True:
+                pool = self._new if self._new and rng.random() < self._cfg.new_share else self._old
+                try:
+                    sample = reader.load(*pool[int(rng.integers(len(pool)))])
+                except KeyError:  # evicted since the round was planned
+                    continue
+                yield maker.make(sample, rng)
+        finally:
+            reader.close()
+
+
+def training_batches(path: Path, new: Sequence[Key], old: Sequence[Key], cfg: LearnerConfig,
+                     seed: int) -> Iterator[Batch]:
+    """Batches of `cfg.optim.batch_size` from a SampleStream, loaded by `cfg.loader_workers` processes."""
+    loader = DataLoader(SampleStream(path, new, old, cfg, seed), batch_size=cfg.optim.batch_size,
+                        num_workers=cfg.loader_workers, collate_fn=collate, worker_init_fn=_one_thread,
+                        persistent_workers=False, prefetch_factor=4 if cfg.loader_workers else None,
+                        # a forked child cannot reopen an LMDB path its parent has open (LIBRARIES.md 3)
+                        multiprocessing_context="forkserver" if cfg.loader_workers else None)
+    return iter(loader)
+
+
+def validation_examples(reader: ReplayReader, keys: Sequence[Key], cfg: LearnerConfig) -> list[Example]:
+    """A fixed, evenly spread subset of the held-out samples, unaugmented (METHOD.md 8: never augment evaluation)."""
+    if not keys:
+        return []
+    pick = np.unique(np.linspace(0, len(keys) - 1, min(len(keys), cfg.val_max_samples)).round().astype(int))
+    maker = LabelMaker(cfg.labels, cfg.augment, train=False, crop="present")
+    rng = np.random.default_rng(0)
+    out = []
+    for i in pick:
+        try:
+            out.append(maker.make(reader.load(*keys[i]), rng))
+        except KeyError:
+            continue
+    return out
+
+
+def _one_thread(_worker_id: int) -> None:
+    torch.set_num_threads(1)  # workers share the cores with the trainer and the agent (LIBRARIES.md 7)

@@ -1,0 +1,107 @@
+"""The learner daemon end to end: a real replay from a short sim drive, real zenoh, real weights files."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from learner.validate import passes_gate
+from learner.weights import WeightsDir
+from replay.bus import zenoh_config
+from replay.config import BusConfig
+from replay.errors import WeightsError
+from replay.schema import MODEL_ANNOUNCE
+from tests.support import private_bus_toml
+
+LEARNER = [sys.executable, "-m", "learner.cli"]
+SMALL = """
+[learner]
+min_train_samples = 4
+val_max_samples = 4
+loader_workers = {workers}
+
+[learner.optim]
+batch_size = 2
+"""
+
+
+def _config(tmp_path, workers: int = 1) -> tuple:
+    bus = private_bus_toml()
+    path = tmp_path / "learner.toml"
+    path.write_text(SMALL.format(workers=workers) + "\n" + bus)
+    return path, bus.split('"')[1]
+
+
+@pytest.mark.timeout(600)
+def test_a_round_publishes_and_the_next_round_continues_from_it(sim_run, tmp_path) -> None:
+    config, endpoint = _config(tmp_path)
+    conf = zenoh_config(BusConfig(hub_endpoint=endpoint), listen=[endpoint], connect=[])
+    with zenoh.open(conf) as session:  # the test is the hub; the learner connects to it
+        announcements = session.declare_subscriber(MODEL_ANNOUNCE)
+        out = tmp_path / "learner"
+        cmd = [*LEARNER, "--replay", str(sim_run / "replay"), "--config", str(config), "--out", str(out),
+               "--steps", "2", "--exit"]
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        deadline = time.monotonic() + 10
+        while (smp := announcements.try_recv()) is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert smp is not None, "no announcement on dslp/model/announce"
+        announced = json.loads(smp.payload.to_string())
+    weights = WeightsDir(out / "weights")
+    first = weights.manifest(1)
+    assert announced["version"] == 1 and announced["sha256"] == first.sha256 and first.parent is None
+    assert first.step == 2 and {"loss", "nll_slp", "nll_dp", "dir_acc"} <= first.metrics.keys()
+    weights.load(1)  # verifies hash, shapes, strict load, probe
+    # a second run resumes from v1 (weights, step and optimiser state) and publishes v2 with parent 1
+    cmd = [*LEARNER, "--replay", str(sim_run / "replay"), "--config", str(config), "--out", str(out),
+           "--steps", "2", "--exit", "--no-bus"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    second = weights.manifest(2)
+    assert second.parent == 1 and second.step == 4
+    rounds = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["published"] for r in rounds] == [1, 2] and rounds[1]["live_val"]["loss"] > 0
+    # a tampered weights file is refused with a clear error, the manifest's version stays unloadable
+    tampered = tmp_path / "tampered"
+    shutil.copytree(out / "weights", tampered)
+    blob = bytearray((tampered / "v000002.safetensors").read_bytes())
+    blob[-10] ^= 0xFF
+    (tampered / "v000002.safetensors").write_bytes(bytes(blob))
+    with pytest.raises(WeightsError, match="corrupt or was changed"):
+        WeightsDir(tampered).load(2)
+
+
+@pytest.mark.timeout(600)
+def test_two_cpu_ranks_train_with_ddp(sim_run, tmp_path) -> None:
+    config, _ = _config(tmp_path, workers=0)
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port",
+           str(_free_port()), "-m", "learner.cli", "--replay", str(sim_run / "replay"), "--config", str(config),
+           "--out", str(out), "--steps", "2", "--exit", "--no-bus"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    manifest = WeightsDir(out / "weights").manifest(1)
+    assert manifest.step == 2 and WeightsDir(out / "weights").versions() == [1]
+
+
+def test_the_gate_refuses_a_regression_beyond_tolerance() -> None:
+    assert passes_gate({"loss": 1.0}, None, 0.02)
+    assert passes_gate({"loss": 1.01}, {"loss": 1.0}, 0.02)
+    assert not passes_gate({"loss": 1.03}, {"loss": 1.0}, 0.02)
+    assert passes_gate({}, {"loss": 1.0}, 0.02)  # no held-out region yet: nothing to compare
+    assert np.isfinite(1.0)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
