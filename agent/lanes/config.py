@@ -34,9 +34,12 @@ class LaneGraphConfig(Section):
     tangent_handles: int = Field(
         16, ge=0
     )  # ours: a x b grid of DP-tangent cubic candidates per pair; 0 = off
+    coarse_keep: int = Field(16, ge=1)  # ours: per pair and family, the coarse best that get the exact S
     refine_sigmas_m: tuple[float, ...] = (1.0, 0.3)  # ours: perturbation rounds around each winner
     refine_samples: int = Field(64, ge=1)  # perturbations per round and pair
     max_nll_per_m: float = Field(1.5, gt=0)  # tau_m, METHOD.md 9 (b)
+    support_half_bins: int = Field(1, ge=0)  # ours: the DP supports a heading with mass in +-this many bins
+    max_unsupported_m: float = Field(1.0, ge=0)  # ours: longest stretch of a kept path without that support
     split_distance_m: float = Field(1.0, gt=0)
     split_angle_deg: float = Field(30.0, gt=0, le=180)
     u_turn_angle_deg: float = Field(150.0, gt=90, le=180)

@@ -28,13 +28,22 @@ class BorderPoints:
 
 
 def search_fields(slp: np.ndarray, dp: np.ndarray, factor: int) -> tuple[np.ndarray, np.ndarray]:
-    """SLP bilinear and DP nearest-neighbour per bin (renormalised) on the search grid (METHOD.md 9)."""
+    """SLP bilinear and DP nearest-neighbour per bin on the search grid (METHOD.md 9).
+
+    The DP is a strided view, not yet renormalised: the direction tests renormalise the few cells
+    they read (`_in_out`).
+    """
     if factor == 1:
         return slp, dp
     n = slp.shape[0] // factor
-    slp_s = cv2.resize(slp, (n, n), interpolation=cv2.INTER_LINEAR)
-    dp_s = dp[:, ::factor, ::factor]
-    return slp_s, dp_s / np.maximum(dp_s.sum(axis=0, keepdims=True), 1e-12)
+    return cv2.resize(slp, (n, n), interpolation=cv2.INTER_LINEAR), dp[:, ::factor, ::factor]
+
+
+def _in_out(w: np.ndarray, outward: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(p_in, p_out) of DP columns w (M, ...) renormalised to a pmf, `outward` (M, ...) bool."""
+    out, total = (w * outward).sum(axis=0), w.sum(axis=0)
+    safe = np.maximum(total, 1e-12)
+    return (total - out) / safe, out / safe
 
 
 def direction_flags(
@@ -53,8 +62,7 @@ def direction_flags(
     centres = bin_centres(dp_s.shape[0])
     for side, sl in sides.items():
         outward = np.cos(centres - _NORMALS_RAD[side]) > 0  # an exact half-plane with our bin centres
-        p_out = np.tensordot(outward.astype(dp_s.dtype), dp_s[(slice(None), *sl)], axes=1)
-        p_in = dp_s[(slice(None), *sl)].sum(axis=0) - p_out
+        p_in, p_out = _in_out(dp_s[(slice(None), *sl)], outward[:, None, None])
         seen = slp_s[sl] > 0
         exit_[sl] |= seen & (p_out > min_mass)  # corner cells belong to both strips
         entry[sl] |= seen & (p_in > min_mass)
@@ -74,9 +82,7 @@ def evidence_flags(
     r, c = np.nonzero(border)
     normal = np.arctan2(-(rows[r, c] - r), cols[r, c] - c)
     outward = np.cos(bin_centres(dp_s.shape[0])[:, None] - normal[None, :]) > 0  # (M, K)
-    w = dp_s[:, r, c]
-    p_out = (w * outward).sum(axis=0)
-    p_in = w.sum(axis=0) - p_out
+    p_in, p_out = _in_out(dp_s[:, r, c], outward)
     entry, exit_ = np.zeros_like(border), np.zeros_like(border)
     seen = slp_s[r, c] > 0
     exit_[r, c], entry[r, c] = seen & (p_out > min_mass), seen & (p_in > min_mass)

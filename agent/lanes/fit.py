@@ -11,6 +11,7 @@ from agent.lanes.entries import BorderPoints, find_border_points
 from agent.lanes.graph import LaneGraph, LanePath, resample
 from agent.lanes.paths import FieldCosts, PathSearch, cubic, resample_equal_arc, score_points
 from agent.lanes.raster import Grid, bin_centres, metric_to_pixel, pixel_heading, pixel_to_metric
+from agent.lanes.support import unsupported_m
 from agent.lanes.topology import build_topology
 
 log = logging.getLogger(__name__)
@@ -37,7 +38,7 @@ class LaneGraphFitter:
         border = find_border_points(slp_f, dp, self.cfg, self._px, known)
         border = _snap(border, slp_f, self._px.search_factor)
         paths = self._best_paths(border, dp, costs)
-        nodes, edges = build_topology(paths, self.cfg, lambda xy: self._score(xy, costs), self._to_pixel)
+        nodes, edges = build_topology(paths, self.cfg, lambda xys: self._score(xys, costs), self._to_pixel)
         return LaneGraph(grid=self.grid, nodes=nodes, edges=edges, paths=tuple(paths))
 
     def _costs(self, slp: np.ndarray, dp: np.ndarray, feasible: np.ndarray) -> FieldCosts:
@@ -52,39 +53,50 @@ class LaneGraphFitter:
         dp = np.ascontiguousarray(dp, dtype=np.float32)
         return FieldCosts(masked.ravel(), dp.ravel(), feasible.ravel(), n, dp.shape[0])
 
-    def _score(self, xy_m: np.ndarray, costs: FieldCosts) -> tuple[float, float]:
-        """(S, length m) of one sample-frame polyline, scored like a path (METHOD.md 9, Path score)."""
-        rc = np.clip(self._to_pixel(xy_m), 0, self.grid.size_px - 1).astype(np.float32)
+    def _score(self, polylines_m: list[np.ndarray], costs: FieldCosts) -> tuple[np.ndarray, np.ndarray]:
+        """(S, length m) of sample-frame polylines, each scored like a path (METHOD.md 9, Path score).
+
+        They are padded to one length by repeating their last vertex, which adds no length.
+        """
+        if not polylines_m:
+            return np.zeros(0), np.zeros(0)
+        t = max(len(p) for p in polylines_m)
+        rc = np.stack([np.concatenate([p, np.repeat(p[-1:], t - len(p), axis=0)]) for p in polylines_m])
+        rc = np.clip(self._to_pixel(rc), 0, self.grid.size_px - 1).astype(np.float32)
         res, step = self.grid.resolution_m, self.cfg.resample_step_m
-        qr, qc, valid, length_px = resample_equal_arc(rc[None, :, 0], rc[None, :, 1], res, step)
-        return float(score_points(qr, qc, valid, costs)[0]), float(length_px[0] * res)
+        qr, qc, valid, length_px = resample_equal_arc(rc[..., 0], rc[..., 1], res, step)
+        return score_points(qr, qc, valid, costs), length_px * res
 
     def _to_pixel(self, xy_m: np.ndarray) -> np.ndarray:
         """Sample-frame metres -> (row, col) on this fitter's grid."""
         return metric_to_pixel(xy_m, self.grid)
 
     def _best_paths(self, border: BorderPoints, dp: np.ndarray, costs: FieldCosts) -> list[LanePath]:
-        """Pair entries and exits, search, then reject by S-bar and drop u-turns (METHOD.md 9 (b))."""
+        """Pair entries and exits, search, then reject by S-bar, u-turns and direction support (METHOD.md 9 (b))."""
         ei, xi = np.meshgrid(
             np.arange(len(border.entries_rc)), np.arange(len(border.exits_rc)), indexing="ij"
         )
         ei, xi = ei.ravel(), xi.ravel()
         p0, p3 = border.entries_rc[ei], border.exits_rc[xi]
         far = np.linalg.norm(p0 - p3, axis=1) >= self._px.pair_distance_px  # the reference's only pruning
-        ei, xi, p0, p3 = ei[far], xi[far], p0[far], p3[far]
         u0, u3 = _dp_heading(dp, p0, inward=True), _dp_heading(dp, p3, inward=False)
+        # ours: a pair in and out through one side with opposite DP headings is a u-turn whatever the path
+        pair = far & ~self._u_turns(p0, p3, u0, u3)
+        ei, xi, p0, p3, u0, u3 = ei[pair], xi[pair], p0[pair], p3[pair], u0[pair], u3[pair]
         found = self._search.search(p0, p3, u0, u3, costs)
-        keep = np.isfinite(found.nll) & (found.nll <= self.cfg.max_nll_per_m * found.length_m)
-        paths = []
-        for k in np.flatnonzero(keep):
-            dense = cubic(found.controls_rc[k], np.linspace(0, 1, 4 * self.cfg.bezier_steps))
-            if self._is_u_turn(dense):
-                continue
-            xy = resample(pixel_to_metric(dense, self.grid), self.cfg.edge_step_m)
-            paths.append(LanePath(int(ei[k]), int(xi[k]), xy, float(found.nll[k]), float(found.length_m[k])))
+        keep = np.flatnonzero(np.isfinite(found.nll) & (found.nll <= self.cfg.max_nll_per_m * found.length_m))
+        dense = cubic(found.controls_rc[keep], np.linspace(0, 1, 4 * self.cfg.bezier_steps))  # (K, T, 2)
+        turn = self._u_turns(dense[:, 0], dense[:, -1], dense[:, 1] - dense[:, 0], dense[:, -1] - dense[:, -2])
+        gap_m = unsupported_m(dense[:, ::2], dp, self.cfg.support_half_bins, self.grid.resolution_m)  # ~1 px
+        ok = ~turn & (gap_m <= self.cfg.max_unsupported_m)
+        paths = [
+            LanePath(int(ei[k]), int(xi[k]), resample(pixel_to_metric(rc, self.grid), self.cfg.edge_step_m),
+                     float(found.nll[k]), float(found.length_m[k]))
+            for k, rc in zip(keep[ok], dense[ok], strict=True)
+        ]  # fmt: skip
         paths = self._drop_lane_changes(paths)
         log.debug(
-            "%d pairs, %d kept after S-bar <= %.2f, u-turns and lane changes",
+            "%d pairs, %d kept after S-bar <= %.2f, u-turns, direction support and lane changes",
             len(ei),
             len(paths),
             self.cfg.max_nll_per_m,
@@ -106,13 +118,14 @@ class LaneGraphFitter:
                 kept.append(i)
         return [paths[i] for i in sorted(kept)]
 
-    def _is_u_turn(self, rc: np.ndarray) -> bool:
-        """A path that leaves through the border side it came in by, heading back (neighbouring lanes)."""
-        n = self.grid.size_px
-        sides = [np.argmin([p[0], n - 1 - p[0], p[1], n - 1 - p[1]]) for p in (rc[0], rc[-1])]
-        h0, h1 = pixel_heading(rc[1] - rc[0]), pixel_heading(rc[-1] - rc[-2])
-        turn = np.abs(np.angle(np.exp(1j * (h1 - h0))))
-        return bool(sides[0] == sides[1] and turn > np.radians(self.cfg.u_turn_angle_deg))
+    def _u_turns(self, a: np.ndarray, b: np.ndarray, ha: np.ndarray, hb: np.ndarray) -> np.ndarray:
+        """(K,) paths from a to b (K, 2 px) with end headings ha, hb (K, 2 px) that leave through the
+        border side they came in by, turning back (u-turns between neighbouring lanes)."""
+        n = self.grid.size_px - 1
+        side_a = np.argmin([a[:, 0], n - a[:, 0], a[:, 1], n - a[:, 1]], axis=0)
+        side_b = np.argmin([b[:, 0], n - b[:, 0], b[:, 1], n - b[:, 1]], axis=0)
+        cos = (ha * hb).sum(1) / np.maximum(np.linalg.norm(ha, axis=1) * np.linalg.norm(hb, axis=1), 1e-12)
+        return (side_a == side_b) & (cos < np.cos(np.radians(self.cfg.u_turn_angle_deg)))
 
 
 def _close(a: np.ndarray, b: np.ndarray, dist_m: float) -> bool:

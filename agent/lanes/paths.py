@@ -4,9 +4,11 @@ Candidates per pair: the reference's quadratic Beziers through one seeded set of
 shared by all pairs, plus (ours) cubic Beziers whose end tangents follow the DP at the entry and
 exit, which can follow the L shape of a junction turn. A cascade of feasibility checks on growing
 subsets of the Bezier samples drops most curves cheaply (a necessary condition, so nothing feasible
-is lost); survivors are resampled at equal arc length and scored; the best few per pair are checked
-at <= 1 px spacing in score order until one passes (METHOD.md 9 (a)). Ours: the winner is then
-refined by a few rounds of seeded perturbations of its inner control points.
+is lost). Ours, coarse to fine: on each subset a pair also keeps only its best candidates by a
+coarse score (the path integral of the NLL as a Riemann sum over the samples), so only
+`coarse_keep` per pair and family are resampled at equal arc length and get the exact S. The best
+per pair are checked at <= 1 px spacing in score order until one passes (METHOD.md 9 (a)). Ours:
+the winner is then refined by a few rounds of seeded perturbations of its inner control points.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from agent.lanes.raster import TWO_PI, Grid
 log = logging.getLogger(__name__)
 
 EPS = 1e-24  # inside -log(p + eps) (METHOD.md 9, Path score)
-_FINE_BATCH = 8  # candidates per pair checked at <= 1 px per round
+_FINE_BATCH = 8  # candidates per pair checked at <= 1 px per round, after the best alone
 PointsFn = Callable[[int, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
@@ -84,6 +86,7 @@ class PathSearch:
         h = (np.arange(cfg.tangent_handles) + 1) / max(cfg.tangent_handles, 1)
         self._handles = np.stack(np.meshgrid(h, h, indexing="ij"), axis=-1).reshape(-1, 2)  # (H, 2) a/D, b/D
         self._chunk = max(1, int(cfg.chunk_mib * 2**20 / (cfg.arc_samples * 4 * 12)))
+        self._step_px = np.float32(cfg.resample_step_m / grid.resolution_m)
 
     def search(
         self, p0: np.ndarray, p3: np.ndarray, u0: np.ndarray, u3: np.ndarray, costs: FieldCosts
@@ -98,7 +101,7 @@ class PathSearch:
                 [p0[:, None] + a * d[:, None] * u0[:, None], p3[:, None] - b * d[:, None] * u3[:, None]], 2
             )
             pair = np.repeat(np.arange(len(p0)), len(self._handles))
-            cands.append(self._explicit(p0, p3, pair, inner.reshape(-1, 2, 2), costs))
+            cands.append(self._explicit(p0, p3, pair, inner.reshape(-1, 2, 2), costs, self._cfg.coarse_keep))
         best = self._pick(p0, p3, _concat(cands), costs)
         for sigma_m in self._cfg.refine_sigmas_m:
             best = self._refine(p0, p3, best, sigma_m / self._grid.resolution_m, costs)
@@ -118,13 +121,14 @@ class PathSearch:
             (pr, pc), (cr, cc) = terms[level], self._ctrl[level]
             return pr[pi] + cr[si], pc[pi] + cc[si]
 
-        idx, scores, lengths = self._cascade(len(p0) * n_ctrl, points, costs, inside=True)
+        owner = np.arange(len(p0) * n_ctrl) // n_ctrl
+        idx, scores, lengths = self._cascade(owner, points, costs, self._cfg.coarse_keep, inside=True)
         pi, c = idx // n_ctrl, self.control_rc[idx % n_ctrl]
         inner = quadratic_as_cubic(p0[pi], c, p3[pi])[:, 1:3]
         return pi, inner, scores, lengths
 
     def _explicit(
-        self, p0, p3, pair: np.ndarray, inner: np.ndarray, costs: FieldCosts
+        self, p0, p3, pair: np.ndarray, inner: np.ndarray, costs: FieldCosts, keep: int
     ) -> tuple[np.ndarray, ...]:
         """Cubic candidates given by their inner control points (K, 2, 2), one product per level."""
         ctrl = np.concatenate([p0[pair][:, None], inner, p3[pair][:, None]], axis=1).astype(np.float32)
@@ -132,28 +136,42 @@ class PathSearch:
         def points(level: int, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             return ctrl[idx, :, 0] @ self._basis[level], ctrl[idx, :, 1] @ self._basis[level]
 
-        idx, scores, lengths = self._cascade(len(pair), points, costs)
+        idx, scores, lengths = self._cascade(pair, points, costs, keep)
         return pair[idx], inner[idx], scores, lengths
 
     def _cascade(
-        self, n: int, points: PointsFn, costs: FieldCosts, *, inside: bool = False
+        self, owner: np.ndarray, points: PointsFn, costs: FieldCosts, keep: int, *, inside: bool = False
     ) -> tuple[np.ndarray, ...]:
-        """Indices of candidates feasible on every t subset, with S and length (m) from the last.
+        """Indices of the candidates (pair `owner` (K,)) feasible on every t subset, with S and length (m).
 
-        `inside`: every point is known to lie in the frame (quadratics: the convex hull property).
+        Ours, coarse to fine: after each subset but the last, a pair keeps only its best candidates
+        by the coarse score on that subset, `keep` before the last subset and 4x as many per
+        coarser one; only those reach the exact S. `inside`: every point is known to lie in the
+        frame (quadratics: the convex hull property).
         """
-        idx, scores, lengths = np.arange(n), np.empty(0), np.empty(0)
-        for level in range(len(self._t)):
-            last = level == len(self._t) - 1
-            keep, s, ln = np.empty(len(idx), bool), np.empty(len(idx)), np.empty(len(idx))
-            for lo in range(0, len(idx), self._chunk):
-                sl = slice(lo, lo + self._chunk)
+        feasible = _in_f if inside else _all_feasible
+        idx, last = np.arange(len(owner)), len(self._t) - 1
+        for level in range(last):
+            level_keep = keep * 4 ** (last - 1 - level)
+            rank = level_keep < np.bincount(owner[idx]).max(initial=0)
+            ok, coarse = np.empty(len(idx), bool), np.empty(len(idx), np.float32)
+            for sl in self._chunks(len(idx)):
                 r, c = points(level, idx[sl])
-                ok = keep[sl] = _in_f(r, c, costs) if inside else _all_feasible(r, c, costs)
-                if last:
-                    s[sl][ok], ln[sl][ok] = self._score(r[ok], c[ok], costs)
-            idx, scores, lengths = idx[keep], s[keep], ln[keep]
-        return idx, scores, lengths
+                good = ok[sl] = feasible(r, c, costs)
+                if rank:
+                    coarse[sl][good] = coarse_score(r[good], c[good], costs, self._step_px)
+            idx = idx[ok]
+            if rank:
+                idx = idx[_best_per_group(owner[idx], coarse[ok], level_keep)]
+        ok, scores, lengths = np.empty(len(idx), bool), np.empty(len(idx)), np.empty(len(idx))
+        for sl in self._chunks(len(idx)):
+            r, c = points(last, idx[sl])
+            good = ok[sl] = feasible(r, c, costs)
+            scores[sl][good], lengths[sl][good] = self._score(r[good], c[good], costs)
+        return idx[ok], scores[ok], lengths[ok]
+
+    def _chunks(self, n: int) -> list[slice]:
+        return [slice(lo, lo + self._chunk) for lo in range(0, n, self._chunk)]
 
     def _score(self, r: np.ndarray, c: np.ndarray, costs: FieldCosts) -> tuple[np.ndarray, np.ndarray]:
         """S and length (m) of (K, T) Bezier samples resampled at equal arc length (METHOD.md 9)."""
@@ -166,10 +184,15 @@ class PathSearch:
         """One round of seeded perturbations of each winner's inner control points; never worse."""
         has = np.flatnonzero(np.isfinite(best.nll))
         inner = best.controls_rc[has][:, None, 1:3] + sigma_px * self._jitter[None]
-        inner = np.concatenate([best.controls_rc[has][:, None, 1:3], inner], axis=1).reshape(-1, 2, 2)
-        inner = np.clip(inner, 0, self._grid.size_px - 1)
-        pair = np.repeat(has, self._jitter.shape[0] + 1)
-        return self._pick(p0, p3, self._explicit(p0, p3, pair, inner, costs), costs)
+        inner = np.clip(inner.reshape(-1, 2, 2), 0, self._grid.size_px - 1)
+        pair = np.repeat(has, self._jitter.shape[0])
+        moved = self._pick(p0, p3, self._explicit(p0, p3, pair, inner, costs, self._cfg.coarse_keep), costs)
+        better = moved.nll < best.nll
+        return PairPaths(
+            controls_rc=np.where(better[:, None, None], moved.controls_rc, best.controls_rc),
+            nll=np.where(better, moved.nll, best.nll),
+            length_m=np.where(better, moved.length_m, best.length_m),
+        )
 
     def _pick(self, p0, p3, cands: tuple[np.ndarray, ...], costs: FieldCosts) -> PairPaths:
         """Walk each pair's candidates in score order until one is feasible at <= 1 px spacing."""
@@ -181,18 +204,20 @@ class PathSearch:
         first = np.searchsorted(pair, np.arange(n_pairs))
         count = np.searchsorted(pair, np.arange(n_pairs), side="right") - first
         best = np.full(n_pairs, -1)
-        for rank in range(0, int(count.max(initial=0)), _FINE_BATCH):
+        rank, batch = 0, 1  # the best usually passes: try it alone, then the next ones in batches
+        while rank < count.max(initial=0):
             todo = np.flatnonzero((best < 0) & (count > rank))
             if len(todo) == 0:
                 break
-            offs = np.arange(rank, rank + _FINE_BATCH)
-            owner = np.repeat(todo, _FINE_BATCH)
+            offs = np.arange(rank, rank + batch)
+            owner = np.repeat(todo, batch)
             sel = np.tile(offs, len(todo)) < count[owner]
             owner, idx = owner[sel], (first[owner] + np.tile(offs, len(todo)))[sel]
             ctrl = np.concatenate([p0[owner][:, None], inner[idx], p3[owner][:, None]], axis=1)
             ok = _fine_feasible(ctrl, costs)
             for o, i in zip(owner[ok][::-1], idx[ok][::-1], strict=True):  # lowest S wins per pair
                 best[o] = i
+            rank, batch = rank + batch, _FINE_BATCH
         has = best >= 0
         controls = np.full((n_pairs, 4, 2), np.nan)
         nll, length = np.full(n_pairs, np.inf), np.zeros(n_pairs)
@@ -206,12 +231,20 @@ def _concat(cands: list[tuple[np.ndarray, ...]]) -> tuple[np.ndarray, ...]:
 
 
 def _fine_feasible(ctrl: np.ndarray, costs: FieldCosts) -> np.ndarray:
-    """Feasibility of (K, 4, 2) cubics at <= 1 px spacing: |B'(t)| <= 3 max |P_i+1 - P_i| px per unit t."""
+    """Feasibility of (K, 4, 2) cubics at <= 1 px spacing: |B'(t)| <= 3 max |P_i+1 - P_i| px per unit t.
+
+    Each curve gets its own number of samples; all samples go through one flat gather.
+    """
     if len(ctrl) == 0:
         return np.zeros(0, dtype=bool)
-    speed = 3 * np.linalg.norm(np.diff(ctrl, axis=1), axis=2).max()
-    pts = cubic(ctrl, np.linspace(0.0, 1.0, int(np.ceil(speed)) + 2))
-    return _all_feasible(pts[..., 0], pts[..., 1], costs)
+    steps = np.ceil(3 * np.linalg.norm(np.diff(ctrl, axis=1), axis=2).max(axis=1)).astype(np.int64) + 2
+    owner = np.repeat(np.arange(len(ctrl)), steps)
+    start = np.cumsum(steps) - steps
+    t = (np.arange(len(owner)) - start[owner]) / (steps[owner] - 1)
+    basis = np.stack([(1 - t) ** 3, 3 * t * (1 - t) ** 2, 3 * t**2 * (1 - t), t**3], axis=1)  # (S, 4)
+    pts = np.einsum("sk,skd->sd", basis, ctrl[owner])
+    ok = _all_feasible(pts[:, 0:1], pts[:, 1:2], costs)
+    return np.logical_and.reduceat(ok, start)
 
 
 def _cells(r: np.ndarray, c: np.ndarray, n: int) -> np.ndarray:
@@ -229,6 +262,33 @@ def _all_feasible(r: np.ndarray, c: np.ndarray, costs: FieldCosts) -> np.ndarray
     inside = ((r > -0.5) & (r < costs.n - 0.5) & (c > -0.5) & (c < costs.n - 0.5)).all(axis=-1)
     cells = _cells(np.clip(r, 0, costs.n - 1), np.clip(c, 0, costs.n - 1), costs.n)
     return inside & costs.feasible[cells].all(axis=-1)
+
+
+def coarse_score(r: np.ndarray, c: np.ndarray, costs: FieldCosts, step_px: float) -> np.ndarray:
+    """(K,) float32 estimate of S from (K, T) Bezier samples: the path integral of the per-point NLL
+    as a Riemann sum over the samples, one score point per `step_px` of length (ours, coarse to fine)."""
+    dr, dc = np.diff(r, axis=1), np.diff(c, axis=1)
+    weight = np.sqrt(dr * dr + dc * dc) * (1 / step_px)  # score points per segment
+    cell = _cells(r[:, :-1], c[:, :-1], costs.n)
+    p = costs.slp[cell] * costs.dp[_bin_of(dr, dc, costs.bins) * (costs.n * costs.n) + cell]
+    return -(weight * np.log(p + np.float32(EPS))).sum(axis=1)
+
+
+def _bin_of(d_row: np.ndarray, d_col: np.ndarray, bins: int) -> np.ndarray:
+    """int32 bin b(theta) of pixel increments (METHOD.md 4): floor(theta / Delta + M), less M past M."""
+    b = (np.arctan2(-d_row, d_col) * np.float32(bins / TWO_PI) + np.float32(bins)).astype(np.int32)
+    return np.where(b >= bins, b - bins, b)
+
+
+def _best_per_group(group: np.ndarray, score: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the (at most) k lowest scores of every group, in ascending index order."""
+    if len(group) == 0:
+        return np.zeros(0, np.int64)
+    key = score.astype(np.float64)
+    order = np.argsort(key + group * (key.max() - key.min() + 1.0))  # by group, then score
+    g = group[order]
+    first = np.searchsorted(g, g)  # start of each element's group in the sorted order
+    return np.sort(order[np.arange(len(g)) - first < k])
 
 
 def resample_equal_arc(
@@ -270,8 +330,7 @@ def score_points(qr: np.ndarray, qc: np.ndarray, valid: np.ndarray, costs: Field
     srt = np.sort(flat, axis=1)
     unique = (srt >= 0) & np.concatenate([np.ones_like(srt[:, :1], bool), srt[:, 1:] != srt[:, :-1]], axis=1)
     slp_nll = np.where(unique, -np.log(costs.slp[np.maximum(srt, 0)] + np.float32(EPS)), 0.0).sum(1)
-    theta = np.arctan2(-np.diff(qr, axis=1), np.diff(qc, axis=1))  # heading of p_i -> p_i+1, (-pi, pi]
-    bins = (np.floor(theta * (costs.bins / TWO_PI)).astype(np.int32)) % costs.bins
+    bins = _bin_of(np.diff(qr, axis=1), np.diff(qc, axis=1), costs.bins)  # heading of p_i -> p_i+1
     w = costs.dp[bins * (costs.n * costs.n) + np.maximum(flat[:, :-1], 0)]
     dp_nll = np.where(valid[:, 1:], -np.log(w + np.float32(EPS)), 0.0).sum(1)
     return slp_nll.astype(np.float64) + dp_nll

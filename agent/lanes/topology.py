@@ -21,35 +21,38 @@ from agent.lanes.graph import LaneEdge, LaneNode, LanePath, arc_lengths, cut, re
 
 log = logging.getLogger(__name__)
 
-EdgeScore = Callable[[np.ndarray], tuple[float, float]]  # (K, 2) metres -> (S, length m)
+EdgeScores = Callable[[list[np.ndarray]], tuple[np.ndarray, np.ndarray]]  # (K_i, 2) metres -> S, length m
 ToPixel = Callable[[np.ndarray], np.ndarray]
 
 
 @dataclass
 class _Builder:
     cfg: LaneGraphConfig
-    score: EdgeScore
     to_pixel: ToPixel
     nodes: list[LaneNode] = field(default_factory=list)
-    edges: list[LaneEdge] = field(default_factory=list)
+    edges: list[tuple[int, int, np.ndarray]] = field(default_factory=list)  # src, dst, (K, 2) metres
 
     def node(self, kind: str, xy: np.ndarray) -> int:
         self.nodes.append(LaneNode(len(self.nodes), kind, xy.copy(), self.to_pixel(xy[None])[0]))
         return len(self.nodes) - 1
 
     def edge(self, src: int, dst: int, xy: np.ndarray) -> None:
-        xy = np.vstack([self.nodes[src].xy_m, xy[1:-1], self.nodes[dst].xy_m])
-        nll, length = self.score(xy)
-        self.edges.append(
-            LaneEdge(len(self.edges), src, dst, xy, self.to_pixel(xy), length, nll, nll / max(length, 1e-9))
+        self.edges.append((src, dst, np.vstack([self.nodes[src].xy_m, xy[1:-1], self.nodes[dst].xy_m])))
+
+    def scored_edges(self, score: EdgeScores) -> tuple[LaneEdge, ...]:
+        """The edges, all scored in one call."""
+        nll, length = score([xy for _, _, xy in self.edges])
+        return tuple(
+            LaneEdge(i, src, dst, xy, self.to_pixel(xy), float(ln), float(s), float(s / max(ln, 1e-9)))
+            for i, ((src, dst, xy), s, ln) in enumerate(zip(self.edges, nll, length, strict=True))
         )
 
 
 def build_topology(
-    paths: list[LanePath], cfg: LaneGraphConfig, score: EdgeScore, to_pixel: ToPixel
+    paths: list[LanePath], cfg: LaneGraphConfig, score: EdgeScores, to_pixel: ToPixel
 ) -> tuple[tuple[LaneNode, ...], tuple[LaneEdge, ...]]:
     """Nodes and edges of the kept paths; every path becomes a chain entry -> splits -> merges -> exit."""
-    b = _Builder(cfg, score, to_pixel)
+    b = _Builder(cfg, to_pixel)
     step = cfg.edge_step_m
     fwd = [resample(p.xy_m, step) for p in paths]
     bwd = [resample(p.xy_m[::-1], step) for p in paths]
@@ -70,7 +73,7 @@ def build_topology(
         s0, s1 = start_idx[i] * step, length[i] - end_idx[i] * step
         b.edge(start_node[i], end_node[i], cut(p.xy_m, s0, max(s1, s0 + 1e-6)))
     log.debug("topology: %d paths -> %d nodes, %d edges", len(paths), len(b.nodes), len(b.edges))
-    return tuple(b.nodes), tuple(b.edges)
+    return tuple(b.nodes), b.scored_edges(score)
 
 
 def shared_prefix(a: np.ndarray, b: np.ndarray, max_dist: float, max_angle_rad: float) -> int:
