@@ -76,16 +76,23 @@ def build_topology(
     return tuple(b.nodes), b.scored_edges(score)
 
 
-def shared_prefix(a: np.ndarray, b: np.ndarray, max_dist: float, max_angle_rad: float) -> int:
-    """Index of the last point up to which resampled polylines a, b stay together (0 = only the start)."""
-    m = min(len(a), len(b)) - 1
-    if m < 1:
-        return 0
-    da, db = np.diff(a[: m + 1], axis=0), np.diff(b[: m + 1], axis=0)
-    cos = (da * db).sum(1) / np.maximum(np.linalg.norm(da, axis=1) * np.linalg.norm(db, axis=1), 1e-12)
-    ok = (np.linalg.norm(a[:m] - b[:m], axis=1) < max_dist) & (cos > np.cos(max_angle_rad))
-    bad = np.flatnonzero(~ok)
-    return int(bad[0] - 1) if len(bad) else m - 1
+def shared_prefixes(lines: list[np.ndarray], max_dist: float, max_angle_rad: float) -> np.ndarray:
+    """(k, k) int: index of the last point up to which resampled polylines u, v stay together.
+
+    Together means closer than `max_dist` with segment headings within `max_angle_rad`; 0 means
+    only the start (and -1 not even that).
+    """
+    n = np.array([len(line) for line in lines])
+    pad = np.full((len(lines), n.max() + 1, 2), np.nan)  # NaN past each end never counts as together
+    for u, line in enumerate(lines):
+        pad[u, : len(line)] = line
+    d = np.diff(pad, axis=1)  # (k, L, 2)
+    norm = np.linalg.norm(d, axis=2)
+    cos = np.einsum("uld,vld->uvl", d, d) / np.maximum(norm[:, None] * norm[None, :], 1e-12)
+    gap = np.linalg.norm(pad[:, None, :-1] - pad[None, :, :-1], axis=3)  # (k, k, L)
+    apart = ~((gap < max_dist) & (cos > np.cos(max_angle_rad)))
+    first = np.argmax(apart, axis=2)  # the NaN padding guarantees one
+    return np.where(np.minimum(n[:, None], n[None, :]) < 2, 0, first - 1)
 
 
 def _grow(b: _Builder, lines, members, cap, root, kind, out_idx, out_node, *, reverse: bool) -> None:
@@ -94,14 +101,11 @@ def _grow(b: _Builder, lines, members, cap, root, kind, out_idx, out_node, *, re
         out_idx[members[0]], out_node[members[0]] = 0, root
         return
     k = len(members)
-    shared = np.zeros((k, k), dtype=int)
-    for u in range(k):
-        for v in range(u + 1, k):
-            i, j = members[u], members[v]
-            s = shared_prefix(lines[i], lines[j], b.cfg.split_distance_m, np.radians(b.cfg.split_angle_deg))
-            if cap is not None:
-                s = min(s, cap[i], cap[j])
-            shared[u, v] = shared[v, u] = s
+    shared = shared_prefixes([lines[i] for i in members], b.cfg.split_distance_m, np.radians(b.cfg.split_angle_deg))
+    if cap is not None:
+        c = cap[members]
+        shared = np.minimum(shared, np.minimum(c[:, None], c[None, :]))
+    np.fill_diagonal(shared, 0)
     top = shared.max() + 1
     condensed = (top - shared)[np.triu_indices(k, 1)].astype(float)
     tree = to_tree(linkage(condensed, method="complete"))
