@@ -1,8 +1,8 @@
-"""Benchmark: lane graph fit time per 256^2 field on four-way intersections (median, p95).
+"""Benchmark: lane graph fit time per 256^2 field on every synthetic scene (median, p95), and the lane map.
 
 Also times a reference-style fit on the same field (a Python loop over pairs and control points,
 one curve at a time, as the reference code does) and prints the ratio. Run on an idle machine for
-numbers to quote: `python tools/bench_lanes.py --runs 30`.
+numbers to quote: `PYTHONPATH=. python tools/bench_lanes.py --runs 30` from the repository root.
 """
 
 from __future__ import annotations
@@ -31,14 +31,11 @@ from agent.lanes.raster import Grid, heading_to_bin  # noqa: E402
 
 
 def fields(grid: Grid) -> dict[str, LaneField]:
-    """The benchmark fields: GT fields of four-way junctions, F = the roads or (open) everywhere."""
-    one, two = synthetic.four_way(), synthetic.four_way(lanes_per_dir=2)
-    open_f = gt_field(one, grid)
-    return {
-        "four_way 1 lane/dir": gt_field(one, grid),
-        "four_way 2 lanes/dir": gt_field(two, grid),
-        "four_way 1 lane/dir, F = frame": LaneField(open_f.slp, open_f.dp, np.ones_like(open_f.feasible)),
-    }
+    """The benchmark fields: GT fields of every synthetic scene, plus a four-way with F = the whole frame."""
+    out = {name: gt_field(make(), grid) for name, make in synthetic.SCENES.items()}
+    open_f = out["four_way"]
+    out["four_way, F = frame"] = LaneField(open_f.slp, open_f.dp, np.ones_like(open_f.feasible))
+    return out
 
 
 def time_fit(fitter: LaneGraphFitter, f: LaneField, runs: int) -> np.ndarray:
@@ -86,11 +83,11 @@ def reference_style_fit(f: LaneField, cfg: LaneGraphConfig, grid: Grid) -> tuple
     return time.perf_counter() - t0, pairs
 
 
-def time_lane_map(fitter: LaneGraphFitter, steps: int) -> np.ndarray:
-    """ms per accumulate + update of one new field while driving east along a two-way road, 2 m a step."""
+def time_lane_map(fitter: LaneGraphFitter, steps: int, update_every: int) -> tuple[np.ndarray, np.ndarray]:
+    """ms per accumulate of one new field and per update, driving east along a two-way road 2 m a step."""
     road = synthetic.straight()
     lane_map = LaneMap(LaneMapConfig(), fitter)
-    out = []
+    acc, upd = [], []
     for k in range(steps):
         T = np.eye(4)
         T[:2, :2] = [[0.0, 1.0], [-1.0, 0.0]]  # heading east: the sample frame's y axis is world x
@@ -101,9 +98,12 @@ def time_lane_map(fitter: LaneGraphFitter, steps: int) -> np.ndarray:
         )
         t0 = time.perf_counter()
         lane_map.accumulate(f.slp, f.dp, f.feasible, T)
-        lane_map.update()
-        out.append(time.perf_counter() - t0)
-    return np.array(out[1:]) * 1e3
+        acc.append(time.perf_counter() - t0)
+        if k % update_every == update_every - 1:
+            t0 = time.perf_counter()
+            lane_map.update()
+            upd.append(time.perf_counter() - t0)
+    return np.array(acc[1:]) * 1e3, np.array(upd[1:]) * 1e3
 
 
 def main() -> None:
@@ -120,16 +120,18 @@ def main() -> None:
             f"  {name:32s} median {np.median(ms):6.1f} ms  p95 {np.percentile(ms, 95):6.1f} ms"
             f"  ({len(graph.paths)} paths, {len(graph.edges)} edges)"
         )
-    ms = time_lane_map(fitter, max(4, args.runs // 2))
-    print(
-        f"lane map, one new field + update (frontier tiles refitted): median {np.median(ms):.0f} ms, p95"
-        f" {np.percentile(ms, 95):.0f} ms"
-    )
-    f = fields(grid)["four_way 1 lane/dir"]
+    for every in (1, 5):
+        acc, upd = time_lane_map(fitter, max(6, args.runs // 2) * every, every)
+        print(
+            f"lane map, driving 2 m per field, update every {every} field(s): accumulate median"
+            f" {np.median(acc):.0f} ms (p95 {np.percentile(acc, 95):.0f}), update median {np.median(upd):.0f} ms"
+            f" (p95 {np.percentile(upd, 95):.0f})"
+        )
+    f = fields(grid)["four_way"]
     ref_s, pairs = reference_style_fit(f, cfg, grid)
     ours = np.median(time_fit(fitter, f, max(3, args.runs // 4)))
     print(
-        f"reference-style loop on four_way 1 lane/dir: {ref_s * 1e3:.0f} ms for {pairs} pairs"
+        f"reference-style loop on four_way: {ref_s * 1e3:.0f} ms for {pairs} pairs"
         f" ({ref_s * 1e3 / max(pairs, 1):.0f} ms per pair); ours {ours:.1f} ms,"
         f" {ref_s * 1e3 / ours:.0f}x faster"
     )

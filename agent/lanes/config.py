@@ -68,6 +68,7 @@ class LaneMapConfig(Section):
         1.0, gt=0
     )  # a refitted lane keeps the id of an old one within this mean distance
     refit_change: float = Field(0.05, ge=0)  # a tile is refitted once its fused SLP moved this much
+    refit_area_change: float = Field(0.1, ge=0, le=1)  # ... or once this share of its cells became known
     min_weight: float = Field(0.1, gt=0)  # cells with less accumulated weight count as unseen (not feasible)
 
 

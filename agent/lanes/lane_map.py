@@ -120,11 +120,12 @@ class LaneMap:
         return np.where(known, sums[..., 1] / np.maximum(sums[..., 0], 1e-12), np.nan)
 
     def _changed(self, key: Tile) -> bool:
-        """A tile is refitted when its known area changed or its fused SLP moved by > refit_change."""
+        """A tile is refitted when more than refit_area_change of its cells became known (or unknown)
+        or its fused SLP moved by more than refit_change where it was known before."""
         if key in self._stale or key not in self._fitted:
             return True
         now, then = self._snapshot(key), self._fitted[key]
-        if not np.array_equal(np.isnan(now), np.isnan(then)):
+        if np.mean(np.isnan(now) != np.isnan(then)) > self.cfg.refit_area_change:
             return True
         return bool(np.nanmax(np.abs(now - then), initial=0.0) > self.cfg.refit_change)
 

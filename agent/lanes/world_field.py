@@ -40,7 +40,7 @@ def rotate_bins(dp: np.ndarray, angle_rad: float, axis: int) -> np.ndarray:
     """DP with every heading turned by `angle_rad`: a fractional circular shift of the bin axis."""
     bins = dp.shape[axis]
     shift = (angle_rad % TWO_PI) / (TWO_PI / bins)
-    whole, frac = int(np.floor(shift)), shift - np.floor(shift)
+    whole, frac = int(np.floor(shift)), float(shift - np.floor(shift))  # Python float: keeps the dtype
     return (1 - frac) * np.roll(dp, whole, axis=axis) + frac * np.roll(dp, whole + 1, axis=axis)
 
 
@@ -65,15 +65,12 @@ class WorldField:
         w = np.ones((n, n), np.float32)
         if observed is not None:
             w = np.where(observed, 1.0, self.cfg.unobserved_weight).astype(np.float32)
-        yaw = yaw_of(T_world_sample)
-        dp_w = rotate_bins(np.moveaxis(dp, 0, -1), yaw, axis=-1)  # sample headings -> world headings
-        stack = np.concatenate(
-            [w[..., None], (w * slp)[..., None], (w * feasible)[..., None], w[..., None] * dp_w], -1
-        )
+        dp_w = rotate_bins(np.asarray(dp, np.float32), yaw_of(T_world_sample), axis=0)  # to world headings
+        dp_w *= w
+        # one interleaved (N, N, 3 + M) stack: opencv warps all channels in one pass
+        stack = cv2.merge([w, w * slp.astype(np.float32), w * feasible.astype(np.float32), *dp_w])
         pose = np.eye(4) if T_world_anchor is None else T_world_anchor
-        self._splat(
-            stack.astype(np.float32), self._world_from_sample_px(T_world_sample), anchor, pose, decay=True
-        )
+        self._splat(stack, self._world_from_sample_px(T_world_sample), anchor, pose, decay=True)
 
     def fused(
         self, origin_xy_m: np.ndarray, size_px: int
@@ -94,12 +91,15 @@ class WorldField:
                 if tile is None or a.start >= a.stop or b.start >= b.stop:
                     continue
                 out[a, b] = tile.sums[a.start - r_lo : a.stop - r_lo, b.start - c_lo : b.stop - c_lo]
-        weight = out[..., 0]
-        safe = np.maximum(weight, 1e-12)
-        slp, feas = out[..., 1] / safe, out[..., 2] / safe
-        dp = np.where(weight[..., None] > 0, out[..., 3:] / safe[..., None], 1.0 / self.bins)
+        planes = cv2.transpose(out.reshape(size_px * size_px, -1)).reshape(-1, size_px, size_px)  # channels first
+        weight = planes[0]
+        inv = np.where(weight > 0, 1.0 / np.maximum(weight, 1e-12), 0.0).astype(np.float32)
+        slp, feas = planes[1] * inv, planes[2] * inv
+        dp = planes[3:]
+        dp *= inv
+        dp[:, weight <= 0] = 1.0 / self.bins
         feasible = (weight >= self.cfg.min_weight) & (feas >= 0.5)
-        return slp, np.ascontiguousarray(np.moveaxis(dp, -1, 0)), feasible, weight
+        return slp, dp, feasible, weight
 
     def reanchor(self, T_world_anchor: dict[int, np.ndarray]) -> dict[Tile, np.ndarray]:
         """Move each tile whose anchor got a new pose rigidly with it; returns {old tile: (4, 4) delta}."""
