@@ -13,6 +13,7 @@ from agent.lanes.graph import Lanes
 from agent.lanes.metrics import graph_scores
 from agent.lanes.paths import cubic
 from agent.lanes.raster import Grid, metric_to_pixel
+from agent.lanes.support import unsupported_m
 
 GRID = Grid()
 CFG = LaneGraphConfig()
@@ -128,3 +129,43 @@ def test_the_fast_profile_keeps_the_method() -> None:
     assert len(graph.paths) == 12
     full = gt_field(lanes, GRID)
     assert graph_scores(graph.edge_polylines_m(), lanes.xy_m, full.feasible, GRID).iou > 0.8
+
+
+def test_a_heading_the_dp_does_not_support_is_measured_in_metres() -> None:
+    n = GRID.size_px
+    dp = np.zeros((36, n, n), np.float32)
+    dp[0] = 1.0  # everything flows east (bin 0: 0-10 deg)
+    dp[18, :, 100:110] = 1.0  # ... except columns 100-109, which flow west
+    dp[0, :, 100:110] = 0.0
+    east = np.stack([np.full(256, 128.0), np.arange(256.0)], axis=1)  # row 128, cols 0..255, eastbound
+    got = unsupported_m(np.stack([east, east[::-1]]), dp, 1, GRID.resolution_m)
+    # eastbound: the 10 westward columns less their outer ones, which see an eastward neighbour:
+    # 8 cells (1.6 m); westbound: segments start at cols 255..111 before the westward columns (and
+    # their neighbours 110 and 99) support it: 145 cells
+    assert got[0] == pytest.approx(8 * GRID.resolution_m)
+    assert got[1] == pytest.approx(145 * GRID.resolution_m)
+
+
+def test_spurious_turns_of_a_multi_lane_junction_are_rejected() -> None:
+    # 2 lanes per direction: left turns only from the inner lane, right turns only from the outer
+    # one; an outer-lane left turn can still ride lane lines at a low S-bar, switching at crossings
+    lanes = synthetic.four_way(lanes_per_dir=2)
+    f = gt_field(lanes, GRID)
+    lenient = LaneGraphFitter(CFG.model_copy(update={"max_unsupported_m": 1e3}), GRID).fit(*_arrays(f))
+    spurious = [p for p in lenient.paths if _deviation_from_gt(p.xy_m, lanes) > 1.0]
+    assert len(spurious) == 8 and all(p.nll_per_m < CFG.max_nll_per_m for p in spurious)
+    paths = FITTER.fit(*_arrays(f)).paths
+    assert len(paths) == 16  # 8 straight lanes, 4 left and 4 right turns
+    assert all(_deviation_from_gt(p.xy_m, lanes) < 0.8 for p in paths)  # a quarter of a lane
+
+
+def _deviation_from_gt(xy: np.ndarray, lanes: Lanes) -> float:
+    """Max distance (m) of a path from the nearest GT chain: incoming lane, connection, outgoing lane."""
+    chains = []
+    for i, succ in enumerate(lanes.successors):
+        for j in succ:
+            for k in lanes.successors[j] or (None,):
+                parts = [lanes.xy_m[i], lanes.xy_m[j]] + ([lanes.xy_m[k]] if k is not None else [])
+                chains.append(np.vstack(parts))
+    chains = chains or list(lanes.xy_m)
+    return min(max_deviation_m(xy, chain) for chain in chains)
