@@ -126,12 +126,21 @@ def map_scores(
 
 def crop_lanes(lanes: Lanes, lo_xy: np.ndarray, hi_xy: np.ndarray) -> Lanes:
     """The parts of `lanes` inside the box [lo, hi] (e.g. one sample's frame), successors kept."""
+    return lanes_within(lanes, shapely.box(lo_xy[0], lo_xy[1], hi_xy[0], hi_xy[1]))
+
+
+def lanes_within(lanes: Lanes, area: shapely.Geometry) -> Lanes:
+    """The parts of `lanes` inside `area` (e.g. what a run observed), successors kept.
+
+    A lane cut into several pieces becomes a chain of them; the last piece takes the lane's
+    successors that kept any part.
+    """
     parts: list[list[np.ndarray]] = []
     for poly in lanes.xy_m:
-        clipped = shapely.clip_by_rect(shapely.LineString(poly), lo_xy[0], lo_xy[1], hi_xy[0], hi_xy[1])
-        parts.append(
-            [shapely.get_coordinates(p) for p in shapely.get_parts(clipped) if p.geom_type == "LineString"]
-        )
+        clipped = shapely.intersection(shapely.LineString(poly), area)
+        pieces = [shapely.get_coordinates(p) for p in shapely.get_parts(shapely.line_merge(clipped))
+                  if p.geom_type == "LineString" and p.length > 0]  # fmt: skip
+        parts.append(_in_driving_order(pieces, np.asarray(poly, np.float64)))
     first, xy, succ = {}, [], []
     for i, ps in enumerate(parts):
         first[i] = len(xy)
@@ -141,6 +150,16 @@ def crop_lanes(lanes: Lanes, lo_xy: np.ndarray, hi_xy: np.ndarray) -> Lanes:
         if ps:
             succ[first[i] + len(ps) - 1] = [first[j] for j in lanes.successors[i] if parts[j]]
     return Lanes(tuple(xy), tuple(tuple(s) for s in succ))
+
+
+def _in_driving_order(pieces: list[np.ndarray], poly: np.ndarray) -> list[np.ndarray]:
+    """Pieces of `poly` oriented and ordered along it (shapely may reverse or reorder them)."""
+    line = shapely.LineString(poly)
+    out = []
+    for piece in pieces:
+        a, b = line.project(shapely.Point(piece[0])), line.project(shapely.Point(piece[-1]))
+        out.append((min(a, b), piece if a <= b else piece[::-1]))
+    return [p for _, p in sorted(out, key=lambda t: t[0])]
 
 
 def _f1(p: float, r: float) -> float:

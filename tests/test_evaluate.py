@@ -1,0 +1,130 @@
+"""tools/evaluate.py end to end: a tiny real LMDB replay, GT GeoJSON, a fresh model saved as weights."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from agent.lanes import synthetic
+from agent.lanes.baselines import gt_field
+from agent.lanes.config import LaneGraphConfig
+from agent.lanes.evaluation import SampleEvaluator, sample_truth
+from agent.lanes.fit import LaneGraphFitter
+from agent.lanes.geojson import lanes_to_geojson
+from agent.lanes.graph import Lanes
+from agent.lanes.lane_map import MapLane
+from agent.lanes.map_metrics import crop_lanes, lanes_within
+from agent.lanes.metrics import densify
+from agent.lanes.raster import Grid, draw_polylines
+from agent.model import DslpNet, ModelArgs
+from learner.weights import WeightsDir
+from replay.config import ReplayConfig
+from replay.schema import LanePolyline, Sample
+from replay.store import Encoded, ReplayWriter
+from tools import evaluate
+
+GRID = Grid()
+# a two-way road along world x, far longer than a frame (GT lanes must cross the frame border)
+WORLD = Lanes((densify(np.array([[-200.0, -1.6], [200.0, -1.6]])), densify(np.array([[200.0, 1.6], [-200.0, 1.6]]))),
+              ((), ()))  # fmt: skip
+EGO_X_M = (-30.0, -18.0, -6.0, 6.0, 8.0)  # driving east; the last is within 10 m of the one before
+
+
+def pose_east(x: float) -> np.ndarray:
+    """T_world_sample of an ego heading east at (x, -1.6) (the eastbound lane): sample y is world x."""
+    T = np.eye(4)
+    T[:2, :2] = [[0.0, 1.0], [-1.0, 0.0]]
+    T[:2, 3] = [x, -1.6]
+    return T
+
+
+def make_sample(seq: int, T: np.ndarray) -> Sample:
+    """A fully observed sample: road where the GT lanes run (3.2 m wide), colour grey there."""
+    inv = np.linalg.inv(T)
+    local = Lanes(tuple(p @ inv[:2, :2].T + inv[:2, 3] for p in WORLD.xy_m), WORLD.successors)
+    half = GRID.extent_m / 2
+    inside = crop_lanes(local, np.array([-half, -half]), np.array([half, half]))
+    road = draw_polylines(local.xy_m, GRID, width_px=16)
+    bev = np.zeros((5, GRID.size_px, GRID.size_px), np.float32)
+    bev[0] = np.where(road, 0.9, 0.1)
+    bev[1] = 0.027
+    bev[2:] = np.where(road, 0.35, 0.6)
+    count = np.full((GRID.size_px, GRID.size_px), 4, np.uint16)
+    return Sample(
+        robot_id="sim", seq=seq, stamp_ns=seq * 10**9, region="r0", resolution_m=GRID.resolution_m,
+        T_world_sample=T, present=bev.astype(np.float16), full=bev.astype(np.float16),
+        present_count=count, full_count=count,
+        static_vehicles=np.zeros((GRID.size_px, GRID.size_px), np.float16), trajectories=(),
+        gt_lanes=tuple(LanePolyline(f"l{i}", p.astype(np.float32)) for i, p in enumerate(inside.xy_m)),
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    run = tmp_path_factory.mktemp("run")
+    writer = ReplayWriter(run / "replay", ReplayConfig(initial_map_mib=64))
+    writer.append([Encoded.of(make_sample(i, pose_east(x))) for i, x in enumerate(EGO_X_M)])
+    writer.close()
+    world = [MapLane(i, p, WORLD.successors[i], 0.0, "") for i, p in enumerate(WORLD.xy_m)]
+    (run / "gt").mkdir()
+    (run / "gt" / "lanes.geojson").write_text(lanes_to_geojson(world))
+    (run / "lane_map.geojson").write_text(lanes_to_geojson(world[:1]))  # the run mapped one lane only
+    torch.manual_seed(0)
+    WeightsDir(run / "weights").save(DslpNet(ModelArgs()), parent=None, step=0)  # fresh, untrained
+    return run
+
+
+def test_evaluate_writes_a_report_and_a_panel(run_dir) -> None:
+    assert evaluate.main([str(run_dir), "--weights", str(run_dir / "weights"), "--panels", "2"]) == 0
+    report = json.loads((run_dir / "evaluation.json").read_text())
+    assert report["weights"]["version"] == 1
+    assert report["samples"] == {"stored": 5, "evaluated": 4, "without_gt": 0}  # 8 m is < 10 m from 6 m
+    fields = report["fields"]
+    assert set(fields) == {"model", "gt_field", "uninformed"}
+    assert fields["gt_field"]["iou"]["mean"] >= 0.8 and fields["gt_field"]["f1"]["mean"] >= 0.85
+    assert fields["uninformed"]["paths"]["mean"] == 0  # a uniform DP supports no heading: no graph
+    for source in fields.values():
+        assert source["nll_slp"]["samples"] == 4 and np.isfinite(source["nll_slp"]["mean"])
+    assert len(report["per_sample"]) == 4 and set(report["per_sample"][0]["sources"]) == set(fields)
+    m = report["map"]
+    assert m["run_lane_map"]["geo_precision"] == pytest.approx(1.0)  # its lane is a GT lane
+    assert m["run_lane_map"]["geo_recall"] == pytest.approx(0.5, abs=0.01)  # one of two
+    assert m["offline_gt_field"]["geo_f1"] > 0.8
+    panel = cv2.imread(str(run_dir / "evaluation.png"))
+    assert panel.shape == (2 * 256 + 2, 4 * 256 + 3 * 2, 3)  # 2 samples x (input, SLP, DP, graph)
+
+
+def test_without_weights_only_the_baselines_are_reported(run_dir, tmp_path) -> None:
+    assert evaluate.main([str(run_dir), "--out", str(tmp_path), "--limit", "1"]) == 0
+    report = json.loads((tmp_path / "evaluation.json").read_text())
+    assert report["weights"] is None and set(report["fields"]) == {"gt_field", "uninformed"}
+    assert report["samples"]["evaluated"] == 1
+
+
+def test_a_missing_replay_is_one_line_and_exit_code_1(tmp_path, capsys) -> None:
+    assert evaluate.main([str(tmp_path)]) == 1
+    assert "no replay store" in capsys.readouterr().err
+
+
+def test_sample_scores_of_the_gt_lanes_themselves() -> None:
+    lanes = synthetic.straight()
+    f = gt_field(lanes, GRID)
+    truth = sample_truth(lanes.xy_m, f.feasible, GRID)
+    scores, graph = SampleEvaluator(LaneGraphFitter(LaneGraphConfig(), GRID)).score(f, truth)
+    assert scores.paths == 2 and scores.iou > 0.95 and scores.f1 > 0.95
+    assert scores.dir_acc == 1.0  # the GT field's DP is the GT target itself on labelled cells
+
+
+def test_lanes_within_an_area_keep_their_order_and_successors() -> None:
+    import shapely
+
+    lanes = Lanes((np.array([[0.0, 0.0], [10.0, 0.0]]), np.array([[10.0, 0.0], [10.0, 10.0]])), ((1,), ()))
+    area = shapely.box(-1, -1, 11, 5).difference(shapely.box(3, -1, 5, 1))  # cuts lane 0 in two
+    got = lanes_within(lanes, area)
+    assert len(got.xy_m) == 3
+    np.testing.assert_allclose(got.xy_m[0][[0, -1]], [[0, 0], [3, 0]])
+    np.testing.assert_allclose(got.xy_m[1][[0, -1]], [[5, 0], [10, 0]])
+    np.testing.assert_allclose(got.xy_m[2][[0, -1]], [[10, 0], [10, 5]])
+    assert got.successors == ((1,), (2,), ())

@@ -1,0 +1,233 @@
+"""Evaluate a run against simulation ground truth: DSLP fields and graphs per sample, and the lane map.
+
+Per sample (METHOD.md 6 and 10; samples of the run's replay store, unaugmented, heading-up, at
+least --spacing-m apart, METHOD.md 13): NLL_SLP (over N_obs and over all cells), NLL_DP,
+directional accuracy, IoU, F1 and paper-protocol F1 of the graph fitted to
+  model       the field predicted from the present crop by the weights given with --weights,
+  gt_field    a field rendered from the sample's GT lanes (upper bound of the fitting alone),
+  uninformed  SLP 0.5 and a uniform DP (lower bound),
+all with the sample's feasible set F = {r >= 0.5} (METHOD.md 9, no world model).
+Map level (agent/lanes/map_metrics.py, GEO/TOPO): the run's lane_map.geojson, and lane maps
+fused here from the evaluated samples' fields, against gt/lanes.geojson inside the area the
+evaluated samples' frames cover.
+
+`PYTHONPATH=. python tools/evaluate.py RUN_DIR [--weights W] [--replay PATH] [--out DIR]` writes
+evaluation.json and evaluation.png (input | SLP | DP wheel | graph over GT, one row per sample).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import re
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import shapely  # noqa: E402
+import torch  # noqa: E402
+
+from agent.lanes.baselines import LaneField, gt_field  # noqa: E402
+from agent.lanes.config import LaneGraphConfig, LaneMapConfig  # noqa: E402
+from agent.lanes.evaluation import SampleEvaluator, sample_truth, summarise  # noqa: E402
+from agent.lanes.fit import LaneGraphFitter  # noqa: E402
+from agent.lanes.geojson import geojson_to_lanes  # noqa: E402
+from agent.lanes.graph import Lanes  # noqa: E402
+from agent.lanes.lane_map import LaneMap  # noqa: E402
+from agent.lanes.map_metrics import lanes_within, map_scores  # noqa: E402
+from agent.lanes.panel import panel_row, write_panel  # noqa: E402
+from agent.model import DslpNet, network_input  # noqa: E402
+from learner.config import AugmentConfig, LabelConfig  # noqa: E402
+from learner.labels import LabelMaker  # noqa: E402
+from learner.weights import Manifest, WeightsDir  # noqa: E402
+from replay.cliutil import setup_logging  # noqa: E402
+from replay.errors import DslpError  # noqa: E402
+from replay.schema import Sample  # noqa: E402
+from replay.store import ReplayReader  # noqa: E402
+
+log = logging.getLogger("evaluate")
+
+_VERSION_FILE = re.compile(r"^v(\d{6})\.(json|safetensors)$")
+
+
+def load_weights(path: Path) -> tuple[DslpNet, Manifest]:
+    """A verified model from a weights directory (newest version) or one of its vNNNNNN files."""
+    m = _VERSION_FILE.match(path.name)
+    if path.is_file() and m:
+        return WeightsDir(path.parent).load(int(m.group(1)))
+    if path.is_dir():
+        return WeightsDir(path).load()
+    raise DslpError(f"--weights {path}: give a learner weights directory or one of its vNNNNNN.json files")
+
+
+def predict(model: DslpNet, bev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(SLP (N, N), DP (M, N, N)) float32 probabilities of the model on one BEV (5, N, N) in [0, 1]."""
+    with torch.inference_mode():
+        out = model(network_input(torch.from_numpy(np.ascontiguousarray(bev, np.float32))[None]))
+        return torch.sigmoid(out.slp)[0, 0].numpy(), torch.softmax(out.dp, dim=1)[0].numpy()
+
+
+def spaced_samples(reader: ReplayReader, spacing_m: float, limit: int) -> list[Sample]:
+    """Stored samples in insertion order, each at least `spacing_m` from every one taken before."""
+    taken: list[Sample] = []
+    for robot_id, seq in reversed(reader.newest_keys(len(reader))):
+        s = reader.load(robot_id, seq)
+        xy = s.T_world_sample[:2, 3]
+        if all(np.linalg.norm(xy - t.T_world_sample[:2, 3]) >= spacing_m for t in taken):
+            taken.append(s)
+        if len(taken) >= limit:
+            break
+    return taken
+
+
+def frame_polygon(T_world_sample: np.ndarray, extent_m: float) -> shapely.Polygon:
+    """The sample's square frame in the world."""
+    h = extent_m / 2
+    corners = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
+    return shapely.Polygon(corners @ T_world_sample[:2, :2].T + T_world_sample[:2, 3])
+
+
+def clean(value):
+    """JSON-ready: NaN and inf as None, numpy scalars as Python numbers."""
+    if isinstance(value, dict):
+        return {k: clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [clean(v) for v in value]
+    if isinstance(value, float | np.floating):
+        return None if not math.isfinite(value) else float(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+class RunEvaluation:
+    """Scores the sources of every evaluated sample and fuses their fields into offline lane maps."""
+
+    def __init__(self, model: DslpNet | None, panels: int) -> None:
+        labels = LabelConfig()  # METHOD.md 10: always the 256 px, 0.2 m/px grid
+        self.maker = LabelMaker(labels, AugmentConfig(), train=False)
+        self.grid = self.maker.grid
+        self.fitter = LaneGraphFitter(LaneGraphConfig(), self.grid)
+        self.evaluator = SampleEvaluator(self.fitter)
+        self.model = model
+        self.sources = (["model"] if model is not None else []) + ["gt_field", "uninformed"]
+        self.maps = {s: LaneMap(LaneMapConfig(), self.fitter) for s in self.sources if s != "uninformed"}
+        self.scores: dict[str, list] = {s: [] for s in self.sources}
+        self.per_sample: list[dict] = []
+        self.rows: list[np.ndarray] = []
+        self._panels = panels
+        self.without_gt = 0
+
+    def add(self, sample: Sample) -> None:
+        """Score one sample under every source (samples without GT lanes are counted and skipped)."""
+        gt = [lane.xy_m.astype(np.float64) for lane in sample.gt_lanes]
+        if not gt:
+            self.without_gt += 1
+            return
+        ex = self.maker.make(sample, np.random.default_rng(0))
+        feasible = ex.bev[0] >= 0.5  # F: observed road or unobserved (METHOD.md 9, no world model)
+        truth = sample_truth(gt, ex.drivable, self.grid)
+        record = {"robot_id": sample.robot_id, "seq": sample.seq, "stamp_ns": sample.stamp_ns, "sources": {}}
+        for source in self.sources:
+            field = self._field(source, ex.bev, gt, feasible)
+            scores, graph = self.evaluator.score(field, truth)
+            self.scores[source].append(scores)
+            record["sources"][source] = scores.as_dict()
+            if source in self.maps:  # observed: road seen (D) or non-road seen (r < 0.5)
+                self.maps[source].accumulate(field.slp, field.dp, field.feasible, sample.T_world_sample,
+                                             observed=ex.drivable | ~feasible)  # fmt: skip
+            if source == self.sources[0] and len(self.rows) < self._panels:
+                self.rows.append(panel_row(ex.bev, field.slp, field.dp, graph, truth.gt_xy_m, self.grid))
+        self.per_sample.append(record)
+
+    def _field(self, source: str, bev: np.ndarray, gt: list[np.ndarray], feasible: np.ndarray) -> LaneField:
+        if source == "model":
+            slp, dp = predict(self.model, bev)
+            return LaneField(slp, dp, feasible)
+        if source == "gt_field":
+            return gt_field(Lanes(tuple(gt), tuple(() for _ in gt)), self.grid, drivable=feasible)
+        n = self.grid.size_px
+        return LaneField(np.full((n, n), 0.5, np.float32), np.full((36, n, n), 1 / 36, np.float32), feasible)
+
+
+def map_section(run_dir: Path, evaluation: RunEvaluation, area: shapely.Geometry) -> dict:
+    """GEO/TOPO of the run's lane map and of the offline maps against GT inside `area`."""
+    gt_path = run_dir / "gt" / "lanes.geojson"
+    if not gt_path.exists():
+        return {"missing": str(gt_path)}
+    gt = lanes_within(geojson_to_lanes(gt_path.read_text()), area)
+    out: dict = {"area_m2": float(area.area), "gt_lanes": len(gt.xy_m)}
+    run_map = run_dir / "lane_map.geojson"
+    if run_map.exists():
+        pred = lanes_within(geojson_to_lanes(run_map.read_text()), area)
+        out["run_lane_map"] = asdict(map_scores(pred, gt)) | {"lanes": len(pred.xy_m)}
+    else:
+        out["run_lane_map"] = {"missing": str(run_map)}
+    for source, lane_map in evaluation.maps.items():
+        lane_map.update()
+        pred = lanes_within(lane_map.as_lanes(), area)
+        out[f"offline_{source}"] = asdict(map_scores(pred, gt)) | {"lanes": len(pred.xy_m)}
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir", type=Path, help="the run directory (config.toml, gt/, replay/, lane_map.geojson)")
+    parser.add_argument("--weights", type=Path, help="learner weights directory or one vNNNNNN.json in it")
+    parser.add_argument("--replay", type=Path, help="replay store (default: RUN_DIR/replay)")
+    parser.add_argument("--out", type=Path, help="where evaluation.json and .png go (default: RUN_DIR)")
+    parser.add_argument("--spacing-m", type=float, default=10.0, help="min distance between evaluated samples")
+    parser.add_argument("--limit", type=int, default=200, help="evaluate at most this many samples")
+    parser.add_argument("--panels", type=int, default=4, help="samples drawn in the PNG panel")
+    parser.add_argument("-v", "--verbose", action="store_true")
+    args = parser.parse_args(argv)
+    setup_logging(args.verbose)
+    torch.set_num_threads(1)
+    replay = args.replay or args.run_dir / "replay"
+    out_dir = args.out or args.run_dir
+    try:
+        model, manifest = load_weights(args.weights) if args.weights else (None, None)
+        reader = ReplayReader(replay)
+        samples = spaced_samples(reader, args.spacing_m, args.limit)
+        evaluation = RunEvaluation(model, args.panels)
+        for sample in samples:
+            evaluation.add(sample)
+        if not evaluation.per_sample:
+            raise DslpError(f"none of the {len(samples)} samples of {replay} carries GT lanes (simulation only)")
+        area = shapely.union_all([frame_polygon(s.T_world_sample, evaluation.grid.extent_m) for s in samples])
+        report = {
+            "run_dir": str(args.run_dir),
+            "replay": str(replay),
+            "weights": None if manifest is None else {"version": manifest.version, "sha256": manifest.sha256,
+                                                        "step": manifest.step, "path": str(args.weights)},
+            "grid": {"size_px": evaluation.grid.size_px, "resolution_m": evaluation.grid.resolution_m},
+            "spacing_m": args.spacing_m,
+            "samples": {"stored": len(reader), "evaluated": len(evaluation.per_sample),
+                        "without_gt": evaluation.without_gt},
+            "fields": {s: summarise(v) for s, v in evaluation.scores.items()},
+            "map": map_section(args.run_dir, evaluation, area),
+            "per_sample": evaluation.per_sample,
+            "panel": "evaluation.png",
+        }  # fmt: skip
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "evaluation.json").write_text(json.dumps(clean(report), indent=1))
+        write_panel(evaluation.rows, out_dir / "evaluation.png")
+    except DslpError as e:
+        print(f"evaluate: {e}", file=sys.stderr)
+        return 1
+    means = {s: {k: v["mean"] for k, v in m.items() if k in ("iou", "f1", "nll_slp", "nll_dp")}
+             for s, m in report["fields"].items()}  # fmt: skip
+    print(f"evaluated {len(evaluation.per_sample)} samples -> {out_dir / 'evaluation.json'}")
+    for source, m in means.items():
+        print(f"  {source:10s} " + "  ".join(f"{k} {v:.3f}" if v is not None else f"{k} -" for k, v in m.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
