@@ -44,6 +44,7 @@ def gt_field(
     """
     line = draw_polylines(lanes.xy_m, grid, width_px=1)
     d_m = cv2.distanceTransform((~line).astype(np.uint8), cv2.DIST_L2, 5) * grid.resolution_m
+    d_m = np.minimum(d_m, 10 * sigma_m)  # no lane in view: opencv's distance is huge, exp underflows anyway
     slp = np.maximum(np.exp(-0.5 * (d_m / sigma_m) ** 2), SLP_FLOOR).astype(np.float32)
     w, mask = direction_target(lanes.xy_m, grid, bins=bins)
     if mask.any():  # unlabelled cells take their nearest labelled cell's pmf, as a smooth model would
