@@ -21,35 +21,38 @@ from agent.lanes.graph import LaneEdge, LaneNode, LanePath, arc_lengths, cut, re
 
 log = logging.getLogger(__name__)
 
-EdgeScore = Callable[[np.ndarray], tuple[float, float]]  # (K, 2) metres -> (S, length m)
+EdgeScores = Callable[[list[np.ndarray]], tuple[np.ndarray, np.ndarray]]  # (K_i, 2) metres -> S, length m
 ToPixel = Callable[[np.ndarray], np.ndarray]
 
 
 @dataclass
 class _Builder:
     cfg: LaneGraphConfig
-    score: EdgeScore
     to_pixel: ToPixel
     nodes: list[LaneNode] = field(default_factory=list)
-    edges: list[LaneEdge] = field(default_factory=list)
+    edges: list[tuple[int, int, np.ndarray]] = field(default_factory=list)  # src, dst, (K, 2) metres
 
     def node(self, kind: str, xy: np.ndarray) -> int:
         self.nodes.append(LaneNode(len(self.nodes), kind, xy.copy(), self.to_pixel(xy[None])[0]))
         return len(self.nodes) - 1
 
     def edge(self, src: int, dst: int, xy: np.ndarray) -> None:
-        xy = np.vstack([self.nodes[src].xy_m, xy[1:-1], self.nodes[dst].xy_m])
-        nll, length = self.score(xy)
-        self.edges.append(
-            LaneEdge(len(self.edges), src, dst, xy, self.to_pixel(xy), length, nll, nll / max(length, 1e-9))
+        self.edges.append((src, dst, np.vstack([self.nodes[src].xy_m, xy[1:-1], self.nodes[dst].xy_m])))
+
+    def scored_edges(self, score: EdgeScores) -> tuple[LaneEdge, ...]:
+        """The edges, all scored in one call."""
+        nll, length = score([xy for _, _, xy in self.edges])
+        return tuple(
+            LaneEdge(i, src, dst, xy, self.to_pixel(xy), float(ln), float(s), float(s / max(ln, 1e-9)))
+            for i, ((src, dst, xy), s, ln) in enumerate(zip(self.edges, nll, length, strict=True))
         )
 
 
 def build_topology(
-    paths: list[LanePath], cfg: LaneGraphConfig, score: EdgeScore, to_pixel: ToPixel
+    paths: list[LanePath], cfg: LaneGraphConfig, score: EdgeScores, to_pixel: ToPixel
 ) -> tuple[tuple[LaneNode, ...], tuple[LaneEdge, ...]]:
     """Nodes and edges of the kept paths; every path becomes a chain entry -> splits -> merges -> exit."""
-    b = _Builder(cfg, score, to_pixel)
+    b = _Builder(cfg, to_pixel)
     step = cfg.edge_step_m
     fwd = [resample(p.xy_m, step) for p in paths]
     bwd = [resample(p.xy_m[::-1], step) for p in paths]
@@ -70,19 +73,26 @@ def build_topology(
         s0, s1 = start_idx[i] * step, length[i] - end_idx[i] * step
         b.edge(start_node[i], end_node[i], cut(p.xy_m, s0, max(s1, s0 + 1e-6)))
     log.debug("topology: %d paths -> %d nodes, %d edges", len(paths), len(b.nodes), len(b.edges))
-    return tuple(b.nodes), tuple(b.edges)
+    return tuple(b.nodes), b.scored_edges(score)
 
 
-def shared_prefix(a: np.ndarray, b: np.ndarray, max_dist: float, max_angle_rad: float) -> int:
-    """Index of the last point up to which resampled polylines a, b stay together (0 = only the start)."""
-    m = min(len(a), len(b)) - 1
-    if m < 1:
-        return 0
-    da, db = np.diff(a[: m + 1], axis=0), np.diff(b[: m + 1], axis=0)
-    cos = (da * db).sum(1) / np.maximum(np.linalg.norm(da, axis=1) * np.linalg.norm(db, axis=1), 1e-12)
-    ok = (np.linalg.norm(a[:m] - b[:m], axis=1) < max_dist) & (cos > np.cos(max_angle_rad))
-    bad = np.flatnonzero(~ok)
-    return int(bad[0] - 1) if len(bad) else m - 1
+def shared_prefixes(lines: list[np.ndarray], max_dist: float, max_angle_rad: float) -> np.ndarray:
+    """(k, k) int: index of the last point up to which resampled polylines u, v stay together.
+
+    Together means closer than `max_dist` with segment headings within `max_angle_rad`; 0 means
+    only the start (and -1 not even that).
+    """
+    n = np.array([len(line) for line in lines])
+    pad = np.full((len(lines), n.max() + 1, 2), np.nan)  # NaN past each end never counts as together
+    for u, line in enumerate(lines):
+        pad[u, : len(line)] = line
+    d = np.diff(pad, axis=1)  # (k, L, 2)
+    norm = np.linalg.norm(d, axis=2)
+    cos = np.einsum("uld,vld->uvl", d, d) / np.maximum(norm[:, None] * norm[None, :], 1e-12)
+    gap = np.linalg.norm(pad[:, None, :-1] - pad[None, :, :-1], axis=3)  # (k, k, L)
+    apart = ~((gap < max_dist) & (cos > np.cos(max_angle_rad)))
+    first = np.argmax(apart, axis=2)  # the NaN padding guarantees one
+    return np.where(np.minimum(n[:, None], n[None, :]) < 2, 0, first - 1)
 
 
 def _grow(b: _Builder, lines, members, cap, root, kind, out_idx, out_node, *, reverse: bool) -> None:
@@ -91,14 +101,11 @@ def _grow(b: _Builder, lines, members, cap, root, kind, out_idx, out_node, *, re
         out_idx[members[0]], out_node[members[0]] = 0, root
         return
     k = len(members)
-    shared = np.zeros((k, k), dtype=int)
-    for u in range(k):
-        for v in range(u + 1, k):
-            i, j = members[u], members[v]
-            s = shared_prefix(lines[i], lines[j], b.cfg.split_distance_m, np.radians(b.cfg.split_angle_deg))
-            if cap is not None:
-                s = min(s, cap[i], cap[j])
-            shared[u, v] = shared[v, u] = s
+    shared = shared_prefixes([lines[i] for i in members], b.cfg.split_distance_m, np.radians(b.cfg.split_angle_deg))
+    if cap is not None:
+        c = cap[members]
+        shared = np.minimum(shared, np.minimum(c[:, None], c[None, :]))
+    np.fill_diagonal(shared, 0)
     top = shared.max() + 1
     condensed = (top - shared)[np.triu_indices(k, 1)].astype(float)
     tree = to_tree(linkage(condensed, method="complete"))
