@@ -11,6 +11,7 @@ from typing import Any, Literal
 from pydantic import Field
 
 from agent.sources.sim.config import SimConfig
+from agent.world_model_config import WorldModelConfig
 from replay.config import BusConfig, ReplayConfig, Section, load
 
 
@@ -26,6 +27,7 @@ class AgentSection(Section):
     robot_id: str = Field("r1", pattern=r"^[A-Za-z0-9_\-]+$")
     source: Literal["sim"] = "sim"
     sim: SimConfig = SimConfig()
+    world_model: WorldModelConfig = WorldModelConfig()
 
 
 class AgentSettings(Section):

@@ -68,6 +68,29 @@ class AugmentConfig(Section):
         return self
 
 
+class WorldModelTrainConfig(Section):
+    """`[learner.world_model]`: the world model's own optimiser and EMA, and DSLP on its completions (METHOD.md 12)."""
+
+    enabled: bool = False
+    condition: Literal["present", "all"] = "present"
+    tries: int = Field(10, ge=1)
+    batch_size: int = Field(4, gt=0)
+    lr: float = Field(1e-3, gt=0)
+    betas: tuple[float, float] = (0.9, 0.9)
+    weight_decay: float = Field(0.01, ge=0)
+    warmup_steps: int = Field(100, ge=0)
+    grad_clip_norm: float = Field(130.0, gt=0)
+    skip_grad_norm: float = Field(180.0, gt=0)
+    ema_decay: float = Field(0.999, ge=0, lt=1)
+    pm_weight: float = Field(1.0, ge=0)
+
+    @model_validator(mode="after")
+    def _skip_above_clip(self) -> WorldModelTrainConfig:
+        if self.skip_grad_norm < self.grad_clip_norm:
+            raise ValueError("skip_grad_norm must be >= grad_clip_norm: updates above the clip are skipped, not all")
+        return self
+
+
 class LearnerConfig(Section):
     """`[learner]`: training of the DSLP model."""
 
@@ -76,6 +99,7 @@ class LearnerConfig(Section):
     objective: ObjectiveConfig = ObjectiveConfig()
     optim: OptimConfig = OptimConfig()
     augment: AugmentConfig = AugmentConfig()
+    world_model: WorldModelTrainConfig = WorldModelTrainConfig()
 
 
 class LearnerSettings(Section):

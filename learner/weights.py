@@ -1,5 +1,7 @@
-"""Versioned DSLP weights: safetensors bytes plus a JSON manifest, written atomically, loaded only verified.
+"""Versioned weights: safetensors bytes plus a JSON manifest, written atomically, loaded only verified.
 
+Each model kind has its own version line in the same directory: DSLP nets as `vNNNNNN`, world
+models (METHOD.md 12) as `wm-vNNNNNN`, and the manifest names its `kind`.
 `DIR/vNNNNNN.safetensors` holds the state dict (never pickle); `DIR/vNNNNNN.json` the manifest:
 version, parent, sha256 and size of the bytes, model args, step, data range and validation
 metrics, and an optional HMAC-SHA256 signature of everything else. `verify` refuses anything that
@@ -16,6 +18,7 @@ import logging
 import os
 import re
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -24,14 +27,53 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load as load_tensors
 from safetensors.torch import save as save_tensors
+from torch import nn
 
 from agent.model import DslpNet, ModelArgs
+from agent.world_model import WorldModelArgs, WorldModelNet, complete_batch
 from replay.errors import WeightsError
 
 log = logging.getLogger(__name__)
 
 MANIFEST_FORMAT = 1
-_NAME = re.compile(r"^v(\d{6})\.json$")
+
+
+def _build_dslp(args: dict[str, Any]) -> DslpNet:
+    return DslpNet(ModelArgs.from_dict(args))
+
+
+def _probe_dslp(model: DslpNet) -> bool:
+    side = model.args.multiple_px
+    out = model(torch.zeros(1, model.args.in_channels, side, side))
+    return bool(torch.isfinite(out.slp).all() and torch.isfinite(out.dp).all())
+
+
+def _build_world_model(args: dict[str, Any]) -> WorldModelNet:
+    return WorldModelNet(WorldModelArgs.from_dict(args))
+
+
+def _probe_world_model(model: WorldModelNet) -> bool:
+    side = model.args.multiple_px
+    cells = torch.zeros(1, side, side, dtype=torch.bool)
+    x_hat, _, _ = complete_batch(model, torch.full((1, 5, side, side), 0.5), cells, cells, tries=1)
+    return bool(torch.isfinite(x_hat).all())
+
+
+@dataclass(frozen=True, slots=True)
+class Kind:
+    """One version line: its file prefix, its network type and how to build and probe one."""
+
+    prefix: str
+    label: str  # in messages
+    net: type[nn.Module]
+    build: Callable[[dict[str, Any]], nn.Module]
+    probe: Callable[[Any], bool]  # True when a probe inference gives finite outputs
+
+
+KINDS = {
+    "dslp": Kind("v", "DSLP net", DslpNet, _build_dslp, _probe_dslp),
+    "world_model": Kind("wm-v", "world model", WorldModelNet, _build_world_model, _probe_world_model),
+}
 
 
 @dataclass(frozen=True, slots=True)
@@ -49,6 +91,7 @@ class Manifest:
     metrics: dict[str, float] = field(default_factory=dict)  # validation metrics (METHOD.md 6)
     signature: str = ""  # HMAC-SHA256 hex of the manifest without this field; "" = unsigned
     format: int = MANIFEST_FORMAT
+    kind: str = "dslp"  # a key of KINDS: which network these weights are for
 
     def to_json(self) -> str:
         """The manifest as JSON text (sorted keys, so the signature is reproducible)."""
@@ -68,10 +111,12 @@ class Manifest:
                 f"weights manifest format {manifest.format}, this code reads {MANIFEST_FORMAT}: "
                 "use weights written by the same dslp version"
             )
+        if manifest.kind not in KINDS:
+            raise WeightsError(f"weights manifest kind '{manifest.kind}' is not one of {sorted(KINDS)}")
         return manifest
 
 
-def weights_bytes(model: DslpNet) -> bytes:
+def weights_bytes(model: nn.Module) -> bytes:
     """The model's state dict (BatchNorm statistics included) as safetensors bytes."""
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     return save_tensors(state)
@@ -82,7 +127,7 @@ def sign(manifest: Manifest, key: bytes) -> str:
     return hmac.new(key, replace(manifest, signature="").to_json().encode(), hashlib.sha256).hexdigest()
 
 
-def verify(blob: bytes, manifest: Manifest, *, hmac_key: bytes | None = None) -> DslpNet:
+def verify(blob: bytes, manifest: Manifest, *, hmac_key: bytes | None = None) -> nn.Module:
     """Check `blob` against `manifest` and return the loaded model in eval mode, or raise WeightsError.
 
     Checks, in order: size and sha256, the signature when `hmac_key` is given, that the model
@@ -98,10 +143,11 @@ def verify(blob: bytes, manifest: Manifest, *, hmac_key: bytes | None = None) ->
         )
     if hmac_key is not None and not hmac.compare_digest(manifest.signature, sign(manifest, hmac_key)):
         raise WeightsError(f"weights v{v}: HMAC signature missing or wrong: check the key both sides use")
+    kind = KINDS[manifest.kind]
     try:
-        model = DslpNet(ModelArgs.from_dict(manifest.model_args))
+        model = kind.build(manifest.model_args)
     except (TypeError, ValueError, AttributeError) as e:
-        msg = f"weights v{v}: model args {manifest.model_args} do not build a DSLP net: {e}"
+        msg = f"weights v{v}: model args {manifest.model_args} do not build a {kind.label}: {e}"
         raise WeightsError(msg) from None
     try:
         state = load_tensors(blob)
@@ -110,11 +156,14 @@ def verify(blob: bytes, manifest: Manifest, *, hmac_key: bytes | None = None) ->
     _check_shapes(v, model, state)
     model.load_state_dict(state, strict=True)
     model.eval()
-    _probe(v, model)
+    with torch.inference_mode():
+        finite = kind.probe(model)
+    if not finite:
+        raise WeightsError(f"weights v{v}: probe inference gives non-finite outputs; refusing them")
     return model
 
 
-def _check_shapes(version: int, model: DslpNet, state: dict[str, torch.Tensor]) -> None:
+def _check_shapes(version: int, model: nn.Module, state: dict[str, torch.Tensor]) -> None:
     expected = {k: tuple(t.shape) for k, t in model.state_dict().items()}
     got = {k: tuple(t.shape) for k, t in state.items()}
     missing, unexpected = sorted(expected.keys() - got.keys()), sorted(got.keys() - expected.keys())
@@ -126,26 +175,23 @@ def _check_shapes(version: int, model: DslpNet, state: dict[str, torch.Tensor]) 
         )
 
 
-def _probe(version: int, model: DslpNet) -> None:
-    side = model.args.multiple_px
-    with torch.inference_mode():
-        out = model(torch.zeros(1, model.args.in_channels, side, side))
-    if not (torch.isfinite(out.slp).all() and torch.isfinite(out.dp).all()):
-        raise WeightsError(f"weights v{version}: probe inference gives non-finite outputs; refusing them")
-
-
 class WeightsDir:
-    """The versioned weights of one learner in one directory; `save` writes, `load` verifies."""
+    """The versioned weights of one learner and one model kind in one directory; `save` writes, `load` verifies."""
 
-    def __init__(self, path: Path, *, hmac_key: bytes | None = None) -> None:
+    def __init__(self, path: Path, *, hmac_key: bytes | None = None, kind: str = "dslp") -> None:
+        if kind not in KINDS:
+            raise WeightsError(f"unknown weights kind '{kind}': use one of {sorted(KINDS)}")
         self.path = Path(path)
+        self.kind = kind
         self._key = hmac_key
+        self._prefix = KINDS[kind].prefix
+        self._name = re.compile(rf"^{re.escape(self._prefix)}(\d{{6}})\.json$")
 
     def versions(self) -> list[int]:
         """Versions with a manifest, ascending."""
         if not self.path.is_dir():
             return []
-        return sorted(int(m.group(1)) for p in self.path.iterdir() if (m := _NAME.match(p.name)))
+        return sorted(int(m.group(1)) for p in self.path.iterdir() if (m := self._name.match(p.name)))
 
     def manifest(self, version: int) -> Manifest:
         """The manifest of `version`; WeightsError if absent or malformed."""
@@ -162,7 +208,7 @@ class WeightsDir:
 
     def save(
         self,
-        model: DslpNet,
+        model: nn.Module,
         *,
         parent: int | None,
         step: int,
@@ -170,6 +216,8 @@ class WeightsDir:
         metrics: dict[str, float] | None = None,
     ) -> Manifest:
         """Write the next version (bytes, then manifest, each atomically); return its manifest."""
+        if not isinstance(model, KINDS[self.kind].net):
+            raise WeightsError(f"a {type(model).__name__} cannot be saved in the '{self.kind}' version line")
         blob = weights_bytes(model)
         versions = self.versions()
         manifest = Manifest(
@@ -182,13 +230,15 @@ class WeightsDir:
             created_unix_s=time.time(),
             data_range=dict(data_range or {}),
             metrics={k: float(x) for k, x in (metrics or {}).items()},
+            kind=self.kind,
         )
         if self._key is not None:
             manifest = replace(manifest, signature=sign(manifest, self._key))
         self.path.mkdir(parents=True, exist_ok=True)
         write_atomic(self._file(manifest.version, "safetensors"), blob)
         write_atomic(self._file(manifest.version, "json"), manifest.to_json().encode())
-        log.info("saved weights v%d (parent %s, step %d, %d B)", manifest.version, parent, step, len(blob))
+        v = manifest.version
+        log.info("saved %s weights v%d (parent %s, step %d, %d B)", self.kind, v, parent, step, len(blob))
         return manifest
 
     def read_bytes(self, version: int) -> bytes:
@@ -199,7 +249,7 @@ class WeightsDir:
         except OSError as e:
             raise WeightsError(f"cannot read weights file {path}: {e.strerror}") from None
 
-    def load(self, version: int | None = None) -> tuple[DslpNet, Manifest]:
+    def load(self, version: int | None = None) -> tuple[nn.Module, Manifest]:
         """Verify and load `version` (default: the newest); WeightsError on any mismatch."""
         if version is None:
             latest = self.latest()
@@ -207,10 +257,12 @@ class WeightsDir:
                 raise WeightsError(f"no weights in {self.path}: train a first version or use another DIR")
             version = latest.version
         manifest = self.manifest(version)
+        if manifest.kind != self.kind:
+            raise WeightsError(f"{self._file(version, 'json')} holds '{manifest.kind}' weights, not '{self.kind}'")
         return verify(self.read_bytes(version), manifest, hmac_key=self._key), manifest
 
     def _file(self, version: int, ext: str) -> Path:
-        return self.path / f"v{version:06d}.{ext}"
+        return self.path / f"{self._prefix}{version:06d}.{ext}"
 
 
 def write_atomic(path: Path, data: bytes) -> None:

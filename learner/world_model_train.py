@@ -1,0 +1,120 @@
+"""The world-model trainer: `WorldModelLearner.step()` takes one AdamW step on the next pair batch (METHOD.md 12).
+
+It runs in the same learner rounds as the DSLP `Learner` (same `step()` / `run(num_steps)` verbs),
+with the reference recipe scaled to a CPU: decoupled weight decay, linear warm-up then a constant
+rate, global-norm clipping, an update skipped when the gradient norm is not finite or above a bound,
+and an EMA of the weights that inference uses and the weights store publishes.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import torch
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+from agent.world_model import WorldModelArgs, WorldModelNet, condition, full_input
+from learner.config import WorldModelTrainConfig
+from learner.world_model_data import PairBatch
+from learner.world_model_objectives import world_model_loss
+from replay.errors import ReplayError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class WmStepStats:
+    """What one world-model optimiser step did; losses in nats per dimension, before the update."""
+
+    step: int  # global step after this one (skipped steps count)
+    loss: float  # distortion + kl_prior + pm_weight * kl_match
+    distortion: float
+    kl_prior: float
+    kl_match: float
+    lr: float
+    grad_norm: float  # global L2 norm before clipping
+    skipped: bool  # True: the gradient was not finite or above skip_grad_norm, no update
+    seconds: float
+    samples: int
+
+
+def warmup_lr(base_lr: float, step: int, warmup_steps: int) -> float:
+    """Linear warm-up over the first `warmup_steps` steps, then constant (METHOD.md 12, reference optimiser)."""
+    return base_lr * min(1.0, (step + 1) / warmup_steps) if warmup_steps else base_lr
+
+
+class WorldModelLearner:
+    """Trains a world model on pair batches; `step()` once, `run(num_steps)` for a round."""
+
+    def __init__(
+        self,
+        cfg: WorldModelTrainConfig,
+        batches: Iterable[PairBatch],
+        *,
+        model: WorldModelNet | None = None,
+        seed: int = 0,
+        step: int = 0,
+    ) -> None:
+        self._cfg = cfg
+        self._batches = iter(batches)
+        if model is None:
+            torch.manual_seed(seed)
+            model = WorldModelNet(WorldModelArgs())
+        self.model = model
+        self.optimizer = torch.optim.AdamW(
+            model.parameters(), lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay
+        )
+        self._ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay), use_buffers=True)
+        self.global_step = step
+        self.skipped = 0
+
+    @property
+    def inference_model(self) -> WorldModelNet:
+        """The EMA of the weights, what completions use and what gets published (eval mode)."""
+        return self._ema.module.eval()
+
+    def step(self) -> WmStepStats:
+        """One optimiser step on the next batch; ReplayError when the batches run out."""
+        t0 = time.perf_counter()
+        try:
+            batch = next(self._batches)
+        except StopIteration:
+            msg = "the pair source ran out: feed the world-model learner an endless sample stream"
+            raise ReplayError(msg) from None
+        cfg = self._cfg
+        lr = warmup_lr(cfg.lr, self.global_step, cfg.warmup_steps)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        self.model.train()
+        x_full = full_input(batch.full)
+        out = self.model(x_full, condition(batch.present, batch.observed, batch.traj))
+        parts = world_model_loss(out, x_full, batch.full_observed, pm_weight=cfg.pm_weight)
+        self.optimizer.zero_grad(set_to_none=True)
+        parts.total.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip_norm).item()
+        # skip an update whose gradient is not finite or above the bound (METHOD.md 12, reference optimiser)
+        skipped = not math.isfinite(grad_norm) or grad_norm > cfg.skip_grad_norm
+        if skipped:
+            self.skipped += 1
+            log.warning("world-model step %d skipped: gradient norm %.1f", self.global_step + 1, grad_norm)
+        else:
+            self.optimizer.step()
+            self._ema.update_parameters(self.model)
+        self.global_step += 1
+        return WmStepStats(
+            step=self.global_step, loss=parts.total.item(), distortion=parts.distortion.item(),
+            kl_prior=parts.kl_prior.item(), kl_match=parts.kl_match.item(), lr=lr, grad_norm=grad_norm,
+            skipped=skipped, seconds=time.perf_counter() - t0, samples=len(batch.present),
+        )
+
+    def run(self, num_steps: int) -> list[WmStepStats]:
+        """A round of `num_steps` steps."""
+        stats = [self.step() for _ in range(num_steps)]
+        if stats:
+            last = stats[-1]
+            log.info("world-model round done: %d steps, step %d, loss %.4f", num_steps, last.step, last.loss)
+        return stats
