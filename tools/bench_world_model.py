@@ -1,0 +1,89 @@
+"""Benchmark world-model inference on CPU, 256 x 256 (issue 8 budget: <= 100 ms per sample on 2 cores).
+
+One try = the q_phi encoder once, one top-down pass, the mixture head and one draw; each further
+rejection try repeats only the top-down pass and the draw. Prints parameters (all, and the
+inference path), GMAC (convolutions only) and median / p95 wall-clock ms per thread count. Run with
+OMP_WAIT_POLICY=PASSIVE on a shared machine (LIBRARIES.md 7):
+
+    OMP_WAIT_POLICY=PASSIVE python -m tools.bench_world_model --threads 1 2 --runs 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from agent.world_model import WorldModelArgs, WorldModelNet, complete_batch, condition, count_parameters
+
+
+def conv_macs(model: nn.Module, run: Callable[[], object]) -> int:
+    """Multiply-accumulates of every Conv2d that `run` calls."""
+    total = [0]
+
+    def hook(mod: nn.Conv2d, _inp: object, out: torch.Tensor) -> None:
+        total[0] += out.numel() * (mod.in_channels // mod.groups) * mod.kernel_size[0] * mod.kernel_size[1]
+
+    handles = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, nn.Conv2d)]
+    try:
+        run()
+    finally:
+        for h in handles:
+            h.remove()
+    return total[0]
+
+
+def time_ms(fn: Callable[[], object], runs: int, warmup: int) -> np.ndarray:
+    """Wall-clock ms of `runs` calls after `warmup` untimed ones."""
+    times = []
+    for i in range(warmup + runs):
+        t0 = time.perf_counter()
+        fn()
+        if i >= warmup:
+            times.append((time.perf_counter() - t0) * 1e3)
+    return np.array(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--side", type=int, default=256, help="grid side in px (a multiple of 64)")
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch intra-op thread counts")
+    parser.add_argument("--runs", type=int, default=20)
+    parser.add_argument("--warmup", type=int, default=3)
+    args = parser.parse_args()
+    torch.manual_seed(0)
+    net = WorldModelNet(WorldModelArgs()).eval()
+    n = args.side
+    bev = torch.rand(1, 5, n, n)
+    observed = torch.zeros(1, n, n, dtype=torch.bool)
+    observed[:, n // 2 :] = True
+    traj = torch.zeros(1, n, n, dtype=torch.bool)
+    traj[:, n // 2 :, n // 2] = True
+    x_cond = condition(bev, observed, traj)
+    gen = torch.Generator().manual_seed(0)
+    with torch.inference_mode():
+        acts = net.encode(x_cond)
+        enc = conv_macs(net, lambda: net.encode(x_cond))
+        dec = conv_macs(net, lambda: net.sample(acts, gen))
+    print(f"world model {n}x{n}: {count_parameters(net):,} parameters, {count_parameters(net, True):,} on the "
+          f"inference path; {enc / 1e9:.3f} GMAC encoder + {dec / 1e9:.3f} GMAC per top-down try "
+          f"= {(enc + dec) / 1e9:.3f} GMAC for one try")
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        with torch.inference_mode():
+            one_try = time_ms(lambda: complete_batch(net, bev, observed, traj, tries=1, generator=gen),
+                              args.runs, args.warmup)
+            encoder = time_ms(lambda: net.encode(condition(bev, observed, traj)), args.runs, args.warmup)
+            per_try = time_ms(lambda: net.sample(acts, gen), args.runs, args.warmup)
+        for name, ms in (("one try (encode + top-down + draw)", one_try), ("encoder alone", encoder),
+                         ("each further try (top-down + draw)", per_try)):
+            p50, p95 = np.median(ms), np.percentile(ms, 95)
+            print(f"{threads} thread(s)  {name:36s} median {p50:7.1f} ms   p95 {p95:7.1f} ms")
+
+
+if __name__ == "__main__":
+    main()
