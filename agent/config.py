@@ -18,6 +18,7 @@ from agent.samples import SamplesConfig
 from agent.sources.kitti import KittiConfig
 from agent.sources.sim.config import SimConfig
 from agent.tracker import TrackerConfig
+from agent.world_model_config import WorldModelConfig
 from replay.config import BusConfig, ReplayConfig, Section, load
 
 
@@ -40,6 +41,7 @@ class AgentSection(Section):
     bev: BevConfig = BevConfig()
     samples: SamplesConfig = SamplesConfig()
     lanes: LanesSection = LanesSection()
+    world_model: WorldModelConfig = WorldModelConfig()
 
 
 class AgentSettings(Section):
