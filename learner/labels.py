@@ -21,6 +21,16 @@ from replay.schema import Sample, from_unit_u8
 log = logging.getLogger(__name__)
 
 
+def stored_bev(maps: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """A sample's uint8 BEV layers (5, N, N) as float32 in [0, 1], exactly the fill values where nothing was seen.
+
+    k/255 cannot hold 0.5, the value of an unobserved road cell (METHOD.md 2), so the fill is re-applied.
+    """
+    bev = from_unit_u8(maps)
+    bev[:, counts == 0] = UNOBSERVED[:, None]
+    return bev
+
+
 @dataclass(frozen=True, slots=True)
 class Example:
     """One training or evaluation example, all on the output grid (heading-up unless augmented)."""
@@ -64,9 +74,7 @@ class LabelMaker:
         t = self.transform(sample, rng)
         maps = sample.present if self._crop == "present" else sample.full
         counts = sample.present_count if self._crop == "present" else sample.full_count
-        stored = from_unit_u8(maps)
-        stored[:, counts == 0] = UNOBSERVED[:, None]  # exact fill values where nothing was seen (k/255 has no 0.5)
-        bev = t.remap(stored, UNOBSERVED)
+        bev = t.remap(stored_bev(maps, counts), UNOBSERVED)
         observed = t.remap(counts[None], 0.0, nearest=True)[0] > 0  # m from the counts (METHOD.md 2, ours)
         if self._train and self._augment.photometric:
             bev = jitter(bev, observed, rng, self._augment)

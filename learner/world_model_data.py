@@ -23,9 +23,9 @@ from agent.lanes.raster import Grid, draw_polylines, metric_to_pixel, pixel_to_m
 from agent.world_model import WorldModelNet, complete_batch
 from learner.augment import UNOBSERVED, Transform, draw_transform, identity
 from learner.config import AugmentConfig
-from learner.labels import LabelMaker
+from learner.labels import LabelMaker, stored_bev
 from learner.train import Batch, sample_batches
-from replay.schema import Sample, Trajectory
+from replay.schema import Sample, Trajectory, from_unit_u8, to_unit_u8
 
 log = logging.getLogger(__name__)
 
@@ -92,10 +92,10 @@ class PairMaker:
         """The pair of `sample` under the draw `t`."""
         src = Grid(size_px=sample.present.shape[-1], resolution_m=sample.resolution_m)
         return Pair(
-            present=t.remap(sample.present, UNOBSERVED),
+            present=t.remap(stored_bev(sample.present, sample.present_count), UNOBSERVED),
             observed=t.remap(sample.present_count[None], 0.0, nearest=True)[0] > 0,
             traj=trajectory_cells(sample.trajectories, t, src, self.grid, self._condition),
-            full=t.remap(sample.full, UNOBSERVED),
+            full=t.remap(stored_bev(sample.full, sample.full_count), UNOBSERVED),
             full_observed=t.remap(sample.full_count[None], 0.0, nearest=True)[0] > 0,
         )
 
@@ -132,15 +132,15 @@ class Completer:
             self.model, torch.from_numpy(pair.present)[None], torch.from_numpy(pair.observed)[None],
             torch.from_numpy(pair.traj)[None], tries=self._tries, generator=self._generator,
         )
-        static = t.remap(sample.static_vehicles[None].astype(np.float32), 0.0, nearest=True)[0]
+        static = t.remap(from_unit_u8(sample.static_vehicles)[None], 0.0, nearest=True)[0]
         return dataclasses.replace(
             sample,
             resolution_m=grid.resolution_m,
-            present=x_hat[0].numpy().astype(np.float16),
-            present_count=np.ones((grid.size_px, grid.size_px), np.uint16),
-            full=pair.full.astype(np.float16),
-            full_count=pair.full_observed.astype(np.uint16),
-            static_vehicles=static.astype(np.float16),
+            present=to_unit_u8(x_hat[0].numpy()),
+            present_count=np.ones((grid.size_px, grid.size_px), np.uint8),
+            full=to_unit_u8(pair.full),
+            full_count=pair.full_observed.astype(np.uint8),
+            static_vehicles=to_unit_u8(static),
         )
 
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from agent.lanes.raster import Grid, metric_to_pixel
 from learner.augment import UNOBSERVED
-from replay.schema import Sample, Trajectory
+from replay.schema import Sample, Trajectory, to_unit_u8
 
 log = logging.getLogger(__name__)
 
@@ -91,11 +91,11 @@ def synthetic_sample(rng: np.random.Generator, grid: Grid, *, seq: int = 0, futu
     full[:, ~seen_full] = UNOBSERVED[:, None]
     present = full.copy()
     present[:, ~seen_present] = UNOBSERVED[:, None]
-    counts = rng.integers(1, 20, (n, n)).astype(np.uint16)
+    counts = rng.integers(1, 20, (n, n)).astype(np.uint8)
     return Sample(
         robot_id="synthetic", seq=seq, stamp_ns=seq * 10**9, region=f"synthetic-{seq}",
         resolution_m=grid.resolution_m, T_world_sample=np.eye(4),
-        present=present.astype(np.float16), full=full.astype(np.float16),
+        present=to_unit_u8(present), full=to_unit_u8(full),
         present_count=counts * seen_present, full_count=counts * seen_full,
-        static_vehicles=np.zeros((n, n), np.float16), trajectories=tuple(tracks),
+        static_vehicles=np.zeros((n, n), np.uint8), trajectories=tuple(tracks),
     )

@@ -21,7 +21,7 @@ from agent.lanes.raster import Grid, draw_polylines
 from agent.model import DslpNet, ModelArgs
 from learner.weights import WeightsDir
 from replay.config import ReplayConfig
-from replay.schema import LanePolyline, Sample
+from replay.schema import LanePolyline, Sample, to_unit_u8
 from replay.store import Encoded, ReplayWriter
 from tools import evaluate
 
@@ -51,12 +51,12 @@ def make_sample(seq: int, T: np.ndarray) -> Sample:
     bev[0] = np.where(road, 0.9, 0.1)
     bev[1] = 0.027
     bev[2:] = np.where(road, 0.35, 0.6)
-    count = np.full((GRID.size_px, GRID.size_px), 4, np.uint16)
+    count = np.full((GRID.size_px, GRID.size_px), 4, np.uint8)
     return Sample(
         robot_id="sim", seq=seq, stamp_ns=seq * 10**9, region="r0", resolution_m=GRID.resolution_m,
-        T_world_sample=T, present=bev.astype(np.float16), full=bev.astype(np.float16),
+        T_world_sample=T, present=to_unit_u8(bev), full=to_unit_u8(bev),
         present_count=count, full_count=count,
-        static_vehicles=np.zeros((GRID.size_px, GRID.size_px), np.float16), trajectories=(),
+        static_vehicles=np.zeros((GRID.size_px, GRID.size_px), np.uint8), trajectories=(),
         gt_lanes=tuple(LanePolyline(f"l{i}", p.astype(np.float32)) for i, p in enumerate(inside.xy_m)),
     )  # fmt: skip
 
