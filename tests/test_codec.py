@@ -131,9 +131,12 @@ def test_object_arrays_and_bad_shapes_are_refused() -> None:
         codec.encode(dataclasses.replace(make_sweep(), points=np.zeros((7, 2))))
     head = msgpack.packb(["float32", [4]])
     with pytest.raises(CodecError, match="needs 16 bytes"):
-        codec._unpack_array(1, head + b"\x00" * 12)
+        codec._unpack_array(1, bytes([len(head)]) + head + b"\x00" * 12)
+    head = msgpack.packb(["object", [1]])
     with pytest.raises(CodecError, match="refused"):
-        codec._unpack_array(1, msgpack.packb(["object", [1]]) + b"\x00" * 8)
+        codec._unpack_array(1, bytes([len(head)]) + head + b"\x00" * 8)
+    with pytest.raises(CodecError, match="corrupt array header"):
+        codec._unpack_array(1, b"\x09\x00")
 
 
 def test_oversize_is_refused(monkeypatch) -> None:
