@@ -34,7 +34,8 @@ def run(
     world: Annotated[str | None, typer.Option(help="grid | spider | random | helsinki | finland | adlershof | "
                                                     "PATH.net.xml[.gz] | PATH.osm[.pbf]")] = None,
     seed: Annotated[int | None, typer.Option(help="simulation seed (default: [agent.sim] seed)")] = None,
-    duration: Annotated[str | None, typer.Option(help="simulated time to drive, e.g. 30s, 10m (default: until Ctrl-C)")] = None,
+    duration: Annotated[str | None, typer.Option(
+        help="simulated time to drive, e.g. 30s, 10m (default: until Ctrl-C)")] = None,
     out: Annotated[Path | None, typer.Option(help="run directory (default: runs/<timestamp>)")] = None,
     pace: Annotated[str | None, typer.Option(help="realtime | lockstep (default: [agent.sim] pace)")] = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,

@@ -77,7 +77,8 @@ def load_toml(path: Path | None) -> tuple[dict[str, Any], str]:
     try:
         text = path.read_text()
     except OSError as e:
-        raise ConfigError(f"cannot read config file {path}: {e.strerror}; pass --config PATH to an existing file") from None
+        msg = f"cannot read config file {path}: {e.strerror}; pass --config PATH to an existing file"
+        raise ConfigError(msg) from None
     try:
         return tomllib.loads(text), text
     except tomllib.TOMLDecodeError as e:

@@ -123,7 +123,8 @@ def _markings(net: RoadNetwork, width: float) -> tuple[list[Polygon], list[Polyg
             (yellow if two_way else white).append(line)
         if edge.stops_at_end:
             white += _stop_lines(lanes)
-    polys = [[shapely.buffer(g, width / 2, cap_style="flat") for g in lines if g.length > 0] for lines in (white, yellow)]
+    polys = [[shapely.buffer(g, width / 2, cap_style="flat") for g in lines if g.length > 0]
+             for lines in (white, yellow)]
     return [p for p in polys[0] if not p.is_empty], [p for p in polys[1] if not p.is_empty]
 
 
@@ -199,7 +200,8 @@ def _rectangle(line: LineString, s: float, length: float, depth: float) -> Polyg
 
 def _cells(poly: Polygon, cell: float = 50.0):
     x0, y0, x1, y1 = poly.bounds
-    return [(i, j) for i in range(int(x0 // cell), int(x1 // cell) + 1) for j in range(int(y0 // cell), int(y1 // cell) + 1)]
+    cols, rows = range(int(x0 // cell), int(x1 // cell) + 1), range(int(y0 // cell), int(y1 // cell) + 1)
+    return [(i, j) for i in cols for j in rows]
 
 
 def _overlaps(poly: Polygon, placed: list[Polygon], grid: dict) -> bool:
@@ -213,7 +215,8 @@ def _insert(poly: Polygon, placed: list[Polygon], grid: dict) -> None:
     placed.append(poly)
 
 
-def _street_furniture(net: RoadNetwork, cfg: SceneConfig, rng: np.random.Generator, road) -> tuple[list[Walls], ParkedCars]:
+def _street_furniture(net: RoadNetwork, cfg: SceneConfig, rng: np.random.Generator,
+                      road) -> tuple[list[Walls], ParkedCars]:
     """Street lights, trees on some streets, and parked cars half on the kerb."""
     poles, trees, cars = [], [], []
     for edge in net.edges.values():
