@@ -44,6 +44,7 @@ from agent.lanes.map_metrics import lanes_within, map_scores  # noqa: E402
 from agent.lanes.panel import panel_row, write_panel  # noqa: E402
 from agent.model import DslpNet, network_input  # noqa: E402
 from learner.config import AugmentConfig, LabelConfig  # noqa: E402
+from learner.dataset import region_score  # noqa: E402
 from learner.labels import LabelMaker  # noqa: E402
 from learner.weights import Manifest, WeightsDir  # noqa: E402
 from replay.cliutil import setup_logging  # noqa: E402
@@ -73,10 +74,19 @@ def predict(model: DslpNet, bev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return torch.sigmoid(out.slp)[0, 0].numpy(), torch.softmax(out.dp, dim=1)[0].numpy()
 
 
-def spaced_samples(reader: ReplayReader, spacing_m: float, limit: int) -> list[Sample]:
-    """Stored samples in insertion order, each at least `spacing_m` from every one taken before."""
+def spaced_samples(reader: ReplayReader, spacing_m: float, limit: int, held_out_share: float | None) -> list[Sample]:
+    """Stored samples in insertion order, each at least `spacing_m` from every one taken before.
+
+    With `held_out_share`, only samples of the regions the learner holds out for validation
+    (learner/dataset.py: the same stable region hash), so nothing it trained on is scored.
+    """
+    keys = list(reversed(reader.newest_keys(len(reader))))
+    if held_out_share is not None:
+        regions = [r for r in reader.state().regions if region_score(r) < held_out_share]
+        held = {k for r in regions for k in reader.region_keys(r)}
+        keys = [k for k in keys if k in held]
     taken: list[Sample] = []
-    for robot_id, seq in reversed(reader.newest_keys(len(reader))):
+    for robot_id, seq in keys:
         s = reader.load(robot_id, seq)
         xy = s.T_world_sample[:2, 3]
         if all(np.linalg.norm(xy - t.T_world_sample[:2, 3]) >= spacing_m for t in taken):
@@ -185,6 +195,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--spacing-m", type=float, default=10.0, help="min distance between evaluated samples")
     parser.add_argument("--limit", type=int, default=200, help="evaluate at most this many samples")
     parser.add_argument("--panels", type=int, default=4, help="samples drawn in the PNG panel")
+    parser.add_argument("--held-out", type=float, metavar="SHARE",
+                        help="only the regions a learner with [learner] val_region_share = SHARE holds out")
     parser.add_argument("-v", "--verbose", action="store_true")
     args = parser.parse_args(argv)
     setup_logging(args.verbose)
@@ -194,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         model, manifest = load_weights(args.weights) if args.weights else (None, None)
         reader = ReplayReader(replay)
-        samples = spaced_samples(reader, args.spacing_m, args.limit)
+        samples = spaced_samples(reader, args.spacing_m, args.limit, args.held_out)
         evaluation = RunEvaluation(model, args.panels)
         for sample in samples:
             evaluation.add(sample)
@@ -208,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
                                                         "step": manifest.step, "path": str(args.weights)},
             "grid": {"size_px": evaluation.grid.size_px, "resolution_m": evaluation.grid.resolution_m},
             "spacing_m": args.spacing_m,
+            "held_out_share": args.held_out,
             "samples": {"stored": len(reader), "evaluated": len(evaluation.per_sample),
                         "without_gt": evaluation.without_gt},
             "fields": {s: summarise(v) for s, v in evaluation.scores.items()},
