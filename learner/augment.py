@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 import shapely
 
+from agent.bev_input import UNOBSERVED
 from learner.config import AugmentConfig
 
 log = logging.getLogger(__name__)
@@ -204,8 +205,6 @@ def headings(rc: np.ndarray) -> np.ndarray:
     return np.mod(np.arctan2(-d[:, 0], d[:, 1]), 2 * math.pi)
 
 
-# unobserved cell values of the five BEV channels: r = 0.5, eps = sigmoid(30 (0 - 0.12)), RGB 0 (METHOD.md 2)
-UNOBSERVED = np.array([0.5, 1 / (1 + math.exp(3.6)), 0.0, 0.0, 0.0], dtype=np.float32)
 # probabilities of sharpen, Gaussian blur + sharpen, box blur + sharpen, scale
 _INTENSITY_OPS = np.array([0.30, 0.15, 0.15, 0.40])
 _SHARPEN = np.array([[0, -1, 0], [-1, 5, -1], [0, -1, 0]], dtype=np.float32)

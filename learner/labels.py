@@ -13,22 +13,15 @@ from typing import Literal
 
 import numpy as np
 
+from agent.bev_input import UNOBSERVED, stored_bev
 from agent.lanes.raster import Grid, direction_target, metric_to_pixel, pixel_to_metric, slp_label
-from learner.augment import UNOBSERVED, Transform, draw_transform, identity, jitter
+from learner.augment import Transform, draw_transform, identity, jitter
 from learner.config import AugmentConfig, LabelConfig
-from replay.schema import Sample, from_unit_u8
+from replay.schema import Sample
 
 log = logging.getLogger(__name__)
 
-
-def stored_bev(maps: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """A sample's uint8 BEV layers (5, N, N) as float32 in [0, 1], exactly the fill values where nothing was seen.
-
-    k/255 cannot hold 0.5, the value of an unobserved road cell (METHOD.md 2), so the fill is re-applied.
-    """
-    bev = from_unit_u8(maps)
-    bev[:, counts == 0] = UNOBSERVED[:, None]
-    return bev
+__all__ = ["Example", "LabelMaker", "stored_bev"]
 
 
 @dataclass(frozen=True, slots=True)

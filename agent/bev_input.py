@@ -1,0 +1,35 @@
+"""The DSLP input exactly as stored samples give it: uint8 k/255 layers, fill values where nothing was seen.
+
+The learner trains on stored samples (learner/labels.py) and the agent infers on live crops; both
+go through `stored_bev`, so the network sees at run time what it was trained on (METHOD.md 2).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from agent.bev import BevCrop
+from replay.schema import from_unit_u8, to_unit_u8
+
+log = logging.getLogger(__name__)
+
+# r, eps, R, G, B of a cell without points: r = 0.5, eps = sigmoid(-3.6) = 0.027, no colour (METHOD.md 2)
+UNOBSERVED = np.array([0.5, 1 / (1 + math.exp(3.6)), 0.0, 0.0, 0.0], dtype=np.float32)
+
+
+def stored_bev(maps: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """A sample's uint8 BEV layers (5, N, N) as float32 in [0, 1], exactly the fill values where nothing was seen.
+
+    k/255 cannot hold 0.5, the value of an unobserved road cell (METHOD.md 2), so the fill is re-applied.
+    """
+    bev = from_unit_u8(maps)
+    bev[:, counts == 0] = UNOBSERVED[:, None]
+    return bev
+
+
+def live_bev(crop: BevCrop) -> np.ndarray:
+    """A live heading-up crop (5, N, N) as the learner sees its samples: quantised like storage, then filled."""
+    return stored_bev(to_unit_u8(crop.channels), crop.count)
