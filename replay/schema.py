@@ -123,6 +123,18 @@ class Ack:
     seqs: Annotated[np.ndarray, Array("int64", (None,))]  # (K,) Sample.seq values stored (or already there)
 
 
+@dataclass(frozen=True, slots=True)
+class Field:
+    """The latest DSLP field of one robot (`dslp/<robot>/field`), heading-up around its pose (METHOD.md 1, 5)."""
+
+    stamp_ns: int  # time of the frame the field was inferred on
+    T_world_sample: Annotated[np.ndarray, Array("float64", (4, 4))]  # the field's sample frame in the world
+    resolution_m: float  # m/px
+    model_version: str  # weights version that produced it; "" for an untrained model
+    slp: Annotated[np.ndarray, Array("uint8", (None, None))]  # (N, N) soft lane probability x 255
+    dp: Annotated[np.ndarray, Array("uint8", (None, None, None))]  # (M, N, N) direction pmf x 255, sample frame
+
+
 def to_unit_u8(x: np.ndarray) -> np.ndarray:
     """Values in [0, 1] as uint8 k/255 (how samples store BEV layers)."""
     return np.rint(np.clip(x, 0.0, 1.0) * 255.0).astype(np.uint8)
@@ -139,7 +151,7 @@ def saturating_u8(counts: np.ndarray) -> np.ndarray:
 
 
 RECORDS: dict[str, type] = {
-    cls.__name__: cls for cls in (Sweep, Detection, SimTruth, Frame, Pose, Trajectory, LanePolyline, Sample, Ack)
+    cls.__name__: cls for cls in (Sweep, Detection, SimTruth, Frame, Pose, Trajectory, LanePolyline, Sample, Ack, Field)
 }
 
 

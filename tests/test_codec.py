@@ -49,6 +49,8 @@ RECORDS = [
     schema.Pose(1, np.eye(4)),
     make_sample(),
     schema.Ack("r1", np.array([3, 4, 9], np.int64)),
+    schema.Field(5, np.eye(4), 0.2, "v3", np.arange(16, dtype=np.uint8).reshape(4, 4),
+                 np.full((36, 4, 4), 7, np.uint8)),
 ]
 
 
