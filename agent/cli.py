@@ -37,6 +37,8 @@ def run(
     duration: Annotated[str | None, typer.Option(help="simulated time to drive, e.g. 30s, 10m (default: until Ctrl-C)")] = None,
     out: Annotated[Path | None, typer.Option(help="run directory (default: runs/<timestamp>)")] = None,
     pace: Annotated[str | None, typer.Option(help="realtime | lockstep (default: [agent.sim] pace)")] = None,
+    weights: Annotated[Path | None, typer.Option(help="vNNNNNN.safetensors or a learner's weights dir (its newest); "
+                                                      "default: an untrained net")] = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
 ) -> None:
     """Drive, map and learn; writes a run directory."""
@@ -49,7 +51,7 @@ def run(
 
         settings = load_agent_settings(default_config(config), overrides)
         duration_s = parse_duration_s(duration) if duration is not None else None
-        run_agent(settings, out=out, duration_s=duration_s)
+        run_agent(settings, out=out, duration_s=duration_s, weights=weights)
 
 
 @app.command("check-config")

@@ -11,6 +11,7 @@ from typing import Any, Literal
 from pydantic import Field
 
 from agent.bev import BevConfig
+from agent.inference_config import InferenceConfig
 from agent.lanes.config import LanesSection
 from agent.odometry import OdometryConfig
 from agent.pose_graph import PoseGraphConfig
@@ -42,6 +43,7 @@ class AgentSection(Section):
     samples: SamplesConfig = SamplesConfig()
     lanes: LanesSection = LanesSection()
     world_model: WorldModelConfig = WorldModelConfig()
+    inference: InferenceConfig = InferenceConfig()
 
 
 class AgentSettings(Section):

@@ -16,6 +16,7 @@ import numpy as np
 
 from agent.config import AgentSettings
 from agent.frontend import Frontend
+from agent.live import LiveLoop
 from agent.replay_link import ReplayLink
 from agent.run_dir import MetricsLog, create_run_dir, write_json
 from agent.sources.sim.source import SimSource
@@ -55,7 +56,8 @@ class Timings:
                 for k, v in self.total.items() if v}
 
 
-def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | None) -> Path:
+def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | None,
+              weights: Path | None = None) -> Path:
     """Drive until `duration_s` of simulated time (or a signal); returns the run directory."""
     run_dir = create_run_dir(out, settings)
     stop = threading.Event()
@@ -67,6 +69,7 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
     session = open_session(settings.bus)
     link = ReplayLink(session, settings.bus, settings.replay, settings.agent.robot_id, run_dir)
     frontend = Frontend(settings.agent, settings.agent.robot_id, link, run_dir, first_seq=link.first_seq)
+    live = LiveLoop(settings, session, run_dir, weights, stop)
     slam: dict = {}
     timings = Timings()
     points: list[int] = []
@@ -77,6 +80,8 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
         for frame in source:
             # stage order (DESIGN.md): odometry -> pose graph -> tracker -> BEV -> samples -> inference
             stage_s = frontend.step(frame)
+            if stage_s:
+                live.step(frame, frontend)
             timings.add({**source.stats.timing_ms, **{k: v * 1e3 for k, v in stage_s.items()}})
             points.append(len(frame.sweep.ring))
             sim_s = frame.stamp_ns * 1e-9
@@ -93,6 +98,7 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
         source.close()
         metrics.close()
         slam = frontend.finish()
+        slam |= live.close(frontend)
         slam |= link.close()
         session.close()
         restore()

@@ -1,0 +1,191 @@
+"""Online inference (DESIGN.md stage 7): its own thread, newest frame only, weights swapped between inferences.
+
+The frame loop `offer`s a prepared crop at `[agent.inference] rate_hz` of sensor time and never
+waits: the one-slot mailbox keeps the newest job and counts the ones it overwrote as skips. The
+thread runs the DSLP net, fits the local lane graph (METHOD.md 9), fuses the field into the
+global lane map (refit about once a second) and hands an `InferenceResult` to its sink.
+`offer_weights` (from the weights worker) only stores a verified model; the thread swaps that one
+reference at the top of its loop, so an inference always runs on one set of weights.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from agent.inference_config import InferenceConfig
+from agent.lanes.fit import LaneGraphFitter
+from agent.lanes.geojson import graph_lanes
+from agent.lanes.graph import LaneGraph
+from agent.lanes.lane_map import LaneMap, MapLane
+from agent.lanes.raster import Grid
+from agent.model import DslpNet, network_input
+from agent.weights_check import Manifest, load_weights
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class Job:
+    """One frame offered to inference."""
+
+    seq: int  # frame index
+    stamp_ns: int
+    T_world_base: np.ndarray  # (4, 4) float64 optimised pose at the frame; the field's sample frame
+    bev: np.ndarray  # (5, N, N) float32 in [0, 1], prepared by agent/bev_input.py `live_bev`
+    offered_s: float  # time.monotonic() when offered
+
+
+@dataclass(frozen=True, slots=True)
+class LiveModel:
+    """A DSLP net in eval mode and the version label it goes by ("" when untrained)."""
+
+    net: DslpNet
+    version: str
+    manifest: Manifest | None
+
+
+@dataclass(frozen=True, slots=True)
+class InferenceResult:
+    """What one inference produced, for the bus and the dashboard."""
+
+    job: Job
+    slp: np.ndarray  # (N, N) float32 probability, sample frame
+    dp: np.ndarray  # (M, N, N) float32 pmf over direction bins
+    graph: LaneGraph  # sample frame
+    lanes_world: list[MapLane]  # the local graph in the world frame
+    lane_map: tuple[MapLane, ...] | None  # the global map when it changed, else None
+    model_version: str
+    timing_ms: dict[str, float]
+
+
+def live_model(net: DslpNet, manifest: Manifest) -> LiveModel:
+    """A verified net, laid out channels_last for the CPU (LIBRARIES.md 7)."""
+    return LiveModel(net.to(memory_format=torch.channels_last), f"v{manifest.version}", manifest)
+
+
+def make_live_model(weights: Path | None, hmac_key: bytes | None) -> LiveModel:
+    """The start-up model: verified weights from `--weights PATH`, else an untrained net (seed 0)."""
+    if weights is None:
+        torch.manual_seed(0)
+        net = DslpNet().eval()
+        log.info("inference starts from an untrained DSLP net (random init, seed 0)")
+        return LiveModel(net.to(memory_format=torch.channels_last), "", None)
+    net, manifest = load_weights(weights, hmac_key=hmac_key)
+    log.info("inference starts from weights v%d (%s)", manifest.version, weights)
+    return live_model(net, manifest)
+
+
+def predict(net: DslpNet, bev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(5, N, N) BEV in [0, 1] -> SLP (N, N) and DP (M, N, N) float32 (METHOD.md 5)."""
+    x = network_input(torch.from_numpy(bev)[None]).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        out = net(x)
+        return torch.sigmoid(out.slp)[0, 0].numpy(), torch.softmax(out.dp, dim=1)[0].numpy()
+
+
+class Inference:
+    """Verbs: `offer` a frame (never blocks), `offer_weights` a verified model; `close` joins the thread."""
+
+    def __init__(self, cfg: InferenceConfig, fitter: LaneGraphFitter, lane_map: LaneMap, model: LiveModel,
+                 sink: Callable[[InferenceResult], None], stop: threading.Event) -> None:
+        if fitter.grid != Grid(cfg.grid_px, cfg.resolution_m):
+            raise ValueError("the lane fitter's grid must be the inference grid")
+        torch.set_num_threads(cfg.torch_threads)
+        self._cfg, self._fitter, self._map, self._sink, self._stop = cfg, fitter, lane_map, sink, stop
+        self.model = model
+        self._cond = threading.Condition()
+        self._job: Job | None = None
+        self._next: tuple[LiveModel, float] | None = None
+        self._last_map_s = 0.0
+        self._closing = False
+        self.offered = self.skipped = self.done = 0
+        self.lag_s: list[float] = []
+        self.live: list[dict] = [self._live_entry(model, 0.0)]
+        self._thread = threading.Thread(target=self._run, name="inference", daemon=True)
+        self._thread.start()
+
+    def offer(self, job: Job) -> None:
+        """Leave `job` for the thread; a job it had not started yet is overwritten and counted as skipped."""
+        with self._cond:
+            if self._job is not None:
+                self.skipped += 1
+            self._job = job
+            self.offered += 1
+            self._cond.notify()
+
+    def offer_weights(self, model: LiveModel, announced_s: float) -> None:
+        """Keep a verified model for the next swap (only the newest waits)."""
+        with self._cond:
+            self._next = (model, announced_s)
+            self._cond.notify()
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        """Stop after the inference in progress."""
+        with self._cond:
+            self._closing = True
+            self._cond.notify()
+        self._thread.join(timeout_s)
+
+    def final_map(self) -> tuple[MapLane, ...]:
+        """After `close`: refit what changed since the last update and return the whole lane map."""
+        self._map.update()
+        return self._map.lanes()
+
+    def _run(self) -> None:
+        try:
+            while True:
+                with self._cond:
+                    while self._job is None and self._next is None and not self._closing:
+                        self._cond.wait()
+                    if self._closing:
+                        return
+                    job, self._job = self._job, None
+                    swap, self._next = self._next, None
+                if swap is not None:
+                    self._swap(*swap)  # between two inferences, never during one
+                if job is not None:
+                    self._sink(self._infer(job))
+        except Exception:
+            log.exception("inference thread failed; stopping the agent")
+            self._stop.set()
+
+    def _swap(self, model: LiveModel, announced_s: float) -> None:
+        self.model = model
+        entry = self._live_entry(model, time.monotonic() - announced_s)
+        self.live.append(entry)
+        log.info("weights %s live, %.3f s after the announcement", model.version, entry["announce_to_live_s"])
+
+    def _live_entry(self, model: LiveModel, latency_s: float) -> dict:
+        return {"version": model.version or "untrained", "sha256": model.manifest.sha256 if model.manifest else "",
+                "live_unix_s": round(time.time(), 3), "announce_to_live_s": round(latency_s, 3)}
+
+    def _infer(self, job: Job) -> InferenceResult:
+        # DSLP field -> local graph -> global map (DESIGN.md stage 7; no world model yet)
+        model = self.model
+        t0 = time.perf_counter()
+        slp, dp = predict(model.net, job.bev)
+        t1 = time.perf_counter()
+        feasible = job.bev[0] >= 0.5  # F: observed road or unobserved (METHOD.md 9, no world model)
+        graph = self._fitter.fit(slp, dp, feasible)
+        t2 = time.perf_counter()
+        drivable = job.bev[0] > 0.5  # observed road: quantised r is never exactly the 0.5 fill (bev_input.py)
+        self._map.accumulate(slp, dp, feasible, job.T_world_base, observed=drivable | ~feasible,
+                             model_version=model.version)
+        changed = None
+        if time.monotonic() - self._last_map_s >= self._cfg.lane_map_update_s:
+            self._last_map_s = time.monotonic()
+            changed = self._map.lanes() if self._map.update() else None
+        t3 = time.perf_counter()
+        self.done += 1
+        self.lag_s.append(time.monotonic() - job.offered_s)
+        timing = {"dslp_ms": 1e3 * (t1 - t0), "lane_fit_ms": 1e3 * (t2 - t1), "lane_map_ms": 1e3 * (t3 - t2)}
+        return InferenceResult(job, slp, dp, graph, graph_lanes(graph, job.T_world_base, model.version), changed,
+                               model.version, timing)

@@ -1,0 +1,119 @@
+"""The live half of the agent: inference, hot-swap, publishing and the dashboard, built once from the settings.
+
+`agent/pipeline.py` calls `step` after the front end on every frame and `close` at the end. Per
+frame it publishes the optimised pose and logs the sweep; at `[agent.inference] rate_hz` of sensor
+time it crops the present BEV heading-up around the pose and offers it to the inference thread;
+once a second of wall time it publishes status (DESIGN.md stages 7 and 8).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from agent.bev_input import live_bev
+from agent.bus import AgentBus
+from agent.config import AgentSettings
+from agent.frontend import Frontend
+from agent.inference import Inference, InferenceResult, Job, make_live_model
+from agent.lanes.fit import LaneGraphFitter
+from agent.lanes.lane_map import LaneMap
+from agent.lanes.raster import Grid
+from agent.viz import make_viz
+from agent.weights_watch import WeightsWatcher, hmac_key_from_env
+from replay.schema import Frame
+
+log = logging.getLogger(__name__)
+
+
+class LiveLoop:
+    """Verbs: `step` once per frame, `close` at the end (returns the summary entries)."""
+
+    def __init__(self, settings: AgentSettings, session: zenoh.Session, run_dir: Path, weights: Path | None,
+                 stop: threading.Event) -> None:
+        cfg = settings.agent.inference
+        self._cfg, self._run_dir = cfg, run_dir
+        self._robot = settings.agent.robot_id
+        key = hmac_key_from_env(cfg.hmac_key_env)
+        model = make_live_model(weights, key)
+        self.start_weights = str(weights) if weights is not None else "untrained (random init, seed 0)"
+        grid = Grid(cfg.grid_px, cfg.resolution_m)
+        fitter = LaneGraphFitter(settings.agent.lanes.graph, grid)
+        self.bus = AgentBus(session, self._robot, cfg.resolution_m)
+        self.viz = make_viz(settings.viz, run_dir, self._robot)
+        self.inference = Inference(cfg, fitter, LaneMap(settings.agent.lanes.map, fitter), model, self._publish,
+                                   stop)
+        local = weights if weights is not None and weights.is_dir() else None
+        current = model.manifest.version if model.manifest else 0
+        self.watcher = WeightsWatcher(session, self.inference.offer_weights, current=current, hmac_key=key,
+                                      timeout_s=cfg.fetch_timeout_s, local_dir=local)
+        self._next_infer_ns: int | None = None
+        self._next_status_s = time.monotonic() + 1.0
+        self._frames = 0
+        self._start_s = time.monotonic()
+
+    def step(self, frame: Frame, frontend: Frontend) -> None:
+        """Publish the pose, log the frame, offer inference when due, status once a second."""
+        graph = frontend.graph
+        T_world_base = graph.world_pose(graph.anchors[-1])
+        idx = len(graph.anchors) - 1
+        self._frames += 1
+        self.bus.publish_pose(frame.stamp_ns, T_world_base)
+        T_world_lidar = T_world_base @ frame.T_base_lidar
+        points = frame.sweep.points @ T_world_lidar[:3, :3].T + T_world_lidar[:3, 3]
+        tracks = {t.track_id: t.x[:2] for t in frontend.tracker.all_tracks() if t.last_ns == frame.stamp_ns}
+        self.viz.log_frame(idx, frame.stamp_ns, T_world_base, points, tracks)
+        if self._next_infer_ns is None or frame.stamp_ns >= self._next_infer_ns:
+            self._next_infer_ns = frame.stamp_ns + int(1e9 / self._cfg.rate_hz)
+            crop = frontend.bev.crop_layers(T_world_base, self._cfg.grid_px, self._cfg.resolution_m)
+            self.inference.offer(Job(idx, frame.stamp_ns, T_world_base, live_bev(crop), time.monotonic()))
+        if time.monotonic() >= self._next_status_s:
+            self._next_status_s = time.monotonic() + 1.0
+            status = self.status(frontend)
+            self.bus.publish_status(status)
+            self.viz.log_metrics(frame.stamp_ns, {k: status[k] for k in ("frame_hz", "inference_lag_s",
+                                                                        "frames_skipped_by_inference")})
+
+    def status(self, frontend: Frontend) -> dict:
+        """Rates, lag, counts and the live model version (the `dslp/<robot>/status` JSON)."""
+        inf = self.inference
+        wall_s = max(time.monotonic() - self._start_s, 1e-9)
+        return {
+            "robot_id": self._robot, "wall_s": round(wall_s, 3), "frames": self._frames,
+            "frame_hz": round(self._frames / wall_s, 3), "inferences": inf.done,
+            "inference_hz": round(inf.done / wall_s, 3),
+            "inference_lag_s": round(float(np.median(inf.lag_s[-10:])), 3) if inf.lag_s else None,
+            "frames_skipped_by_inference": inf.skipped, "samples": frontend.samples.finalised,
+            "loop_closures": len(frontend.graph.accepted), "distance_m": round(frontend.graph.odometer_m, 1),
+            "model_version": inf.model.version or "untrained", "start_weights": self.start_weights,
+            "versions_live": inf.live, "versions_refused": len(self.watcher.refused),
+        }
+
+    def close(self, frontend: Frontend) -> dict:
+        """Stop the watcher and the thread, write lane_map.geojson, close viz and bus; summary entries."""
+        self.watcher.close()
+        self.inference.close()
+        geojson = self.bus.publish_lane_map(self.inference.final_map())
+        (self._run_dir / "lane_map.geojson").write_text(geojson)
+        self.viz.close()
+        status = self.status(frontend)
+        self.bus.close()
+        lag = self.inference.lag_s
+        return {
+            "start_weights": self.start_weights, "model_version": status["model_version"],
+            "versions_live": self.inference.live, "versions_refused": self.watcher.refused,
+            "inferences": self.inference.done, "inference_offered": self.inference.offered,
+            "frames_skipped_by_inference": self.inference.skipped,
+            "inference_lag_s": {"median": round(float(np.median(lag)), 3),
+                                "p95": round(float(np.percentile(lag, 95)), 3)} if lag else None,
+        }
+
+    def _publish(self, result: InferenceResult) -> None:
+        # on the inference thread: bus and dashboard
+        self.bus.publish_inference(result)
+        self.viz.log_inference(result)
