@@ -110,6 +110,8 @@ class RerunViz(NullViz):
         """One scalar series per key under metrics/."""
         self._rec.set_time("stamp", timestamp=stamp_ns * 1e-9)
         for name, value in values.items():
+            if value is None:
+                continue
             self._rec.log(f"metrics/{name}", rr.Scalars(float(value)))
 
     def close(self) -> None:

@@ -1,0 +1,136 @@
+"""Online inference: the input the learner sees, newest-frame scheduling, start weights, hot-swap over real zenoh."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+import zenoh
+
+from agent.bev import BevCrop
+from agent.bev_input import live_bev
+from agent.inference import Inference, Job, LiveModel, make_live_model
+from agent.inference_config import InferenceConfig
+from agent.lanes.config import LaneGraphConfig, LaneMapConfig
+from agent.lanes.fit import LaneGraphFitter
+from agent.lanes.lane_map import LaneMap
+from agent.lanes.raster import Grid
+from agent.model import DslpNet, ModelArgs
+from agent.weights_watch import WeightsWatcher
+from learner.config import AugmentConfig, LabelConfig
+from learner.labels import LabelMaker
+from learner.publisher import WeightsPublisher
+from learner.weights import WeightsDir
+from replay.bus import zenoh_config
+from replay.config import BusConfig
+from replay.errors import WeightsError
+from replay.schema import Sample, saturating_u8, to_unit_u8
+from tests.support import private_bus_toml
+
+SMALL = ModelArgs(encoder="1x8,1x8,1x16", decoder="1x8,1x8,1x8", features=8)
+GRID_PX = 64
+CFG = InferenceConfig(grid_px=GRID_PX, lane_map_update_s=0.01)
+
+
+def small_net(seed: int) -> DslpNet:
+    torch.manual_seed(seed)
+    return DslpNet(SMALL).eval()
+
+
+def make_inference(model: LiveModel, results: list) -> Inference:
+    fitter = LaneGraphFitter(LaneGraphConfig(control_points=50), Grid(GRID_PX, CFG.resolution_m))
+    lane_map = LaneMap(LaneMapConfig(tile_m=6.4), fitter)
+    return Inference(CFG, fitter, lane_map, model, results.append, threading.Event())
+
+
+def job(seq: int) -> Job:
+    rng = np.random.default_rng(seq)
+    bev = rng.random((5, GRID_PX, GRID_PX)).astype(np.float32)
+    return Job(seq, seq * 100_000_000, np.eye(4), bev, time.monotonic())
+
+
+def wait_for(cond, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.02)
+
+
+def test_live_input_is_what_the_learner_trains_on() -> None:
+    rng = np.random.default_rng(0)
+    canvas = 512
+    channels = rng.random((5, canvas, canvas)).astype(np.float32)
+    count = rng.integers(0, 3, (canvas, canvas)).astype(np.float32)
+    sample = Sample(robot_id="r1", seq=0, stamp_ns=0, region="0_0", resolution_m=0.2, T_world_sample=np.eye(4),
+                    present=to_unit_u8(channels), full=to_unit_u8(channels), present_count=saturating_u8(count),
+                    full_count=saturating_u8(count), static_vehicles=np.zeros((canvas, canvas), np.uint8),
+                    trajectories=())
+    expected = LabelMaker(LabelConfig(), AugmentConfig(), train=False).make(sample, rng).bev
+    c = np.s_[128:384, 128:384]
+    live = live_bev(BevCrop(channels[:, c[0], c[1]], count[c], np.zeros((256, 256), np.float32)))
+    np.testing.assert_array_equal(live, expected)
+
+
+def test_the_newest_frame_is_always_inferred_and_overwritten_ones_are_counted() -> None:
+    results: list = []
+    inference = make_inference(LiveModel(small_net(0), "", None), results)
+    for seq in range(6):
+        inference.offer(job(seq))
+    wait_for(lambda: inference.done + inference.skipped == 6)
+    inference.close()
+    seqs = [r.job.seq for r in results]
+    assert seqs[-1] == 5 and seqs == sorted(set(seqs)) and len(seqs) == 6 - inference.skipped
+    r = results[-1]
+    assert r.slp.shape == (GRID_PX, GRID_PX) and r.dp.shape == (36, GRID_PX, GRID_PX)
+    np.testing.assert_allclose(r.dp.sum(0), 1.0, rtol=1e-5)
+    assert r.model_version == "" and inference.live[0]["version"] == "untrained"
+
+
+def test_start_weights_from_a_directory_take_its_newest_version(tmp_path) -> None:
+    weights = WeightsDir(tmp_path / "weights")
+    weights.save(small_net(1), parent=None, step=1)
+    weights.save(small_net(2), parent=1, step=2)
+    model = make_live_model(tmp_path / "weights", None)
+    assert model.version == "v2" and model.manifest.sha256 == weights.manifest(2).sha256
+    assert make_live_model(tmp_path / "weights" / "v000001.safetensors", None).version == "v1"
+    assert make_live_model(None, None).version == ""
+    with pytest.raises(WeightsError, match="no vNNNNNN.json"):
+        make_live_model(tmp_path, None)
+
+
+@pytest.mark.timeout(120)
+def test_an_announced_version_goes_live_between_inferences_and_a_bad_one_is_refused(tmp_path) -> None:
+    endpoint = private_bus_toml().split('"')[1]
+    bus = BusConfig(hub_endpoint=endpoint)
+    weights = WeightsDir(tmp_path / "weights")
+    good = weights.save(small_net(1), parent=None, step=1)
+    with zenoh.open(zenoh_config(bus, listen=[endpoint], connect=[])) as learner_s, \
+            zenoh.open(zenoh_config(bus, listen=[], connect=[endpoint])) as agent_s:
+        publisher = WeightsPublisher(learner_s, weights)
+        results: list = []
+        inference = make_inference(LiveModel(small_net(0), "", None), results)
+        watcher = WeightsWatcher(agent_s, inference.offer_weights, current=0, hmac_key=None, timeout_s=5.0)
+        publisher.announce(good)
+        inference.offer(job(0))
+        wait_for(lambda: inference.model.version == "v1")
+        inference.offer(job(1))
+        wait_for(lambda: any(r.job.seq == 1 for r in results))
+        assert results[-1].model_version == "v1"
+        # v2's file is changed after its manifest was written: refused, v1 stays
+        bad = weights.save(small_net(2), parent=1, step=2)
+        path = tmp_path / "weights" / "v000002.safetensors"
+        blob = bytearray(path.read_bytes())
+        blob[-10] ^= 0xFF
+        path.write_bytes(bytes(blob))
+        publisher.announce(bad)
+        wait_for(lambda: len(watcher.refused) == 1)
+        inference.offer(job(2))
+        wait_for(lambda: any(r.job.seq == 2 for r in results))
+        watcher.close()
+        inference.close()
+        publisher.close()
+    assert "corrupt or was changed" in watcher.refused[0]["error"]
+    assert results[-1].model_version == "v1"
+    assert [e["version"] for e in inference.live] == ["untrained", "v1"]
+    assert 0 <= inference.live[1]["announce_to_live_s"] < 30
