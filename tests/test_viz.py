@@ -1,0 +1,56 @@
+"""The rerun dashboard: a saved recording verifies and holds the expected entities."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+from rerun.chunk import RrdReader
+
+from agent.config import VizConfig
+from agent.inference import InferenceResult, Job
+from agent.lanes.graph import LaneGraph
+from agent.lanes.lane_map import MapLane
+from agent.lanes.raster import Grid
+from agent.viz import NullViz, RerunViz, dp_wheel, make_viz
+
+RERUN = Path(sys.executable).with_name("rerun")
+
+
+def result(seq: int) -> InferenceResult:
+    n = 16
+    lane = MapLane(0, np.array([[0.0, 0.0], [5.0, 1.0]]), (), 0.3, "v1")
+    return InferenceResult(Job(seq, seq * 10**8, np.eye(4), np.zeros((5, n, n), np.float32), 0.0),
+                           np.full((n, n), 0.7, np.float32), np.full((36, n, n), 1 / 36, np.float32),
+                           LaneGraph(Grid(n, 0.2), (), (), ()), [lane], (lane,), "v1", {"dslp_ms": 1.0})
+
+
+def test_off_is_the_null_object(tmp_path) -> None:
+    assert type(make_viz(VizConfig(), tmp_path, "r1")) is NullViz
+
+
+def test_dp_wheel_hue_follows_the_direction() -> None:
+    dp = np.zeros((36, 1, 2), np.float32)
+    dp[0, 0, 0] = 1.0  # east
+    dp[18, 0, 1] = 1.0  # west
+    rgb = dp_wheel(np.ones((1, 2), np.float32), dp)
+    east, west = rgb[0, 0].astype(int), rgb[0, 1].astype(int)
+    assert east[0] == 255 and east[2] == 0 and east[1] < 30  # red (bin 0 is centred half a bin past east)
+    assert west[0] == 0 and min(west[1], west[2]) > 200  # cyan
+
+
+def test_saved_recording_verifies_and_holds_the_entities(tmp_path) -> None:
+    viz = make_viz(VizConfig(rerun="save"), tmp_path, "r1")
+    assert isinstance(viz, RerunViz)
+    for seq in range(3):
+        viz.log_frame(seq * 10, seq * 10**8, np.eye(4), np.random.default_rng(seq).normal(size=(50, 3)),
+                      {7: np.array([1.0, 2.0])})
+        viz.log_inference(result(seq))
+        viz.log_metrics(seq * 10**8, {"frame_hz": 10.0})
+    viz.close()
+    rrd = tmp_path / "recording.rrd"
+    proc = subprocess.run([str(RERUN), "rrd", "verify", str(rrd)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    entities = {ch.entity_path for ch in RrdReader(str(rrd)).stream()}
+    assert {"/world/sweep", "/world/ego", "/world/ego_path", "/world/tracks", "/world/lane_graph",
+            "/world/lane_map", "/field/slp", "/field/dp", "/metrics/dslp_ms", "/metrics/frame_hz"} <= entities
