@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+import cv2
 import numpy as np
 from pydantic import Field
 
@@ -58,11 +59,15 @@ def classify_points(points_lidar: np.ndarray, detections: tuple[Detection, ...],
                     margin_m: float) -> np.ndarray:
     """(N,) KEEP / STATIC / MOVING per point, from this sweep's boxes and their tracks' motion."""
     cls = np.full(len(points_lidar), KEEP, np.int8)
+    x, y = (np.ascontiguousarray(points_lidar[:, k], np.float32) for k in (0, 1))
     for det, mov in zip(detections, moving, strict=True):
-        d = points_lidar - det.center_m
+        half = np.asarray(det.size_m) / 2 + margin_m
+        # a cheap circle test first; the exact box test runs on the few points inside it
+        near = np.flatnonzero((x - det.center_m[0]) ** 2 + (y - det.center_m[1]) ** 2 <= half[0] ** 2 + half[1] ** 2)
+        d = points_lidar[near] - det.center_m
         c, s = np.cos(det.yaw_rad), np.sin(det.yaw_rad)
         local = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], 1)
-        inside = np.all(np.abs(local) <= np.asarray(det.size_m) / 2 + margin_m, axis=1)
+        inside = near[np.all(np.abs(local) <= half, axis=1)]
         cls[inside] = np.maximum(cls[inside], MOVING if mov else STATIC)
     return cls
 
@@ -120,8 +125,7 @@ class BevMap:
 
     def crop_layers(self, T_world_center: np.ndarray, size_px: int, res_m: float) -> BevCrop:
         """Channels, counts and static layer of a heading-up crop; row 0 is ahead of the pose."""
-        sums = self._sample(self._crop_xy(T_world_center, size_px, res_m))  # (7, H, W)
-        return self._channels(sums)
+        return self._channels(self._sample(T_world_center, size_px, res_m))
 
     def evict(self, xy_robot: np.ndarray, T_world_node: Callable[[int], np.ndarray]) -> int:
         """Push tiles and node rasters beyond keep_radius_m out of memory; returns how many."""
@@ -182,29 +186,42 @@ class BevMap:
         t = np.floor(xy_world / (self._cfg.resolution_m * self._cfg.tile_px)).astype(np.int64)
         return {(int(a), int(b)) for a, b in np.unique(t, axis=0)}
 
-    def _crop_xy(self, T_world_center: np.ndarray, size_px: int, res_m: float) -> np.ndarray:
-        """(2, H, W) world x, y of each crop cell centre: p = p_e + R(psi - pi/2) (x, y)."""
-        u = np.arange(size_px) + 0.5
-        x = res_m * (u - size_px / 2)  # columns, to the right
-        y = res_m * (size_px / 2 - u)  # rows, row 0 ahead
-        X, Y = np.meshgrid(x, y)
-        R = T_world_center[:2, :2] @ np.array([[0.0, 1.0], [-1.0, 0.0]])  # heading-up -> world
-        return np.stack([R[0, 0] * X + R[0, 1] * Y + T_world_center[0, 3],
-                         R[1, 0] * X + R[1, 1] * Y + T_world_center[1, 3]])
+    def _sample(self, T_world_center: np.ndarray, size_px: int, res_m: float) -> np.ndarray:
+        """(7, H, W) sums of the world cells under each crop cell (nearest), 0 where unmapped.
 
-    def _sample(self, xy: np.ndarray) -> np.ndarray:
-        """(7, H, W) sums of the world cells under each crop cell (nearest), 0 where unmapped."""
+        Crop pixel (col c, row r) sits at p = p_e + R(psi - pi/2) (x, y) with x = res (c + 1/2 - N/2),
+        y = res (N/2 - r - 1/2) (METHOD.md section 1); one affine map takes it to world cell indices,
+        and OpenCV resamples a mosaic of just the covered cells with it.
+        """
+        cell = self._cfg.resolution_m
+        R = T_world_center[:2, :2] @ np.array([[0.0, 1.0], [-1.0, 0.0]])  # heading-up -> world
+        # world xy of a crop pixel: A @ (c, r) + b
+        A = R @ np.diag([res_m, -res_m])
+        b = R @ (res_m * np.array([0.5 - size_px / 2, size_px / 2 - 0.5])) + T_world_center[:2, 3]
+        corners = np.array([[0, 0], [size_px - 1, 0], [0, size_px - 1], [size_px - 1, size_px - 1]]) @ A.T + b
+        lo = np.floor(corners.min(0) / cell).astype(np.int64) - 1  # world cell (i, j) of the mosaic origin
+        hi = np.floor(corners.max(0) / cell).astype(np.int64) + 2
+        mosaic = self._mosaic(lo, hi)  # (7, ni, nj): rows follow world x cells, columns world y cells
+        # OpenCV's source image has x = column = j - j0 and y = row = i - i0, pixel centres on integers
+        M = np.vstack([A[1], A[0]]) / cell
+        M = np.c_[M, np.array([b[1], b[0]]) / cell - 0.5 - np.array([lo[1], lo[0]])]
+        return np.stack([cv2.warpAffine(ch, M, (size_px, size_px), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                                        borderMode=cv2.BORDER_CONSTANT, borderValue=0.0) for ch in mosaic])
+
+    def _mosaic(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """(7, hi_i - lo_i, hi_j - lo_j) sums of the world cells [lo, hi), zeros where unmapped."""
         T = self._cfg.tile_px
-        ij = np.floor(xy / self._cfg.resolution_m).astype(np.int64)
-        t0 = ij.reshape(2, -1).min(1) // T
-        t1 = ij.reshape(2, -1).max(1) // T
-        mosaic = np.zeros((len(SUMS), (t1[0] - t0[0] + 1) * T, (t1[1] - t0[1] + 1) * T), np.float32)
-        for ti in range(t0[0], t1[0] + 1):
-            for tj in range(t0[1], t1[1] + 1):
-                if (ti, tj) in self.tiles:
-                    a, b = (ti - t0[0]) * T, (tj - t0[1]) * T
-                    mosaic[:, a:a + T, b:b + T] = self.tiles.get((ti, tj))["sums"]
-        return mosaic[:, ij[0] - t0[0] * T, ij[1] - t0[1] * T]
+        out = np.zeros((len(SUMS), hi[0] - lo[0], hi[1] - lo[1]), np.float32)
+        for ti in range(lo[0] // T, (hi[0] - 1) // T + 1):
+            for tj in range(lo[1] // T, (hi[1] - 1) // T + 1):
+                entry = self.tiles.get((ti, tj)) if (ti, tj) in self.tiles else None
+                if entry is None:
+                    continue
+                i0, i1 = max(lo[0], ti * T), min(hi[0], (ti + 1) * T)
+                j0, j1 = max(lo[1], tj * T), min(hi[1], (tj + 1) * T)
+                out[:, i0 - lo[0]:i1 - lo[0], j0 - lo[1]:j1 - lo[1]] = \
+                    entry["sums"][:, i0 - ti * T:i1 - ti * T, j0 - tj * T:j1 - tj * T]
+        return out
 
     def _channels(self, s: np.ndarray) -> BevCrop:
         n_road, n_other, i_sum, rgb, n_static = s[0], s[1], s[2], s[3:6], s[6]

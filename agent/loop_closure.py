@@ -1,8 +1,14 @@
-"""Loop closure off the frame loop: map-closures candidates, verified by ICP and an overlap test.
+"""Loop closure off the frame loop: candidates from map-closures and from the pose graph's own
+estimate (nearby older nodes), each verified by ICP and an overlap test.
 
 kiss-icp's and map-closures' Python bindings hold the GIL for the whole call (a thread stalled the
 frame loop by ~1 s in a measurement), so detection runs in a child process, not a thread: the frame
 loop only puts finished local maps on a queue and polls for verified closures (DESIGN.md stage 3).
+On the simulated towns map-closures alone proposes too little: their density images (walls as thin
+lines, tree rings, a grid of look-alike blocks) give 3-4 ORB inliers on true revisits, as many as on
+false ones, so the nearby-node proposals carry most closures there. Memory stays bounded: only the
+newest `max_maps` local maps are kept, and the map-closures database, which never forgets a map
+(LIBRARIES.md section 5), is rebuilt from them when it holds twice as many.
 """
 
 from __future__ import annotations
@@ -32,10 +38,14 @@ class LoopClosureConfig(Section):
     min_candidate_inliers: int = Field(5, ge=1)
     icp_voxel_size_m: float = Field(1.0, gt=0)
     icp_max_correspondence_m: float = Field(1.5, gt=0)
-    max_icp_shift_m: float = Field(2.0, gt=0)
+    max_icp_shift_m: float = Field(5.0, gt=0)
     inlier_distance_m: float = Field(0.5, gt=0)
     min_overlap: float = Field(0.5, gt=0, le=1)
     min_height_m: float = 0.3
+    nearby_candidates: int = Field(2, ge=0)
+    nearby_radius_m: float = Field(25.0, gt=0)
+    min_loop_path_m: float = Field(100.0, ge=0)
+    max_maps: int = Field(200, ge=8)
 
 
 @dataclass(frozen=True, slots=True)
@@ -45,10 +55,11 @@ class LoopResult:
     ref_id: int  # older local map
     query_id: int  # newer local map
     T_ref_query: np.ndarray  # (4, 4) float64, after ICP
-    candidate_inliers: int
+    candidate_inliers: int  # map-closures ORB inliers; 0 for a nearby-node proposal
     overlap: float  # share of query points within inlier_distance_m of the reference after ICP
     accepted: bool
     reason: str  # why it was rejected; "" when accepted
+    proposed_by: str = "map-closures"  # or "nearby": the pose graph's estimate put the maps together
 
 
 def verify(cfg: LoopClosureConfig, ref_points: np.ndarray, query_points: np.ndarray,
@@ -89,9 +100,13 @@ class LoopCloser:
         self._proc.start()
         self.pending = 0
 
-    def submit(self, map_id: int, points: np.ndarray) -> None:
-        """Queue a finished local map (M, 3) in its own node frame; ids are consecutive from 0."""
-        self._in.put((map_id, np.asarray(points, np.float32)))
+    def submit(self, map_id: int, points: np.ndarray, guesses: dict[int, np.ndarray] | None = None) -> None:
+        """Queue a finished local map (M, 3) in its own node frame; ids are consecutive from 0.
+
+        Args:
+            guesses: older map id -> (4, 4) T_ref_query from the pose graph, to verify as well.
+        """
+        self._in.put((map_id, np.asarray(points, np.float32), dict(guesses or {})))
         self.pending += 1
 
     def poll(self, timeout_s: float = 0.0) -> list[LoopResult]:
@@ -129,29 +144,65 @@ class LoopCloser:
                 self._proc.join()
 
 
-def _serve(cfg_dict: dict, inbox: mp.Queue, outbox: mp.Queue) -> None:
-    """Detection process: add each map to map-closures, verify its candidates against stored maps."""
-    from kiss_icp.voxelization import voxel_down_sample
-    from map_closures.config import MapClosuresConfig
-    from map_closures.map_closures import MapClosures
+class _Database:
+    """map-closures over the newest max_maps local maps; the detection process's state."""
 
-    cfg = LoopClosureConfig(**cfg_dict)
-    closer = MapClosures(MapClosuresConfig(
-        density_map_resolution=cfg.density_map_resolution_m, density_threshold=cfg.density_threshold,
-        hamming_distance_threshold=cfg.hamming_distance_threshold,
-        inliers_threshold=cfg.min_candidate_inliers,
-    ))
-    stored: dict[int, np.ndarray] = {}
-    while (item := inbox.get()) is not None:
-        map_id, points = item
-        points = np.asarray(points, np.float64)
-        stored[map_id] = voxel_down_sample(points, cfg.icp_voxel_size_m * 0.5).astype(np.float32)
-        for c in closer.get_closures(map_id, points):
+    def __init__(self, cfg: LoopClosureConfig) -> None:
+        self._cfg = cfg
+        self.maps: dict[int, np.ndarray] = {}  # node id -> (M, 3) float32, voxel-downsampled, insertion order
+        self._start()
+
+    def add(self, map_id: int, points: np.ndarray) -> list[tuple[int, np.ndarray, int]]:
+        """Store a map and query map-closures; returns (ref id, T_ref_query guess, inliers) candidates."""
+        from kiss_icp.voxelization import voxel_down_sample
+
+        self.maps[map_id] = voxel_down_sample(points, self._cfg.icp_voxel_size_m * 0.5).astype(np.float32)
+        while len(self.maps) > self._cfg.max_maps:
+            del self.maps[next(iter(self.maps))]  # the oldest; a place seen again has a newer map
+        if len(self._db_ids) >= 2 * self._cfg.max_maps:
+            # rebuilt from the kept, thinned maps: their density images are fainter than the full
+            # maps' (fewer points per voxel), so old places are found less often, but memory stays flat
+            self._start()
+            for k in list(self.maps)[:-1]:
+                self._query(k, self.maps[k].astype(np.float64))
+        out = []
+        for c in self._query(map_id, points):
+            ref = self._db_ids[c.source_id]
             # the C++ side ignores the inlier threshold (LIBRARIES.md section 5)
-            if c.number_of_inliers <= cfg.min_candidate_inliers or c.source_id not in stored:
+            if c.number_of_inliers > self._cfg.min_candidate_inliers and ref in self.maps:
+                out.append((ref, np.linalg.inv(np.asarray(c.pose)), int(c.number_of_inliers)))
+        return out
+
+    def _start(self) -> None:
+        from map_closures.config import MapClosuresConfig
+        from map_closures.map_closures import MapClosures
+
+        c = self._cfg
+        self._closer = MapClosures(MapClosuresConfig(
+            density_map_resolution=c.density_map_resolution_m, density_threshold=c.density_threshold,
+            hamming_distance_threshold=c.hamming_distance_threshold, inliers_threshold=c.min_candidate_inliers,
+        ))
+        self._db_ids: list[int] = []  # database index (consecutive from 0) -> node id
+
+    def _query(self, map_id: int, points: np.ndarray) -> list:
+        self._db_ids.append(map_id)
+        return self._closer.get_closures(len(self._db_ids) - 1, points)
+
+
+def _serve(cfg_dict: dict, inbox: mp.Queue, outbox: mp.Queue) -> None:
+    """Detection process: add each map to the database, verify its candidates against stored maps."""
+    cfg = LoopClosureConfig(**cfg_dict)
+    db = _Database(cfg)
+    while (item := inbox.get()) is not None:
+        map_id, points, guesses = item
+        points = np.asarray(points, np.float64)
+        # c.pose maps ref points into the query frame, so its inverse is T_ref_query
+        candidates = {ref: (T, n, "map-closures") for ref, T, n in db.add(map_id, points)}
+        for ref, T_guess in guesses.items():
+            candidates.setdefault(ref, (T_guess, 0, "nearby"))
+        for ref, (T_guess, inliers, by) in candidates.items():
+            if ref not in db.maps:
                 continue
-            T_guess = np.linalg.inv(np.asarray(c.pose))  # c.pose maps ref points into the query frame
-            T, overlap, reason = verify(cfg, stored[c.source_id], points, T_guess)
-            outbox.put(LoopResult(c.source_id, c.target_id, T, int(c.number_of_inliers), overlap,
-                                  reason == "", reason))
+            T, overlap, reason = verify(cfg, db.maps[ref], points, T_guess)
+            outbox.put(LoopResult(ref, map_id, T, inliers, overlap, reason == "", reason, by))
         outbox.put(None)

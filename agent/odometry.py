@@ -22,11 +22,11 @@ class OdometryConfig(Section):
     """`[agent.odometry]`: kiss-icp settings (LIBRARIES.md section 4)."""
 
     voxel_size_m: float = Field(1.0, gt=0)
-    max_range_m: float = Field(80.0, gt=0)
+    max_range_m: float = Field(60.0, gt=0)
     min_range_m: float = Field(2.0, ge=0)
     deskew: bool = True
-    max_points_per_voxel: int = Field(20, ge=1)
-    threads: int = Field(2, ge=0)
+    max_points_per_voxel: int = Field(10, ge=1)
+    threads: int = Field(1, ge=0)
     min_points: int = Field(500, ge=1)
 
 
@@ -44,13 +44,14 @@ class Odometry:
 
     def __init__(self, cfg: OdometryConfig) -> None:
         self._cfg = cfg
+        # kiss-icp gets already deskewed sweeps (deskew off inside): one deskew serves both the
+        # registration and the map, which needs every point with its attributes aligned
         kiss_cfg = KISSConfig(
-            data={"max_range": cfg.max_range_m, "min_range": cfg.min_range_m, "deskew": cfg.deskew},
+            data={"max_range": cfg.max_range_m, "min_range": cfg.min_range_m, "deskew": False},
             mapping={"voxel_size": cfg.voxel_size_m, "max_points_per_voxel": cfg.max_points_per_voxel},
             registration={"max_num_threads": cfg.threads},
         )
         self._icp = KissICP(config=kiss_cfg)
-        # a range-less twin of kiss-icp's deskew keeps every point, so attributes stay aligned
         self._deskew = Preprocessor(max_range=np.inf, min_range=0.0, deskew=cfg.deskew,
                                     max_num_threads=cfg.threads)
         self._T_base_lidar: np.ndarray | None = None
@@ -63,11 +64,13 @@ class Odometry:
                               f"fewer than [agent.odometry] min_points = {self._cfg.min_points}")
         if self._T_base_lidar is None:
             self._T_base_lidar = np.asarray(frame.T_base_lidar, np.float64)
-        times = sweep.point_time_s if self._cfg.deskew else np.array([])
-        delta = self._icp.last_delta.copy()
-        self._icp.register_frame(np.asarray(sweep.points, np.float64), times)
-        # deskewing maps every point to the end-of-sweep pose (LIBRARIES.md section 4)
-        deskewed = self._deskew.preprocess(np.asarray(sweep.points, np.float64), times, delta)
+        # the pybind conversion needs a writeable array; decoded frames are read-only views
+        points = np.require(sweep.points, np.float64, ("C", "W"))
+        times = np.require(sweep.point_time_s, np.float64, ("C", "W")) if self._cfg.deskew else np.array([])
+        # deskewing maps every point to the end-of-sweep pose with the constant-velocity delta, as
+        # kiss-icp's own preprocessing does (LIBRARIES.md section 4)
+        deskewed = self._deskew.preprocess(points, times, self._icp.last_delta)
+        self._icp.register_frame(deskewed, np.array([]))
         T_bl = self._T_base_lidar
         T_odom_base = T_bl @ self._icp.last_pose @ np.linalg.inv(T_bl)
         points_base = deskewed @ T_bl[:3, :3].T + T_bl[:3, 3]

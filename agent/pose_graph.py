@@ -2,6 +2,9 @@
 
 Every frame pose is kept relative to its node (`Anchor`), so the trajectory, the BEV map and the
 tracks move with the optimised nodes (DESIGN.md stage 3; gtsam facts in LIBRARIES.md section 6).
+A ground robot's base is level on average, so each node gets a weak roll/pitch prior (what an IMU's
+gravity would give): on the simulated towns kiss-icp drifts ~0.02 deg of pitch per metre, 3.7 m of
+height after 150 m, which would otherwise put revisits metres apart vertically.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from pydantic import Field
 
 from agent.loop_closure import LoopCloser, LoopClosureConfig, LoopResult
 from agent.odometry import OdometryStep
-from agent.poses import pose_distance
+from agent.poses import planar_pose, pose_distance, yaw_of
 from replay.config import Section
 
 log = logging.getLogger(__name__)
@@ -41,6 +44,7 @@ class PoseGraphConfig(Section):
     gate_drift_per_m: float = Field(0.05, ge=0)
     gate_min_m: float = Field(3.0, ge=0)
     moved_threshold_m: float = Field(0.02, gt=0)
+    level_sigma_rad: float = Field(0.01, ge=0)
     loop_closure: LoopClosureConfig = LoopClosureConfig()
 
 
@@ -122,7 +126,7 @@ class PoseGraph:
         """Submit the open local map, wait for the detector, apply what it found."""
         if self._closer is None or self._local_map is None:
             return {}
-        self._closer.submit(self.num_nodes - 1, self._local_map.point_cloud())
+        self._closer.submit(self.num_nodes - 1, self._local_map.point_cloud(), self._nearby(self.num_nodes - 1))
         return self.close_loops(self._closer.drain(timeout_s))
 
     def T_world_node(self, node_id: int) -> np.ndarray:
@@ -150,17 +154,41 @@ class PoseGraph:
             values.insert(X(0), gtsam.Pose3(T_odom_node))
         else:
             if self._closer is not None:
-                self._closer.submit(k - 1, self._local_map.point_cloud())
+                self._closer.submit(k - 1, self._local_map.point_cloud(), self._nearby(k - 1))
             T_prev_cur = np.linalg.inv(self._T_odom_node[-1]) @ T_odom_node
             noise = self._odom_noise(self._odometer_m - self._node_odometer_m[-1])
             graph.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), gtsam.Pose3(T_prev_cur), noise))
-            values.insert(X(k), gtsam.Pose3(self._T_world_node[k - 1] @ T_prev_cur))
+            T_guess = self._T_world_node[k - 1] @ T_prev_cur
+            values.insert(X(k), gtsam.Pose3(T_guess))
+            if self._cfg.level_sigma_rad > 0:
+                graph.add(self._level_prior(k, T_guess))
         self._isam.update(graph, values)
         self._T_odom_node.append(T_odom_node)
         self._node_odometer_m.append(self._odometer_m)
         self._local_map = VoxelMap(self._cfg.loop_closure.density_map_resolution_m,
                                    self._cfg.local_map_range_m)
         self._refresh()
+
+    def _level_prior(self, k: int, T_world_node: np.ndarray) -> gtsam.PriorFactorPose3:
+        """Roll and pitch of node k near zero; yaw and position free (sigma 1e3)."""
+        sigmas = np.r_[self._cfg.level_sigma_rad, self._cfg.level_sigma_rad, 1e3, 1e3, 1e3, 1e3]  # [rot, trans]
+        level = planar_pose(T_world_node[0, 3], T_world_node[1, 3], yaw_of(T_world_node), T_world_node[2, 3])
+        return gtsam.PriorFactorPose3(X(k), gtsam.Pose3(level), gtsam.noiseModel.Diagonal.Sigmas(sigmas))
+
+    def _nearby(self, k: int) -> dict[int, np.ndarray]:
+        """Older nodes whose estimate lies near node k, at least min_loop_path_m of travel back,
+        with their planar T_ref_query guess: local maps are level in their node frames."""
+        c = self._cfg.loop_closure
+        older = np.nonzero(np.asarray(self._node_odometer_m[:k]) <= self._node_odometer_m[k] - c.min_loop_path_m)[0]
+        if not c.nearby_candidates or not len(older):
+            return {}
+        dist = np.linalg.norm(self._T_world_node[older, :2, 3] - self._T_world_node[k, :2, 3], axis=1)
+        out = {}
+        for i in np.argsort(dist)[: c.nearby_candidates]:
+            if dist[i] <= c.nearby_radius_m:
+                T = np.linalg.inv(self._T_world_node[older[i]]) @ self._T_world_node[k]
+                out[int(older[i])] = planar_pose(T[0, 3], T[1, 3], yaw_of(T))
+        return out
 
     def _odom_noise(self, dist_m: float) -> gtsam.noiseModel.Base:
         c = self._cfg

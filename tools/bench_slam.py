@@ -1,15 +1,19 @@
-"""Benchmark the SLAM front end on the synthetic town: stage timings, ATE, loop closures.
+"""Benchmark the SLAM front end on real simulated sweeps: per-stage median / p95 timings.
 
 The DESIGN.md budget: odometry + pose graph + tracker + BEV update <= 50 ms median per 32-beam sweep.
-Sweeps are cast before the clock starts; the loop-closure detector runs in its own process as in the
-agent. Usage: python tools/bench_slam.py [--laps 1.4] [--out DIR]
+Frames come from SimSource in lockstep and are cached (codec-encoded) on the first run, so the clock
+only ever sees the front end; the loop-closure detector runs in its own process as in the agent.
+Usage: python tools/bench_slam.py [--world grid] [--seed 2] [--frames 200] [--repeats 3] [--profile]
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
 import json
 import os
+import pstats
+import struct
 import sys
 import tempfile
 import time
@@ -21,71 +25,90 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from agent.config import AgentSection  # noqa: E402
-from agent.frontend import Frontend  # noqa: E402
-from replay.codec import encode  # noqa: E402
-from replay.schema import Detection  # noqa: E402
-from tests.synthetic_town import block_loop, frames_along, make_town  # noqa: E402
+from agent.config import AgentSettings  # noqa: E402
+from agent.frontend import STAGES, Frontend  # noqa: E402
+from agent.pipeline import default_cache_dir  # noqa: E402
+from agent.samples import CountingSink  # noqa: E402
+from agent.sources.sim.source import SimSource  # noqa: E402
+from replay.codec import decode, encode  # noqa: E402
+from replay.config import load  # noqa: E402
+from replay.schema import Frame  # noqa: E402
 
-SPEED_MPS = 8.0
-
-
-class CountingSink:
-    """Counts samples and keeps every 50th encoded (the replay client is not part of this benchmark)."""
-
-    def __init__(self, out: Path) -> None:
-        self.n = 0
-        self._out = out
-
-    def put(self, sample) -> None:
-        if self.n % 50 == 0:
-            (self._out / f"sample_{self.n:04d}.bin").write_bytes(encode(sample))
-        self.n += 1
+BUDGET_STAGES = ("odometry", "pose_graph", "tracker", "bev")
 
 
-def scripted_cars(pose_at):
-    """Two cars on the ego's loop, 15 m and 30 m ahead, as lidar-frame detections."""
-    def detections(i: int, T_world_base: np.ndarray) -> tuple[Detection, ...]:
-        out = []
-        for lead_s in (15.0 / SPEED_MPS, 30.0 / SPEED_MPS):
-            T_car = pose_at((i + 1) * 0.1 + lead_s)
-            T_lidar_car = np.linalg.inv(T_world_base) @ T_car
-            c = T_lidar_car[:3, 3] + [0, 0, 0.8 - 1.9]
-            yaw = float(np.arctan2(T_lidar_car[1, 0], T_lidar_car[0, 0]))
-            out.append(Detection(c, np.array([4.5, 1.9, 1.6]), yaw, "car", 0.9))
-        return tuple(out)
-    return detections
+def cached_frames(settings: AgentSettings, n: int, cache_dir: Path) -> list[Frame]:
+    """The first n lockstep frames of the configured world, cast once and kept codec-encoded on disk."""
+    sim = settings.agent.sim
+    path = cache_dir / f"frames-{sim.world}-{sim.seed}-{n}.bin"
+    if not path.is_file():
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        source = SimSource(sim, default_cache_dir(sim.cache_dir))
+        t = time.perf_counter()
+        tmp = path.with_suffix(".part")
+        with tmp.open("wb") as f:
+            for _, frame in zip(range(n), source, strict=False):
+                blob = encode(frame)
+                f.write(struct.pack("<Q", len(blob)) + blob)
+        source.close()
+        tmp.replace(path)
+        print(f"cast {n} frames in {time.perf_counter() - t:.1f} s -> {path}", file=sys.stderr)
+    frames, data = [], path.read_bytes()
+    at = 0
+    while at < len(data):
+        (size,) = struct.unpack_from("<Q", data, at)
+        frames.append(decode(data[at + 8:at + 8 + size], expect=Frame))
+        at += 8 + size
+    return frames
+
+
+def run_once(settings: AgentSettings, frames: list[Frame], profile: cProfile.Profile | None) -> dict:
+    """One pass of the front end over the frames; per-stage and budget timings in ms."""
+    out = Path(tempfile.mkdtemp(prefix="bench_slam_"))
+    fe = Frontend(settings.agent, "bench", CountingSink(), out)
+    per_stage: dict[str, list[float]] = {s: [] for s in STAGES}
+    budget = []
+    for f in frames:
+        if profile is not None:
+            profile.enable()
+        st = fe.step(f)
+        if profile is not None:
+            profile.disable()
+        for s in STAGES:
+            per_stage[s].append(1e3 * st[s])
+        budget.append(1e3 * sum(st[s] for s in BUDGET_STAGES))
+    summary = fe.finish(closure_timeout_s=60.0)
+    stats = {s: {"median_ms": round(float(np.median(v)), 2), "p95_ms": round(float(np.percentile(v, 95)), 2)}
+             for s, v in per_stage.items()}
+    stats["budget"] = {"median_ms": round(float(np.median(budget)), 2),
+                       "p95_ms": round(float(np.percentile(budget, 95)), 2)}
+    stats["ate_rmse_m"] = summary.get("ate_rmse_m")
+    stats["samples_finalised"] = summary["samples"]
+    return stats
 
 
 def main() -> None:
-    """Run the benchmark and print a JSON summary."""
+    """Cast (or load) the frames, run the front end `--repeats` times, print JSON medians over runs."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--laps", type=float, default=1.4)
-    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--world", default="grid")
+    ap.add_argument("--seed", type=int, default=2)
+    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "dslp" / "bench")
+    ap.add_argument("--profile", action="store_true", help="cProfile the front end, print the top 25")
     args = ap.parse_args()
-    town, pose_at = make_town(seed=11), block_loop(speed_mps=SPEED_MPS)
-    n = int(pose_at.length_m * args.laps / SPEED_MPS / 0.1)
-    t = time.perf_counter()
-    frames = frames_along(town, pose_at, n, detections=scripted_cars(pose_at))
-    print(f"cast {n} sweeps in {time.perf_counter() - t:.1f} s", file=sys.stderr)
-    out = args.out or Path(tempfile.mkdtemp(prefix="bench_slam_"))
-    # the synthetic ground truth starts away from the origin: express it in the first pose's frame
-    T0 = np.linalg.inv(frames[0].truth.T_world_base)
-    frames = [f.__class__(f.seq, f.stamp_ns, f.sweep, f.detections, f.T_base_lidar,
-                          f.truth.__class__(T0 @ f.truth.T_world_base, (), np.zeros((0, 3)))) for f in frames]
-    out.mkdir(parents=True, exist_ok=True)
-    fe = Frontend(AgentSection(), "bench", CountingSink(out), out)
-    per_frame = []
-    for f in frames:
-        st = fe.step(f)
-        per_frame.append(sum(st[k] for k in ("odometry", "pose_graph", "tracker", "bev")))
-    summary = fe.finish(closure_timeout_s=120.0)
-    ms = 1e3 * np.asarray(per_frame)
-    summary["budget_ms_median"] = round(float(np.median(ms)), 2)
-    summary["budget_ms_p90"] = round(float(np.percentile(ms, 90)), 2)
-    summary["points_per_sweep"] = int(np.median([len(f.sweep.points) for f in frames]))
-    summary["out"] = str(out)
-    print(json.dumps(summary, indent=2))
+    settings = load(AgentSettings, None, {"agent.sim.world": args.world, "agent.sim.seed": args.seed,
+                                          "agent.sim.pace": "lockstep"})
+    frames = cached_frames(settings, args.frames, args.cache)
+    profile = cProfile.Profile() if args.profile else None
+    runs = [run_once(settings, frames, profile) for _ in range(args.repeats)]
+    report = {"world": args.world, "seed": args.seed, "frames": len(frames), "repeats": args.repeats,
+              "points_per_sweep": int(np.median([len(f.sweep.points) for f in frames])), "runs": runs}
+    for key in (*STAGES, "budget"):
+        report[key] = {m: round(float(np.median([r[key][m] for r in runs])), 2) for m in ("median_ms", "p95_ms")}
+    print(json.dumps(report, indent=2))
+    if profile is not None:
+        pstats.Stats(profile, stream=sys.stderr).sort_stats("tottime").print_stats(25)
 
 
 if __name__ == "__main__":
