@@ -18,7 +18,7 @@ from agent.evaluation import ate_rmse, false_closures, tracker_metrics
 from agent.loop_closure import LoopCloser
 from agent.odometry import Odometry
 from agent.pose_graph import PoseGraph
-from agent.samples import SampleBuilder, SampleSink
+from agent.samples import LaneTruth, SampleBuilder, SampleSink
 from agent.tracker import Tracker
 from agent.trajectories import WorldPath, ego_path, track_path
 from agent.tum import TumWriter
@@ -34,8 +34,8 @@ EVICT_EVERY = 10  # frames between BEV memory checks
 class Frontend:
     """Verbs: `step` one frame, `finish` the run (closures drained, poses and summary written)."""
 
-    def __init__(self, cfg, robot_id: str, sink: SampleSink, run_dir: Path) -> None:
-        """cfg is the `[agent]` section; each stage gets only its own sub-table."""
+    def __init__(self, cfg, robot_id: str, sink: SampleSink, run_dir: Path, lanes: LaneTruth | None = None) -> None:
+        """cfg is the `[agent]` section; each stage gets only its own sub-table; `lanes` is sim ground truth."""
         loops = cfg.pose_graph.loop_closure
         self._closer = LoopCloser(loops) if loops.enabled else None
         self._box_margin_m = cfg.bev.box_margin_m
@@ -43,7 +43,7 @@ class Frontend:
         self.graph = PoseGraph(cfg.pose_graph, self._closer)
         self.tracker = Tracker(cfg.tracker)
         self.bev = BevMap(cfg.bev, run_dir / "bev_spill")
-        self.samples = SampleBuilder(cfg.samples, robot_id, sink)
+        self.samples = SampleBuilder(cfg.samples, robot_id, sink, lanes)
         self._run_dir = run_dir
         self.timings_s: dict[str, list[float]] = {s: [] for s in STAGES}
         self.skipped = 0

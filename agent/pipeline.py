@@ -13,13 +13,18 @@ import time
 from pathlib import Path
 
 import numpy as np
+import psutil
 
 from agent.config import AgentSettings
 from agent.frontend import Frontend
+from agent.gt_lanes import GroundTruthLanes
+from agent.prefetch import Prefetch
 from agent.run_dir import MetricsLog, create_run_dir, write_json
 from agent.samples import CountingSink
+from agent.sources.kitti import KittiSource
 from agent.sources.sim.source import SimSource
 from replay.errors import DslpError
+from replay.schema import Frame
 
 log = logging.getLogger(__name__)
 
@@ -55,55 +60,96 @@ class Timings:
 
 
 def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | None) -> Path:
-    """Drive until `duration_s` of simulated time (or a signal); returns the run directory."""
+    """Drive until `duration_s` of sensor time (or a signal, or the source's end); returns the run directory."""
     run_dir = create_run_dir(out, settings)
     stop = threading.Event()
     restore = _install_signal_handlers(stop)
-    sim_cfg = settings.agent.sim
-    log.info("run directory %s; world %s, seed %d, %s pacing", run_dir, sim_cfg.world, sim_cfg.seed, sim_cfg.pace)
-    source = SimSource(sim_cfg, default_cache_dir(sim_cfg.cache_dir), gt_dir=run_dir / "gt")
+    source = _make_source(settings.agent, run_dir)
+
+    def is_last(frame: Frame) -> bool:
+        return duration_s is not None and frame.stamp_ns * 1e-9 >= duration_s - 1e-9
+
+    frames = Prefetch(source, is_last=is_last)  # the source runs in its own thread, overlapping the front end
     metrics = MetricsLog(run_dir / "metrics.jsonl")
-    frontend = Frontend(settings.agent, settings.agent.robot_id, CountingSink(), run_dir)
+    lanes = GroundTruthLanes(source.net, source.T_world_net) if isinstance(source, SimSource) else None
+    frontend = Frontend(settings.agent, settings.agent.robot_id, CountingSink(), run_dir, lanes)
     slam: dict = {}
     timings = Timings()
     points: list[int] = []
     wall_start = time.monotonic()
-    sim_s = 0.0
+    sensor_s = 0.0
     error: str | None = None
     try:
-        for frame in source:
+        for frame in frames:
             # stage order (DESIGN.md): odometry -> pose graph -> tracker -> BEV -> samples -> inference
             stage_s = frontend.step(frame)
-            timings.add({**source.stats.timing_ms, **{k: v * 1e3 for k, v in stage_s.items()}})
-            points.append(len(frame.sweep.ring))
-            sim_s = frame.stamp_ns * 1e-9
+            timings.add({**_source_timing_ms(source), **{k: v * 1e3 for k, v in stage_s.items()}})
+            points.append(len(frame.sweep.points))
+            sensor_s = frame.stamp_ns * 1e-9  # sensor clocks start at 0 (the sim's, KITTI's times.txt)
             if metrics.due():
-                metrics.write({"wall_s": round(time.monotonic() - wall_start, 3), "sim_s": round(sim_s, 3),
-                               "frames": source.stats.frames, "dropped": source.stats.dropped,
-                               "points": source.stats.points_last, **timings.flush()})
-            if stop.is_set() or (duration_s is not None and sim_s >= duration_s - 1e-9):
+                metrics.write({"wall_s": round(time.monotonic() - wall_start, 3), "sim_s": round(sensor_s, 3),
+                               **_source_counts(source), "rss_mib": _rss_mib(), **timings.flush()})
+            if stop.is_set() or is_last(frame):
                 break
     except DslpError as e:
         error = str(e)
         raise
     finally:
-        source.close()
+        frames.close()
+        _close(source)
         metrics.close()
         slam = frontend.finish()
         restore()
         write_json(run_dir / "summary.json", {
-            "world": source.world.name, "world_key": source.world.key, "seed": sim_cfg.seed,
-            "pace": sim_cfg.pace, "frames": source.stats.frames, "dropped_frames": source.stats.dropped,
-            "sim_time_s": round(sim_s, 3), "wall_time_s": round(time.monotonic() - wall_start, 3),
-            "points_per_sweep_median": int(np.median(points)) if points else 0,
-            "ego_loop_m": round(source.ego_loop_m, 1), "gt_lanes": len(source.net.lanes),
-            "buildings": source.scene.building_count, "timings": timings.summary(),
+            **_source_summary(source, settings.agent), "sim_time_s": round(sensor_s, 3),
+            "wall_time_s": round(time.monotonic() - wall_start, 3), "rss_mib": _rss_mib(),
+            "points_per_sweep_median": int(np.median(points)) if points else 0, "timings": timings.summary(),
             "stopped_by": "error" if error else ("signal" if stop.is_set() else "duration"), "error": error,
-            **{k: v for k, v in slam.items() if k != "frames"},
+            **slam,
         })
-    log.info("done: %d frames (%d dropped), %.1f s simulated -> %s", source.stats.frames, source.stats.dropped,
-             sim_s, run_dir)
+    log.info("done: %s, %.1f s of sensor time -> %s", _source_counts(source), sensor_s, run_dir)
     return run_dir
+
+
+def _make_source(cfg, run_dir: Path) -> SimSource | KittiSource:
+    """`[agent] source`: the simulated world (default) or a KITTI-layout sequence."""
+    if cfg.source == "kitti":
+        log.info("run directory %s; KITTI sequence %s", run_dir, cfg.kitti.sequence_dir)
+        return KittiSource(cfg.kitti)
+    sim = cfg.sim
+    log.info("run directory %s; world %s, seed %d, %s pacing", run_dir, sim.world, sim.seed, sim.pace)
+    return SimSource(sim, default_cache_dir(sim.cache_dir), gt_dir=run_dir / "gt")
+
+
+def _source_timing_ms(source) -> dict[str, float]:
+    return dict(source.stats.timing_ms) if isinstance(source, SimSource) else {}
+
+
+def _source_counts(source) -> dict[str, int]:
+    if isinstance(source, SimSource):
+        return {"frames": source.stats.frames, "dropped": source.stats.dropped, "points": source.stats.points_last}
+    return {}
+
+
+def _close(source) -> None:
+    if isinstance(source, SimSource):
+        source.close()
+
+
+def _source_summary(source, cfg) -> dict:
+    """The summary entries that describe the source."""
+    if not isinstance(source, SimSource):
+        return {"source": "kitti", "sequence_dir": cfg.kitti.sequence_dir, "frames": len(source),
+                "dropped_frames": 0}
+    return {"source": "sim", "world": source.world.name, "world_key": source.world.key, "seed": cfg.sim.seed,
+            "pace": cfg.sim.pace, "frames": source.stats.frames, "dropped_frames": source.stats.dropped,
+            "ego_loop_m": round(source.ego_loop_m, 1), "gt_lanes": len(source.net.lanes),
+            "buildings": source.scene.building_count}
+
+
+def _rss_mib() -> float:
+    """Resident memory of this process, MiB."""
+    return round(psutil.Process().memory_info().rss / 2**20, 1)
 
 
 def _install_signal_handlers(stop: threading.Event):

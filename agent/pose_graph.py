@@ -111,6 +111,7 @@ class PoseGraph:
         added = 0
         for r in results:
             if r.accepted and self._gate(r):
+                log.info("loop %d->%d accepted (%s, overlap %.2f)", r.ref_id, r.query_id, r.proposed_by, r.overlap)
                 self._isam.update(self._loop_factor(r), gtsam.Values())
                 self.accepted.append(r)
                 added += 1

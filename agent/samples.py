@@ -19,7 +19,7 @@ from pydantic import Field, model_validator
 from agent.bev import BevCrop, BevMap
 from agent.trajectories import WorldPath, to_sample
 from replay.config import Section
-from replay.schema import Sample, Trajectory
+from replay.schema import LanePolyline, Sample, Trajectory
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +50,13 @@ class SampleSink(Protocol):
         """Take one finalised sample."""
 
 
+class LaneTruth(Protocol):
+    """Ground-truth lanes of a canvas (the simulator has them; `agent/gt_lanes.py`)."""
+
+    def crop(self, T_world_sample: np.ndarray, half_extent_m: float) -> tuple[LanePolyline, ...]:
+        """Lane pieces inside the square canvas, sample frame."""
+
+
 class CountingSink:
     """Null sink until the replay client exists (the next issue plugs it in here): counts and drops."""
 
@@ -72,10 +79,12 @@ class _Pending:
 class SampleBuilder:
     """Verb: `advance` once per frame."""
 
-    def __init__(self, cfg: SamplesConfig, robot_id: str, sink: SampleSink) -> None:
+    def __init__(self, cfg: SamplesConfig, robot_id: str, sink: SampleSink, lanes: LaneTruth | None = None) -> None:
+        """`lanes`: the simulator's ground truth, attached to each sample for evaluation (None elsewhere)."""
         self._cfg = cfg
         self._robot_id = robot_id
         self._sink = sink
+        self._lanes = lanes
         self._pending: list[_Pending] = []
         self._last_open_m = -np.inf
         self._odometer: list[float] = []
@@ -130,6 +139,7 @@ class SampleBuilder:
             present=p.present.channels.astype(np.float16), full=full.channels.astype(np.float16),
             present_count=_counts(p.present.count), full_count=_counts(full.count),
             static_vehicles=full.static.astype(np.float16), trajectories=tuple(trajectories),
+            gt_lanes=self._lanes.crop(T_world_sample, half_m) if self._lanes is not None else (),
         )
 
     def _observed_enough(self, present_count: np.ndarray, full_count: np.ndarray) -> bool:

@@ -89,6 +89,15 @@ class Trajectory:
 
 
 @dataclass(frozen=True, slots=True)
+class LanePolyline:
+    """A ground-truth lane centreline inside one sample (simulation only): for evaluation, never a label."""
+
+    lane_id: str  # the simulator's lane id
+    xy_m: Annotated[np.ndarray, Array("float32", (None, 2))]  # (K, 2) sample metric frame, driving direction
+    successors: tuple[str, ...]  # lane ids a vehicle may enter next
+
+
+@dataclass(frozen=True, slots=True)
 class Sample:
     """One training sample: present and full BEV crops around the ego at t_s, and the trajectories."""
 
@@ -104,10 +113,11 @@ class Sample:
     full_count: Annotated[np.ndarray, Array("uint16", (None, None))]  # (N, N)
     static_vehicles: Annotated[np.ndarray, Array("float16", (None, None))]  # (N, N) P(static vehicle)
     trajectories: tuple[Trajectory, ...]
+    gt_lanes: tuple[LanePolyline, ...] = ()  # sim only; evaluation, never a training label
 
 
 RECORDS: dict[str, type] = {
-    cls.__name__: cls for cls in (Sweep, Detection, SimTruth, Frame, Pose, Trajectory, Sample)
+    cls.__name__: cls for cls in (Sweep, Detection, SimTruth, Frame, Pose, Trajectory, LanePolyline, Sample)
 }
 
 

@@ -47,6 +47,8 @@ RECORDS = [
     dataclasses.replace(make_frame(), truth=None, detections=()),
     schema.Pose(1, np.eye(4)),
     make_sample(),
+    dataclasses.replace(make_sample(), gt_lanes=(
+        schema.LanePolyline("e1_0", np.array([[0.0, -5.0], [0.5, 5.0]], np.float32), ("e2_0", ":j1_0_0")),)),
 ]
 
 
@@ -73,7 +75,7 @@ def test_round_trip(record) -> None:
 
 def test_every_schema_record_has_a_round_trip() -> None:
     assert {type(r) for r in RECORDS} == set(schema.RECORDS.values()) - {schema.Detection, schema.SimTruth,
-                                                                            schema.Trajectory}
+                                                                            schema.Trajectory, schema.LanePolyline}
 
 
 def test_truncated_message_is_refused() -> None:

@@ -112,3 +112,32 @@ def test_detector_process_finds_a_revisit(town) -> None:
     found = [r for r in results if r.accepted]
     assert [(r.ref_id, r.query_id) for r in found] == [(0, 5)]
     assert abs(found[0].T_ref_query[0, 3] - 1.0) < 0.3
+
+
+def test_nearby_older_nodes_are_proposed_with_planar_guesses() -> None:
+    class Recorder:
+        def __init__(self) -> None:
+            self.guesses: dict[int, dict[int, np.ndarray]] = {}
+
+        def submit(self, map_id: int, points: np.ndarray, guesses: dict) -> None:
+            self.guesses[map_id] = guesses
+
+        def poll(self) -> list:
+            return []
+
+        def drain(self, timeout_s: float) -> list:
+            return []
+
+    truth = square_loop()
+    rec = Recorder()
+    graph = PoseGraph(PoseGraphConfig(node_spacing_m=20.0), closer=rec)
+    for s in steps(truth):
+        graph.add(s)
+    graph.finish(timeout_s=1.0)
+    # only the last two nodes (380 m and 400 m along, 20 m and 0 m from the start) have older nodes
+    # within 25 m and at least 100 m of travel back; the two nearest are proposed
+    assert sorted(rec.guesses) == list(range(21)) and all(not rec.guesses[k] for k in range(19))
+    assert set(rec.guesses[20]) == {0, 1}
+    ((ref, T),) = rec.guesses[19].items()
+    assert ref == 0
+    np.testing.assert_allclose(T, np.linalg.inv(graph.T_world_node(0)) @ graph.T_world_node(19), atol=1e-6)

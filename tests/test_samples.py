@@ -88,3 +88,19 @@ def test_polylines_lie_on_the_road_raster() -> None:
         assert seen.any() and np.all(road[row[seen], col[seen]] > 0.5)
     off_road = s.full[0][CANVAS // 2, CANVAS // 2 + 30]  # 6 m right of the ego: observed, not road
     assert s.full_count[CANVAS // 2, CANVAS // 2 + 30] > 0 and off_road < 0.5
+
+
+def test_ground_truth_lanes_are_cut_to_the_canvas_in_the_sample_frame() -> None:
+    from agent.gt_lanes import GroundTruthLanes
+    from agent.sources.sim.network import Lane, RoadNetwork
+
+    # one lane along network +x at y = 3; the world frame is the network turned by +90 degrees
+    lane = Lane("e_0", "e", 0, False, np.array([[-500.0, 3.0], [500.0, 3.0]]), 3.2, 13.9, ("f_0",))
+    far = Lane("g_0", "g", 0, False, np.array([[0.0, 400.0], [10.0, 400.0]]), 3.2, 13.9, ())
+    net = RoadNetwork({"e_0": lane, "g_0": far}, {}, {}, (), (-500.0, 3.0, 500.0, 400.0))
+    T_world_net = planar_pose(0.0, 0.0, np.pi / 2)
+    # in the world the lane runs along +y at x = -3; a sample there heading +y sees it 3 m to the left
+    (piece,) = GroundTruthLanes(net, T_world_net).crop(planar_pose(0.0, 10.0, np.pi / 2), 51.2)
+    assert piece.lane_id == "e_0" and piece.successors == ("f_0",)
+    np.testing.assert_allclose(piece.xy_m[:, 0], -3.0, atol=1e-4)
+    np.testing.assert_allclose(piece.xy_m[[0, -1], 1], [-51.2, 51.2], atol=1e-3)  # clipped, in driving order
