@@ -90,10 +90,11 @@ class Trajectory:
 
 @dataclass(frozen=True, slots=True)
 class LanePolyline:
-    """A ground-truth lane centreline inside one sample (simulation only; evaluation, never a label)."""
+    """A ground-truth lane centreline inside one sample (simulation only): for evaluation, never a label."""
 
-    lane_id: str  # the SUMO lane id (gt/lanes.geojson)
+    lane_id: str  # the simulator's lane id
     xy_m: Annotated[np.ndarray, Array("float32", (None, 2))]  # (K, 2) sample metric frame, driving direction
+    successors: tuple[str, ...]  # lane ids a vehicle may enter next
 
 
 @dataclass(frozen=True, slots=True)
@@ -112,7 +113,7 @@ class Sample:
     full_count: Annotated[np.ndarray, Array("uint8", (None, None))]  # (N, N)
     static_vehicles: Annotated[np.ndarray, Array("uint8", (None, None))]  # (N, N) P(static vehicle) x 255
     trajectories: tuple[Trajectory, ...]
-    gt_lanes: tuple[LanePolyline, ...] = ()  # simulation only, for evaluation
+    gt_lanes: tuple[LanePolyline, ...] = ()  # sim only; evaluation, never a training label
 
 
 @dataclass(frozen=True, slots=True)

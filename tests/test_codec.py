@@ -49,6 +49,8 @@ RECORDS = [
     schema.Pose(1, np.eye(4)),
     make_sample(),
     schema.Ack("r1", np.array([3, 4, 9], np.int64)),
+    dataclasses.replace(make_sample(), gt_lanes=(
+        schema.LanePolyline("e1_0", np.array([[0.0, -5.0], [0.5, 5.0]], np.float32), ("e2_0", ":j1_0_0")),)),
 ]
 
 
