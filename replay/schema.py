@@ -94,7 +94,7 @@ class LanePolyline:
 
     lane_id: str  # the simulator's lane id
     xy_m: Annotated[np.ndarray, Array("float32", (None, 2))]  # (K, 2) sample metric frame, driving direction
-    successors: tuple[str, ...]  # lane ids a vehicle may enter next
+    successors: tuple[str, ...] = ()  # lane ids a vehicle may enter next
 
 
 @dataclass(frozen=True, slots=True)
