@@ -19,7 +19,7 @@ from pydantic import Field, model_validator
 from agent.bev import BevCrop, BevMap
 from agent.trajectories import WorldPath, to_sample
 from replay.config import Section
-from replay.schema import Sample, Trajectory, saturating_u8, to_unit_u8
+from replay.schema import LanePolyline, Sample, Trajectory, saturating_u8, to_unit_u8
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +50,13 @@ class SampleSink(Protocol):
         """Take one finalised sample."""
 
 
+class LaneTruth(Protocol):
+    """Ground-truth lanes of a canvas (the simulator has them; `agent/gt_lanes.py`)."""
+
+    def crop(self, T_world_sample: np.ndarray, half_extent_m: float) -> tuple[LanePolyline, ...]:
+        """Lane pieces inside the square canvas, sample frame."""
+
+
 @dataclass(frozen=True, slots=True)
 class _Pending:
     frame_idx: int
@@ -61,10 +68,13 @@ class _Pending:
 class SampleBuilder:
     """Verb: `advance` once per frame."""
 
-    def __init__(self, cfg: SamplesConfig, robot_id: str, sink: SampleSink, first_seq: int = 0) -> None:
+    def __init__(self, cfg: SamplesConfig, robot_id: str, sink: SampleSink, lanes: LaneTruth | None = None,
+                 first_seq: int = 0) -> None:
+        """`lanes`: the simulator's ground truth, attached to each sample for evaluation (None elsewhere)."""
         self._cfg = cfg
         self._robot_id = robot_id
         self._sink = sink
+        self._lanes = lanes
         self._first_seq = first_seq  # seqs stay unique per robot across runs: (robot_id, seq) is the replay key
         self._pending: list[_Pending] = []
         self._last_open_m = -np.inf
@@ -120,6 +130,7 @@ class SampleBuilder:
             present=to_unit_u8(p.present.channels), full=to_unit_u8(full.channels),
             present_count=saturating_u8(p.present.count), full_count=saturating_u8(full.count),
             static_vehicles=to_unit_u8(full.static), trajectories=tuple(trajectories),
+            gt_lanes=self._lanes.crop(T_world_sample, half_m) if self._lanes is not None else (),
         )
 
     def _observed_enough(self, present_count: np.ndarray, full_count: np.ndarray) -> bool:

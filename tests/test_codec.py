@@ -51,6 +51,8 @@ RECORDS = [
     schema.Ack("r1", np.array([3, 4, 9], np.int64)),
     schema.Field(5, np.eye(4), 0.2, "v3", np.arange(16, dtype=np.uint8).reshape(4, 4),
                  np.full((36, 4, 4), 7, np.uint8)),
+    dataclasses.replace(make_sample(), gt_lanes=(
+        schema.LanePolyline("e1_0", np.array([[0.0, -5.0], [0.5, 5.0]], np.float32), ("e2_0", ":j1_0_0")),)),
 ]
 
 
