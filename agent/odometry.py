@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
+import gtsam
 import numpy as np
 from kiss_icp.config import KISSConfig
 from kiss_icp.kiss_icp import KissICP
@@ -55,6 +56,9 @@ class Odometry:
         self._deskew = Preprocessor(max_range=np.inf, min_range=0.0, deskew=cfg.deskew,
                                     max_num_threads=cfg.threads)
         self._T_base_lidar: np.ndarray | None = None
+        self._last_ns: int | None = None
+        self._period_ns: int | None = None  # the shortest gap between sweeps seen: one sensor period
+        self._velocity = np.zeros(6)  # Pose3 tangent [rot, trans] of the lidar motion per period
 
     def register(self, frame: Frame) -> OdometryStep:
         """Register one sweep; raises SensorError on a sweep too sparse to register."""
@@ -67,11 +71,26 @@ class Odometry:
         # the pybind conversion needs a writeable array; decoded frames are read-only views
         points = np.require(sweep.points, np.float64, ("C", "W"))
         times = np.require(sweep.point_time_s, np.float64, ("C", "W")) if self._cfg.deskew else np.array([])
-        # deskewing maps every point to the end-of-sweep pose with the constant-velocity delta, as
-        # kiss-icp's own preprocessing does (LIBRARIES.md section 4)
-        deskewed = self._deskew.preprocess(points, times, self._icp.last_delta)
+        # deskewing maps every point to the end-of-sweep pose with the constant-velocity delta of one
+        # sweep, as kiss-icp's own preprocessing does (LIBRARIES.md section 4)
+        deskewed = self._deskew.preprocess(points, times, gtsam.Pose3.Expmap(self._velocity).matrix())
+        # kiss-icp predicts with the last delta between registered sweeps; after dropped frames the
+        # gap spans several periods, so the prediction is scaled to it (and measured back per period)
+        periods = self._periods(frame.stamp_ns)
+        self._icp.last_delta = gtsam.Pose3.Expmap(periods * self._velocity).matrix()
         self._icp.register_frame(deskewed, np.array([]))
+        if self._last_ns is not None:
+            self._velocity = gtsam.Pose3.Logmap(gtsam.Pose3(self._icp.last_delta)) / periods
+        self._last_ns = frame.stamp_ns
         T_bl = self._T_base_lidar
         T_odom_base = T_bl @ self._icp.last_pose @ np.linalg.inv(T_bl)
         points_base = deskewed @ T_bl[:3, :3].T + T_bl[:3, 3]
         return OdometryStep(stamp_ns=frame.stamp_ns, T_odom_base=T_odom_base, points_base=points_base)
+
+    def _periods(self, stamp_ns: int) -> float:
+        """Sensor periods since the last registered sweep (1 for consecutive sweeps)."""
+        if self._last_ns is None:
+            return 1.0
+        gap = stamp_ns - self._last_ns
+        self._period_ns = gap if self._period_ns is None else min(self._period_ns, gap)
+        return max(gap / self._period_ns, 1.0)

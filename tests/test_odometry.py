@@ -62,3 +62,13 @@ def test_front_end_writes_poses_and_summary(tmp_path) -> None:
     assert len(sink.samples) >= 5 and summary["samples"] == len(sink.samples)
     assert all({t.track_id for t in s.trajectories} == {-1, track.track_id} for s in sink.samples)
     assert json.loads((tmp_path / "slam_summary.json").read_text())["frames"] == 40
+
+
+def test_odometry_keeps_track_across_dropped_frames() -> None:
+    # a realtime source drops frames when the agent is late: the gaps below are 1-4 sensor periods
+    frames = relative_to_first(frames_along(make_town(seed=2), straight(8.0, yaw_rate=0.1), 40))
+    kept = [frames[i] for i in (0, 1, 2, 3, 5, 6, 9, 10, 14, 15, 16, 19, 20, 24, 25, 26, 29, 30, 33, 37, 38, 39)]
+    odom = Odometry(OdometryConfig())
+    steps = [odom.register(f) for f in kept]
+    err_m, err_rad = pose_distance(steps[-1].T_odom_base, kept[-1].truth.T_world_base)
+    assert err_m < 0.06 * 31.0 and err_rad < 0.02
