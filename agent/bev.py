@@ -82,6 +82,8 @@ class BevMap:
         self.nodes = SpillStore(on_disk / "nodes" if on_disk else None, "node")
         self._pending: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
         self._node_tiles: dict[int, set[tuple[int, int]]] = {}
+        self._spill_nodes = on_disk is not None
+        self._open_node: int | None = None
 
     def accumulate(self, sweep: Sweep, points_base: np.ndarray, point_class: np.ndarray,
                    T_world_base: np.ndarray, anchor: Anchor) -> None:
@@ -95,6 +97,9 @@ class BevMap:
         xy_node = p[:, :2] @ anchor.T_node_base[:2, :2].T + anchor.T_node_base[:2, 3]
         keys, sums = _cell_sums(np.floor(xy_node / (self._cfg.resolution_m / 2)).astype(np.int64), vals)
         self._pending.setdefault(anchor.node_id, []).append((keys, sums))
+        if anchor.node_id != self._open_node:
+            previous, self._open_node = self._open_node, anchor.node_id
+            self._close_node(previous)
 
     def reanchor(self, moved: Iterable[int], T_world_node: Callable[[int], np.ndarray]) -> int:
         """Rebuild every tile that a moved node touched before or touches now; returns their number."""
@@ -117,6 +122,7 @@ class BevMap:
             new_footprint: set[tuple[int, int]] = set()
             self._splat(xy, cells[1], new_footprint, only=affected)
             self._node_tiles[n] = new_footprint if n in moved else footprint
+            self._close_node(n)
         return len(affected)
 
     def crop(self, T_world_center: np.ndarray, size_px: int, res_m: float) -> np.ndarray:
@@ -140,6 +146,14 @@ class BevMap:
         for n in [n for n in self._pending if far_node(n)]:
             self._node_cells(n)  # fold pending sweeps in before the raster leaves memory
         return self.tiles.evict(far_tile) + self.nodes.evict(lambda n: n not in self._pending and far_node(n))
+
+    def _close_node(self, n: int | None) -> None:
+        """A finished node's raster (~25 MB at 0.1 m over a 20 m stretch) goes to disk until a closure
+        needs it; without a spill directory it stays in memory until it is far (`evict`)."""
+        if n is None or n == self._open_node or not self._spill_nodes:
+            return
+        self._node_cells(n)  # fold its pending sweeps in
+        self.nodes.evict(lambda k: k == n)
 
     def _point_sums(self, sweep: Sweep, keep: np.ndarray, cls: np.ndarray) -> np.ndarray:
         road = (sweep.road_prob[keep] >= self._cfg.road_threshold) & (cls == KEEP)

@@ -91,8 +91,8 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
                                **_source_counts(source), "rss_mib": _rss_mib(), **timings.flush()})
             if stop.is_set() or is_last(frame):
                 break
-    except DslpError as e:
-        error = str(e)
+    except Exception as e:  # recorded in the summary, then handled by the CLI
+        error = str(e) if isinstance(e, DslpError) else f"{type(e).__name__}: {e}"
         raise
     finally:
         frames.close()

@@ -104,3 +104,19 @@ def test_reanchor_moves_the_map_with_its_node(tmp_path) -> None:
     assert bev.evict(np.array([5000.0, 0.0]), nodes.__getitem__) > 0
     assert bev.tiles.in_memory() == 0
     np.testing.assert_array_equal(bev.crop_layers(view, N, RES).count, after)
+
+
+def test_finished_node_rasters_leave_memory_and_come_back_for_a_closure(tmp_path) -> None:
+    bev = BevMap(BevConfig(), tmp_path)
+    pts = np.array([[5.0, 0.0, 0.0]])
+    sweep = Sweep(0, pts, np.zeros(1), np.full(1, 0.05, np.float32), np.zeros(1, np.uint8),
+                  np.full((1, 3), 80, np.uint8), np.ones(1, np.float32))
+    for node in (0, 1, 2):
+        T = planar_pose(20.0 * node, 0.0, 0.0)
+        bev.accumulate(sweep, pts, np.zeros(1, np.int8), T, Anchor(node, np.eye(4)))
+    assert bev.nodes.in_memory() == 0 and bev.nodes.keys() == {0, 1}  # node 2 is still open
+    shifted = {0: planar_pose(0.0, 0.0, 0.0), 1: planar_pose(20.0, 2.0, 0.0), 2: planar_pose(40.0, 0.0, 0.0)}
+    bev.reanchor([1], shifted.__getitem__)
+    view = planar_pose(25.0, 2.0, np.pi / 2)
+    assert bev.crop_layers(view, 64, 0.2).count.sum() == 1
+    assert bev.nodes.in_memory() == 1  # the re-rendered finished nodes went back to disk; the open one stays
