@@ -15,7 +15,7 @@ import shapely
 from shapely.strtree import STRtree
 
 from agent.sources.sim import materials as mat
-from agent.sources.sim.scene import GroundLayers
+from agent.sources.sim.scene import GroundLayers, polygons
 
 TILE_PX = 512
 _SHIFT = 4  # cv2.fillPoly sub-pixel bits
@@ -29,10 +29,10 @@ class GroundRaster:
         self._res = resolution_m
         self._tile_m = TILE_PX * resolution_m
         self._curb = np.float32(curb_height_m)
-        zone = layers.sidewalk_zone
-        zone_polys = list(getattr(zone, "geoms", [zone]))
-        self._layers = [(tuple(zone_polys), mat.ID["sidewalk"]), (layers.road_parts, mat.ID["asphalt"]),
-                        (layers.paint_white, mat.ID["paint_white"]), (layers.paint_yellow, mat.ID["paint_yellow"])]
+        flat = [polygons(layers.sidewalk_zone)] + [[p for g in parts for p in polygons(g)] for parts in
+                                                   (layers.road_parts, layers.paint_white, layers.paint_yellow)]
+        ids = (mat.ID["sidewalk"], mat.ID["asphalt"], mat.ID["paint_white"], mat.ID["paint_yellow"])
+        self._layers = [(tuple(polys), material) for polys, material in zip(flat, ids, strict=True)]
         self._trees = [STRtree(list(polys)) if polys else None for polys, _ in self._layers]
         self._tiles: OrderedDict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = OrderedDict()
 

@@ -63,7 +63,8 @@ def build_scene(net: RoadNetwork, cfg: SceneConfig, seed: int, buildings_path: P
     rng = np.random.default_rng([seed, 11])
     lanes = [shapely.buffer(LineString(ln.shape), ln.width_m / 2, cap_style="flat") for ln in net.lanes.values()]
     junctions = [shapely.make_valid(Polygon(j)) for j in net.junctions]
-    road_parts = tuple(g for g in lanes + junctions if not g.is_empty)
+    # make_valid can return lines or collections for degenerate OSM junction outlines: keep the polygons
+    road_parts = tuple(p for g in lanes + junctions for p in polygons(g))
     road = shapely.union_all(road_parts)
     road_prep = shapely.prepared.prep(road.buffer(0.05))
     curb_lines = _boundary_lines(road.simplify(0.05))
@@ -84,6 +85,13 @@ def build_scene(net: RoadNetwork, cfg: SceneConfig, seed: int, buildings_path: P
     log.info("scene: %d buildings, %d curb lines, %d parked cars, %d walls", len(footprints), len(curb_lines),
              len(parked.owner), sum(len(w.z_min) for w in walls))
     return Scene(ground, Walls.concat(walls), parked, road, len(footprints))
+
+
+def polygons(geom: shapely.Geometry) -> list[Polygon]:
+    """The non-empty polygons inside any geometry."""
+    if isinstance(geom, Polygon):
+        return [] if geom.is_empty else [geom]
+    return [p for g in getattr(geom, "geoms", []) for p in polygons(g)]
 
 
 def _boundary_lines(geom: shapely.Geometry) -> list[np.ndarray]:
