@@ -4,9 +4,9 @@ Per sample (METHOD.md 6 and 10; samples of the run's replay store, unaugmented, 
 least --spacing-m apart, METHOD.md 13): NLL_SLP (over N_obs and over all cells), NLL_DP,
 directional accuracy, IoU, F1 and paper-protocol F1 of the graph fitted to
   model       the field predicted from the present crop by the weights given with --weights,
-  gt_field    a field rendered from the sample's GT lanes (upper bound of the fitting alone),
+  gt_field    a field rendered from the sample's GT lanes (upper bound of the fitting alone, every cell feasible),
   uninformed  SLP 0.5 and a uniform DP (lower bound),
-all with the sample's feasible set F = {r >= 0.5} (METHOD.md 9, no world model).
+the model and the uninformed field with the sample's feasible set F = {r >= 0.5} (METHOD.md 9, no world model).
 Map level (agent/lanes/map_metrics.py, GEO/TOPO): the run's lane_map.geojson, and lane maps
 fused here from the evaluated samples' fields, against gt/lanes.geojson inside the area the
 evaluated samples' frames cover.
@@ -161,7 +161,10 @@ class RunEvaluation:
             slp, dp = predict(self.model, bev)
             return LaneField(slp, dp, feasible)
         if source == "gt_field":
-            return gt_field(Lanes(tuple(gt), tuple(() for _ in gt)), self.grid, drivable=feasible)
+            # the fitting alone: no observation-based F, which on sim crops cuts GT lanes where the segmenter's
+            # noisy road posterior dips below 0.5 (IoU 0.30 with F = {r >= 0.5}, about 0.8 without)
+            everywhere = np.ones_like(feasible)
+            return gt_field(Lanes(tuple(gt), tuple(() for _ in gt)), self.grid, drivable=everywhere)
         n = self.grid.size_px
         return LaneField(np.full((n, n), 0.5, np.float32), np.full((36, n, n), 1 / 36, np.float32), feasible)
 
