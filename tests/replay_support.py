@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -14,6 +13,7 @@ import numpy as np
 
 from replay.config import BusConfig, ReplayConfig, ReplaySettings, dump_toml
 from replay.schema import Sample, Trajectory
+from tests.support import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -31,13 +31,6 @@ def make_sample(robot_id: str = "r1", seq: int = 0, region: str = "0_0", n: int 
         full_count=rng.integers(0, 9, (n, n), dtype=np.uint8), static_vehicles=np.zeros((n, n), np.uint8),
         trajectories=(traj,),
     )
-
-
-def free_port() -> int:
-    """A loopback TCP port nobody listens on now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def bus_config() -> BusConfig:

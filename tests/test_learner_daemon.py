@@ -17,7 +17,7 @@ from replay.bus import zenoh_config
 from replay.config import BusConfig
 from replay.errors import WeightsError
 from replay.schema import MODEL_ANNOUNCE
-from tests.support import private_bus_toml
+from tests.support import free_port, private_bus_toml
 
 LEARNER = [sys.executable, "-m", "learner.cli"]
 SMALL = """
@@ -83,7 +83,7 @@ def test_two_cpu_ranks_train_with_ddp(sim_run, tmp_path) -> None:
     config, _ = _config(tmp_path, workers=0)
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port",
-           str(_free_port()), "-m", "learner.cli", "--replay", str(sim_run / "replay"), "--config", str(config),
+           str(free_port()), "-m", "learner.cli", "--replay", str(sim_run / "replay"), "--config", str(config),
            "--out", str(out), "--steps", "2", "--exit", "--no-bus"]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -98,10 +98,3 @@ def test_the_gate_refuses_a_regression_beyond_tolerance() -> None:
     assert passes_gate({}, {"loss": 1.0}, 0.02)  # no held-out region yet: nothing to compare
     assert np.isfinite(1.0)
 
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
