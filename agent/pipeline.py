@@ -7,7 +7,6 @@ SIGINT and SIGTERM set the shutdown Event; a second signal exits at once.
 from __future__ import annotations
 
 import logging
-import signal
 import threading
 import time
 from pathlib import Path
@@ -25,6 +24,7 @@ from agent.run_dir import MetricsLog, create_run_dir, write_json
 from agent.sources.kitti import KittiSource
 from agent.sources.sim.source import SimSource
 from replay.bus import open_session
+from replay.cliutil import on_stop_signals
 from replay.errors import DslpError
 from replay.schema import Frame
 
@@ -66,7 +66,7 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
     """Drive until `duration_s` of sensor time (or a signal, or the source's end); returns the run directory."""
     run_dir = create_run_dir(out, settings)
     stop = threading.Event()
-    restore = _install_signal_handlers(stop)
+    restore = on_stop_signals(stop, "frame")
     source = _make_source(settings.agent, run_dir)
 
     def is_last(frame: Frame) -> bool:
@@ -161,18 +161,3 @@ def _source_summary(source, cfg) -> dict:
 def _rss_mib() -> float:
     """Resident memory of this process, MiB."""
     return round(psutil.Process().memory_info().rss / 2**20, 1)
-
-
-def _install_signal_handlers(stop: threading.Event):
-    """SIGINT/SIGTERM set `stop`; a second one raises KeyboardInterrupt. Returns a function that restores."""
-    if threading.current_thread() is not threading.main_thread():
-        return lambda: None
-
-    def handler(signum, _frame):
-        if stop.is_set():
-            raise KeyboardInterrupt
-        log.info("signal %d: stopping after this frame (again to exit at once)", signum)
-        stop.set()
-
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    return lambda: [signal.signal(s, h) for s, h in previous.items()]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import os
-import signal
 import threading
 from pathlib import Path
 
@@ -12,6 +11,7 @@ import torch.distributed as dist
 
 from learner.config import load_learner_settings
 from learner.daemon import LearnerDaemon
+from replay.cliutil import on_stop_signals
 from replay.config import default_config, dump_toml
 
 log = logging.getLogger(__name__)
@@ -26,13 +26,7 @@ def run_learner(replay: Path, *, config: Path | None, out: Path, device: str, st
         dist.init_process_group("nccl" if device == "cuda" else "gloo")
     stop = threading.Event()
 
-    def handler(signum, _frame):
-        if stop.is_set():
-            raise KeyboardInterrupt
-        log.info("signal %d: stopping after this round (again to exit at once)", signum)
-        stop.set()
-
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    restore = on_stop_signals(stop, "round")
     out.mkdir(parents=True, exist_ok=True)
     if not distributed or dist.get_rank() == 0:
         (out / "config.toml").write_text(dump_toml(settings))
@@ -44,7 +38,6 @@ def run_learner(replay: Path, *, config: Path | None, out: Path, device: str, st
             daemon.serve(stop, max_steps=steps)
     finally:
         daemon.close()
-        for s, h in previous.items():
-            signal.signal(s, h)
+        restore()
         if distributed:
             dist.destroy_process_group()

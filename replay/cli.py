@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import json
 import logging
-import signal
 import threading
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from replay.cliutil import exit_on_errors, setup_logging
+from replay.cliutil import exit_on_errors, on_stop_signals, setup_logging
 from replay.errors import ReplayError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split(":")[1].strip())
@@ -41,9 +40,12 @@ def serve(path: Annotated[Path, typer.Option(help="the replay store to serve (cr
         path.mkdir(parents=True, exist_ok=True)
         (path / "config.toml").write_text(dump_toml(settings))  # the resolved config, beside the store
         stop = threading.Event()
-        _on_signals(stop)
-        with open_session(settings.bus) as session:
-            ReplayDaemon(session, path, settings.replay).serve(stop)
+        restore = on_stop_signals(stop, "batch")
+        try:
+            with open_session(settings.bus) as session:
+                ReplayDaemon(session, path, settings.replay).serve(stop)
+        finally:
+            restore()
 
 
 @app.command()
@@ -94,19 +96,6 @@ def import_(path: StorePath, src: Annotated[Path, typer.Argument(help="directory
         finally:
             writer.close()
         typer.echo(f"imported {stored} samples into {path} ({known} were already there)")
-
-
-def _on_signals(stop: threading.Event) -> None:
-    """SIGINT and SIGTERM set `stop`; a second one exits at once (STYLE.md)."""
-
-    def handler(signum: int, _frame: object) -> None:
-        if stop.is_set():
-            raise SystemExit(128 + signum)
-        log.info("signal %d: stopping", signum)
-        stop.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
 
 
 def main() -> None:

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import contextlib
 import logging
-from collections.abc import Iterator
+import signal
+import threading
+from collections.abc import Callable, Iterator
 
 import typer
 
@@ -28,3 +30,27 @@ def exit_on_errors(prog: str) -> Iterator[None]:
     except DslpError as e:
         typer.echo(f"{prog}: {e}", err=True)
         raise typer.Exit(1) from None
+
+
+def on_stop_signals(stop: threading.Event, what: str) -> Callable[[], None]:
+    """SIGINT/SIGTERM set `stop`; a second one raises KeyboardInterrupt (STYLE.md). Returns a restore function.
+
+    Outside the main thread (a test running a daemon as a thread) signals stay as they are.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    log = logging.getLogger("dslp")
+
+    def handler(signum: int, _frame: object) -> None:
+        if stop.is_set():
+            raise KeyboardInterrupt
+        log.info("signal %d: stopping after this %s (again to exit at once)", signum, what)
+        stop.set()
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def restore() -> None:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+    return restore

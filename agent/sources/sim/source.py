@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.poses import planar_pose
 from agent.sources.sim import materials as mat
 from agent.sources.sim.camera import CameraModel
 from agent.sources.sim.config import SimConfig
@@ -34,15 +35,6 @@ from replay.schema import Frame, SimTruth, Sweep
 log = logging.getLogger(__name__)
 
 GROUND = np.array([mat.ID[n] for n in ("terrain", "asphalt", "paint_white", "paint_yellow", "sidewalk")])
-
-
-def pose_matrix(x: float, y: float, yaw: float, z: float = 0.0) -> np.ndarray:
-    """(4, 4) float64 planar pose."""
-    T = np.eye(4)
-    c, s = math.cos(yaw), math.sin(yaw)
-    T[:2, :2] = [[c, -s], [s, c]]
-    T[:3, 3] = (x, y, z)
-    return T
 
 
 @dataclass
@@ -69,11 +61,11 @@ class SimSource:
         self._camera = CameraModel(cfg.camera)
         self._detector = Detector(cfg.detections, cfg.lidar.mount_height_m)
         self._dt = 1.0 / cfg.lidar.rate_hz
-        self.T_base_lidar = pose_matrix(0, 0, 0, cfg.lidar.mount_height_m)
+        self.T_base_lidar = planar_pose(0, 0, 0, cfg.lidar.mount_height_m)
         self._traffic = Traffic(self.world, self.net, cfg.traffic, self._dt, cfg.seed)
         self.ego_loop_m = self._traffic.ego_route_m
         self.ego_edges = self._traffic.ego_edges
-        self._T_net_base = pose_matrix(*self._traffic.ego_pose())
+        self._T_net_base = planar_pose(*self._traffic.ego_pose())
         self.T_world_net = np.linalg.inv(self._T_net_base)  # the run's world frame is the first pose
         self._gt_dir = gt_dir
         self._gt_poses = TumWriter(gt_dir / "poses.tum") if gt_dir is not None else None
@@ -114,7 +106,7 @@ class SimSource:
         T_start = self._T_net_base
         if self._seq > 0:
             self._traffic.step()
-        self._T_net_base = pose_matrix(*self._traffic.ego_pose())
+        self._T_net_base = planar_pose(*self._traffic.ego_pose())
         if self._gt_poses is not None:
             self._gt_poses.write(self._stamp_ns(), self.T_world_net @ self._T_net_base)
         return T_start, self._T_net_base, self._traffic.others()
