@@ -25,7 +25,6 @@ def run_learner(replay: Path, *, config: Path | None, out: Path, device: str, st
     if distributed:  # torchrun: gloo on CPU, nccl on GPU
         dist.init_process_group("nccl" if device == "cuda" else "gloo")
     stop = threading.Event()
-
     restore = on_stop_signals(stop, "round")
     out.mkdir(parents=True, exist_ok=True)
     if not distributed or dist.get_rank() == 0:
