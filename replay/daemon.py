@@ -16,6 +16,7 @@ import shutil
 import threading
 import time
 from collections import Counter, defaultdict
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +43,7 @@ class ReplayDaemon:
         self._session, self._path, self._cfg = session, Path(path), cfg
         self._max_bytes = int(cfg.max_message_mib * 2**20)
         self.bad: Counter[str] = Counter()  # dropped messages by reason
+        self._bad_lock = threading.Lock()  # counted here, copied into the stats on the store thread
         self.acked = 0  # seqs acked since start
         self.disk_full = ""  # why nothing is stored now; "" while all is well
         self._stats_json = "{}"  # what the queryable answers, refreshed after every batch
@@ -55,17 +57,23 @@ class ReplayDaemon:
         self._refresh_stats(writer)
         token = self._session.liveliness().declare_token(REPLAY_ALIVE)  # last: up means ready
         log.info("replay daemon serving %s (%d samples)", self._path, writer.stats()["count"])
+        # One batch is stored on the store thread while the next is received and checked here: LMDB's commit
+        # (the fsync) runs without the GIL, so decoding overlaps with it (issue 4's insert rate).
+        pool = ThreadPoolExecutor(1, thread_name_prefix="replay-store")
+        storing: Future | None = None
         try:
             while not stop.is_set():
                 arrived = self._drain(sub)
                 if not arrived:
                     time.sleep(_IDLE_S)
                     continue
-                batch = [item for item in arrived if item is not None]
-                if batch:
-                    self._store(writer, batch)
-                self._refresh_stats(writer)
+                if storing is not None:
+                    storing.result()  # at most one batch in flight; re-raises what failed there
+                storing = pool.submit(self._store, writer, [item for item in arrived if item is not None])
+            if storing is not None:
+                storing.result()
         finally:
+            pool.shutdown()
             token.undeclare()
             qbl.undeclare()
             sub.undeclare()
@@ -94,11 +102,18 @@ class ReplayDaemon:
         return item
 
     def _drop(self, reason: str, sender: str, detail: str) -> None:
-        self.bad[reason] += 1
+        with self._bad_lock:
+            self.bad[reason] += 1
         log.warning("replay: dropped a message from %r (%s): %s; %d bad so far", sender, reason, detail,
                     sum(self.bad.values()))
 
     def _store(self, writer: ReplayWriter, batch: list[Encoded]) -> None:
+        """Store and ack a batch (runs on the store thread), then refresh the stats."""
+        if batch:
+            self._store_and_ack(writer, batch)
+        self._refresh_stats(writer)
+
+    def _store_and_ack(self, writer: ReplayWriter, batch: list[Encoded]) -> None:
         free_mib = shutil.disk_usage(self._path).free >> 20
         try:
             if free_mib < self._cfg.min_free_disk_mib:
@@ -123,10 +138,14 @@ class ReplayDaemon:
 
     def _refresh_stats(self, writer: ReplayWriter) -> None:
         stats = writer.stats() | {
-            "acked": self.acked, "bad_messages": dict(self.bad), "disk_full": self.disk_full,
+            "acked": self.acked, "bad_messages": self._bad_counts(), "disk_full": self.disk_full,
             "capacity_samples": self._cfg.capacity_samples, "capacity_gib": self._cfg.capacity_gib,
         }
         self._stats_json = json.dumps(stats)
+
+    def _bad_counts(self) -> dict[str, int]:
+        with self._bad_lock:
+            return dict(self.bad)
 
     def _on_stats(self, query: zenoh.Query) -> None:
         query.reply(REPLAY_STATS, self._stats_json)  # runs on a zenoh thread: only hands over a string

@@ -115,11 +115,11 @@ def open_env(path: Path, *, readonly: bool, map_size: int = 10 << 20) -> tuple[l
     if readonly and not (path / DATA_FILE).is_file():
         raise ReplayError(f"no replay store at {path}: run `dslp-replay serve --path {path}` or fix the path")
     try:
-        # writemap: the writer's pages go straight into the map; with 1.6 MiB samples that cut system time per
-        # insert from ~2-3.5 ms to ~0.5 ms (tools/bench_replay.py). Still fully durable with sync=True, and
-        # safe against kill -9 (LIBRARIES.md 3); the file's apparent size is the map size (sparse).
+        # Fully durable defaults (sync, metasync; safe against kill -9 and power loss, LIBRARIES.md 3) and no
+        # writemap: with 0.8 MiB samples and fsync per transaction, writemap cost 1.7 ms of CPU per insert against
+        # 0.8 ms without (msync of the dirty map pages; tools/bench_replay.py, issue 4).
         env = lmdb.open(str(path), map_size=map_size, max_dbs=len(DB_NAMES), readonly=readonly,
-                        lock=True, create=not readonly, writemap=not readonly, lib_version=0)
+                        lock=True, create=not readonly, writemap=False, lib_version=0)
         dbs = {name.decode(): env.open_db(name, create=not readonly) for name in DB_NAMES}
     except lmdb.Error as e:
         raise ReplayError(f"cannot open the replay store at {path}: {e}") from None

@@ -113,11 +113,13 @@ def test_kill_9_at_any_moment_keeps_every_acked_sample(tmp_path, bus, session) -
     acks = session.declare_subscriber(key(REPLAY_ACK, robot="r1"), observe)
     roomy = FAST.model_copy(update={"spool_max_samples": 500})
     client = ReplayClient(session, "r1", tmp_path / "spool.lmdb", roomy)
-    done = threading.Event()
+    done, killed = threading.Event(), threading.Event()
     N = 400
 
     def produce() -> None:
         for i in range(N):
+            if i == N - 50:
+                killed.wait()  # the last 50 wait for the kills, so every kill is mid-stream however slow a restart
             client.send(make_sample("r1", i, n=32))
             if done.wait(0.01):
                 return
@@ -138,10 +140,12 @@ def test_kill_9_at_any_moment_keeps_every_acked_sample(tmp_path, bus, session) -
             assert set(stored_seqs(store)) >= acked  # every acked sample is there
             proc = start_daemon(store, bus, FAST)
             up(proc, session)
+        killed.set()
         producer.join()
         wait_for(lambda: client.pending == 0, timeout_s=60, what="the stream to drain")
     finally:
         done.set()
+        killed.set()
         client.close()
         acks.undeclare()
         stop(proc)

@@ -4,8 +4,11 @@
 
 1. Compression: codec bytes of one realistic sample raw vs zlib (levels 1 and 6), and the cost.
 2. Store: one writer process appends pre-encoded samples exactly as the daemon does (decode to check,
-   then LMDB, 32 per transaction, eviction active at capacity) while `--readers` reader processes do
-   random `ReplayReader.get(i)` (decode included). Medians over `--runs`.
+   then LMDB, 32 per transaction, fsync each, eviction active at capacity) while `--readers` reader
+   processes do random `ReplayReader.get(i)` (decode included). Twice: readers flat out (three busy
+   processes on two cores: the writer gets about a third of the CPU), and readers paced to the read
+   budget (`--read-rate` per reader, 1,000/s each = 2,000/s) to show that both budgets hold at once.
+   Medians over `--runs`.
 3. End to end: a `ReplayClient` sends samples to a real `dslp-replay serve` child over loopback
    zenoh; the rate at which they are acked.
 """
@@ -21,6 +24,7 @@ import sys
 import tempfile
 import time
 import zlib
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -76,7 +80,7 @@ def bench_compression(blob: bytes) -> None:
               f"compress {comp:.1f} ms, decompress {dec:.1f} ms")
 
 
-def _reader(path: str, ready, start, stop, out) -> None:
+def _reader(path: str, rate: float, ready, start, stop, out) -> None:
     reader = ReplayReader(Path(path))  # opened in this process, as a DataLoader worker would
     rng = np.random.default_rng()
     ready.put(True)
@@ -88,6 +92,8 @@ def _reader(path: str, ready, start, stop, out) -> None:
         n += s.present.shape[0] > 0
         if n % 100 == 0:
             size = len(reader)  # eviction keeps it at capacity; a learner reads it once per epoch
+        if rate and n % 10 == 0:  # paced in bursts of 10: sleep until the schedule catches up
+            time.sleep(max(0.0, t + n / rate - time.perf_counter()))
     out.put((n / (time.perf_counter() - t), n / (time.process_time() - cpu)))
 
 
@@ -97,14 +103,21 @@ def _writer(path: str, samples: list[Sample], n: int, ready, start, out) -> None
     ready.put(True)
     start.wait()
     t, cpu = time.perf_counter(), time.process_time()
-    for i in range(0, n, 32):  # as the daemon does: check by decoding, then one transaction per 32
-        writer.append([Encoded.parse(b) for b in blobs[i : i + 32]])
+    with ThreadPoolExecutor(1) as pool:  # as the daemon does: check batch k+1 while batch k commits
+        storing = None
+        for i in range(0, n, 32):
+            batch = [Encoded.parse(b) for b in blobs[i : i + 32]]
+            if storing is not None:
+                storing.result()
+            storing = pool.submit(writer.append, batch)
+        storing.result()
     out.put((n / (time.perf_counter() - t), n / (time.process_time() - cpu)))
     writer.close()
 
 
-def bench_store(samples: list[Sample], inserts: int, readers: int, runs: int) -> None:
-    print(f"\n2. store: 1 writer ({inserts} inserts, capacity 400, eviction on) + {readers} random readers")
+def bench_store(samples: list[Sample], inserts: int, readers: int, runs: int, rate: float) -> None:
+    pace = f"paced to {rate:.0f}/s each" if rate else "flat out"
+    print(f"\n2. store: 1 writer ({inserts} inserts, capacity 400, eviction on) + {readers} random readers, {pace}")
     ctx = mp.get_context("spawn")
     ins, reads, ins_cpu, reads_cpu = [], [], [], []
     for run in range(runs):
@@ -113,7 +126,7 @@ def bench_store(samples: list[Sample], inserts: int, readers: int, runs: int) ->
             writer.append([Encoded.of(s) for s in samples])  # something to read from the start
             writer.close()
             ready, start, stop, out_w, out_r = ctx.Queue(), ctx.Event(), ctx.Event(), ctx.Queue(), ctx.Queue()
-            args = (tmp, ready, start, stop, out_r)
+            args = (tmp, rate, ready, start, stop, out_r)
             procs = [ctx.Process(target=_reader, args=args) for _ in range(readers)]
             procs.append(ctx.Process(target=_writer, args=(tmp, samples, inserts, ready, start, out_w)))
             for p in procs:
@@ -184,6 +197,7 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--inserts", type=int, default=640)
     ap.add_argument("--readers", type=int, default=2)
+    ap.add_argument("--read-rate", type=float, default=1000.0, help="reads/s per paced reader")
     ap.add_argument("--e2e", type=int, default=300, help="samples for the end-to-end run (0 = skip)")
     ap.add_argument("--trajectories", type=int, default=10, help="vehicle tracks per sample")
     args = ap.parse_args()
@@ -193,7 +207,8 @@ def main() -> None:
     encode_ms = median_ms(lambda: codec.encode(samples[0]))
     print(f"encode one sample ({args.trajectories} tracks): {encode_ms:.2f} ms")
     bench_compression(blob)
-    bench_store(samples, args.inserts, args.readers, args.runs)
+    bench_store(samples, args.inserts, args.readers, args.runs, rate=0.0)
+    bench_store(samples, args.inserts, args.readers, args.runs, rate=args.read_rate)
     if args.e2e:
         bench_end_to_end(samples, args.e2e)
 
