@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import multiprocessing as mp
 import statistics
 import subprocess
@@ -115,7 +116,7 @@ def _writer(path: str, samples: list[Sample], n: int, ready, start, out) -> None
     writer.close()
 
 
-def bench_store(samples: list[Sample], inserts: int, readers: int, runs: int, rate: float) -> None:
+def bench_store(samples: list[Sample], inserts: int, readers: int, runs: int, rate: float) -> dict:
     pace = f"paced to {rate:.0f}/s each" if rate else "flat out"
     print(f"\n2. store: 1 writer ({inserts} inserts, capacity 400, eviction on) + {readers} random readers, {pace}")
     ctx = mp.get_context("spawn")
@@ -148,9 +149,12 @@ def bench_store(samples: list[Sample], inserts: int, readers: int, runs: int, ra
     print(f"   median: {statistics.median(ins):.0f} inserts/s, {statistics.median(reads):.0f} reads/s; "
           f"per CPU second: {statistics.median(ins_cpu):.0f} inserts, "
           f"{statistics.median(reads_cpu):.0f} reads")
+    return {"inserts_per_s": round(statistics.median(ins), 1), "reads_per_s": round(statistics.median(reads), 1),
+            "inserts_per_cpu_s": round(statistics.median(ins_cpu), 1),
+            "reads_per_cpu_s_one_reader": round(statistics.median(reads_cpu), 1)}
 
 
-def bench_end_to_end(samples: list[Sample], n: int) -> None:
+def bench_end_to_end(samples: list[Sample], n: int) -> dict:
     import socket
 
     from replay.bus import open_session
@@ -189,6 +193,7 @@ def bench_end_to_end(samples: list[Sample], n: int) -> None:
         client.close()
         child.terminate()
         child.wait()
+    return {"send_ms_median": round(1e3 * statistics.median(paced), 2), "acked_per_s": round(n / total, 1)}
 
 
 def main() -> None:
@@ -200,6 +205,7 @@ def main() -> None:
     ap.add_argument("--read-rate", type=float, default=1000.0, help="reads/s per paced reader")
     ap.add_argument("--e2e", type=int, default=300, help="samples for the end-to-end run (0 = skip)")
     ap.add_argument("--trajectories", type=int, default=10, help="vehicle tracks per sample")
+    ap.add_argument("--json", type=Path, help="also write the medians here")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     samples = [bev_sample(i, rng, args.trajectories) for i in range(64)]
@@ -207,10 +213,14 @@ def main() -> None:
     encode_ms = median_ms(lambda: codec.encode(samples[0]))
     print(f"encode one sample ({args.trajectories} tracks): {encode_ms:.2f} ms")
     bench_compression(blob)
-    bench_store(samples, args.inserts, args.readers, args.runs, rate=0.0)
-    bench_store(samples, args.inserts, args.readers, args.runs, rate=args.read_rate)
+    result = {"sample_bytes": len(blob), "readers": args.readers,
+              "flat_out": bench_store(samples, args.inserts, args.readers, args.runs, rate=0.0),
+              "paced": bench_store(samples, args.inserts, args.readers, args.runs, rate=args.read_rate)
+              | {"read_rate_per_reader": args.read_rate}}
     if args.e2e:
-        bench_end_to_end(samples, args.e2e)
+        result["end_to_end"] = bench_end_to_end(samples, args.e2e)
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
 
 
 if __name__ == "__main__":
