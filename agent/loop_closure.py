@@ -9,6 +9,12 @@ lines, tree rings, a grid of look-alike blocks) give 3-4 ORB inliers on true rev
 false ones, so the nearby-node proposals carry most closures there. Memory stays bounded: only the
 newest `max_maps` local maps are kept, and the map-closures database, which never forgets a map
 (LIBRARIES.md section 5), is rebuilt from them when it holds twice as many.
+
+A street walled by one continuous facade on each side (central Helsinki's perimeter blocks) lets two
+local maps overlap well at any shift along it, so overlap alone accepted a closure 4.8 m off there
+(issue 3). Verification therefore also asks whether the aligned maps constrain every horizontal
+direction: the surface normals at the matched reference points must not all be perpendicular to one
+direction (the degeneracy measure of Zhang, Kaess and Singh, ICRA 2016, on the translation block).
 """
 
 from __future__ import annotations
@@ -42,6 +48,8 @@ class LoopClosureConfig(Section):
     inlier_distance_m: float = Field(0.5, gt=0)
     min_overlap: float = Field(0.5, gt=0, le=1)
     min_height_m: float = 0.3
+    min_constraint_ratio: float = Field(0.05, ge=0, le=1)
+    normal_neighbours: int = Field(10, ge=3)
     nearby_candidates: int = Field(2, ge=0)
     nearby_radius_m: float = Field(25.0, gt=0)
     min_loop_path_m: float = Field(100.0, ge=0)
@@ -79,13 +87,35 @@ def verify(cfg: LoopClosureConfig, ref_points: np.ndarray, query_points: np.ndar
     T = icp.align_points_to_map(query, vmap, T_guess, cfg.icp_max_correspondence_m,
                                 cfg.icp_max_correspondence_m / 3.0)
     shift = float(np.linalg.norm(T[:3, 3] - T_guess[:3, 3]))
-    dist, _ = cKDTree(ref).query(query @ T[:3, :3].T + T[:3, 3], distance_upper_bound=cfg.inlier_distance_m)
-    overlap = float(np.mean(np.isfinite(dist)))
+    tree = cKDTree(ref)
+    dist, match = tree.query(query @ T[:3, :3].T + T[:3, 3], distance_upper_bound=cfg.inlier_distance_m)
+    inlier = np.isfinite(dist)
+    overlap = float(np.mean(inlier))
     if shift > cfg.max_icp_shift_m:
         return T, overlap, f"ICP moved {shift:.1f} m from the candidate"
     if overlap < cfg.min_overlap:
         return T, overlap, f"overlap {overlap:.2f} < {cfg.min_overlap}"
+    ratio = constraint_ratio(ref, tree, match[inlier], cfg.normal_neighbours)
+    if ratio < cfg.min_constraint_ratio:
+        return T, overlap, f"degenerate: constraint ratio {ratio:.3f} < {cfg.min_constraint_ratio} (a corridor)"
     return T, overlap, ""
+
+
+def constraint_ratio(ref: np.ndarray, tree: cKDTree, matched: np.ndarray, neighbours: int) -> float:
+    """Weakest over strongest eigenvalue of the horizontal point-to-plane information at the matched
+    reference points (0: one horizontal direction unconstrained, 1: all alike).
+
+    Args:
+        ref: (M, 3) reference points, indexed by `matched` (K,) and searched by `tree`.
+    """
+    if len(matched) < neighbours:
+        return 0.0
+    _, nb = tree.query(ref[matched], k=neighbours)
+    local = ref[nb] - ref[nb].mean(axis=1, keepdims=True)  # (K, n, 3)
+    _, vecs = np.linalg.eigh(np.einsum("kni,knj->kij", local, local))
+    n_xy = vecs[:, :2, 0]  # horizontal part of each normal (the smallest eigenvector), (K, 2)
+    ev = np.linalg.eigvalsh(n_xy.T @ n_xy)
+    return float(ev[0] / ev[1]) if ev[1] > 0 else 0.0
 
 
 class LoopCloser:

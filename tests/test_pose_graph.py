@@ -8,7 +8,7 @@ from agent.loop_closure import LoopCloser, LoopClosureConfig, LoopResult, verify
 from agent.odometry import OdometryStep
 from agent.pose_graph import PoseGraph, PoseGraphConfig
 from agent.poses import planar_pose
-from tests.synthetic_town import MOUNT_HEIGHT, cast, make_town
+from tests.synthetic_town import MOUNT_HEIGHT, Town, cast, make_town
 
 SQUARE_M = 100.0
 STEP_M = 2.0
@@ -98,6 +98,18 @@ def test_true_candidate_verified_false_candidate_rejected(town) -> None:
     far = local_map(town, planar_pose(250.0, 0.0, 0.0), [250.0, 254.0])  # another street
     _, overlap_far, reason_far = verify(cfg, ref, far, np.eye(4))
     assert reason_far != "" and overlap_far < cfg.min_overlap
+
+
+def test_false_candidate_along_a_corridor_is_rejected() -> None:
+    # two unbroken facades: ray-cast maps of one street overlap at any shift along it (Helsinki, issue 3)
+    corridor = Town(np.array([[-150.0, 150.0, 7.0, 20.0, 12.0], [-150.0, 150.0, -20.0, -7.0, 12.0]]))
+    cfg = LoopClosureConfig()
+    ref = local_map(corridor, planar_pose(0.0, 0.0, 0.0), [0.0, 4.0, 8.0])
+    query = local_map(corridor, planar_pose(20.0, 0.0, 0.0), [20.0, 24.0], seed=5)
+    T, overlap, reason = verify(cfg, ref, query, planar_pose(15.0, 0.3, 0.01))  # 5 m short, as drifted odometry
+    assert abs(T[0, 3] - 20.0) > 2.0  # ICP cannot find the true shift ...
+    assert overlap >= cfg.min_overlap  # ... and the overlap test alone would accept it
+    assert reason.startswith("degenerate")
 
 
 def test_detector_process_finds_a_revisit(town) -> None:
