@@ -45,22 +45,24 @@ def false_closures(accepted: list[LoopResult], T_gt_node: dict[int, np.ndarray])
 
 def tracker_metrics(tracks: list[WorldPath], gt_stamps_ns: np.ndarray, ego_xy: np.ndarray,
                     gt_ids: list[tuple[str, ...]], gt_xy: list[np.ndarray], range_m: float = 40.0,
-                    radius_m: float = 1.0) -> dict[str, float]:
-    """Identity switches and the share of GT vehicle positions within range_m of the ego that a track covers.
+                    radius_m: float = 1.0, moved_m: float = 1.0) -> dict[str, float]:
+    """Identity switches and the share of GT vehicle-path positions within range_m of the ego that a track covers.
 
-    A GT vehicle position at frame k is covered when a track has a vertex at the same stamp within
-    radius_m; an identity switch is a change of the covering track along one GT vehicle's frames.
+    Only GT vehicles that move (their positions span more than moved_m over the run) have paths; parked
+    cars are left out. A GT position at frame k is covered when a track has a vertex at the same stamp
+    within radius_m; an identity switch is a change of the covering track along one GT vehicle's frames.
     """
     at: dict[int, list[tuple[int, np.ndarray]]] = {}
     for tr in tracks:
         for s, xy in zip(tr.stamps_ns.tolist(), tr.xy_m, strict=True):
             at.setdefault(s, []).append((tr.track_id, xy))
+    moving = _moving_ids(gt_ids, gt_xy, moved_m)
     covered = total = switches = 0
     last_track: dict[str, int] = {}
     for stamp, ego, ids, xy in zip(gt_stamps_ns.tolist(), ego_xy, gt_ids, gt_xy, strict=True):
         cands = at.get(stamp, [])
         for vid, p in zip(ids, xy, strict=True):
-            if np.hypot(*(p[:2] - ego[:2])) > range_m:
+            if vid not in moving or np.hypot(*(p[:2] - ego[:2])) > range_m:
                 continue
             total += 1
             best = min(((np.hypot(*(c - p[:2])), tid) for tid, c in cands), default=(np.inf, -1))
@@ -69,4 +71,16 @@ def tracker_metrics(tracks: list[WorldPath], gt_stamps_ns: np.ndarray, ego_xy: n
                 if vid in last_track and last_track[vid] != best[1]:
                     switches += 1
                 last_track[vid] = best[1]
-    return {"tracked_path_coverage": covered / total if total else 0.0, "identity_switches": float(switches)}
+    return {"tracked_path_coverage": covered / total if total else 0.0, "identity_switches": float(switches),
+            "gt_path_positions": float(total)}
+
+
+def _moving_ids(gt_ids: list[tuple[str, ...]], gt_xy: list[np.ndarray], moved_m: float) -> set[str]:
+    """GT vehicles whose positions span more than moved_m (bounding-box diagonal) over the run."""
+    lo: dict[str, np.ndarray] = {}
+    hi: dict[str, np.ndarray] = {}
+    for ids, xy in zip(gt_ids, gt_xy, strict=True):
+        for vid, p in zip(ids, xy, strict=True):
+            lo[vid] = np.minimum(lo.get(vid, p[:2]), p[:2])
+            hi[vid] = np.maximum(hi.get(vid, p[:2]), p[:2])
+    return {v for v in lo if np.linalg.norm(hi[v] - lo[v]) > moved_m}

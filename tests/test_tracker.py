@@ -2,8 +2,9 @@
 
 import numpy as np
 
+from agent.evaluation import tracker_metrics
 from agent.tracker import Tracker, TrackerConfig
-from agent.trajectories import track_path
+from agent.trajectories import WorldPath, track_path
 from replay.schema import Detection
 
 DT_NS = 100_000_000
@@ -62,3 +63,16 @@ def test_track_path_is_smoothed_and_points_along_motion() -> None:
     assert len(path.xy_m) == 60
     assert np.std(path.xy_m[:, 1] - 3.0) < 0.1
     assert np.all(np.abs(np.angle(np.exp(1j * path.heading_rad[3:-3]))) < 0.3)
+
+
+def test_tracker_metrics_count_moving_vehicles_only_and_identity_switches() -> None:
+    stamps = np.arange(10) * DT_NS
+    ego = np.zeros((10, 2))
+    # a moving GT car at x = k m and a parked one at (5, 5); one track covers frames 0-4, another 5-9
+    gt_ids = [("car1", "parked7")] * 10
+    gt_xy = [np.array([[k, 0.0, 0.0], [5.0, 5.0, 0.0]]) for k in range(10)]
+    xy = np.c_[np.arange(10) + 0.3, np.zeros(10)]
+    tracks = [WorldPath(1, "car", stamps[:5], xy[:5], np.zeros(5)),
+              WorldPath(2, "car", stamps[5:8], xy[5:8], np.zeros(3))]
+    m = tracker_metrics(tracks, stamps, ego, gt_ids, gt_xy)
+    assert m == {"tracked_path_coverage": 0.8, "identity_switches": 1.0, "gt_path_positions": 10.0}
