@@ -6,13 +6,15 @@ import shutil
 
 import numpy as np
 import pytest
+import shapely
+from shapely.geometry import box
 
 from agent.sources.sim import materials as mat
 from agent.sources.sim.config import NetgenConfig, SceneConfig
 from agent.sources.sim.ground import GroundRaster
 from agent.sources.sim.groundtruth import lanes_geojson
 from agent.sources.sim.network import RoadNetwork
-from agent.sources.sim.scene import build_scene
+from agent.sources.sim.scene import _osm_furniture, build_scene
 from agent.sources.sim.worlds import build_world, named_worlds
 from replay.errors import SensorError
 
@@ -113,3 +115,20 @@ def _resample(line: np.ndarray, step: float) -> np.ndarray:
     s = np.r_[0, np.cumsum(seg)]
     t = np.arange(0.2, s[-1] - 0.2, step) if s[-1] > 0.5 else np.array([s[-1] / 2])
     return np.c_[np.interp(t, s, line[:, 0]), np.interp(t, s, line[:, 1])]
+
+
+def test_osm_street_furniture_stands_beside_the_road(tmp_path) -> None:
+    poly = tmp_path / "buildings.poly.xml"
+    poly.write_text('<additional>\n'
+                    '  <poi id="1" type="pole" x="0.0" y="0.0"/>\n'  # a traffic_signals node on the road
+                    '  <poi id="2" type="pole" x="0.0" y="8.0"/>\n'
+                    '  <poi id="5" type="sign" x="3.0" y="8.0"/>\n'
+                    '  <poi id="5#1" type="sign" x="3.2" y="8.0"/>\n'  # two signs on one node: one post
+                    '  <poi id="3" type="tree" x="20.0" y="-9.0"/>\n'
+                    '  <poi id="4" type="unknown" x="5.0" y="9.0"/>\n'
+                    '</additional>\n')
+    road = shapely.prepared.prep(box(-50, -5, 50, 5))
+    walls = _osm_furniture(poly, np.random.default_rng(0), road)
+    kinds = sorted(len(w.z_min) for w in walls)  # 4 walls per post, 4 per trunk, 8 per canopy
+    assert kinds == [4, 4, 4, 8]
+    assert all(np.all(np.abs(np.r_[w.p0[:, 1], w.p1[:, 1]]) > 5.0) for w in walls)

@@ -81,6 +81,8 @@ def build_scene(net: RoadNetwork, cfg: SceneConfig, seed: int, buildings_path: P
                                    np.full(len(footprints), -1, np.int32)))
     furniture, parked = _street_furniture(net, cfg, rng, road_prep)
     walls += furniture
+    if buildings_path is not None:
+        walls += _osm_furniture(buildings_path, rng, road_prep)
     ground = GroundLayers(road.buffer(cfg.sidewalk_width_m), road_parts, tuple(white), tuple(yellow))
     log.info("scene: %d buildings, %d curb lines, %d parked cars, %d walls", len(footprints), len(curb_lines),
              len(parked.owner), sum(len(w.z_min) for w in walls))
@@ -239,19 +241,9 @@ def _street_furniture(net: RoadNetwork, cfg: SceneConfig, rng: np.random.Generat
                            clearance=PARKED_SIZE_M[1] / 2, jitter=True)
     walls = []
     if poles:
-        p = np.array([q[0] for q in poles])
-        walls.append(box_walls(p, np.full(len(p), 0.25), np.full(len(p), 0.25), np.zeros(len(p)), np.zeros(len(p)),
-                               np.full(len(p), 7.0), np.full(len(p), mat.ID["pole_metal"]), np.full(len(p), -1)))
+        walls.append(_pole_walls(np.array([q[0] for q in poles]), 0.25, 7.0))
     if trees:
-        t = np.array([q[0] for q in trees])
-        k = len(t)
-        walls.append(box_walls(t, np.full(k, 0.35), np.full(k, 0.35), np.zeros(k), np.zeros(k), np.full(k, 2.6),
-                               np.full(k, mat.ID["bark"]), np.full(k, -1)))
-        radius = rng.uniform(1.6, 2.6, k)
-        rings = [c + r * np.c_[np.cos(a), np.sin(a)] for c, r in zip(t, radius, strict=True)
-                 for a in [np.linspace(0, 2 * np.pi, 9)[:-1]]]
-        walls.append(polygon_walls(rings, np.full(k, 2.6), rng.uniform(5.5, 8.5, k),
-                                   np.full(k, mat.ID["foliage"]), np.full(k, -1, np.int32)))
+        walls += _tree_walls(np.array([q[0] for q in trees]), rng)
     cars = _thin(cars, 5.0)
     center = np.array([c[0] for c in cars]).reshape(-1, 2)
     yaw = np.array([c[1] for c in cars], np.float64)
@@ -262,6 +254,54 @@ def _street_furniture(net: RoadNetwork, cfg: SceneConfig, rng: np.random.Generat
                                np.zeros(len(cars)), np.full(len(cars), height),
                                rng.choice(mat.VEHICLES, len(cars)), owner))
     return walls, ParkedCars(center, yaw, owner)
+
+
+def _pole_walls(xy: np.ndarray, width_m: float, height_m: float) -> Walls:
+    """Square metal posts at (K, 2) network-frame positions."""
+    k = len(xy)
+    return box_walls(xy, np.full(k, width_m), np.full(k, width_m), np.zeros(k), np.zeros(k), np.full(k, height_m),
+                     np.full(k, mat.ID["pole_metal"]), np.full(k, -1))
+
+
+def _tree_walls(xy: np.ndarray, rng: np.random.Generator) -> list[Walls]:
+    """A trunk and an octagonal canopy prism per tree at (K, 2) network-frame positions."""
+    k = len(xy)
+    trunks = box_walls(xy, np.full(k, 0.35), np.full(k, 0.35), np.zeros(k), np.zeros(k), np.full(k, 2.6),
+                       np.full(k, mat.ID["bark"]), np.full(k, -1))
+    radius = rng.uniform(1.6, 2.6, k)
+    rings = [c + r * np.c_[np.cos(a), np.sin(a)] for c, r in zip(xy, radius, strict=True)
+             for a in [np.linspace(0, 2 * np.pi, 9)[:-1]]]
+    canopies = polygon_walls(rings, np.full(k, 2.6), rng.uniform(5.5, 8.5, k), np.full(k, mat.ID["foliage"]),
+                             np.full(k, -1, np.int32))
+    return [trunks, canopies]
+
+
+def _osm_furniture(path: Path, rng: np.random.Generator, road) -> list[Walls]:
+    """Trees, lamp and signal posts and sign posts that OSM maps as nodes, except those on the road.
+
+    Nodes of the road itself (a traffic_signals or traffic_sign tag on a junction node) would stand
+    in the carriageway, so anything within its clearance of the road surface is dropped.
+    """
+    spots: dict[str, list[np.ndarray]] = {"tree": [], "pole": [], "sign": []}
+    clearance = {"tree": 0.4, "pole": 0.3, "sign": 0.1}
+    for el in ET.parse(path).getroot().iter("poi"):
+        kind = el.get("type", "")
+        if kind in spots:
+            xy = np.array([float(el.get("x")), float(el.get("y"))])
+            if not road.intersects(shapely.Point(xy).buffer(clearance[kind])):
+                spots[kind].append(xy)
+    # one post per spot: OSM often maps a sign and its lamp on one node, and overlapping prisms of one
+    # height would confuse the ray caster's roof test
+    spots = {k: [p for p, _ in _thin([(p, 0.0) for p in v], 1.0)] for k, v in spots.items()}
+    walls = []
+    if spots["pole"]:
+        walls.append(_pole_walls(np.array(spots["pole"]), 0.25, 7.0))
+    if spots["sign"]:
+        walls.append(_pole_walls(np.array(spots["sign"]), 0.1, 2.8))
+    if spots["tree"]:
+        walls += _tree_walls(np.array(spots["tree"]), rng)
+    log.info("OSM street furniture: %d trees, %d poles, %d signs", *(len(v) for v in spots.values()))
+    return walls
 
 
 def _along(shape: np.ndarray, offset: float, spacing: float, rng, road, clearance: float,

@@ -1,8 +1,9 @@
 """Building SUMO worlds: generated towns, shipped real networks, any .net.xml or OpenStreetMap file.
 
 A world is a directory with `net.net.xml`, `routes.rou.xml` (a pool of valid passenger routes) and,
-for OSM input, `buildings.poly.xml`. It is built once and cached under a key that hashes everything
-that shapes it (input bytes, generator options, seed, SUMO version, this module's BUILD_VERSION).
+for OSM input, `buildings.poly.xml` (building footprints, and street furniture mapped as OSM nodes).
+It is built once and cached under a key that hashes everything that shapes it (input bytes,
+generator options, seed, SUMO version, this module's BUILD_VERSION).
 """
 
 from __future__ import annotations
@@ -26,9 +27,23 @@ from replay.errors import SensorError
 
 log = logging.getLogger(__name__)
 
-BUILD_VERSION = 1
+BUILD_VERSION = 2  # 2: OSM street furniture (trees, lamps, signs) in buildings.poly.xml
 GENERATED = ("grid", "spider", "random")
 ROUTE_POOL_S = 1500  # randomTrips departures (1/s) to draw the traffic route pool from
+# polyconvert keeps what the scene stands up: building outlines, and the trees, lamps, poles and signs
+# that OSM maps as nodes (Helsinki: 649 trees, 586 street lamps, 1,671 signs), which are what lets
+# kiss-icp measure motion along streets walled by one continuous facade (issue 3)
+OSM_SHAPES_TYPEMAP = """<polygonTypes>
+    <polygonType id="building" name="building"/>
+    <polygonType id="natural.tree" name="tree"/>
+    <polygonType id="highway.street_lamp" name="pole"/>
+    <polygonType id="highway.traffic_signals" name="pole"/>
+    <polygonType id="man_made.utility_pole" name="pole"/>
+    <polygonType id="man_made.flagpole" name="pole"/>
+    <polygonType id="man_made.mast" name="pole"/>
+    <polygonType id="traffic_sign" name="sign"/>
+</polygonTypes>
+"""
 
 
 @dataclass(frozen=True, slots=True)
@@ -39,7 +54,7 @@ class World:
     key: str  # content hash: the cache directory's name
     net_path: Path
     routes_path: Path
-    buildings_path: Path | None  # OSM building footprints (polyconvert), None for generated towns
+    buildings_path: Path | None  # OSM buildings and street furniture (polyconvert), None for generated towns
 
 
 def sumo_home() -> Path:
@@ -113,12 +128,13 @@ def _build_net(spec: str, source: Path | None, seed: int, netgen: NetgenConfig, 
     elif _is_osm(source):
         osm = _osm_xml(source, out)
         typemaps = sumo_home() / "data" / "typemap"
+        (out / "shapes.typ.xml").write_text(OSM_SHAPES_TYPEMAP)
         _run(["netconvert", "--osm-files", str(osm), "--type-files", str(typemaps / "osmNetconvert.typ.xml"),
               "--keep-edges.by-vclass", "passenger", "--remove-edges.isolated", "--geometry.remove",
               "--ramps.guess", "--junctions.join", "--tls.guess-signals", "--tls.discard-simple",
               "--tls.join", "--roundabouts.guess", "--seed", str(seed), "-o", str(net)])
         _run(["polyconvert", "--osm-files", str(osm), "--net-file", str(net),
-              "--type-file", str(typemaps / "osmPolyconvert.typ.xml"), "-o", str(out / "buildings.poly.xml")])
+              "--type-file", str(out / "shapes.typ.xml"), "-o", str(out / "buildings.poly.xml")])
     elif source.name.endswith(".gz"):
         with gzip.open(source, "rb") as src, net.open("wb") as dst:
             shutil.copyfileobj(src, dst)
