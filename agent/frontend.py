@@ -137,13 +137,13 @@ class Frontend:
         first = {}
         for i, a in enumerate(self.graph.anchors):
             first.setdefault(a.node_id, gt[i])
-        tracks = [p for p in self.paths(int(stamps[0]), int(stamps[-1])) if p.track_id >= 0]
-        # the tracker on its own: the same tracks resolved through the true poses, free of SLAM error
-        on_truth = [track_path(t.track_id, t.label, t.stamps_ns, t.frames, t.p_base, gt)
-                    for t in self.tracker.all_tracks() if t.moving]
+        # every confirmed track (a car seen only while it waits at a light is still tracked), resolved
+        # through the true poses (the tracker on its own) and through the optimised ones (with SLAM error)
         truth_ids, truth_xy = [t.vehicle_ids for t in self._truth], [t.vehicle_pose for t in self._truth]
-        metrics = tracker_metrics(on_truth, stamps, gt[:, :2, 3], truth_ids, truth_xy)
-        slam = tracker_metrics(tracks, stamps, gt[:, :2, 3], truth_ids, truth_xy)
+        metrics, slam = (
+            tracker_metrics([track_path(t.track_id, t.label, t.stamps_ns, t.frames, t.p_base, poses)
+                             for t in self.tracker.all_tracks()], stamps, gt[:, :2, 3], truth_ids, truth_xy)
+            for poses in (gt, est))
         return {"ate_alignment": "SE(3) Umeyama, no scale", "ate_rmse_m": round(ate_rmse(est, gt), 3),
                 "ate_rmse_odom_m": round(ate_rmse(odom, gt), 3),
                 "loop_closures_false": false_closures(self.graph.accepted, first), **metrics,
