@@ -68,3 +68,7 @@ def check_config(config: ConfigOpt = None) -> None:
 def main() -> None:
     """Console-script entry point."""
     app()
+
+
+if __name__ == "__main__":
+    main()
