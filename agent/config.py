@@ -18,6 +18,7 @@ from agent.pose_graph import PoseGraphConfig
 from agent.samples import SamplesConfig
 from agent.sources.kitti import KittiConfig
 from agent.sources.sim.config import SimConfig
+from agent.sources.zenoh_source import ZenohSourceConfig
 from agent.tracker import TrackerConfig
 from agent.world_model_config import WorldModelConfig
 from replay.config import BusConfig, ReplayConfig, Section, load
@@ -33,9 +34,10 @@ class AgentSection(Section):
     """`[agent]`: the robot process."""
 
     robot_id: str = Field("r1", pattern=r"^[A-Za-z0-9_\-]+$")
-    source: Literal["sim", "kitti"] = "sim"
+    source: Literal["sim", "kitti", "zenoh"] = "sim"
     sim: SimConfig = SimConfig()
     kitti: KittiConfig = KittiConfig()
+    zenoh_source: ZenohSourceConfig = ZenohSourceConfig()
     odometry: OdometryConfig = OdometryConfig()
     pose_graph: PoseGraphConfig = PoseGraphConfig()
     tracker: TrackerConfig = TrackerConfig()

@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -35,8 +36,10 @@ class LiveLoop:
     """Verbs: `step` once per frame, `close` at the end (returns the summary entries)."""
 
     def __init__(self, settings: AgentSettings, session: zenoh.Session, run_dir: Path, weights: Path | None,
-                 stop: threading.Event) -> None:
+                 stop: threading.Event, source_counts: Callable[[], dict] = dict) -> None:
+        """`source_counts`: the source's counters (frames, dropped, malformed...) for the status JSON."""
         cfg = settings.agent.inference
+        self._source_counts = source_counts
         self._cfg, self._run_dir = cfg, run_dir
         self._robot = settings.agent.robot_id
         key = hmac_key_from_env(cfg.hmac_key_env)
@@ -91,7 +94,7 @@ class LiveLoop:
             "frames_skipped_by_inference": inf.skipped, "samples": frontend.samples.finalised,
             "loop_closures": len(frontend.graph.accepted), "distance_m": round(frontend.graph.odometer_m, 1),
             "model_version": inf.model.version or "untrained", "start_weights": self.start_weights,
-            "versions_live": inf.live, "versions_refused": len(self.watcher.refused),
+            "versions_live": inf.live, "versions_refused": len(self.watcher.refused), "source": self._source_counts(),
         }
 
     def close(self, frontend: Frontend) -> dict:

@@ -23,8 +23,10 @@ from agent.replay_link import ReplayLink
 from agent.run_dir import MetricsLog, create_run_dir, write_json
 from agent.sources.kitti import KittiSource
 from agent.sources.sim.source import SimSource
+from agent.sources.zenoh_source import ZenohSource
 from replay.bus import open_session
 from replay.cliutil import on_stop_signals
+from replay.config import BusConfig
 from replay.errors import DslpError
 from replay.schema import Frame
 
@@ -67,18 +69,19 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
     run_dir = create_run_dir(out, settings)
     stop = threading.Event()
     restore = on_stop_signals(stop, "frame")
-    source = _make_source(settings.agent, run_dir)
+    source = _make_source(settings.agent, run_dir, settings.bus, stop)
 
     def is_last(frame: Frame) -> bool:
         return duration_s is not None and frame.stamp_ns * 1e-9 >= duration_s - 1e-9
 
     frames = Prefetch(source, is_last=is_last)  # the source runs in its own thread, overlapping the front end
     metrics = MetricsLog(run_dir / "metrics.jsonl")
-    lanes = GroundTruthLanes(source.net, source.T_world_net) if isinstance(source, SimSource) else None
+    lanes = (GroundTruthLanes(source.net, source.T_world_net) if isinstance(source, SimSource)
+             else source.lanes if isinstance(source, ZenohSource) else None)
     session = open_session(settings.bus)
     link = ReplayLink(session, settings.bus, settings.replay, settings.agent.robot_id, run_dir)
     frontend = Frontend(settings.agent, settings.agent.robot_id, link, run_dir, lanes, first_seq=link.first_seq)
-    live = LiveLoop(settings, session, run_dir, weights, stop)
+    live = LiveLoop(settings, session, run_dir, weights, stop, source_counts=lambda: _source_counts(source))
     slam: dict = {}
     timings = Timings()
     points: list[int] = []
@@ -122,11 +125,14 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
     return run_dir
 
 
-def _make_source(cfg, run_dir: Path) -> SimSource | KittiSource:
-    """`[agent] source`: the simulated world (default) or a KITTI-layout sequence."""
+def _make_source(cfg, run_dir: Path, bus: BusConfig, stop: threading.Event) -> SimSource | KittiSource | ZenohSource:
+    """`[agent] source`: the simulated world (default), a KITTI-layout sequence or a robot on zenoh."""
     if cfg.source == "kitti":
         log.info("run directory %s; KITTI sequence %s", run_dir, cfg.kitti.sequence_dir)
         return KittiSource(cfg.kitti)
+    if cfg.source == "zenoh":
+        log.info("run directory %s; robot %s on zenoh", run_dir, cfg.robot_id)
+        return ZenohSource(cfg.zenoh_source, cfg.robot_id, bus, stop, gt_dir=run_dir / "gt")
     sim = cfg.sim
     log.info("run directory %s; world %s, seed %d, %s pacing", run_dir, sim.world, sim.seed, sim.pace)
     return SimSource(sim, default_cache_dir(sim.cache_dir), gt_dir=run_dir / "gt")
@@ -137,18 +143,22 @@ def _source_timing_ms(source) -> dict[str, float]:
 
 
 def _source_counts(source) -> dict[str, int]:
+    if isinstance(source, ZenohSource):
+        return source.counts()
     if isinstance(source, SimSource):
         return {"frames": source.stats.frames, "dropped": source.stats.dropped, "points": source.stats.points_last}
     return {}
 
 
 def _close(source) -> None:
-    if isinstance(source, SimSource):
+    if isinstance(source, SimSource | ZenohSource):
         source.close()
 
 
 def _source_summary(source, cfg) -> dict:
     """The summary entries that describe the source."""
+    if isinstance(source, ZenohSource):
+        return source.summary()
     if not isinstance(source, SimSource):
         return {"source": "kitti", "sequence_dir": cfg.kitti.sequence_dir, "frames": len(source),
                 "dropped_frames": 0}

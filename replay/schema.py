@@ -58,6 +58,15 @@ class SimTruth:
 
 
 @dataclass(frozen=True, slots=True)
+class Detections:
+    """The detector's boxes of one sweep (`dslp/<robot>/sensors/detections`), matched to the sweep by stamp."""
+
+    stamp_ns: int  # the sweep's end-of-sweep time (Sweep.stamp_ns)
+    boxes: tuple[Detection, ...]
+    truth: SimTruth | None = None  # simulated robots only (tools/publish_sim.py): evaluation, never training
+
+
+@dataclass(frozen=True, slots=True)
 class Frame:
     """What a source yields: one sweep, its detections, the lidar mount and (sim only) ground truth."""
 
@@ -152,7 +161,8 @@ def saturating_u8(counts: np.ndarray) -> np.ndarray:
 
 
 RECORDS: dict[str, type] = {
-    cls.__name__: cls for cls in (Sweep, Detection, SimTruth, Frame, Pose, Trajectory, LanePolyline, Sample, Ack, Field)
+    cls.__name__: cls
+    for cls in (Sweep, Detection, Detections, SimTruth, Frame, Pose, Trajectory, LanePolyline, Sample, Ack, Field)
 }
 
 
@@ -163,6 +173,9 @@ def key(template: str, **parts: str) -> str:
 
 SENSORS_LIDAR = "dslp/{robot}/sensors/lidar"
 SENSORS_DETECTIONS = "dslp/{robot}/sensors/detections"
+SENSORS_ALIVE = "dslp/{robot}/sensors/alive"  # liveliness token of the sensor publisher; its end ends the stream
+SENSORS_TAKEN = "dslp/{robot}/sensors/taken"  # JSON {"frames": n}: frames the agent took (lockstep flow control)
+SIM_LANES = "dslp/{robot}/sim/lanes"  # queryable of a simulated robot: ground-truth lanes GeoJSON, its world frame
 POSE = "dslp/{robot}/pose"
 LANE_GRAPH = "dslp/{robot}/lane_graph"
 LANE_MAP = "dslp/{robot}/lane_map"

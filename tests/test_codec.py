@@ -46,6 +46,8 @@ RECORDS = [
     make_sweep(),
     make_frame(),
     dataclasses.replace(make_frame(), truth=None, detections=()),
+    schema.Detections(10, make_frame().detections, make_frame().truth),
+    schema.Detections(11, ()),
     schema.Pose(1, np.eye(4)),
     make_sample(),
     schema.Ack("r1", np.array([3, 4, 9], np.int64)),
