@@ -111,7 +111,7 @@ def play(settings: AgentSettings, gt_dir: Path, duration_s: float | None, window
             sent += 1
             if stop.is_set() or (duration_s is not None and frame.stamp_ns * 1e-9 >= duration_s - 1e-9):
                 break
-        if taken is not None and not taken.wait(sent, wait_agent_s, stop):
+        if taken is not None and not stop.is_set() and not taken.wait(sent, wait_agent_s, stop):
             log.warning("the agent took %d of %d frames within %g s", taken.frames, sent, wait_agent_s)
         token.undeclare()
         queryable.undeclare()

@@ -132,12 +132,15 @@ class ZenohSource:
 
     def __iter__(self) -> Iterator[Frame]:
         idle_since = next_taken = time.monotonic()
+        seen = False
         while not self._stop.is_set():
             item = self._inbox.take(POLL_S)
             now = time.monotonic()
             if item is not None:
                 self._accept(*item, now)
-                idle_since = now
+            appeared = not seen and self._publisher != "unseen"  # the idle clock starts with the publisher
+            if item is not None or appeared:
+                seen, idle_since = True, now
             for sweep, detections in self._pairer.pop(now):
                 yield self._take(sweep, detections)
                 idle_since = time.monotonic()
