@@ -9,11 +9,13 @@ import numpy as np
 import pytest
 import zenoh
 
+from agent.sources.inbox import DETECTIONS, LIDAR, Inbox
 from agent.sources.pairing import StampPairer
 from agent.sources.zenoh_source import ZenohSource, ZenohSourceConfig
 from replay.bus import open_session
 from replay.codec import encode
 from replay.config import BusConfig
+from replay.errors import SensorError
 from replay.schema import (
     SENSORS_ALIVE,
     SENSORS_DETECTIONS,
@@ -54,6 +56,26 @@ def test_pairer_matches_by_stamp_in_order_and_lets_a_sweep_go_after_its_wait() -
     pairer.add_sweep(sweep(25), now_s=2.0)  # older than the last handed on
     pairer.add_detections(boxes(30, 1))  # its sweep went without it
     assert len(pairer) == 0 and pairer.stats.late == 2
+
+
+def test_inbox_bounds_each_kind_and_counts_what_it_drops() -> None:
+    inbox = Inbox(bound=2)
+    for blob in (b"a", b"b", b"c"):
+        inbox.offer(LIDAR, blob)
+    inbox.offer(DETECTIONS, b"d")  # detections have their own bound
+    assert inbox.dropped == {LIDAR: 1, DETECTIONS: 0}
+    assert inbox.take(0.1) == (LIDAR, b"a")
+    inbox.offer(LIDAR, b"e")  # room again
+    assert [inbox.take(0.1) for _ in range(3)] == [(LIDAR, b"b"), (DETECTIONS, b"d"), (LIDAR, b"e")]
+    assert inbox.take(0.01) is None and inbox.dropped[LIDAR] == 1
+
+
+def test_no_publisher_within_the_start_timeout_is_an_error_with_the_fix() -> None:
+    bus = BusConfig(hub_endpoint=f"tcp/127.0.0.1:{free_port()}")
+    source = ZenohSource(ZenohSourceConfig(start_timeout_s=0.3), "t2", bus, threading.Event())
+    with pytest.raises(SensorError, match="tools/publish_sim.py"):
+        next(iter(source))
+    source.close()
 
 
 class Robot:

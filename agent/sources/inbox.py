@@ -42,6 +42,9 @@ class Inbox:
         with self._lock:
             if self._held[kind] >= self._bound:
                 self.dropped[kind] += 1
+                if self.dropped[kind] % 100 == 1:
+                    log.warning("%s message dropped: %d wait already (%d dropped so far)", kind, self._bound,
+                                self.dropped[kind])
                 return
             self._held[kind] += 1
         self._queue.put((kind, blob))
