@@ -87,7 +87,7 @@ def play(settings: AgentSettings, gt_dir: Path, duration_s: float | None, window
     if mount_mismatch(source, settings):
         log.warning("the sim's lidar mount is %s: give the agent the same [agent.zenoh_source] lidar_mount_*",
                     source.T_base_lidar[:3, 3].tolist())
-    lanes = json.dumps(lanes_geojson(source.net, source.T_world_net))
+    lanes = json.dumps(lanes_geojson(source.net, source.T_world_net, decimals=None))  # exact: floats round-trip
     session = open_session(settings.bus)
     sent = 0
     try:

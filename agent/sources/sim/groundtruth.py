@@ -21,11 +21,15 @@ def to_world(xy: np.ndarray, T_world_net: np.ndarray) -> np.ndarray:
     return xy @ T_world_net[:2, :2].T + T_world_net[:2, 3]
 
 
-def lanes_geojson(net: RoadNetwork, T_world_net: np.ndarray) -> dict:
-    """Every drivable lane and junction connection as a directed LineString with id, successors, width."""
+def lanes_geojson(net: RoadNetwork, T_world_net: np.ndarray, decimals: int | None = 3) -> dict:
+    """Every drivable lane and junction connection as a directed LineString with id, successors, width.
+
+    `decimals=None` keeps full precision (what tools/publish_sim.py serves, so gt lanes match in-process ones).
+    """
     features = []
     for lane in net.lanes.values():
-        coords = np.round(to_world(lane.shape, T_world_net), 3).tolist()
+        xy = to_world(lane.shape, T_world_net)
+        coords = (xy if decimals is None else np.round(xy, decimals)).tolist()
         features.append({
             "type": "Feature",
             "geometry": {"type": "LineString", "coordinates": coords},
