@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from agent.sources.inbox import DETECTIONS, LIDAR, Inbox
+from agent.sources.inbox import DETECTIONS, DETECTIONS_PER_SWEEP, LIDAR, Inbox
 from agent.sources.pairing import StampPairer
 from agent.sources.zenoh_source import ZenohSource, ZenohSourceConfig
 from replay.bus import open_session
@@ -62,12 +62,15 @@ def test_inbox_bounds_each_kind_and_counts_what_it_drops() -> None:
     inbox = Inbox(bound=2)
     for blob in (b"a", b"b", b"c"):
         inbox.offer(LIDAR, blob)
-    inbox.offer(DETECTIONS, b"d")  # detections have their own bound
+    inbox.offer(DETECTIONS, b"d")  # detections have their own bound, DETECTIONS_PER_SWEEP times larger
     assert inbox.dropped == {LIDAR: 1, DETECTIONS: 0}
     assert inbox.take(0.1) == (LIDAR, b"a")
     inbox.offer(LIDAR, b"e")  # room again
     assert [inbox.take(0.1) for _ in range(3)] == [(LIDAR, b"b"), (DETECTIONS, b"d"), (LIDAR, b"e")]
     assert inbox.take(0.01) is None and inbox.dropped[LIDAR] == 1
+    for _ in range(2 * DETECTIONS_PER_SWEEP + 1):
+        inbox.offer(DETECTIONS, b"d")
+    assert inbox.dropped[DETECTIONS] == 1
 
 
 def test_no_publisher_within_the_start_timeout_is_an_error_with_the_fix() -> None:

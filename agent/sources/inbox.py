@@ -2,7 +2,9 @@
 
 A zenoh subscriber's default FIFO blocks the publisher once full, and a `RingChannel` drops without
 telling anyone (LIBRARIES.md 1); here each kind of message has its own bound and every message that
-finds its kind full is counted, so "frames the agent could not take" is a number (issue 7).
+finds its kind full is counted, so "frames the agent could not take" is a number (issue 7). Detection
+sets are small and may wait `DETECTIONS_PER_SWEEP` times as many: with equal bounds a full inbox
+kept sweeps whose detections it had just dropped (a realtime run lost the truth of those frames).
 """
 
 from __future__ import annotations
@@ -18,13 +20,15 @@ log = logging.getLogger(__name__)
 
 LIDAR = "lidar"
 DETECTIONS = "detections"
+DETECTIONS_PER_SWEEP = 4
 
 
 class Inbox:
     """Verbs: `callback(kind)` for a subscriber; `take` the oldest raw message (kind, payload bytes)."""
 
     def __init__(self, bound: int) -> None:
-        self._bound = bound
+        """`bound`: sweeps that may wait; detection sets may wait DETECTIONS_PER_SWEEP times as many."""
+        self._bound = {LIDAR: bound, DETECTIONS: DETECTIONS_PER_SWEEP * bound}
         self._queue: queue.Queue[tuple[str, bytes]] = queue.Queue()
         self._lock = threading.Lock()
         self._held = {LIDAR: 0, DETECTIONS: 0}
@@ -40,10 +44,10 @@ class Inbox:
     def offer(self, kind: str, blob: bytes) -> None:
         """Keep the message unless `bound` of its kind wait already; then count it as dropped."""
         with self._lock:
-            if self._held[kind] >= self._bound:
+            if self._held[kind] >= self._bound[kind]:
                 self.dropped[kind] += 1
                 if self.dropped[kind] % 100 == 1:
-                    log.warning("%s message dropped: %d wait already (%d dropped so far)", kind, self._bound,
+                    log.warning("%s message dropped: %d wait already (%d dropped so far)", kind, self._bound[kind],
                                 self.dropped[kind])
                 return
             self._held[kind] += 1

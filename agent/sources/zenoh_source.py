@@ -69,7 +69,7 @@ LOG_FIRST_MALFORMED = 10  # then one line per 100
 class ZenohSourceConfig(Section):
     """`[agent.zenoh_source]`: a robot publishing its sensors on zenoh (the keys use `[agent] robot_id`)."""
 
-    queue_frames: int = Field(8, ge=1)  # sweeps (and detection sets) waiting to be taken; more are dropped
+    queue_frames: int = Field(8, ge=1)  # sweeps waiting to be taken (detection sets: 4x); more are dropped
     detections_wait_s: float = Field(0.5, ge=0)  # a sweep's wait for its detections; 0 = no detector
     idle_timeout_s: float = Field(10.0, gt=0)  # silence that ends the stream of a publisher without a token
     start_timeout_s: float = Field(0.0, ge=0)  # no publisher within this long is an error; 0 = wait forever
