@@ -6,6 +6,7 @@ this class only chains the stages (DESIGN.md stages 2-6) and keeps their timings
 
 from __future__ import annotations
 
+import bisect
 import json
 import logging
 import time
@@ -15,12 +16,14 @@ import numpy as np
 
 from agent.bev import BevMap, classify_points
 from agent.evaluation import ate_rmse, false_closures, tracker_metrics
+from agent.growable import Growable
 from agent.loop_closure import LoopCloser
 from agent.odometry import Odometry
 from agent.pose_graph import PoseGraph
 from agent.samples import LaneTruth, SampleBuilder, SampleSink
 from agent.tracker import Tracker
 from agent.trajectories import WorldPath, ego_path, track_path
+from agent.truth_log import TruthLog
 from agent.tum import TumWriter
 from replay.errors import SensorError
 from replay.schema import Frame
@@ -29,6 +32,7 @@ log = logging.getLogger(__name__)
 
 STAGES = ("odometry", "pose_graph", "tracker", "bev", "samples")
 EVICT_EVERY = 10  # frames between BEV memory checks
+TRACK_EVAL_RANGE_M = 40.0  # ground-truth vehicles this close to the ego count in the tracker metrics
 
 
 class Frontend:
@@ -46,9 +50,9 @@ class Frontend:
         self.bev = BevMap(cfg.bev, run_dir / "bev_spill")
         self.samples = SampleBuilder(cfg.samples, robot_id, sink, lanes, first_seq)
         self._run_dir = run_dir
-        self.timings_s: dict[str, list[float]] = {s: [] for s in STAGES}
+        self.timings_s: dict[str, Growable] = {s: Growable() for s in STAGES}
         self.skipped = 0
-        self._truth: list = []
+        self._truth = TruthLog(TRACK_EVAL_RANGE_M)
 
     def step(self, frame: Frame) -> dict[str, float]:
         """Process one frame; returns the seconds each stage took (empty if the frame was skipped)."""
@@ -86,21 +90,35 @@ class Frontend:
                              self._frame_pose, self.paths)
         t5 = time.perf_counter()
         if frame.truth is not None:
-            self._truth.append(frame.truth)
+            self._truth.add(frame.truth)
         for name, dt in zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True):
             t[name] = dt
             self.timings_s[name].append(dt)
         return t
 
     def paths(self, t0_ns: int, t1_ns: int) -> list[WorldPath]:
-        """Ego and confirmed tracks overlapping [t0, t1], resolved through the current poses."""
-        poses = self.graph.world_poses()
-        stamps = np.asarray(self.graph.stamps_ns)
-        out = [ego_path(stamps, poses)]
-        for tr in self.tracker.all_tracks():
-            if tr.moving and tr.stamps_ns[-1] >= t0_ns and tr.stamps_ns[0] <= t1_ns:
-                out.append(track_path(tr.track_id, tr.label, tr.stamps_ns, tr.frames, tr.p_base, poses))
+        """Ego and confirmed tracks overlapping [t0, t1], resolved through the current poses.
+
+        Only the frames from the window's (or an overlapping track's) first one on are resolved: all
+        of them each time made this stage grow with the length of the run (issue 3).
+        """
+        tracks = [tr for tr in self.tracker.all_tracks()
+                  if tr.moving and tr.stamps_ns[-1] >= t0_ns and tr.stamps_ns[0] <= t1_ns]
+        stamps = self.graph.stamps_ns
+        lo = min([bisect.bisect_left(stamps, t0_ns), *(tr.frames[0] for tr in tracks)])
+        poses = self._world_poses(lo)
+        out = [ego_path(np.asarray(stamps[lo:]), poses)]
+        for tr in tracks:
+            out.append(track_path(tr.track_id, tr.label, tr.stamps_ns, np.asarray(tr.frames) - lo, tr.p_base, poses))
         return out
+
+    def _world_poses(self, first: int) -> np.ndarray:
+        """(F - first, 4, 4) optimised T_world_base of the frames from `first` on."""
+        anchors = self.graph.anchors[first:]
+        nodes = np.array([a.node_id for a in anchors], np.int64)
+        T_node = {int(n): self.graph.T_world_node(int(n)) for n in np.unique(nodes)}
+        T_world_node = np.stack([T_node[int(n)] for n in nodes]) if len(nodes) else np.zeros((0, 4, 4))
+        return T_world_node @ np.stack([a.T_node_base for a in anchors]) if len(nodes) else T_world_node
 
     def finish(self, closure_timeout_s: float = 60.0) -> dict:
         """Apply the last closures, write poses_odom.tum / poses.tum; return the summary entries."""
@@ -124,8 +142,8 @@ class Frontend:
             "pose_graph_nodes": self.graph.num_nodes, "loop_closures_accepted": len(self.graph.accepted),
             "loop_closures_rejected": self.graph.rejected, "samples": self.samples.finalised,
             "samples_rejected": self.samples.rejected, "tracks": len(self.tracker.all_tracks()),
-            "stage_median_ms": {s: round(1e3 * float(np.median(v)), 2)
-                                for s, v in self.timings_s.items() if v},
+            "stage_median_ms": {s: round(1e3 * float(np.median(v.view())), 2)
+                                for s, v in self.timings_s.items() if len(v)},
         }
         if len(self._truth) == len(stamps) and len(stamps) > 1:
             summary |= self._against_truth(stamps, est, odom)
@@ -133,13 +151,13 @@ class Frontend:
         return summary
 
     def _against_truth(self, stamps: np.ndarray, est: np.ndarray, odom: np.ndarray) -> dict:
-        gt = np.stack([t.T_world_base for t in self._truth])
+        gt = self._truth.poses()
         first = {}
         for i, a in enumerate(self.graph.anchors):
             first.setdefault(a.node_id, gt[i])
         tracks = [p for p in self.paths(int(stamps[0]), int(stamps[-1])) if p.track_id >= 0]
-        metrics = tracker_metrics(tracks, stamps, gt[:, :2, 3], [t.vehicle_ids for t in self._truth],
-                                  [t.vehicle_pose for t in self._truth])
+        metrics = tracker_metrics(tracks, stamps, gt[:, :2, 3], self._truth.vehicle_ids, self._truth.vehicle_pose,
+                                  range_m=TRACK_EVAL_RANGE_M)
         return {"ate_alignment": "SE(3) Umeyama, no scale", "ate_rmse_m": round(ate_rmse(est, gt), 3),
                 "ate_rmse_odom_m": round(ate_rmse(odom, gt), 3),
                 "loop_closures_false": false_closures(self.graph.accepted, first), **metrics}

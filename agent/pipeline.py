@@ -16,13 +16,14 @@ import psutil
 
 from agent.config import AgentSettings
 from agent.frontend import Frontend
+from agent.growable import Growable
 from agent.gt_lanes import GroundTruthLanes
 from agent.live import LiveLoop
 from agent.prefetch import Prefetch
 from agent.replay_link import ReplayLink
 from agent.run_dir import MetricsLog, create_run_dir, write_json
 from agent.sources.kitti import KittiSource
-from agent.sources.sim.source import SimSource
+from agent.sources.sim.process import SimProcess, reached
 from replay.bus import open_session
 from replay.cliutil import on_stop_signals
 from replay.errors import DslpError
@@ -41,13 +42,13 @@ class Timings:
 
     def __init__(self) -> None:
         self.window: dict[str, list[float]] = {}
-        self.total: dict[str, list[float]] = {}
+        self.total: dict[str, Growable] = {}  # float32 arrays: a list of floats per frame grew RSS (issue 3)
 
     def add(self, timing_ms: dict[str, float]) -> None:
         """Record one frame's stage timings."""
         for k, v in timing_ms.items():
             self.window.setdefault(k, []).append(v)
-            self.total.setdefault(k, []).append(v)
+            self.total.setdefault(k, Growable((), np.float32)).append(v)
 
     def flush(self) -> dict[str, float]:
         """Medians of the window, then start a new window."""
@@ -57,8 +58,8 @@ class Timings:
 
     def summary(self) -> dict[str, dict[str, float]]:
         """Median and p95 per stage over the run."""
-        return {k: {"median_ms": round(float(np.median(v)), 3), "p95_ms": round(float(np.percentile(v, 95)), 3)}
-                for k, v in self.total.items() if v}
+        return {k: {"median_ms": round(float(np.median(v.view())), 3),
+                    "p95_ms": round(float(np.percentile(v.view(), 95)), 3)} for k, v in self.total.items() if len(v)}
 
 
 def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | None,
@@ -67,21 +68,22 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
     run_dir = create_run_dir(out, settings)
     stop = threading.Event()
     restore = on_stop_signals(stop, "frame")
-    source = _make_source(settings.agent, run_dir)
+    source = _make_source(settings.agent, run_dir, duration_s)
 
     def is_last(frame: Frame) -> bool:
-        return duration_s is not None and frame.stamp_ns * 1e-9 >= duration_s - 1e-9
+        return reached(frame.stamp_ns, duration_s)
 
-    frames = Prefetch(source, is_last=is_last)  # the source runs in its own thread, overlapping the front end
+    # the simulator runs in its own process; a KITTI sequence is read ahead in a thread
+    frames = source if isinstance(source, SimProcess) else Prefetch(source, is_last=is_last)
     metrics = MetricsLog(run_dir / "metrics.jsonl")
-    lanes = GroundTruthLanes(source.net, source.T_world_net) if isinstance(source, SimSource) else None
+    lanes = GroundTruthLanes(source.info.net, source.info.T_world_net) if isinstance(source, SimProcess) else None
     session = open_session(settings.bus)
     link = ReplayLink(session, settings.bus, settings.replay, settings.agent.robot_id, run_dir)
     frontend = Frontend(settings.agent, settings.agent.robot_id, link, run_dir, lanes, first_seq=link.first_seq)
     live = LiveLoop(settings, session, run_dir, weights, stop)
     slam: dict = {}
     timings = Timings()
-    points: list[int] = []
+    points = Growable((), np.int32)
     wall_start = time.monotonic()
     sensor_s = 0.0
     error: str | None = None
@@ -103,8 +105,7 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
         error = str(e) if isinstance(e, DslpError) else f"{type(e).__name__}: {e}"
         raise
     finally:
-        frames.close()
-        _close(source)
+        frames.close()  # stops the simulator process or the reader thread
         metrics.close()
         slam = frontend.finish()
         slam |= live.close(frontend)
@@ -114,7 +115,8 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
         write_json(run_dir / "summary.json", {
             **_source_summary(source, settings.agent), "sim_time_s": round(sensor_s, 3),
             "wall_time_s": round(time.monotonic() - wall_start, 3), "rss_mib": _rss_mib(),
-            "points_per_sweep_median": int(np.median(points)) if points else 0, "timings": timings.summary(),
+            "points_per_sweep_median": int(np.median(points.view())) if len(points) else 0,
+            "timings": timings.summary(),
             "stopped_by": "error" if error else ("signal" if stop.is_set() else "duration"), "error": error,
             **slam,
         })
@@ -122,42 +124,44 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
     return run_dir
 
 
-def _make_source(cfg, run_dir: Path) -> SimSource | KittiSource:
+def _make_source(cfg, run_dir: Path, duration_s: float | None) -> SimProcess | KittiSource:
     """`[agent] source`: the simulated world (default) or a KITTI-layout sequence."""
     if cfg.source == "kitti":
         log.info("run directory %s; KITTI sequence %s", run_dir, cfg.kitti.sequence_dir)
         return KittiSource(cfg.kitti)
     sim = cfg.sim
     log.info("run directory %s; world %s, seed %d, %s pacing", run_dir, sim.world, sim.seed, sim.pace)
-    return SimSource(sim, default_cache_dir(sim.cache_dir), gt_dir=run_dir / "gt")
+    return SimProcess(sim, default_cache_dir(sim.cache_dir), gt_dir=run_dir / "gt", duration_s=duration_s)
 
 
 def _source_timing_ms(source) -> dict[str, float]:
-    return dict(source.stats.timing_ms) if isinstance(source, SimSource) else {}
+    return dict(source.stats.timing_ms) if isinstance(source, SimProcess) else {}
 
 
 def _source_counts(source) -> dict[str, int]:
-    if isinstance(source, SimSource):
+    if isinstance(source, SimProcess):
         return {"frames": source.stats.frames, "dropped": source.stats.dropped, "points": source.stats.points_last}
     return {}
 
 
-def _close(source) -> None:
-    if isinstance(source, SimSource):
-        source.close()
-
-
 def _source_summary(source, cfg) -> dict:
     """The summary entries that describe the source."""
-    if not isinstance(source, SimSource):
+    if not isinstance(source, SimProcess):
         return {"source": "kitti", "sequence_dir": cfg.kitti.sequence_dir, "frames": len(source),
                 "dropped_frames": 0}
-    return {"source": "sim", "world": source.world.name, "world_key": source.world.key, "seed": cfg.sim.seed,
+    info = source.info
+    return {"source": "sim", "world": info.world.name, "world_key": info.world.key, "seed": cfg.sim.seed,
             "pace": cfg.sim.pace, "frames": source.stats.frames, "dropped_frames": source.stats.dropped,
-            "ego_loop_m": round(source.ego_loop_m, 1), "gt_lanes": len(source.net.lanes),
-            "buildings": source.scene.building_count}
+            "ego_loop_m": round(info.ego_loop_m, 1), "gt_lanes": len(info.net.lanes), "buildings": info.buildings}
 
 
 def _rss_mib() -> float:
-    """Resident memory of this process, MiB."""
-    return round(psutil.Process().memory_info().rss / 2**20, 1)
+    """Resident memory of this process and its children (simulator, loop closure, replay daemon), MiB."""
+    me = psutil.Process()
+    total = me.memory_info().rss
+    for child in me.children(recursive=True):
+        try:
+            total += child.memory_info().rss
+        except psutil.NoSuchProcess:
+            continue
+    return round(total / 2**20, 1)

@@ -17,6 +17,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from agent.bev import BevCrop, BevMap
+from agent.growable import Growable
 from agent.trajectories import WorldPath, to_sample
 from replay.config import Section
 from replay.schema import LanePolyline, Sample, Trajectory, saturating_u8, to_unit_u8
@@ -59,10 +60,19 @@ class LaneTruth(Protocol):
 
 @dataclass(frozen=True, slots=True)
 class _Pending:
+    """An open sample; its present layers are kept as they will be sent (issue 3: ~10 are open at
+    once, 7.3 MB each as float crops, 2.3 MB like this)."""
+
     frame_idx: int
     stamp_ns: int
     odometer_m: float
-    present: BevCrop
+    present_u8: np.ndarray  # (5, canvas, canvas) uint8, to_unit_u8 of the present channels
+    present_count: np.ndarray  # (canvas, canvas) float32, points per cell up to t_s
+
+    @staticmethod
+    def of(frame_idx: int, stamp_ns: int, odometer_m: float, crop: BevCrop) -> _Pending:
+        """Keep what the sample and the acceptance rule need of a present crop."""
+        return _Pending(frame_idx, stamp_ns, odometer_m, to_unit_u8(crop.channels), crop.count)
 
 
 class SampleBuilder:
@@ -78,8 +88,8 @@ class SampleBuilder:
         self._first_seq = first_seq  # seqs stay unique per robot across runs: (robot_id, seq) is the replay key
         self._pending: list[_Pending] = []
         self._last_open_m = -np.inf
-        self._odometer: list[float] = []
-        self._stamps: list[int] = []
+        self._odometer = Growable((), np.float64)  # per frame, for the past-horizon lookup
+        self._stamps = Growable((), np.int64)
         self.finalised = 0
         self.rejected = 0
 
@@ -97,9 +107,9 @@ class SampleBuilder:
         if odometer_m - self._last_open_m >= c.spacing_m and odometer_m >= c.past_horizon_m:
             self._last_open_m = odometer_m
             present = bev.crop_layers(T_world_base, c.canvas_px, c.resolution_m)
-            self._pending.append(_Pending(frame_idx, stamp_ns, odometer_m, present))
+            self._pending.append(_Pending.of(frame_idx, stamp_ns, odometer_m, present))
         done = [p for p in self._pending if odometer_m - p.odometer_m >= c.future_horizon_m]
-        self._pending = [p for p in self._pending if p not in done]
+        self._pending = self._pending[len(done):]  # opened in odometer order, so the done ones lead
         sent = 0
         for p in done:
             sample = self._finalise(p, stamp_ns, bev, pose_of(p.frame_idx), paths)
@@ -115,9 +125,9 @@ class SampleBuilder:
                   paths: Callable[[int, int], list[WorldPath]]) -> Sample | None:
         c = self._cfg
         full = bev.crop_layers(T_world_sample, c.canvas_px, c.resolution_m)
-        if not self._observed_enough(p.present.count, full.count):
+        if not self._observed_enough(p.present_count, full.count):
             return None
-        t0_ns = self._stamps[int(np.searchsorted(self._odometer, p.odometer_m - c.past_horizon_m))]
+        t0_ns = int(self._stamps.view()[int(np.searchsorted(self._odometer.view(), p.odometer_m - c.past_horizon_m))])
         half_m = c.canvas_px * c.resolution_m / 2
         trajectories: list[Trajectory] = []
         for path in paths(t0_ns, now_ns):
@@ -127,8 +137,8 @@ class SampleBuilder:
             robot_id=self._robot_id, seq=self._first_seq + self.finalised, stamp_ns=p.stamp_ns,
             region=f"{int(np.floor(x / c.region_size_m))}_{int(np.floor(y / c.region_size_m))}",
             resolution_m=c.resolution_m, T_world_sample=T_world_sample,
-            present=to_unit_u8(p.present.channels), full=to_unit_u8(full.channels),
-            present_count=saturating_u8(p.present.count), full_count=saturating_u8(full.count),
+            present=p.present_u8, full=to_unit_u8(full.channels),
+            present_count=saturating_u8(p.present_count), full_count=saturating_u8(full.count),
             static_vehicles=to_unit_u8(full.static), trajectories=tuple(trajectories),
             gt_lanes=self._lanes.crop(T_world_sample, half_m) if self._lanes is not None else (),
         )

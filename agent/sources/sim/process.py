@@ -1,0 +1,177 @@
+"""The simulated world in its own process, so the simulator and the SLAM front end use one core each.
+
+In one process the GIL serialised much of the two (issue 3: two thirds of the frames dropped in
+realtime pacing on 2 cores). The child builds the `SimSource` and sends each frame codec-encoded
+through a bounded queue. Lockstep: the child waits for room, so the frames are the same as in one
+process. Realtime: the child never waits for the agent; a frame the agent could not take (the
+queue is full) is counted as dropped, as are the slots the simulator itself missed. An error in
+the child is raised in the agent with its message; `close` stops the child and waits for it.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import queue
+import signal
+import time
+import traceback
+from collections.abc import Iterator
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from agent.sources.sim.config import SimConfig
+from agent.sources.sim.network import RoadNetwork
+from agent.sources.sim.source import SimSource, SimStats
+from agent.sources.sim.worlds import World
+from replay import errors
+from replay.codec import decode, encode
+from replay.schema import Frame
+
+log = logging.getLogger(__name__)
+
+DEPTH = 2  # frames in flight: one being processed, one ready; more only adds latency in realtime
+POLL_S = 0.1  # how often a blocked side looks at the stop flag and the other side's health
+
+
+@dataclass(frozen=True, slots=True)
+class SimInfo:
+    """What the agent needs of the simulated world besides its frames."""
+
+    world: World
+    net: RoadNetwork
+    T_world_net: np.ndarray  # (4, 4) float64, the SUMO network into the run's world frame
+    ego_loop_m: float
+    buildings: int
+
+
+def reached(stamp_ns: int, duration_s: float | None) -> bool:
+    """Whether a frame at stamp_ns is the last of a run of duration_s seconds of sensor time."""
+    return duration_s is not None and stamp_ns * 1e-9 >= duration_s - 1e-9
+
+
+class SimProcess:
+    """Verbs: iterate the frames, `close`. `info` and `stats` mirror the child's `SimSource`."""
+
+    def __init__(self, cfg: SimConfig, cache_dir: Path, gt_dir: Path | None = None,
+                 duration_s: float | None = None) -> None:
+        """Start the child and wait until its world is built (raises the child's error if that fails)."""
+        ctx = mp.get_context("spawn")
+        self._queue: mp.Queue = ctx.Queue(maxsize=DEPTH)
+        self._go, self._stop = ctx.Event(), ctx.Event()
+        self._proc = ctx.Process(target=_serve, name="dslp-sim", daemon=True,
+                                 args=(cfg.model_dump(), cache_dir, gt_dir, duration_s, self._queue, self._go,
+                                       self._stop))
+        self._proc.start()
+        self.stats = SimStats()
+        self._ended = False
+        try:
+            kind, *payload = self._get()
+        except errors.DslpError:
+            self.close()
+            raise
+        self.info: SimInfo = payload[0]  # the child sends "ready" first, or an error
+
+    def __iter__(self) -> Iterator[Frame]:
+        self._go.set()  # the realtime clock starts now, not while the agent was still starting up
+        while not self._ended:
+            kind, *payload = self._get()
+            if kind == "end":
+                self.stats, self._ended = payload[0], True
+                return
+            blob, self.stats = payload
+            yield decode(blob, expect=Frame)
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        """Stop the child (a frame in progress is finished first) and wait for it to exit."""
+        self._stop.set()
+        self._go.set()
+        deadline = _deadline(timeout_s)
+        while self._proc.is_alive() and _now() < deadline:
+            try:  # keep the queue moving: the child's feeder thread must flush before it can exit
+                kind, *payload = self._queue.get(timeout=POLL_S)
+            except queue.Empty:
+                continue
+            if kind in ("end", "frame"):
+                self.stats = payload[-1]
+        if self._proc.is_alive():
+            log.warning("simulator process did not stop within %.0f s; terminating it", timeout_s)
+            self._proc.terminate()
+        self._proc.join()
+
+    def _get(self) -> tuple:
+        """The next message; the child's error re-raised here, or a SensorError if it died silently."""
+        while True:
+            try:
+                msg = self._queue.get(timeout=POLL_S)
+            except queue.Empty:
+                if not self._proc.is_alive():
+                    raise errors.SensorError(f"the simulator process exited (code {self._proc.exitcode}) "
+                                             "without a frame or an error; see its log above") from None
+                continue
+            if msg[0] == "error":
+                _, name, message, tb = msg
+                log.error("simulator process failed:\n%s", tb)
+                cls = getattr(errors, name, None)
+                if isinstance(cls, type) and issubclass(cls, errors.DslpError):
+                    raise cls(message)
+                raise errors.SensorError(f"simulator process: {name}: {message}")
+            return msg
+
+
+def _serve(cfg_dict: dict, cache_dir: Path, gt_dir: Path | None, duration_s: float | None, out: mp.Queue,
+           go, stop) -> None:
+    """Child: build the world, wait for the agent, then send frames until the run's end or `stop`."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group; the agent stops us
+    source = None
+    try:
+        cfg = SimConfig(**cfg_dict)
+        source = SimSource(cfg, cache_dir, gt_dir)
+        out.put(("ready", SimInfo(source.world, source.net, source.T_world_net, source.ego_loop_m,
+                                  source.scene.building_count)))
+        while not go.wait(POLL_S):
+            pass
+        late = 0  # rendered, but the agent had not taken the previous frames yet
+        for frame in source:
+            if stop.is_set():
+                break
+            stats = replace(source.stats, frames=source.stats.frames - late, dropped=source.stats.dropped + late,
+                            timing_ms=dict(source.stats.timing_ms))
+            if cfg.pace == "realtime":
+                try:
+                    out.put_nowait(("frame", encode(frame), stats))
+                except queue.Full:
+                    late += 1
+            elif not _put(out, ("frame", encode(frame), stats), stop):
+                break
+            if reached(frame.stamp_ns, duration_s):
+                break
+        s = source.stats
+        _put(out, ("end", replace(s, frames=s.frames - late, dropped=s.dropped + late)), None)
+    except Exception as e:  # sent to the agent, which raises it in its frame loop
+        out.put(("error", type(e).__name__, str(e), traceback.format_exc()))
+    finally:
+        if source is not None:
+            source.close()
+
+
+def _put(out: mp.Queue, msg: tuple, stop) -> bool:
+    """Blocking put that gives up when `stop` is set (or, with stop None, after a few seconds)."""
+    deadline = _deadline(5.0)
+    while not (stop.is_set() if stop is not None else _now() > deadline):
+        try:
+            out.put(msg, timeout=POLL_S)
+            return True
+        except queue.Full:
+            continue
+    return False
+
+
+def _now() -> float:
+    return time.monotonic()
+
+
+def _deadline(seconds: float) -> float:
+    return _now() + seconds

@@ -1,0 +1,86 @@
+"""The simulator in its own process: same frames as in one process, drops counted, shutdown, errors."""
+
+import os
+import signal
+import time
+
+import pytest
+
+from agent.sources.sim.config import NetgenConfig, SimConfig, TrafficConfig
+from agent.sources.sim.process import SimProcess
+from agent.sources.sim.source import SimSource
+from replay import codec
+from replay.errors import SensorError
+
+CFG = SimConfig(world="grid", seed=5, pace="lockstep", netgen=NetgenConfig(grid_junctions=5),
+                traffic=TrafficConfig(vehicles=40))
+
+
+@pytest.fixture(scope="module")
+def worlds(tmp_path_factory):
+    return tmp_path_factory.mktemp("worlds")
+
+
+@pytest.mark.timeout(300)
+def test_lockstep_frames_are_those_of_the_in_process_source_and_stop_at_the_duration(worlds, tmp_path) -> None:
+    src = SimSource(CFG, worlds)
+    try:
+        expected = [codec.encode(src.next_frame()) for _ in range(6)]
+    finally:
+        src.close()
+    proc = SimProcess(CFG, worlds, gt_dir=tmp_path / "gt", duration_s=0.6)
+    try:
+        got = [codec.encode(f) for f in proc]
+    finally:
+        proc.close()
+    assert got == expected  # in order, bit for bit, and nothing after the 0.6 s frame
+    assert (proc.stats.frames, proc.stats.dropped) == (6, 0)
+    assert proc.info.world.name == "grid" and proc.info.net.lanes
+    assert len((tmp_path / "gt" / "poses.tum").read_text().splitlines()) == 6
+
+
+@pytest.mark.timeout(300)
+def test_realtime_frames_the_agent_could_not_take_are_counted_as_dropped(worlds) -> None:
+    proc = SimProcess(CFG.model_copy(update={"pace": "realtime"}), worlds)
+    seqs = []
+    try:
+        for frame in proc:
+            seqs.append(frame.seq)
+            if len(seqs) == 5:
+                break
+            time.sleep(0.5)  # a consumer at 2 Hz behind a 10 Hz sensor
+        stats = proc.stats
+    finally:
+        proc.close()
+    gaps = sum(b - a - 1 for a, b in zip(seqs, seqs[1:], strict=False)) + seqs[0]
+    assert seqs == sorted(seqs) and gaps > 0
+    assert stats.dropped == gaps and stats.frames == len(seqs)  # the stats sent with the last frame taken
+
+
+@pytest.mark.timeout(300)
+def test_close_mid_run_stops_the_child(worlds) -> None:
+    proc = SimProcess(CFG, worlds)
+    frames = iter(proc)
+    assert [next(frames).seq for _ in range(3)] == [0, 1, 2]
+    proc.close()
+    assert proc._proc.exitcode == 0
+
+
+@pytest.mark.timeout(300)
+def test_an_error_in_the_child_is_raised_with_its_message(worlds) -> None:
+    with pytest.raises(SensorError, match="'no-such-world': not one of"):
+        SimProcess(CFG.model_copy(update={"world": "no-such-world"}), worlds)
+
+
+@pytest.mark.timeout(300)
+def test_a_child_that_dies_silently_ends_the_iteration_with_an_error(worlds) -> None:
+    proc = SimProcess(CFG, worlds)
+    frames = iter(proc)
+    next(frames)
+    os.kill(proc._proc.pid, signal.SIGKILL)
+    try:
+        with pytest.raises(SensorError, match=r"exited \(code -9\)"):
+            for _ in range(10):  # at most the frames already queued, then the error
+                next(frames)
+    finally:
+        proc.close()

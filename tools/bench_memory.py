@@ -1,0 +1,122 @@
+"""Benchmark the agent's memory on a long drive: RSS of the agent and all its children against time.
+
+The DESIGN.md budget: agent memory after 1 h of driving <= 2 GiB RSS (issue 3 asks for the RSS at
+30 minutes and a flat slope after warm-up). The agent runs for real (`dslp-agent run` of this checkout),
+lockstep by default; every `--every` seconds the RSS of its process tree (loop-closure detector,
+replay daemon and source process included) is sampled. Prints JSON: the samples, the slope after
+`--warmup` seconds (least squares, MiB per minute of wall time) and the final RSS.
+Usage: python tools/bench_memory.py [--world grid] [--duration 600s] [--pace lockstep] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def tree_rss_mib(proc: psutil.Process) -> dict[str, float]:
+    """RSS (MiB) of a process and of each descendant, keyed by command name (summed per name)."""
+    out: dict[str, float] = {}
+    for p in [proc, *proc.children(recursive=True)]:
+        try:
+            name = _name(p)
+            out[name] = out.get(name, 0.0) + p.memory_info().rss / 2**20
+        except psutil.NoSuchProcess:
+            continue
+    return out
+
+
+def _name(p: psutil.Process) -> str:
+    cmd = p.cmdline()
+    if any("agent.cli" in c for c in cmd):
+        return "agent"
+    if any("multiprocessing" in c or "spawn_main" in c for c in cmd):
+        return "agent-child"
+    if "replay.cli" in cmd or any("dslp-replay" in c for c in cmd):
+        return "replay"
+    return p.name()
+
+
+def private_bus_config(directory: Path) -> Path:
+    """A config.toml whose [bus] is a free loopback port, so the run starts its own replay daemon."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    path = directory / "bench_memory.toml"
+    path.write_text(f'[bus]\nhub_endpoint = "tcp/127.0.0.1:{port}"\n')
+    return path
+
+
+def slope_mib_per_min(t_s: np.ndarray, rss: np.ndarray, warmup_s: float) -> float | None:
+    """Least-squares slope of RSS after the warm-up, MiB per minute."""
+    keep = t_s >= warmup_s
+    if keep.sum() < 3:
+        return None
+    return round(float(np.polyfit(t_s[keep] / 60.0, rss[keep], 1)[0]), 2)
+
+
+def main() -> None:
+    """Run the agent, sample its process tree's RSS, print the samples and the slope as JSON."""
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--world", default="grid")
+    ap.add_argument("--duration", default="600s")
+    ap.add_argument("--pace", default="lockstep")
+    ap.add_argument("--every", type=float, default=10.0, help="seconds between samples")
+    ap.add_argument("--warmup", type=float, default=120.0, help="seconds of wall time left out of the slope")
+    ap.add_argument("--out", type=Path, default=None, help="run directory (default: a temporary one)")
+    args = ap.parse_args()
+    scratch = Path(tempfile.mkdtemp(prefix="bench_memory_"))
+    out = args.out or scratch / "run"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
+    # the agent's own entry point, imported from this checkout (cwd), not an installed copy
+    cmd = [sys.executable, "-c", "from agent.cli import main; main()", "run",
+           "--config", str(private_bus_config(scratch)), "--world", args.world, "--duration", args.duration,
+           "--pace", args.pace, "--out", str(out)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    ps = psutil.Process(proc.pid)
+    t0 = time.monotonic()
+    samples = []
+    try:
+        while proc.poll() is None:
+            rss = tree_rss_mib(ps)
+            samples.append({"wall_s": round(time.monotonic() - t0, 1), "total_mib": round(sum(rss.values()), 1),
+                            **{k: round(v, 1) for k, v in rss.items()}})
+            print(json.dumps(samples[-1]), file=sys.stderr, flush=True)
+            deadline = time.monotonic() + args.every
+            while proc.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.2)
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+        _, err = proc.communicate(timeout=120)
+    summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").is_file() else {}
+    t = np.array([s["wall_s"] for s in samples])
+    report = {
+        "world": args.world, "duration": args.duration, "pace": args.pace, "run_dir": str(out), "rc": proc.returncode,
+        "sim_time_s": summary.get("sim_time_s"), "frames": summary.get("frames"),
+        "dropped_frames": summary.get("dropped_frames"), "load_avg_1m": round(os.getloadavg()[0], 2),
+        "slope_total_mib_per_min": slope_mib_per_min(t, np.array([s["total_mib"] for s in samples]), args.warmup),
+        "slope_agent_mib_per_min": slope_mib_per_min(t, np.array([s.get("agent", 0.0) for s in samples]),
+                                                     args.warmup),
+        "final": samples[-1] if samples else None, "peak_total_mib": max((s["total_mib"] for s in samples), default=0),
+        "samples": samples,
+    }
+    if proc.returncode:
+        report["stderr_tail"] = err[-2000:]
+    print(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()
