@@ -166,10 +166,11 @@ class BevMap:
         T = self._cfg.tile_px
         keys, sums = _cell_sums(np.floor(xy_world / self._cfg.resolution_m).astype(np.int64), vals)
         i, j = keys[:, 0], keys[:, 1]
-        tile_ij = np.stack([i // T, j // T], 1)
-        utiles, inv = np.unique(tile_ij, axis=0, return_inverse=True)
-        for t_idx, (ti, tj) in enumerate(utiles):
-            key = (int(ti), int(tj))
+        # one int64 key per tile: a 1-D unique is several times faster than unique(axis=0)
+        utiles, inv = np.unique((i // T + _OFFSET) << 32 | (j // T + _OFFSET), return_inverse=True)
+        for t_idx, flat in enumerate(utiles.tolist()):
+            ti, tj = (flat >> 32) - _OFFSET, (flat & 0xFFFFFFFF) - _OFFSET
+            key = (ti, tj)
             if only is not None and key not in only:
                 continue
             footprint.add(key)

@@ -27,15 +27,25 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def tree_rss_mib(proc: psutil.Process) -> dict[str, float]:
-    """RSS (MiB) of a process and of each descendant, keyed by command name (summed per name)."""
+    """RSS (MiB) of a process and of each descendant, keyed by role (summed per role); `<role>_anon` is the
+    anonymous part (heap), without mapped files such as the LMDB store, which the kernel can reclaim."""
     out: dict[str, float] = {}
     for p in [proc, *proc.children(recursive=True)]:
         try:
             name = _name(p)
             out[name] = out.get(name, 0.0) + p.memory_info().rss / 2**20
-        except psutil.NoSuchProcess:
+            out[f"{name}_anon"] = out.get(f"{name}_anon", 0.0) + _anon_mib(p.pid)
+        except (psutil.NoSuchProcess, FileNotFoundError):
             continue
     return out
+
+
+def _anon_mib(pid: int) -> float:
+    """RssAnon of a Linux process, MiB."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("RssAnon:"):
+            return int(line.split()[1]) / 1024
+    return 0.0
 
 
 def _name(p: psutil.Process) -> str:
@@ -57,6 +67,15 @@ def private_bus_config(directory: Path) -> Path:
     path = directory / "bench_memory.toml"
     path.write_text(f'[bus]\nhub_endpoint = "tcp/127.0.0.1:{port}"\n')
     return path
+
+
+def _sim_s(run_dir: Path) -> float | None:
+    """Sensor time the run has reached (last line of metrics.jsonl)."""
+    path = run_dir / "metrics.jsonl"
+    if not path.is_file():
+        return None
+    lines = path.read_text().splitlines()
+    return json.loads(lines[-1]).get("sim_s") if lines else None
 
 
 def slope_mib_per_min(t_s: np.ndarray, rss: np.ndarray, warmup_s: float) -> float | None:
@@ -91,7 +110,10 @@ def main() -> None:
     try:
         while proc.poll() is None:
             rss = tree_rss_mib(ps)
-            samples.append({"wall_s": round(time.monotonic() - t0, 1), "total_mib": round(sum(rss.values()), 1),
+            total = sum(v for k, v in rss.items() if not k.endswith("_anon"))
+            anon = sum(v for k, v in rss.items() if k.endswith("_anon"))
+            samples.append({"wall_s": round(time.monotonic() - t0, 1), "total_mib": round(total, 1),
+                            "total_anon_mib": round(anon, 1), "sim_s": _sim_s(out),
                             **{k: round(v, 1) for k, v in rss.items()}})
             print(json.dumps(samples[-1]), file=sys.stderr, flush=True)
             deadline = time.monotonic() + args.every
@@ -108,6 +130,8 @@ def main() -> None:
         "sim_time_s": summary.get("sim_time_s"), "frames": summary.get("frames"),
         "dropped_frames": summary.get("dropped_frames"), "load_avg_1m": round(os.getloadavg()[0], 2),
         "slope_total_mib_per_min": slope_mib_per_min(t, np.array([s["total_mib"] for s in samples]), args.warmup),
+        "slope_total_anon_mib_per_min": slope_mib_per_min(t, np.array([s["total_anon_mib"] for s in samples]),
+                                                          args.warmup),
         "slope_agent_mib_per_min": slope_mib_per_min(t, np.array([s.get("agent", 0.0) for s in samples]),
                                                      args.warmup),
         "final": samples[-1] if samples else None, "peak_total_mib": max((s["total_mib"] for s in samples), default=0),

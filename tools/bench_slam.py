@@ -36,7 +36,6 @@ from replay.schema import Frame  # noqa: E402
 BUDGET_STAGES = ("odometry", "pose_graph", "tracker", "bev")
 
 
-
 class CountingSink:
     """Counts finalised samples and drops them (the benchmark measures the front end, not the replay)."""
 
@@ -46,6 +45,7 @@ class CountingSink:
     def put(self, sample) -> None:
         """Count one sample."""
         self.count += 1
+
 
 def cached_frames(settings: AgentSettings, n: int, cache_dir: Path) -> list[Frame]:
     """The first n lockstep frames of the configured world, cast once and kept codec-encoded on disk."""
@@ -77,11 +77,13 @@ def run_once(settings: AgentSettings, frames: list[Frame], profile: cProfile.Pro
     out = Path(tempfile.mkdtemp(prefix="bench_slam_"))
     fe = Frontend(settings.agent, "bench", CountingSink(), out)
     per_stage: dict[str, list[float]] = {s: [] for s in STAGES}
-    budget = []
+    budget, cpu = [], []
     for f in frames:
         if profile is not None:
             profile.enable()
+        c0 = time.process_time()
         st = fe.step(f)
+        cpu.append(1e3 * (time.process_time() - c0))
         if profile is not None:
             profile.disable()
         for s in STAGES:
@@ -92,6 +94,10 @@ def run_once(settings: AgentSettings, frames: list[Frame], profile: cProfile.Pro
              for s, v in per_stage.items()}
     stats["budget"] = {"median_ms": round(float(np.median(budget)), 2),
                        "p95_ms": round(float(np.percentile(budget, 95)), 2)}
+    # CPU time of the whole step (all stages, samples included): on a loaded machine wall time also
+    # counts the waits for a core, CPU time does not
+    stats["step_cpu"] = {"median_ms": round(float(np.median(cpu)), 2),
+                         "p95_ms": round(float(np.percentile(cpu, 95)), 2)}
     stats["ate_rmse_m"] = summary.get("ate_rmse_m")
     stats["samples_finalised"] = summary["samples"]
     return stats
@@ -112,9 +118,10 @@ def main() -> None:
     frames = cached_frames(settings, args.frames, args.cache)
     profile = cProfile.Profile() if args.profile else None
     runs = [run_once(settings, frames, profile) for _ in range(args.repeats)]
-    report = {"world": args.world, "seed": args.seed, "frames": len(frames), "repeats": args.repeats,
+    report = {"load_avg_1m": round(os.getloadavg()[0], 2), "world": args.world, "seed": args.seed,
+              "frames": len(frames), "repeats": args.repeats,
               "points_per_sweep": int(np.median([len(f.sweep.points) for f in frames])), "runs": runs}
-    for key in (*STAGES, "budget"):
+    for key in (*STAGES, "budget", "step_cpu"):
         report[key] = {m: round(float(np.median([r[key][m] for r in runs])), 2) for m in ("median_ms", "p95_ms")}
     print(json.dumps(report, indent=2))
     if profile is not None:
