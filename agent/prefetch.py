@@ -1,9 +1,8 @@
 """Run a source in its own thread so producing frame k+1 overlaps processing frame k.
 
-The simulator spends most of a frame in numpy and libsumo, which release the GIL, so on two cores
-the sim and the SLAM front end run side by side (DESIGN.md budgets: 10 Hz sustained). The queue is
-bounded: a consumer that falls behind blocks the producer, and a realtime source then counts the
-frames it could not deliver on time as dropped, exactly as it does without the thread.
+The pipeline uses it for file sources (KITTI), whose reading releases the GIL; the simulator has
+its own process instead (`agent/sources/sim/process.py`, issue 3). The queue is bounded: a
+consumer that falls behind blocks the producer.
 """
 
 from __future__ import annotations
