@@ -125,6 +125,7 @@ def _serve(cfg_dict: dict, cache_dir: Path, gt_dir: Path | None, duration_s: flo
            go, stop) -> None:
     """Child: build the world, wait for the agent, then send frames until the run's end or `stop`."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group; the agent stops us
+    stop = _OrphanedOr(stop)  # an agent killed outright (SIGKILL) must not leave us running
     source = None
     try:
         cfg = SimConfig(**cfg_dict)
@@ -132,7 +133,8 @@ def _serve(cfg_dict: dict, cache_dir: Path, gt_dir: Path | None, duration_s: flo
         out.put(("ready", SimInfo(source.world, source.net, source.T_world_net, source.ego_loop_m,
                                   source.scene.building_count)))
         while not go.wait(POLL_S):
-            pass
+            if stop.is_set():
+                return
         late = 0  # rendered, but the agent had not taken the previous frames yet
         for frame in source:
             if stop.is_set():
@@ -155,6 +157,16 @@ def _serve(cfg_dict: dict, cache_dir: Path, gt_dir: Path | None, duration_s: flo
     finally:
         if source is not None:
             source.close()
+
+
+class _OrphanedOr:
+    """`is_set()` when the agent asked us to stop or is gone."""
+
+    def __init__(self, stop) -> None:
+        self._stop, self._parent = stop, mp.parent_process()
+
+    def is_set(self) -> bool:
+        return self._stop.is_set() or (self._parent is not None and not self._parent.is_alive())
 
 
 def _put(out: mp.Queue, msg: tuple, stop) -> bool:
