@@ -1,0 +1,215 @@
+"""Every DESIGN.md performance budget measured on this machine, in one command, into docs/PERFORMANCE.md.
+
+    python tools/bench.py [--quick] [--loop 10m] [--only sim,slam,...] [--out docs/PERFORMANCE.md]
+
+Runs the per-stage benchmarks of tools/ one after another (never two at once), each in its own
+process with `--json`, and tabulates median and p95 against the budget, beside the reference-style
+implementation choices (eager float32 NCHW forward; per-pair Python loop graph search) as ratios.
+The load average before each step is recorded: on a shared machine every number is pessimistic.
+The sustained loop (agent at 10 Hz with inference, replay daemon and learner training at once)
+gives frames skipped, inference lag, hot-swap latency and memory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass(frozen=True)
+class Row:
+    """One line of the table: a measured value against its budget."""
+
+    what: str
+    budget: str
+    median: float
+    p95: float | None
+    unit: str
+    met: bool | None  # None: no budget, reported for context
+    note: str = ""
+
+
+@dataclass(frozen=True)
+class Step:
+    """A benchmark tool, its arguments (full and --quick), and how its JSON becomes rows."""
+
+    name: str
+    script: str
+    args: list[str]
+    quick_args: list[str]
+    rows: Callable[[dict], list[Row]]
+
+
+def _ms(d: dict) -> tuple[float, float | None]:
+    return d["median_ms"], d.get("p95_ms")
+
+
+def sim_rows(j: dict) -> list[Row]:
+    med, p95 = _ms(j["stages"]["frame"])
+    return [Row("simulator, one frame (traffic + lidar + camera + detections), one core", "≤ 50 ms median",
+                med, p95, "ms", med <= 50, f"{j['world']} {j['area_km2']} km², {j['vehicles']} vehicles, "
+                f"{j['points_per_sweep_median']} points/sweep")]
+
+
+def slam_rows(j: dict) -> list[Row]:
+    med, p95 = _ms(j["sum"])
+    rows = [Row("odometry + pose graph + tracker + BEV update, per sweep", "≤ 50 ms median", med, p95, "ms",
+                med <= 50)]
+    rows += [Row(f"  {k}", "", *_ms(v), "ms", None) for k, v in j["stages"].items()]
+    return rows
+
+
+def model_rows(j: dict) -> list[Row]:
+    ours, ref = j["variants"][j["agent_variant"]], j["variants"][j["reference_variant"]]
+    med, p95 = _ms(ours)
+    return [Row(f"DSLP forward 1×5×256×256 ({j['agent_variant']}, {j['threads']} threads)", "≤ 40 ms median",
+                med, p95, "ms", med <= 40, f"reference-style {j['reference_variant']}: {ref['median_ms']:.1f} ms "
+                f"= {ref['median_ms'] / med:.1f}× slower")]
+
+
+def lanes_rows(j: dict) -> list[Row]:
+    med, p95 = _ms(j["four_way"])
+    ref = j["reference_style_four_way_ms"]
+    return [Row("lane graph fit, one 256² field (four-way intersection)", "≤ 50 ms median", med, p95, "ms",
+                med <= 50, f"reference-style per-pair loop: {ref:.0f} ms = {ref / med:.0f}× slower")]
+
+
+def replay_rows(j: dict) -> list[Row]:
+    paced, flat = j["paced"], j["flat_out"]
+    ok = paced["inserts_per_s"] >= 300 and paced["reads_per_s"] >= 2000
+    return [
+        Row(f"replay inserts, 1 writer + {j['readers']} readers paced to {paced['read_rate_per_reader']:.0f}/s each",
+            "≥ 300 /s", paced["inserts_per_s"], None, "/s", ok, f"{j['sample_bytes'] / 2**20:.2f} MiB samples"),
+        Row("replay random reads (decode included), same run", "≥ 2,000 /s", paced["reads_per_s"], None, "/s", ok),
+        Row("replay inserts / reads, readers flat out", "", flat["inserts_per_s"], None, "/s", None,
+            f"reads {flat['reads_per_s']:.0f}/s; three busy processes on two cores"),
+    ] + ([Row("replay end to end (client → zenoh → daemon → ack)", "", j["end_to_end"]["acked_per_s"], None, "/s",
+              None)] if "end_to_end" in j else [])
+
+
+def world_model_rows(j: dict) -> list[Row]:
+    best = min(j["threads"].values(), key=lambda v: v["median_ms"])
+    med, p95 = _ms(best)
+    return [Row("world model, one 256² try", "≤ 100 ms median", med, p95, "ms", med <= 100)]
+
+
+def train_rows(j: dict) -> list[Row]:
+    return [Row(f"learner step, batch {j['batch']}, {j['threads']} threads", "", j["samples_per_s"], None,
+                "samples/s", None)]
+
+
+def loop_rows(j: dict) -> list[Row]:
+    frames, dropped = j["frames"], j["dropped_frames"]
+    swaps = j.get("announce_to_live_s", [])
+    rows = [
+        Row(f"sustained loop {j['duration_s'] / 60:.0f} min: frames dropped", "0", dropped, None, "frames",
+            dropped == 0, f"of {frames}; {j['processes']}"),
+        Row("inference lag (frame → published lane graph)", "", j["inference_lag_s"]["median"],
+            j["inference_lag_s"]["p95"], "s", None, f"{j['inference_skips']} frames skipped by inference"),
+        Row("agent RSS at the end", "≤ 2 GiB after 1 h", j["rss_mib"]["agent"], None, "MiB",
+            j["rss_mib"]["agent"] <= 2048, f"slope {j['rss_slope_mib_per_min']:.1f} MiB/min"),
+    ]
+    if swaps:
+        rows.append(Row(f"weights announcement → live ({len(swaps)} swaps)", "≤ 1 s", sorted(swaps)[len(swaps) // 2],
+                        max(swaps), "s", max(swaps) <= 1.0))
+    return rows
+
+
+STEPS = [
+    Step("sim", "bench_sim.py", ["--frames", "300"], ["--frames", "60"], sim_rows),
+    Step("slam", "bench_slam.py", ["--frames", "200", "--repeats", "3"], ["--frames", "60", "--repeats", "1"],
+         slam_rows),
+    Step("model", "bench_model.py", ["--threads", "2", "--runs", "30"], ["--threads", "2", "--runs", "8"], model_rows),
+    Step("lanes", "bench_lanes.py", ["--runs", "30"], ["--runs", "5"], lanes_rows),
+    Step("replay", "bench_replay.py", ["--runs", "3"], ["--runs", "1", "--inserts", "160", "--e2e", "0"],
+         replay_rows),
+    Step("world_model", "bench_world_model.py", ["--threads", "1", "2", "--runs", "20"],
+         ["--threads", "2", "--runs", "5"], world_model_rows),
+    Step("train", "bench_train.py", ["--threads", "1", "--steps", "5"], ["--threads", "1", "--steps", "2"],
+         train_rows),
+    Step("loop", "bench_loop.py", ["--duration", "10m"], ["--duration", "2m"], loop_rows),
+]
+
+
+def run_step(step: Step, quick: bool, extra: list[str]) -> tuple[list[Row], str, float, float]:
+    """Run one tool in its own process; its rows, the command, the load average before it, and its wall time."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "result.json"
+        cmd = [sys.executable, f"tools/{step.script}", *(step.quick_args if quick else step.args), *extra,
+               "--json", str(out)]
+        env = os.environ | {"OMP_WAIT_POLICY": "PASSIVE", "PYTHONPATH": str(ROOT)}
+        load = os.getloadavg()[0]
+        t = time.monotonic()
+        done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
+        wall = time.monotonic() - t
+        if done.returncode != 0 or not out.is_file():
+            tail = "\n".join((done.stdout + done.stderr).strip().splitlines()[-15:])
+            raise SystemExit(f"bench: {' '.join(cmd[1:])} failed (exit {done.returncode}):\n{tail}")
+        rows = step.rows(json.loads(out.read_text()))
+    return rows, "python " + " ".join(c for c in cmd[1:-2]), load, wall
+
+
+def markdown(results: list[tuple[Step, list[Row], str, float, float]], argv: list[str]) -> str:
+    """docs/PERFORMANCE.md: the machine, the table, and the command of every row."""
+    mark = {True: "met", False: "**missed**", None: ""}
+    lines = [
+        "# Performance against the DESIGN.md budgets",
+        "",
+        f"Generated by `python tools/bench.py {' '.join(argv)}` on {time.strftime('%Y-%m-%d %H:%M %Z')}: "
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, Python "
+        f"{platform.python_version()}. Regenerate with the same command; each row's own command is listed below.",
+        "",
+        "| what | budget | median | p95 | unit | | notes |",
+        "| --- | --- | ---: | ---: | --- | --- | --- |",
+    ]
+    for _, rows, _, _, _ in results:
+        for r in rows:
+            p95 = "" if r.p95 is None else f"{r.p95:.3g}"
+            lines.append(f"| {r.what} | {r.budget} | {r.median:.3g} | {p95} | {r.unit} | {mark[r.met]} | {r.note} |")
+    lines += ["", "## Commands, load and wall time", "", "| step | command | load average before | wall s |",
+              "| --- | --- | ---: | ---: |"]
+    lines += [f"| {s.name} | `{cmd}` | {load:.1f} | {wall:.0f} |" for s, _, cmd, load, wall in results]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    """Run the steps, print the table, write the markdown."""
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions and a 2-minute loop (a smoke run)")
+    ap.add_argument("--only", default="", help=f"comma-separated subset of {','.join(s.name for s in STEPS)}")
+    ap.add_argument("--loop", default=None, help="duration of the sustained loop, e.g. 10m (default 10m, quick 2m)")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "PERFORMANCE.md")
+    args = ap.parse_args()
+    wanted = {s for s in args.only.split(",") if s} or {s.name for s in STEPS}
+    unknown = wanted - {s.name for s in STEPS}
+    if unknown:
+        raise SystemExit(f"bench: unknown step(s) {', '.join(sorted(unknown))}; known: "
+                         f"{', '.join(s.name for s in STEPS)}")
+    results = []
+    for step in (s for s in STEPS if s.name in wanted):
+        extra = ["--duration", args.loop] if step.name == "loop" and args.loop else []
+        print(f"bench: {step.name} ...", flush=True)
+        rows, cmd, load, wall = run_step(step, args.quick, extra)
+        results.append((step, rows, cmd, load, wall))
+        for r in rows:
+            p95 = "" if r.p95 is None else f" (p95 {r.p95:.3g})"
+            verdict = {True: "met", False: "MISSED", None: ""}[r.met]
+            print(f"  {r.what}: {r.median:.3g}{p95} {r.unit}  {r.budget} {verdict}  {r.note}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(markdown(results, sys.argv[1:]))
+    print(f"bench: wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
