@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import os
 import re
 from pathlib import Path
 from typing import Annotated
@@ -40,6 +42,8 @@ def run(
     pace: Annotated[str | None, typer.Option(help="realtime | lockstep (default: [agent.sim] pace)")] = None,
     weights: Annotated[Path | None, typer.Option(help="vNNNNNN.safetensors or a learner's weights dir (its newest); "
                                                       "default: an untrained net")] = None,
+    learner: Annotated[bool, typer.Option("--learner/--no-learner", help="start a learner child (DIR/learner/) "
+                                                                         "when none answers on the bus")] = True,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
 ) -> None:
     """Drive, map and learn; writes a run directory."""
@@ -48,23 +52,58 @@ def run(
                  if v is not None}
     with exit_on_errors("dslp-agent"):
         from agent.config import load_agent_settings
+        from agent.learner_link import LearnerPlan
         from agent.pipeline import run_agent
 
-        settings = load_agent_settings(default_config(config), overrides)
+        path = default_config(config)
+        settings = load_agent_settings(path, overrides)
         duration_s = parse_duration_s(duration) if duration is not None else None
-        run_agent(settings, out=out, duration_s=duration_s, weights=weights)
+        plan = LearnerPlan(path) if learner else None
+        run_dir = run_agent(settings, out=out, duration_s=duration_s, weights=weights, learner=plan)
+        print_summary(json.loads((run_dir / "summary.json").read_text()), run_dir)
 
 
-@app.command("check-config")
-def check_config(config: ConfigOpt = None) -> None:
-    """Print the resolved configuration (defaults merged with the file) and exit."""
-    with exit_on_errors("dslp-agent"):
-        from agent.config import load_agent_settings
-        from replay.config import dump_toml
+def print_summary(summary: dict, run_dir: Path) -> None:
+    """The end-of-run tables: driving, data, closures, model versions; lane-map quality per version (issue 7)."""
+    from rich.console import Console
+    from rich.table import Table
 
-        typer.echo(dump_toml(load_agent_settings(default_config(config))), nl=False)
+    run = Table(title=f"dslp-agent run -> {run_dir}", show_header=False)
+    versions = [e["version"] for e in summary.get("versions_live", [])]
+    rows = {
+        "simulated / wall time": f"{summary.get('sim_time_s', 0):.1f} s / {summary.get('wall_time_s', 0):.1f} s",
+        "frames (dropped)": f"{summary.get('frames', 0)} ({summary.get('dropped_frames', 0)})",
+        "distance driven": f"{summary.get('distance_m', 0):.1f} m",
+        "samples (unacked)": f"{summary.get('samples', 0)} ({summary.get('samples_unacked', 0)})",
+        "loop closures": str(summary.get("loop_closures_accepted", 0)),
+        "model versions live": " -> ".join(versions) or "-",
+        "learner": summary.get("learner", {}).get("state", "-"),
+    }
+    for name, value in rows.items():
+        run.add_row(name, value)
+    console = Console()
+    console.print(run)
+    by_version = summary.get("lane_map_by_version") or []
+    if by_version:  # the first and the last version's own maps against ground truth (agent/version_maps.py)
+        picked = [("first", by_version[0])] + ([("last", by_version[-1])] if len(by_version) > 1 else [])
+        lanes = Table("lane map vs GT", *(f"{label}: {e['version']}" for label, e in picked))
+        lanes.add_row("inferences", *(str(e["inferences"]) for _, e in picked))
+        lanes.add_row("area", *(f"{e['area_m2']:.0f} m²" for _, e in picked))
+        lanes.add_row("GEO P/R/F1", *(_prf(e, "geo") for _, e in picked))
+        lanes.add_row("TOPO P/R/F1", *(_prf(e, "topo") for _, e in picked))
+        console.print(lanes)
+
+
+def _prf(entry: dict, kind: str) -> str:
+    values = (entry.get(f"{kind}_{k}") for k in ("precision", "recall", "f1"))
+    return "/".join("-" if v is None else f"{v:.3f}" for v in values)
 
 
 def main() -> None:
     """Console-script entry point."""
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads (LIBRARIES.md 7)
     app()
+
+
+if __name__ == "__main__":
+    main()

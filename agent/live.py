@@ -3,7 +3,8 @@
 `agent/pipeline.py` calls `step` after the front end on every frame and `close` at the end. Per
 frame it publishes the optimised pose and logs the sweep; at `[agent.inference] rate_hz` of sensor
 time it crops the present BEV heading-up around the pose and offers it to the inference thread;
-once a second of wall time it publishes status (DESIGN.md stages 7 and 8).
+once a second of wall time it publishes status (DESIGN.md stages 7 and 8), with the state of the
+learner and the replay daemon, so that a user sees when either is gone (issue 7, Faults).
 """
 
 from __future__ import annotations
@@ -24,6 +25,9 @@ from agent.inference import Inference, InferenceResult, Job, make_live_model
 from agent.lanes.fit import LaneGraphFitter
 from agent.lanes.lane_map import LaneMap
 from agent.lanes.raster import Grid
+from agent.learner_link import LearnerLink
+from agent.replay_link import ReplayLink
+from agent.version_maps import make_version_maps
 from agent.viz import make_viz
 from agent.weights_watch import WeightsWatcher, hmac_key_from_env
 from replay.schema import Frame
@@ -35,9 +39,10 @@ class LiveLoop:
     """Verbs: `step` once per frame, `close` at the end (returns the summary entries)."""
 
     def __init__(self, settings: AgentSettings, session: zenoh.Session, run_dir: Path, weights: Path | None,
-                 stop: threading.Event) -> None:
+                 stop: threading.Event, *, learners: LearnerLink, replay: ReplayLink) -> None:
         cfg = settings.agent.inference
         self._cfg, self._run_dir = cfg, run_dir
+        self._learners, self._replay = learners, replay
         self._robot = settings.agent.robot_id
         key = hmac_key_from_env(cfg.hmac_key_env)
         model = make_live_model(weights, key)
@@ -46,6 +51,7 @@ class LiveLoop:
         fitter = LaneGraphFitter(settings.agent.lanes.graph, grid)
         self.bus = AgentBus(session, self._robot, cfg.resolution_m)
         self.viz = make_viz(settings.viz, run_dir, self._robot)
+        self.version_maps = make_version_maps(settings.agent.lanes, grid, run_dir / "gt" / "lanes.geojson")
         self.inference = Inference(cfg, fitter, LaneMap(settings.agent.lanes.map, fitter), model, self._publish,
                                    stop)
         local = weights if weights is not None and weights.is_dir() else None
@@ -92,12 +98,14 @@ class LiveLoop:
             "loop_closures": len(frontend.graph.accepted), "distance_m": round(frontend.graph.odometer_m, 1),
             "model_version": inf.model.version or "untrained", "start_weights": self.start_weights,
             "versions_live": inf.live, "versions_refused": len(self.watcher.refused),
+            "learner": self._learners.state(), "replay": self._replay.state(),
         }
 
     def close(self, frontend: Frontend) -> dict:
         """Stop the watcher and the thread, write lane_map.geojson, close viz and bus; summary entries."""
         self.watcher.close()
         self.inference.close()
+        by_version = self.version_maps.close()
         geojson = self.bus.publish_lane_map(self.inference.final_map())
         (self._run_dir / "lane_map.geojson").write_text(geojson)
         self.viz.close()
@@ -111,9 +119,11 @@ class LiveLoop:
             "frames_skipped_by_inference": self.inference.skipped,
             "inference_lag_s": {"median": round(float(np.median(lag)), 3),
                                 "p95": round(float(np.percentile(lag, 95)), 3)} if lag else None,
+            "lane_map_by_version": by_version,
         }
 
     def _publish(self, result: InferenceResult) -> None:
-        # on the inference thread: bus and dashboard
+        # on the inference thread: bus, dashboard, and the version's own lane map
         self.bus.publish_inference(result)
         self.viz.log_inference(result)
+        self.version_maps.add(result)

@@ -17,6 +17,7 @@ import psutil
 from agent.config import AgentSettings
 from agent.frontend import Frontend
 from agent.gt_lanes import GroundTruthLanes
+from agent.learner_link import LearnerLink, LearnerPlan
 from agent.live import LiveLoop
 from agent.prefetch import Prefetch
 from agent.replay_link import ReplayLink
@@ -62,7 +63,7 @@ class Timings:
 
 
 def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | None,
-              weights: Path | None = None) -> Path:
+              weights: Path | None = None, learner: LearnerPlan | None = None) -> Path:
     """Drive until `duration_s` of sensor time (or a signal, or the source's end); returns the run directory."""
     run_dir = create_run_dir(out, settings)
     stop = threading.Event()
@@ -78,7 +79,8 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
     session = open_session(settings.bus)
     link = ReplayLink(session, settings.bus, settings.replay, settings.agent.robot_id, run_dir)
     frontend = Frontend(settings.agent, settings.agent.robot_id, link, run_dir, lanes, first_seq=link.first_seq)
-    live = LiveLoop(settings, session, run_dir, weights, stop)
+    learners = LearnerLink(session, learner, link.store_path, run_dir)
+    live = LiveLoop(settings, session, run_dir, weights, stop, learners=learners, replay=link)
     slam: dict = {}
     timings = Timings()
     points: list[int] = []
@@ -108,6 +110,7 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
         metrics.close()
         slam = frontend.finish()
         slam |= live.close(frontend)
+        slam |= learners.close()  # before the replay daemon it reads from
         slam |= link.close()
         session.close()
         restore()

@@ -30,11 +30,17 @@ class ReplayLink:
         spool = Path(replay.spool_path) if replay.spool_path else run_dir / "replay_spool.lmdb"
         self.client = ReplayClient(session, robot_id, spool, replay)
         self.first_seq = self.client.resume_seq()
-        self.store_path = store if self.child is not None else None
+        # where the store lies, when this process can know: its own daemon's, or the configured path
+        self.store_path = store if self.child is not None or replay.path else None
 
     def put(self, sample) -> None:
         """The sample builder's sink: publish, spool until acked (returns at once)."""
         self.client.send(sample)
+
+    def state(self) -> dict:
+        """The daemon as the client sees it, and the samples waiting for an ack (for the status)."""
+        return {"daemon_up": self.client.daemon_up, "pending": self.client.pending, "acked": self.client.acked,
+                "resent": self.client.resent, "child_pid": self.child.pid if self.child is not None else None}
 
     def close(self, drain_s: float = 10.0) -> dict:
         """Wait up to `drain_s` for pending acks, close the client, stop our daemon; returns counters."""

@@ -3,6 +3,8 @@
 `dslp/model/announce` carries the manifest as JSON through an advanced publisher that caches the
 newest one, so an agent that starts later still learns the current version (LIBRARIES.md 1).
 `dslp/model/weights/<version>` is a queryable that answers with the safetensors bytes.
+`dslp/alive/learner/<zid>` is a liveliness token: an agent that sees none starts its own learner,
+and one that sees it go (a crash, `kill -9`) says so in its status.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from zenoh.ext import CacheConfig, declare_advanced_publisher
 
 from learner.weights import Manifest, WeightsDir
 from replay.errors import WeightsError
-from replay.schema import MODEL_ANNOUNCE, MODEL_WEIGHTS, key
+from replay.schema import LEARNER_ALIVE, MODEL_ANNOUNCE, MODEL_WEIGHTS, key
 
 log = logging.getLogger(__name__)
 
@@ -27,6 +29,7 @@ class WeightsPublisher:
         self._announce = declare_advanced_publisher(session, MODEL_ANNOUNCE, cache=CacheConfig(max_samples=1),
                                                     publisher_detection=True)
         self._queryable = session.declare_queryable(key(MODEL_WEIGHTS, version="*"), self._on_query, complete=True)
+        self._token = session.liveliness().declare_token(key(LEARNER_ALIVE, zid=str(session.zid())))  # last: up = ready
 
     def announce(self, manifest: Manifest) -> None:
         """Tell every agent that `manifest.version` is live."""
@@ -34,7 +37,8 @@ class WeightsPublisher:
         log.info("announced weights v%d", manifest.version)
 
     def close(self) -> None:
-        """Undeclare the publisher and the queryable."""
+        """Undeclare the token, the publisher and the queryable."""
+        self._token.undeclare()
         self._queryable.undeclare()
         self._announce.undeclare()
 

@@ -172,5 +172,6 @@ REPLAY_SAMPLES = "dslp/replay/samples/{robot}"
 REPLAY_ACK = "dslp/replay/ack/{robot}"
 REPLAY_STATS = "dslp/replay/stats"
 REPLAY_ALIVE = "dslp/alive/replay"  # liveliness token of the replay daemon
+LEARNER_ALIVE = "dslp/alive/learner/{zid}"  # liveliness token of each weights publisher (a learner), by session
 MODEL_ANNOUNCE = "dslp/model/announce"
 MODEL_WEIGHTS = "dslp/model/weights/{version}"

@@ -39,7 +39,7 @@ def sim_run(tmp_path_factory):
     out = root / "run"
     env = dict(os.environ, HOME=str(root / "home"))
     cmd = [sys.executable, "-c", "from agent.cli import main; main()", "run", "--config", str(config), "--world",
-           "grid", "--seed", "1", "--duration", "25s", "--pace", "lockstep", "--out", str(out)]
+           "grid", "--seed", "1", "--duration", "25s", "--pace", "lockstep", "--out", str(out), "--no-learner"]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return out

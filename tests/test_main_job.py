@@ -1,0 +1,174 @@
+"""The main job end to end (issue 7): `dslp-agent run` with its own replay daemon and learner, and the faults.
+
+Real processes on loopback, a tiny learner config so that versions come within a minute or two on
+2 cores. The test is the zenoh hub and watches `dslp/r1/status`. In one drive, phase by phase:
+the learner child publishes and the agent swaps; `kill -9` of the learner leaves the agent driving
+on its weights with the learner reported gone; `kill -9` of the replay daemon makes the agent spool;
+a restarted daemon receives every pending sample once; a restarted learner resumes from its
+checkpoint and its next version goes live. Then the run's outputs are checked: summary, store,
+lane graphs, the recording.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from rerun.chunk import RrdReader
+
+from learner.weights import WeightsDir
+from replay.bus import zenoh_config
+from replay.config import BusConfig
+from replay.schema import LANE_GRAPH, STATUS, key
+from replay.store import ReplayReader
+from replay.verify import verify
+from tests.support import private_bus_toml
+
+RERUN = Path(sys.executable).with_name("rerun")
+# a learner that trains 2 steps on batches of 2 whenever 8 new samples arrived, and publishes every round
+TINY = """
+[viz]
+rerun = "save"
+
+[agent.samples]
+region_size_m = 20.0  # a short drive spans several regions, so the learner has held-out ones
+
+[learner]
+min_train_samples = 8
+retrain_every_samples = 8
+steps_per_round = 2
+val_max_samples = 4
+gate_tolerance = 1000.0  # 2 steps on a handful of samples need not improve validation: publish anyway
+loader_workers = 0
+
+[learner.optim]
+batch_size = 2
+"""
+
+
+class Watch:
+    """The agent's status and lane graphs as the test sees them."""
+
+    def __init__(self, session: zenoh.Session, proc: subprocess.Popen, log: Path) -> None:
+        self._status = session.declare_subscriber(key(STATUS, robot="r1"))
+        self.graphs = session.declare_subscriber(key(LANE_GRAPH, robot="r1"), zenoh.handlers.RingChannel(8))
+        self._proc, self._log = proc, log
+        self.last: dict = {}
+
+    def until(self, what: str, pred, timeout_s: float = 600.0) -> dict:
+        """The first status that satisfies `pred` (the agent must stay up meanwhile)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            assert self._proc.poll() is None, f"agent exited while waiting for {what}: {self._log.read_text()[-3000:]}"
+            smp = self._status.try_recv()
+            if smp is None:
+                time.sleep(0.1)
+                continue
+            self.last = json.loads(smp.payload.to_string())
+            if pred(self.last):
+                return self.last
+        raise AssertionError(f"no status with {what} within {timeout_s} s; last: {self.last}")
+
+
+def version(status: dict) -> int:
+    return 0 if status["model_version"] == "untrained" else int(status["model_version"][1:])
+
+
+def start(cmd: list[str], env: dict, log: Path) -> subprocess.Popen:
+    with log.open("ab") as out:
+        return subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT)
+
+
+def stop(proc: subprocess.Popen) -> int:
+    proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.wait(timeout=120)
+    finally:
+        proc.kill()
+
+
+@pytest.mark.timeout(1800)
+def test_main_job_learns_survives_faults_and_records(tmp_path) -> None:
+    bus_toml = private_bus_toml()
+    endpoint = bus_toml.split('"')[1]
+    config = tmp_path / "config.toml"
+    config.write_text(bus_toml + TINY)
+    out, agent_log = tmp_path / "run", tmp_path / "agent.log"
+    env = dict(os.environ, HOME=str(tmp_path / "home"), OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE")
+    cmd = [sys.executable, "-m", "agent.cli", "run", "--config", str(config), "--world", "grid", "--seed", "1",
+           "--duration", "600s", "--pace", "lockstep", "--out", str(out)]
+    helpers: list[subprocess.Popen] = []
+    with zenoh.open(zenoh_config(BusConfig(hub_endpoint=endpoint), listen=[endpoint], connect=[])) as session:
+        agent = start(cmd, env, agent_log)
+        watch = Watch(session, agent, agent_log)
+        try:
+            # 1. the agent started its own learner; its first version goes live
+            s = watch.until("a live version", lambda s: version(s) >= 1 and s["learner"]["state"] == "up")
+            # 2. kill -9 the learner: the agent keeps driving on its weights and says the learner is gone
+            os.kill(s["learner"]["child_pid"], signal.SIGKILL)
+            s = watch.until("learner gone", lambda s: s["learner"]["state"] == "gone")
+            v_killed, frames = version(s), s["frames"]
+            s = watch.until("frames after the kill", lambda s: s["frames"] >= frames + 10)
+            assert version(s) == v_killed and s["learner"]["learners"] == 0
+            # 3. kill -9 the replay daemon: samples finalised meanwhile wait in the spool
+            os.kill(s["replay"]["child_pid"], signal.SIGKILL)
+            watch.until("the replay daemon down", lambda s: not s["replay"]["daemon_up"])
+            s = watch.until("samples spooled", lambda s: s["replay"]["pending"] >= 3)
+            # 4. restart the daemon on the same store: the spool drains into it
+            serve = [sys.executable, "-m", "replay.cli", "serve", "--path", str(out / "replay"), "--config",
+                     str(out / "replay" / "config.toml")]
+            helpers.append(start(serve, env, tmp_path / "replay.log"))
+            watch.until("the spool drained", lambda s: s["replay"]["daemon_up"] and s["replay"]["pending"] == 0)
+            # 5. restart the learner on the same output: it resumes from its checkpoint, its next version goes live
+            base = WeightsDir(out / "learner" / "weights").latest()  # the newest the killed learner saved
+            learn = [sys.executable, "-m", "learner.cli", "--replay", str(out / "replay"), "--out",
+                     str(out / "learner"), "--config", str(out / "learner" / "config.toml")]
+            helpers.append(start(learn, env, tmp_path / "learner.log"))
+            watch.until("a version from the restarted learner", lambda s: version(s) > base.version)
+            # 6. end the run: children stopped, summary printed
+            assert stop(agent) == 0, agent_log.read_text()[-3000:]
+            graphs = []
+            while (smp := watch.graphs.try_recv()) is not None:
+                graphs.append(json.loads(smp.payload.to_string()))
+        finally:
+            agent.kill()
+            codes = [stop(p) for p in helpers]
+    assert codes == [0, 0], [p.args for p in helpers]
+    log = agent_log.read_text()
+    assert "distance driven" in log and "GEO P/R/F1" in log  # the printed summary
+    summary = json.loads((out / "summary.json").read_text())
+    names = [e["version"] for e in summary["versions_live"]]
+    live = [int(v[1:]) for v in names[1:]]
+    assert names[0] == "untrained" and live == sorted(live) and live[-1] > base.version
+    assert summary["dropped_frames"] == 0 and summary["frames"] > 0 and summary["distance_m"] > 0
+    assert summary["learner"]["state"] == "up" and summary["learner"]["child_exit_code"] == -signal.SIGKILL
+    scored = [e["version"] for e in summary["lane_map_by_version"]]  # a version live for no inference has none
+    assert scored[0] == "untrained" and scored == [v for v in names if v in scored]
+    assert all(e["gt_lanes"] > 0 and e["area_m2"] > 0 and e["inferences"] > 0 for e in summary["lane_map_by_version"])
+    # the restarted learner resumed: parent, step and optimiser state carry on from the version it found
+    weights = WeightsDir(out / "learner" / "weights")
+    resumed = weights.manifest(base.version + 1)
+    assert resumed.parent == base.version and resumed.step == base.step + 2
+    assert f"resuming from weights v{base.version}" in (tmp_path / "learner.log").read_text()
+    # every sample the agent built is in the store exactly once
+    assert summary["samples_unacked"] == 0 and summary["samples_dropped"] == 0
+    reader = ReplayReader(out / "replay")
+    state = reader.state()
+    assert state.count == state.inserted == summary["samples"] and state.robots["r1"] == [state.count, state.count - 1]
+    assert all(reader.load("r1", seq).seq == seq for seq in range(state.count))
+    reader.close()
+    assert verify(out / "replay") == []
+    # lane graphs on the bus are GeoJSON; the recording verifies and holds the dashboard
+    assert graphs and all(g["type"] == "FeatureCollection" for g in graphs)
+    assert all(f["geometry"]["type"] == "LineString" for g in graphs for f in g["features"])
+    rrd = out / "recording.rrd"
+    proc = subprocess.run([str(RERUN), "rrd", "verify", str(rrd)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    entities = {ch.entity_path for ch in RrdReader(str(rrd)).stream()}
+    assert {"/world/sweep", "/world/ego", "/world/lane_graph", "/field/slp", "/field/dp",
+            "/metrics/frame_hz"} <= entities
