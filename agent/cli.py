@@ -99,6 +99,16 @@ def _prf(entry: dict, kind: str) -> str:
     return "/".join("-" if v is None else f"{v:.3f}" for v in values)
 
 
+@app.command("check-config")
+def check_config(config: ConfigOpt = None) -> None:
+    """Print the resolved configuration (defaults merged with the file) and exit."""
+    with exit_on_errors("dslp-agent"):
+        from agent.config import load_agent_settings
+        from replay.config import dump_toml
+
+        typer.echo(dump_toml(load_agent_settings(default_config(config))), nl=False)
+
+
 def main() -> None:
     """Console-script entry point."""
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads (LIBRARIES.md 7)
