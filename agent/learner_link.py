@@ -10,6 +10,7 @@ status says "gone"; one started again on the same `--out` resumes from its newes
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import subprocess
@@ -95,8 +96,9 @@ class LearnerLink:
         """Stop our child if it still runs; the summary entries."""
         state = self.state()
         if self.child is not None:
+            verb = "stopped" if self.child.poll() is None else "had exited"
             code = stop_child(self.child)
-            log.info("learner child %d stopped (exit code %d); its log: %s", self.child.pid, code, self.log_path)
+            log.info("learner child %d %s (exit code %d); its log: %s", self.child.pid, verb, code, self.log_path)
         self._alive.undeclare()
         return {"learner": state | {"log": str(self.log_path) if self.child is not None else None}}
 
@@ -123,6 +125,7 @@ class LearnerLink:
         env = os.environ | {k: os.environ.get(k, v) for k, v in CHILD_ENV.items()}
         with self.log_path.open("ab") as out:
             child = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
-        psutil.Process(child.pid).nice(CHILD_NICE)  # before it starts threads, which inherit it
+        with contextlib.suppress(psutil.NoSuchProcess):  # it failed at once: `state` reports the exit code
+            psutil.Process(child.pid).nice(CHILD_NICE)  # before it starts threads, which inherit it
         log.info("no learner answered: started one (pid %d), log %s", child.pid, self.log_path)
         return child
