@@ -1,0 +1,58 @@
+"""Lane-map scores per model version: each version's own map against ground truth in the area it covered (issue 7)."""
+
+import json
+
+import numpy as np
+import pytest
+import shapely
+
+from agent.inference import InferenceResult, Job
+from agent.lanes.config import LanesSection
+from agent.lanes.graph import LaneGraph
+from agent.version_maps import NullVersionMaps, crop_square, make_version_maps
+from tests.test_lanes_map import GRID, ROAD, field_at, pose
+
+N = GRID.size_px
+
+
+def result(version: str, x: float, lane_field: bool) -> InferenceResult:
+    """An inference at (x, 3) driving east: the GT field of ROAD, or a field that sees no lane."""
+    T = pose(x, 3.0, 0.0)
+    slp, dp, _ = field_at(T)
+    if not lane_field:
+        slp = np.zeros_like(slp)
+    bev = np.ones((5, N, N), np.float32)  # road observed everywhere
+    return InferenceResult(Job(0, 0, T, bev, 0.0), slp, dp, LaneGraph(GRID, (), (), ()), [], None, version, {})
+
+
+def gt_file(tmp_path):
+    path = tmp_path / "lanes.geojson"
+    feature = {"type": "Feature", "geometry": {"type": "LineString", "coordinates": ROAD.tolist()},
+               "properties": {"id": 0, "successors": []}}
+    path.write_text(json.dumps({"type": "FeatureCollection", "features": [feature]}))
+    return path
+
+
+def test_each_version_is_scored_on_its_own_fields_in_order(tmp_path) -> None:
+    maps = make_version_maps(LanesSection(), GRID, gt_file(tmp_path))
+    maps.add(result("", 0.0, lane_field=False))  # the untrained net sees nothing
+    maps.add(result("", 10.0, lane_field=False))
+    maps.add(result("v1", 20.0, lane_field=True))  # v1 sees the road exactly
+    entries = maps.close()
+    assert [(e["version"], e["inferences"]) for e in entries] == [("untrained", 2), ("v1", 1)]
+    untrained, v1 = entries
+    assert untrained["lanes"] == 0 and untrained["geo_precision"] is None and untrained["geo_recall"] == 0.0
+    assert v1["gt_lanes"] == 1 and v1["geo_precision"] > 0.95 and v1["geo_recall"] > 0.95
+    assert v1["topo_f1"] > 0.9 and v1["area_m2"] == round(GRID.extent_m**2, 1)  # one crop's square
+    assert untrained["area_m2"] == round(GRID.extent_m * (GRID.extent_m + 10.0), 1)  # two crops 10 m apart
+
+
+def test_crop_square_turns_with_the_pose() -> None:
+    square = crop_square(pose(5.0, 0.0, np.radians(30)), 10.0)
+    assert square.area == pytest.approx(100.0)
+    assert square.contains(shapely.Point(5.0, 0.0)) and not square.contains(shapely.Point(5.0, 7.5))
+
+
+def test_without_ground_truth_nothing_is_scored(tmp_path) -> None:
+    maps = make_version_maps(LanesSection(), GRID, tmp_path / "missing.geojson")
+    assert isinstance(maps, NullVersionMaps) and maps.close() == []
