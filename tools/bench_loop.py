@@ -1,0 +1,129 @@
+"""Benchmark the sustained main job: `dslp-agent run` with its replay daemon and learner children (issue 7).
+
+Runs the README's main command on a private loopback port for `--duration` (the agent at the
+lidar's 10 Hz with `--pace realtime`, inference at 2 Hz, the replay daemon storing, the learner
+training), samples the resident memory of the agent and every child process every few seconds,
+and reports frames dropped by the source and skipped by inference, the inference lag median/p95,
+the stage timings and the RSS of each process at the end and at its peak. `--no-learner` gives
+the baseline that shows what the learner costs the agent.
+
+    OMP_WAIT_POLICY=PASSIVE python tools/bench_loop.py --duration 10m
+    OMP_WAIT_POLICY=PASSIVE python tools/bench_loop.py --duration 10m --no-learner
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+
+import psutil
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE_EVERY_S = 5.0
+
+
+def free_port() -> int:
+    """A loopback TCP port nobody listens on now (the bench must not meet a running dslp system)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def bench_config(path: Path, extra: Path | None) -> Path:
+    """The config of the run: the given file, plus a private [bus] hub unless it has a [bus] table."""
+    text = extra.read_text() if extra is not None else ""
+    if "[bus]" not in text:
+        text = f'[bus]\nhub_endpoint = "tcp/127.0.0.1:{free_port()}"\n\n' + text
+    path.write_text(text)
+    return path
+
+
+def role(proc: psutil.Process) -> str:
+    """agent, replay or learner, from the command line of a process in the run's tree."""
+    cmd = " ".join(proc.cmdline())
+    for name, module in (("replay", "replay.cli"), ("learner", "learner.cli"), ("agent", "agent.cli"),
+                         ("multiprocessing child", "multiprocessing")):  # the agent's loop-closure process
+        if module in cmd:
+            return name
+    return proc.name()
+
+
+def rss_by_process(root: psutil.Process) -> dict[str, float]:
+    """Resident memory (MiB) of the agent and each descendant, keyed "role pid" (forked ones share pages)."""
+    out: dict[str, float] = {}
+    try:
+        procs = [root, *root.children(recursive=True)]
+    except psutil.NoSuchProcess:
+        return out
+    for p in procs:
+        try:
+            out[f"{role(p)} {p.pid}"] = round(p.memory_info().rss / 2**20, 1)
+        except psutil.NoSuchProcess:
+            continue
+    return out
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", default="10m", help="simulated time to drive (realtime: wall time too)")
+    parser.add_argument("--world", default="grid")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--pace", default="realtime", choices=["realtime", "lockstep"])
+    parser.add_argument("--config", type=Path, help="config.toml to start from (default: the code's defaults)")
+    parser.add_argument("--no-learner", action="store_true", help="baseline: agent and replay daemon only")
+    parser.add_argument("--out", type=Path, help="run directory (default: runs/bench-loop-<time>)")
+    args = parser.parse_args()
+    out = args.out or ROOT / "runs" / f"bench-loop-{datetime.now():%Y%m%d-%H%M%S}"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    config = bench_config(out.parent / f"{out.name}.toml", args.config)
+    cmd = [sys.executable, "-m", "agent.cli", "run", "--config", str(config), "--world", args.world, "--seed",
+           str(args.seed), "--duration", args.duration, "--pace", args.pace, "--out", str(out)]
+    cmd += ["--no-learner"] if args.no_learner else []
+    env = dict(os.environ, OMP_WAIT_POLICY=os.environ.get("OMP_WAIT_POLICY", "PASSIVE"))
+    load_start = os.getloadavg()
+    t0 = time.monotonic()
+    log_path = out.parent / f"{out.name}.log"
+    with log_path.open("wb") as log:
+        agent = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+        root = psutil.Process(agent.pid)
+        last: dict[str, float] = {}
+        peak: dict[str, float] = {}
+        while agent.poll() is None:
+            now = rss_by_process(root)
+            if len(now) >= len(last):  # children are stopped at the end: keep the last full picture
+                last = now
+            peak = {k: max(v, peak.get(k, 0.0)) for k, v in {**peak, **now}.items()}
+            time.sleep(SAMPLE_EVERY_S)
+    wall_s = time.monotonic() - t0
+    if agent.returncode != 0:
+        print(f"the agent exited with {agent.returncode}; see {log_path}", file=sys.stderr)
+        return 1
+    summary = json.loads((out / "summary.json").read_text())
+    frames = summary["frames"] + summary["dropped_frames"]
+    report = {
+        "command": " ".join(cmd), "pace": args.pace, "learner": not args.no_learner, "wall_s": round(wall_s, 1),
+        "loadavg_start": load_start, "loadavg_end": os.getloadavg(), "cpus": os.cpu_count(),
+        "sim_time_s": summary["sim_time_s"], "frames_delivered": frames, "frames_processed": summary["frames"],
+        "frames_dropped": summary["dropped_frames"],
+        "frames_dropped_share": round(summary["dropped_frames"] / max(frames, 1), 3),
+        "inferences": summary["inferences"], "inference_offered": summary["inference_offered"],
+        "frames_skipped_by_inference": summary["frames_skipped_by_inference"],
+        "inference_lag_s": summary["inference_lag_s"], "samples": summary["samples"],
+        "versions_live": [e["version"] for e in summary["versions_live"]],
+        "stage_ms": {k: v for k, v in summary["timings"].items() if k in ("frame", "odometry", "bev", "lidar")},
+        "rss_mib_end": last, "rss_mib_peak": peak, "lane_map_by_version": summary.get("lane_map_by_version"),
+    }
+    (out / "bench_loop.json").write_text(json.dumps(report, indent=2) + "\n")
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
