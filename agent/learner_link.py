@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -46,7 +47,11 @@ def learner_command(store: Path, out_dir: Path, config: Path | None) -> list[str
 
 
 def stop_child(child: subprocess.Popen, grace_s: float = 10.0) -> int:
-    """SIGTERM; again after `grace_s` (a learner finishing its round exits at the second); then SIGKILL."""
+    """SIGTERM; again after `grace_s` (a learner finishing its round exits at the second); then SIGKILL.
+
+    The child leads its own process group, and whatever is left of the group goes too: the
+    learner's data-loader workers outlive a learner that was killed (they watch their forkserver).
+    """
     for signal_child in (child.terminate, child.terminate, child.kill):
         if child.poll() is not None:
             break
@@ -55,6 +60,8 @@ def stop_child(child: subprocess.Popen, grace_s: float = 10.0) -> int:
             child.wait(timeout=grace_s)
         except subprocess.TimeoutExpired:
             log.info("learner child %d still running %.0f s after a signal", child.pid, grace_s)
+    with contextlib.suppress(ProcessLookupError):  # nobody left in the group
+        os.killpg(child.pid, signal.SIGKILL)
     return child.wait()
 
 
@@ -124,7 +131,8 @@ class LearnerLink:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         env = os.environ | {k: os.environ.get(k, v) for k, v in CHILD_ENV.items()}
         with self.log_path.open("ab") as out:
-            child = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
+            child = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                                     start_new_session=True)  # its own group: `stop_child` ends all of it
         with contextlib.suppress(psutil.NoSuchProcess):  # it failed at once: `state` reports the exit code
             psutil.Process(child.pid).nice(CHILD_NICE)  # before it starts threads, which inherit it
         log.info("no learner answered: started one (pid %d), log %s", child.pid, self.log_path)
