@@ -4,8 +4,11 @@
 
 1. Compression: codec bytes of one realistic sample raw vs zlib (levels 1 and 6), and the cost.
 2. Store: one writer process appends pre-encoded samples exactly as the daemon does (decode to check,
-   then LMDB, 32 per transaction, eviction active at capacity) while `--readers` reader processes do
-   random `ReplayReader.get(i)` (decode included). Medians over `--runs`.
+   then LMDB, 32 per transaction, fsync each, eviction active at capacity) while `--readers` reader
+   processes do random `ReplayReader.get(i)` (decode included). Twice: readers flat out (three busy
+   processes on two cores: the writer gets about a third of the CPU), and readers paced to the read
+   budget (`--read-rate` per reader, 1,000/s each = 2,000/s) to show that both budgets hold at once.
+   Medians over `--runs`.
 3. End to end: a `ReplayClient` sends samples to a real `dslp-replay serve` child over loopback
    zenoh; the rate at which they are acked.
 """
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import multiprocessing as mp
 import statistics
 import subprocess
@@ -21,6 +25,7 @@ import sys
 import tempfile
 import time
 import zlib
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -76,7 +81,7 @@ def bench_compression(blob: bytes) -> None:
               f"compress {comp:.1f} ms, decompress {dec:.1f} ms")
 
 
-def _reader(path: str, ready, start, stop, out) -> None:
+def _reader(path: str, rate: float, ready, start, stop, out) -> None:
     reader = ReplayReader(Path(path))  # opened in this process, as a DataLoader worker would
     rng = np.random.default_rng()
     ready.put(True)
@@ -88,6 +93,8 @@ def _reader(path: str, ready, start, stop, out) -> None:
         n += s.present.shape[0] > 0
         if n % 100 == 0:
             size = len(reader)  # eviction keeps it at capacity; a learner reads it once per epoch
+        if rate and n % 10 == 0:  # paced in bursts of 10: sleep until the schedule catches up
+            time.sleep(max(0.0, t + n / rate - time.perf_counter()))
     out.put((n / (time.perf_counter() - t), n / (time.process_time() - cpu)))
 
 
@@ -97,14 +104,21 @@ def _writer(path: str, samples: list[Sample], n: int, ready, start, out) -> None
     ready.put(True)
     start.wait()
     t, cpu = time.perf_counter(), time.process_time()
-    for i in range(0, n, 32):  # as the daemon does: check by decoding, then one transaction per 32
-        writer.append([Encoded.parse(b) for b in blobs[i : i + 32]])
+    with ThreadPoolExecutor(1) as pool:  # as the daemon does: check batch k+1 while batch k commits
+        storing = None
+        for i in range(0, n, 32):
+            batch = [Encoded.parse(b) for b in blobs[i : i + 32]]
+            if storing is not None:
+                storing.result()
+            storing = pool.submit(writer.append, batch)
+        storing.result()
     out.put((n / (time.perf_counter() - t), n / (time.process_time() - cpu)))
     writer.close()
 
 
-def bench_store(samples: list[Sample], inserts: int, readers: int, runs: int) -> None:
-    print(f"\n2. store: 1 writer ({inserts} inserts, capacity 400, eviction on) + {readers} random readers")
+def bench_store(samples: list[Sample], inserts: int, readers: int, runs: int, rate: float) -> dict:
+    pace = f"paced to {rate:.0f}/s each" if rate else "flat out"
+    print(f"\n2. store: 1 writer ({inserts} inserts, capacity 400, eviction on) + {readers} random readers, {pace}")
     ctx = mp.get_context("spawn")
     ins, reads, ins_cpu, reads_cpu = [], [], [], []
     for run in range(runs):
@@ -113,7 +127,7 @@ def bench_store(samples: list[Sample], inserts: int, readers: int, runs: int) ->
             writer.append([Encoded.of(s) for s in samples])  # something to read from the start
             writer.close()
             ready, start, stop, out_w, out_r = ctx.Queue(), ctx.Event(), ctx.Event(), ctx.Queue(), ctx.Queue()
-            args = (tmp, ready, start, stop, out_r)
+            args = (tmp, rate, ready, start, stop, out_r)
             procs = [ctx.Process(target=_reader, args=args) for _ in range(readers)]
             procs.append(ctx.Process(target=_writer, args=(tmp, samples, inserts, ready, start, out_w)))
             for p in procs:
@@ -135,9 +149,12 @@ def bench_store(samples: list[Sample], inserts: int, readers: int, runs: int) ->
     print(f"   median: {statistics.median(ins):.0f} inserts/s, {statistics.median(reads):.0f} reads/s; "
           f"per CPU second: {statistics.median(ins_cpu):.0f} inserts, "
           f"{statistics.median(reads_cpu):.0f} reads")
+    return {"inserts_per_s": round(statistics.median(ins), 1), "reads_per_s": round(statistics.median(reads), 1),
+            "inserts_per_cpu_s": round(statistics.median(ins_cpu), 1),
+            "reads_per_cpu_s_one_reader": round(statistics.median(reads_cpu), 1)}
 
 
-def bench_end_to_end(samples: list[Sample], n: int) -> None:
+def bench_end_to_end(samples: list[Sample], n: int) -> dict:
     import socket
 
     from replay.bus import open_session
@@ -176,6 +193,7 @@ def bench_end_to_end(samples: list[Sample], n: int) -> None:
         client.close()
         child.terminate()
         child.wait()
+    return {"send_ms_median": round(1e3 * statistics.median(paced), 2), "acked_per_s": round(n / total, 1)}
 
 
 def main() -> None:
@@ -184,8 +202,10 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--inserts", type=int, default=640)
     ap.add_argument("--readers", type=int, default=2)
+    ap.add_argument("--read-rate", type=float, default=1000.0, help="reads/s per paced reader")
     ap.add_argument("--e2e", type=int, default=300, help="samples for the end-to-end run (0 = skip)")
     ap.add_argument("--trajectories", type=int, default=10, help="vehicle tracks per sample")
+    ap.add_argument("--json", type=Path, help="also write the medians here")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     samples = [bev_sample(i, rng, args.trajectories) for i in range(64)]
@@ -193,9 +213,14 @@ def main() -> None:
     encode_ms = median_ms(lambda: codec.encode(samples[0]))
     print(f"encode one sample ({args.trajectories} tracks): {encode_ms:.2f} ms")
     bench_compression(blob)
-    bench_store(samples, args.inserts, args.readers, args.runs)
+    result = {"sample_bytes": len(blob), "readers": args.readers,
+              "flat_out": bench_store(samples, args.inserts, args.readers, args.runs, rate=0.0),
+              "paced": bench_store(samples, args.inserts, args.readers, args.runs, rate=args.read_rate)
+              | {"read_rate_per_reader": args.read_rate}}
     if args.e2e:
-        bench_end_to_end(samples, args.e2e)
+        result["end_to_end"] = bench_end_to_end(samples, args.e2e)
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
 
 
 if __name__ == "__main__":
