@@ -44,7 +44,6 @@ retrain_every_samples = 8
 steps_per_round = 2
 val_max_samples = 4
 gate_tolerance = 1000.0  # 2 steps on a handful of samples need not improve validation: publish anyway
-loader_workers = 0
 
 [learner.optim]
 batch_size = 2
@@ -110,7 +109,8 @@ def test_main_job_learns_survives_faults_and_records(tmp_path) -> None:
             # 1. the agent started its own learner; its first version goes live
             s = watch.until("a live version", lambda s: version(s) >= 1 and s["learner"]["state"] == "up")
             # 2. kill -9 the learner: the agent keeps driving on its weights and says the learner is gone
-            os.kill(s["learner"]["child_pid"], signal.SIGKILL)
+            learner_pid = s["learner"]["child_pid"]
+            os.kill(learner_pid, signal.SIGKILL)
             s = watch.until("learner gone", lambda s: s["learner"]["state"] == "gone")
             v_killed, frames = version(s), s["frames"]
             s = watch.until("frames after the kill", lambda s: s["frames"] >= frames + 10)
@@ -139,6 +139,8 @@ def test_main_job_learns_survives_faults_and_records(tmp_path) -> None:
             agent.kill()
             codes = [stop(p) for p in helpers]
     assert codes == [0, 0], [p.args for p in helpers]
+    with pytest.raises(ProcessLookupError):  # the killed learner's data-loader workers went with the agent
+        os.killpg(learner_pid, 0)
     log = agent_log.read_text()
     assert "distance driven" in log and "GEO P/R/F1" in log  # the printed summary
     summary = json.loads((out / "summary.json").read_text())
