@@ -135,8 +135,9 @@ def test_main_job_learns_survives_faults_and_records(tmp_path) -> None:
             graphs = []
             while (smp := watch.graphs.try_recv()) is not None:
                 graphs.append(json.loads(smp.payload.to_string()))
-        finally:
-            agent.kill()
+        finally:  # SIGTERM, so that a failing test still has the agent stop its children
+            if agent.poll() is None:
+                stop(agent)
             codes = [stop(p) for p in helpers]
     assert codes == [0, 0], [p.args for p in helpers]
     with pytest.raises(ProcessLookupError):  # the killed learner's data-loader workers went with the agent
