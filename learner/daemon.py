@@ -164,10 +164,14 @@ class LearnerDaemon:
             return False
         state = self._reader.state()
         new = state.inserted - self._seen
-        enough = state.count >= self._cfg.min_train_samples
         waited = time.monotonic() - self._last_round_s >= self._cfg.retrain_every_s
         first = self.live is None and self._round == 0
-        return enough and (new >= self._cfg.retrain_every_samples or (new > 0 and (waited or first)))
+        if not (new >= self._cfg.retrain_every_samples or (new > 0 and (waited or first))):
+            return False
+        # a round trains on the training regions only: held-out samples do not count towards the minimum,
+        # else an early round raises and ends the daemon (issue 7: the agent's learner child died of it)
+        train, _ = split_keys(self._reader, self._cfg.val_region_share)
+        return len(train) >= self._cfg.min_train_samples
 
     def _agree(self, due: bool) -> bool:
         """Rank 0 decides when a round starts; every rank follows."""

@@ -5,18 +5,23 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
 import pytest
 import zenoh
 
+from learner.config import LearnerConfig, LearnerSettings
+from learner.daemon import LearnerDaemon
 from learner.validate import passes_gate
 from learner.weights import WeightsDir
 from replay.bus import zenoh_config
-from replay.config import BusConfig
+from replay.config import BusConfig, ReplayConfig
 from replay.errors import WeightsError
 from replay.schema import MODEL_ANNOUNCE
+from replay.store import Encoded, ReplayWriter
+from tests.replay_support import make_sample
 from tests.support import free_port, private_bus_toml
 
 LEARNER = [sys.executable, "-m", "learner.cli"]
@@ -98,3 +103,19 @@ def test_the_gate_refuses_a_regression_beyond_tolerance() -> None:
     assert passes_gate({}, {"loss": 1.0}, 0.02)  # no held-out region yet: nothing to compare
     assert np.isfinite(1.0)
 
+
+
+def test_a_store_with_too_few_training_samples_waits_instead_of_ending_the_daemon(tmp_path) -> None:
+    # region 5_0 is held out for validation and 0_0 trains (learner/dataset.py split_keys): 9 samples in all,
+    # but 1 to train on, under min_train_samples = 4 (the agent's learner child used to exit on this)
+    writer = ReplayWriter(tmp_path / "replay", ReplayConfig())
+    writer.append([Encoded.of(make_sample(seq=i, region="5_0" if i else "0_0")) for i in range(9)])
+    writer.close()
+    cfg = LearnerConfig(min_train_samples=4, retrain_every_samples=1, poll_s=0.05)
+    (tmp_path / "out").mkdir()
+    daemon = LearnerDaemon(LearnerSettings(learner=cfg), tmp_path / "replay", tmp_path / "out", announce=False)
+    stop = threading.Event()
+    threading.Timer(1.0, stop.set).start()
+    daemon.serve(stop)  # returns at the stop, having trained nothing
+    daemon.close()
+    assert daemon.weights.versions() == []
