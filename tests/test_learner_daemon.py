@@ -20,8 +20,8 @@ from replay.bus import zenoh_config
 from replay.config import BusConfig, ReplayConfig
 from replay.errors import WeightsError
 from replay.schema import MODEL_ANNOUNCE
-from replay.store import Encoded, ReplayWriter
-from tests.replay_support import make_sample
+from replay.store import ReplayWriter
+from tests.replay_support import ROOT
 from tests.support import free_port, private_bus_toml
 
 LEARNER = [sys.executable, "-m", "learner.cli"]
@@ -106,14 +106,17 @@ def test_the_gate_refuses_a_regression_beyond_tolerance() -> None:
 
 
 def test_a_store_with_too_few_training_samples_waits_instead_of_ending_the_daemon(tmp_path) -> None:
-    # region 5_0 is held out for validation and 0_0 trains (learner/dataset.py split_keys): 9 samples in all,
+    # region 5_0 is held out for validation and 0_0 trains (learner/dataset.py split_keys): 9 new samples,
     # but 1 to train on, under min_train_samples = 4 (the agent's learner child used to exit on this)
-    writer = ReplayWriter(tmp_path / "replay", ReplayConfig())
-    writer.append([Encoded.of(make_sample(seq=i, region="5_0" if i else "0_0")) for i in range(9)])
-    writer.close()
+    ReplayWriter(tmp_path / "replay", ReplayConfig()).close()  # an empty store, as a fresh replay daemon has it
     cfg = LearnerConfig(min_train_samples=4, retrain_every_samples=1, poll_s=0.05)
     (tmp_path / "out").mkdir()
     daemon = LearnerDaemon(LearnerSettings(learner=cfg), tmp_path / "replay", tmp_path / "out", announce=False)
+    write = ("from replay.store import Encoded, ReplayWriter; from replay.config import ReplayConfig; "
+             "from tests.replay_support import make_sample; import sys; "
+             "w = ReplayWriter(sys.argv[1], ReplayConfig()); "
+             "w.append([Encoded.of(make_sample(seq=i, region='5_0' if i else '0_0')) for i in range(9)]); w.close()")
+    subprocess.run([sys.executable, "-c", write, str(tmp_path / "replay")], cwd=ROOT, check=True)  # another process
     stop = threading.Event()
     threading.Timer(1.0, stop.set).start()
     daemon.serve(stop)  # returns at the stop, having trained nothing
