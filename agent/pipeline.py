@@ -18,6 +18,7 @@ from agent.config import AgentSettings
 from agent.frontend import Frontend
 from agent.growable import Growable
 from agent.gt_lanes import GroundTruthLanes
+from agent.learner_link import LearnerLink, LearnerPlan
 from agent.live import LiveLoop
 from agent.prefetch import Prefetch
 from agent.replay_link import ReplayLink
@@ -65,7 +66,7 @@ class Timings:
 
 
 def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | None,
-              weights: Path | None = None) -> Path:
+              weights: Path | None = None, learner: LearnerPlan | None = None) -> Path:
     """Drive until `duration_s` of sensor time (or a signal, or the source's end); returns the run directory."""
     run_dir = create_run_dir(out, settings)
     stop = threading.Event()
@@ -83,7 +84,9 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
     session = open_session(settings.bus)
     link = ReplayLink(session, settings.bus, settings.replay, settings.agent.robot_id, run_dir)
     frontend = Frontend(settings.agent, settings.agent.robot_id, link, run_dir, lanes, first_seq=link.first_seq)
-    live = LiveLoop(settings, session, run_dir, weights, stop, source_counts=lambda: _source_counts(source))
+    learners = LearnerLink(session, learner, link.store_path, run_dir)
+    live = LiveLoop(settings, session, run_dir, weights, stop, learners=learners, replay=link,
+                    source_counts=lambda: _source_counts(source))
     slam: dict = {}
     timings = Timings()
     points = Growable((), np.int32)
@@ -113,6 +116,7 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
         metrics.close()
         slam = frontend.finish()
         slam |= live.close(frontend)
+        slam |= learners.close()  # before the replay daemon it reads from
         slam |= link.close()
         session.close()
         restore()
