@@ -6,6 +6,7 @@ SIGINT and SIGTERM set the shutdown Event; a second signal exits at once.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -70,23 +71,34 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
     """Drive until `duration_s` of sensor time (or a signal, or the source's end); returns the run directory."""
     run_dir = create_run_dir(out, settings)
     stop = threading.Event()
+    # Until everything is built, a failure closes what was built so far (the replay daemon and learner children
+    # with it, which would otherwise outlive the agent); after that the `finally` below closes all, in order.
     restore = on_stop_signals(stop, "frame")
-    source = _make_source(settings.agent, run_dir, settings.bus, stop, duration_s)
+    with contextlib.ExitStack() as built:
+        built.callback(restore)
+        source = _make_source(settings.agent, run_dir, settings.bus, stop, duration_s)
+        built.callback(_close, source)
 
-    def is_last(frame: Frame) -> bool:
-        return reached(frame.stamp_ns, duration_s)
+        def is_last(frame: Frame) -> bool:
+            return reached(frame.stamp_ns, duration_s)
 
-    # the simulator runs in its own process; a KITTI sequence is read ahead in a thread
-    frames = source if isinstance(source, SimProcess) else Prefetch(source, is_last=is_last)
-    metrics = MetricsLog(run_dir / "metrics.jsonl")
-    lanes = (GroundTruthLanes(source.info.net, source.info.T_world_net) if isinstance(source, SimProcess)
-             else source.lanes if isinstance(source, ZenohSource) else None)
-    session = open_session(settings.bus)
-    link = ReplayLink(session, settings.bus, settings.replay, settings.agent.robot_id, run_dir)
-    frontend = Frontend(settings.agent, settings.agent.robot_id, link, run_dir, lanes, first_seq=link.first_seq)
-    learners = LearnerLink(session, learner, link.store_path, run_dir)
-    live = LiveLoop(settings, session, run_dir, weights, stop, learners=learners, replay=link,
-                    source_counts=lambda: _source_counts(source))
+        # the simulator runs in its own process; a KITTI sequence is read ahead in a thread
+        frames = source if isinstance(source, SimProcess) else Prefetch(source, is_last=is_last)
+        built.callback(frames.close)
+        metrics = MetricsLog(run_dir / "metrics.jsonl")
+        built.callback(metrics.close)
+        lanes = (GroundTruthLanes(source.info.net, source.info.T_world_net) if isinstance(source, SimProcess)
+                 else source.lanes if isinstance(source, ZenohSource) else None)
+        session = open_session(settings.bus)
+        built.callback(session.close)
+        link = ReplayLink(session, settings.bus, settings.replay, settings.agent.robot_id, run_dir)
+        built.callback(link.close)
+        frontend = Frontend(settings.agent, settings.agent.robot_id, link, run_dir, lanes, first_seq=link.first_seq)
+        learners = LearnerLink(session, learner, link.store_path, run_dir)
+        built.callback(learners.close)
+        live = LiveLoop(settings, session, run_dir, weights, stop, learners=learners, replay=link,
+                        source_counts=lambda: _source_counts(source))
+        built.pop_all()  # built: the `finally` below takes over
     slam: dict = {}
     timings = Timings()
     points = Growable((), np.int32)

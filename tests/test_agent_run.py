@@ -88,3 +88,15 @@ def test_help_of_every_command() -> None:
         proc = subprocess.run([sys.executable, "-c", f"from {mod}.cli import main; main()", "--help"],
                               capture_output=True, text=True)
         assert proc.returncode == 0 and "Usage" in proc.stdout, proc.stderr
+
+
+@pytest.mark.timeout(240)
+def test_a_failure_while_starting_up_leaves_no_child_behind(tmp_path) -> None:
+    # [agent.lanes.map] tile_m is checked only when the lane map is built, after the sim and replay daemon
+    # children have started: they must go with the agent (a left-over daemon held the pipes open for ever)
+    conf = tmp_path / "c.toml"
+    conf.write_text(private_bus_toml() + "[agent.lanes.map]\ntile_m = 40.0\n")
+    proc = subprocess.run([*AGENT, "run", "--config", str(conf), "--world", "grid", "--no-learner",
+                           "--out", str(tmp_path / "r")], env=_env(tmp_path), capture_output=True, text=True,
+                          timeout=200)
+    assert proc.returncode == 2 and "tile_m" in proc.stderr, proc.stderr
