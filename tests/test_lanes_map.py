@@ -6,15 +6,19 @@ import numpy as np
 import pytest
 import shapely
 
+from agent.gt_lanes import GroundTruthLanes
+from agent.lanes import synthetic
 from agent.lanes.baselines import gt_field
 from agent.lanes.config import LaneGraphConfig, LaneMapConfig
 from agent.lanes.fit import LaneGraphFitter
 from agent.lanes.geojson import geojson_to_lanes, graph_lanes, lanes_to_geojson
 from agent.lanes.graph import Lanes
 from agent.lanes.lane_map import LaneMap
-from agent.lanes.map_metrics import map_scores
-from agent.lanes.raster import Grid
+from agent.lanes.map_metrics import lanes_within, map_scores
+from agent.lanes.raster import Grid, T_world_grid
 from agent.lanes.world_field import rotate_bins
+from agent.poses import planar_pose
+from agent.sources.sim.network import Lane, RoadNetwork
 from replay.errors import ConfigError
 
 GRID = Grid()
@@ -23,18 +27,14 @@ ROAD = np.array([[-200.0, 3.0], [200.0, 3.0]])  # one eastbound lane along world
 
 
 def pose(x: float, y: float, heading_rad: float) -> np.ndarray:
-    """T_world_sample of an ego at (x, y) heading `heading_rad`: the sample frame's y axis points ahead."""
-    a = heading_rad - np.pi / 2
-    T = np.eye(4)
-    T[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
-    T[:2, 3] = [x, y]
-    return T
+    """T_world_sample as samples and the inference carry it: the ego pose, x along the heading."""
+    return planar_pose(x, y, heading_rad)
 
 
 def field_at(T_world_sample: np.ndarray, world_lanes: Lanes | None = None):
-    """The GT field of world lanes (default: ROAD) seen from a sample pose."""
+    """The GT field of world lanes (default: ROAD) seen from a sample pose, heading up (METHOD.md 1)."""
     world_lanes = world_lanes or Lanes((ROAD,), ((),))
-    inv = np.linalg.inv(T_world_sample)
+    inv = np.linalg.inv(T_world_grid(T_world_sample))
     local = tuple(p @ inv[:2, :2].T + inv[:2, 3] for p in world_lanes.xy_m)
     f = gt_field(Lanes(local, world_lanes.successors), GRID)
     return f.slp, f.dp, f.feasible
@@ -148,3 +148,41 @@ def test_a_local_graph_goes_to_world_geojson() -> None:
     assert len(lanes.xy_m) == len(graph.edges) == 1
     assert shapely.distance(shapely.points(lanes.xy_m[0]), shapely.LineString(ROAD)).max() < 0.5
     assert lanes.xy_m[0][-1, 0] > lanes.xy_m[0][0, 0]  # still eastbound in the world
+
+
+def test_a_drive_of_heading_up_crops_fuses_onto_the_world_lanes() -> None:
+    # issue 6: samples carry the ego pose (x ahead) while their crops are heading up (y ahead); the
+    # map fused them as if the pose were the crop's axes, 90 deg off (GEO F1 0.05 on a sim drive)
+    town = synthetic.four_way()
+    R, t = np.array([[np.cos(0.35), -np.sin(0.35)], [np.sin(0.35), np.cos(0.35)]]), np.array([300.0, -120.0])
+    world = Lanes(tuple(p @ R.T + t for p in town.xy_m), town.successors)
+    gt = GroundTruthLanes(_network(world), np.eye(4))  # the simulator's crops of its lanes, as samples get them
+    lane_map = LaneMap(LaneMapConfig(), FITTER)
+    # eastbound through the junction, then north; the frames stay inside the town's 40 m reach (its lanes end there)
+    poses = [pose(*(R @ [x, -1.6] + t), 0.35) for x in (-12.0, 0.0, 12.0)]
+    poses += [pose(*(R @ [1.6, y] + t), 0.35 + np.pi / 2) for y in (6.0, 14.0)]
+    for T in poses:
+        local = Lanes(tuple(p.xy_m.astype(np.float64) for p in gt.crop(T, GRID.extent_m / 2)), ())
+        f = gt_field(local, GRID)
+        lane_map.accumulate(f.slp, f.dp, f.feasible, T)
+    lane_map.update()
+    h = GRID.extent_m / 2 - 2.0  # the fused windows end inside each frame's border strip
+    area = shapely.union_all([frame(T, h) for T in poses])
+    scores = map_scores(lanes_within(lane_map.as_lanes(), area), lanes_within(world, area))
+    assert scores.geo_precision > 0.9 and scores.geo_recall > 0.9
+
+
+def frame(T_world_sample: np.ndarray, half_m: float) -> shapely.Polygon:
+    """The square of half side `half_m` of a sample's heading-up frame, in the world."""
+    T = T_world_grid(T_world_sample)
+    return shapely.Polygon(np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half_m @ T[:2, :2].T + T[:2, 3])
+
+
+def _network(lanes: Lanes) -> RoadNetwork:
+    """World lanes as a drivable network record (what `RoadNetwork.load` reads from SUMO)."""
+    records = {
+        str(i): Lane(str(i), str(i), 0, False, xy, 3.2, 13.9, tuple(str(s) for s in lanes.successors[i]))
+        for i, xy in enumerate(lanes.xy_m)
+    }
+    pts = np.concatenate(lanes.xy_m)
+    return RoadNetwork(records, {}, {}, (), (*pts.min(axis=0), *pts.max(axis=0)))

@@ -42,6 +42,7 @@ from agent.lanes.graph import Lanes  # noqa: E402
 from agent.lanes.lane_map import LaneMap  # noqa: E402
 from agent.lanes.map_metrics import lanes_within, map_scores  # noqa: E402
 from agent.lanes.panel import panel_row, write_panel  # noqa: E402
+from agent.lanes.raster import T_world_grid  # noqa: E402
 from agent.model import DslpNet, network_input  # noqa: E402
 from learner.config import AugmentConfig, LabelConfig  # noqa: E402
 from learner.dataset import region_score  # noqa: E402
@@ -97,10 +98,11 @@ def spaced_samples(reader: ReplayReader, spacing_m: float, limit: int, held_out_
 
 
 def frame_polygon(T_world_sample: np.ndarray, extent_m: float) -> shapely.Polygon:
-    """The sample's square frame in the world."""
+    """The sample's square heading-up frame in the world (T_world_sample is the ego pose, x ahead)."""
     h = extent_m / 2
     corners = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
-    return shapely.Polygon(corners @ T_world_sample[:2, :2].T + T_world_sample[:2, 3])
+    T = T_world_grid(T_world_sample)
+    return shapely.Polygon(corners @ T[:2, :2].T + T[:2, 3])
 
 
 def clean(value):

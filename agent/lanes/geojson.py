@@ -15,6 +15,7 @@ import numpy as np
 
 from agent.lanes.graph import LaneGraph, Lanes
 from agent.lanes.lane_map import MapLane
+from agent.lanes.raster import T_world_grid
 from replay.errors import CodecError
 
 log = logging.getLogger(__name__)
@@ -23,8 +24,12 @@ FRAME = "world: ENU metres from the run's first robot pose"
 
 
 def graph_lanes(graph: LaneGraph, T_world_sample: np.ndarray, model_version: str = "") -> list[MapLane]:
-    """A local lane graph's edges as world-frame lanes (for `dslp/<robot>/lane_graph`); edge id = lane id."""
-    R, t = T_world_sample[:2, :2], T_world_sample[:2, 3]
+    """A local lane graph's edges as world-frame lanes (for `dslp/<robot>/lane_graph`); edge id = lane id.
+
+    `T_world_sample` is the ego pose at t_s (x ahead) that the graph's field was cropped around.
+    """
+    T = T_world_grid(T_world_sample)
+    R, t = T[:2, :2], T[:2, 3]
     succ = graph.successors()
     return [MapLane(e.id, e.xy_m @ R.T + t, succ[e.id], e.nll_per_m, model_version) for e in graph.edges]
 

@@ -68,7 +68,7 @@ class LaneMap:
         T_world_anchor=None,
         model_version: str = "",
     ) -> None:
-        """Fuse one field (sample frame, placed by T_world_sample (4, 4)); see `WorldField.accumulate`."""
+        """Fuse one field cropped around the ego pose T_world_sample (4, 4); see `WorldField.accumulate`."""
         before = {k: d.version for k, d in self.field.tiles.items()}
         self.field.accumulate(
             slp, dp, feasible, T_world_sample, observed=observed, anchor=anchor, T_world_anchor=T_world_anchor

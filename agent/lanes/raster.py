@@ -35,6 +35,20 @@ class Grid:
         return self.size_px * self.resolution_m
 
 
+# the heading-up sample frame (x right, y ahead) in the ego frame (x ahead, y left): a -90 deg turn
+_T_EGO_GRID = np.array([[0.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+
+
+def T_world_grid(T_world_ego: np.ndarray) -> np.ndarray:
+    """(4, 4) pose of the heading-up sample frame from the ego pose at t_s (METHOD.md 1).
+
+    Samples, fields and the inference carry the ego pose (x along the heading, yaw psi) as their
+    `T_world_sample`; the sample frame's metres are (x, y) = R(pi/2 - psi)(p - p_e), x right and y
+    ahead, so the sample frame sits in the world at R(psi - pi/2) (issue 6: the lane map's frame bug).
+    """
+    return np.asarray(T_world_ego, dtype=np.float64) @ _T_EGO_GRID
+
+
 def metric_to_pixel(xy_m: np.ndarray, grid: Grid) -> np.ndarray:
     """(K, 2) sample-frame metres -> (K, 2) float (row, col): the one y/row conversion (METHOD.md 1)."""
     xy = np.asarray(xy_m, dtype=np.float64)

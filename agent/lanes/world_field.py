@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from agent.lanes.config import LaneMapConfig
-from agent.lanes.raster import TWO_PI, Grid
+from agent.lanes.raster import TWO_PI, Grid, T_world_grid
 
 log = logging.getLogger(__name__)
 
@@ -57,20 +57,22 @@ class WorldField:
     def accumulate(
         self, slp, dp, feasible, T_world_sample, *, observed=None, anchor=0, T_world_anchor=None
     ) -> None:
-        """Add one field (SLP (N, N), DP (M, N, N), F (N, N), sample frame) placed by T_world_sample (4, 4).
+        """Add one field (SLP (N, N), DP (M, N, N), F (N, N), sample frame) of the ego pose T_world_sample (4, 4).
 
+        `T_world_sample` is the ego pose at t_s (x ahead), as samples and the inference carry it;
         `observed` (N, N) bool weighs observed cells 1 and the others `unobserved_weight`.
         """
+        T_world_frame = T_world_grid(T_world_sample)  # heading-up grid axes (METHOD.md 1)
         n = self.grid.size_px
         w = np.ones((n, n), np.float32)
         if observed is not None:
             w = np.where(observed, 1.0, self.cfg.unobserved_weight).astype(np.float32)
-        dp_w = rotate_bins(np.asarray(dp, np.float32), yaw_of(T_world_sample), axis=0)  # to world headings
+        dp_w = rotate_bins(np.asarray(dp, np.float32), yaw_of(T_world_frame), axis=0)  # to world headings
         dp_w *= w
         # one interleaved (N, N, 3 + M) stack: opencv warps all channels in one pass
         stack = cv2.merge([w, w * slp.astype(np.float32), w * feasible.astype(np.float32), *dp_w])
         pose = np.eye(4) if T_world_anchor is None else T_world_anchor
-        self._splat(stack, self._world_from_sample_px(T_world_sample), anchor, pose, decay=True)
+        self._splat(stack, self._world_from_grid_px(T_world_frame), anchor, pose, decay=True)
 
     def fused(
         self, origin_xy_m: np.ndarray, size_px: int
@@ -126,12 +128,12 @@ class WorldField:
         """World (x, y) of the tile's south-west corner."""
         return np.array([key[0] * self.tile_m, key[1] * self.tile_m])
 
-    def _world_from_sample_px(self, T_world_sample: np.ndarray) -> np.ndarray:
-        """(2, 3) affine: sample pixel (col, row, 1) -> world (x, y)."""
+    def _world_from_grid_px(self, T_world_frame: np.ndarray) -> np.ndarray:
+        """(2, 3) affine: sample pixel (col, row, 1) -> world (x, y), T_world_frame from `T_world_grid`."""
         n, s = self.grid.size_px, self.grid.resolution_m
         px_to_sample = np.array([[s, 0.0, (0.5 - n / 2) * s], [0.0, -s, (n / 2 - 0.5) * s]])
-        return T_world_sample[:2, :2] @ px_to_sample + np.column_stack(
-            [np.zeros((2, 2)), T_world_sample[:2, 3]]
+        return T_world_frame[:2, :2] @ px_to_sample + np.column_stack(
+            [np.zeros((2, 2)), T_world_frame[:2, 3]]
         )
 
     def _world_from_tile_px(self, key: Tile) -> np.ndarray:
