@@ -17,8 +17,9 @@ from agent.lanes.graph import Lanes
 from agent.lanes.lane_map import MapLane
 from agent.lanes.map_metrics import crop_lanes, lanes_within
 from agent.lanes.metrics import densify
-from agent.lanes.raster import Grid, draw_polylines
+from agent.lanes.raster import Grid, T_world_grid, draw_polylines
 from agent.model import DslpNet, ModelArgs
+from agent.poses import planar_pose
 from learner.weights import WeightsDir
 from replay.config import ReplayConfig
 from replay.schema import LanePolyline, Sample, to_unit_u8
@@ -33,16 +34,13 @@ EGO_X_M = (-30.0, -18.0, -6.0, 6.0, 8.0)  # driving east; the last is within 10 
 
 
 def pose_east(x: float) -> np.ndarray:
-    """T_world_sample of an ego heading east at (x, -1.6) (the eastbound lane): sample y is world x."""
-    T = np.eye(4)
-    T[:2, :2] = [[0.0, 1.0], [-1.0, 0.0]]
-    T[:2, 3] = [x, -1.6]
-    return T
+    """T_world_sample (the ego pose, as samples carry it) of an ego heading east at (x, -1.6), the eastbound lane."""
+    return planar_pose(x, -1.6, 0.0)
 
 
 def make_sample(seq: int, T: np.ndarray) -> Sample:
-    """A fully observed sample: road where the GT lanes run (3.2 m wide), colour grey there."""
-    inv = np.linalg.inv(T)
+    """A fully observed heading-up sample: road where the GT lanes run (3.2 m wide), colour grey there."""
+    inv = np.linalg.inv(T_world_grid(T))
     local = Lanes(tuple(p @ inv[:2, :2].T + inv[:2, 3] for p in WORLD.xy_m), WORLD.successors)
     half = GRID.extent_m / 2
     inside = crop_lanes(local, np.array([-half, -half]), np.array([half, half]))
@@ -88,6 +86,11 @@ def test_evaluate_writes_a_report_and_a_panel(run_dir) -> None:
     for source in fields.values():
         assert source["nll_slp"]["samples"] == 4 and np.isfinite(source["nll_slp"]["mean"])
     assert len(report["per_sample"]) == 4 and set(report["per_sample"][0]["sources"]) == set(fields)
+    assert report["per_sample"][0]["scene"] == {"kind": "straight", "arms": 2, "multi_lane": False}
+    by_scene = report["by_scene"]  # every sample sees the same straight two-way road
+    assert set(by_scene["ceiling_iou"]) == {"straight", "all"} and by_scene["ceiling_iou"]["straight"] == 1.0
+    straight = by_scene["sources"]["gt_field"]["straight"]
+    assert straight["iou"]["samples"] == 4 and straight["iou"]["mean"] == fields["gt_field"]["iou"]["mean"]
     m = report["map"]
     assert m["run_lane_map"]["geo_precision"] == pytest.approx(1.0)  # its lane is a GT lane
     assert m["run_lane_map"]["geo_recall"] == pytest.approx(0.5, abs=0.01)  # one of two

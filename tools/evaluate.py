@@ -6,13 +6,16 @@ directional accuracy, IoU, F1 and paper-protocol F1 of the graph fitted to
   model       the field predicted from the present crop by the weights given with --weights,
   gt_field    a field rendered from the sample's GT lanes (upper bound of the fitting alone, every cell feasible),
   uninformed  SLP 0.5 and a uniform DP (lower bound),
-the model and the uninformed field with the sample's feasible set F = {r >= 0.5} (METHOD.md 9, no world model).
+the model and the uninformed field with the sample's feasible set F = {r >= 0.5} (METHOD.md 9, no world model),
+and the protocol's own ceiling (the GT lanes drawn as the prediction). The same per scene type of the
+sample's GT lanes (agent/lanes/scenes.py: straight, curve, t_junction, four_way, other; multi_lane on top).
 Map level (agent/lanes/map_metrics.py, GEO/TOPO): the run's lane_map.geojson, and lane maps
 fused here from the evaluated samples' fields, against gt/lanes.geojson inside the area the
 evaluated samples' frames cover.
 
-`PYTHONPATH=. python tools/evaluate.py RUN_DIR [--weights W] [--replay PATH] [--out DIR]` writes
-evaluation.json and evaluation.png (input | SLP | DP wheel | graph over GT, one row per sample).
+`PYTHONPATH=. python tools/evaluate.py RUN_DIR [--weights W] [--replay PATH] [--out DIR] [--worst]` writes
+evaluation.json and evaluation.png (input | SLP | DP wheel | graph over GT, one row per sample; with
+--worst the samples where the first source's graph has the lowest IoU).
 """
 
 from __future__ import annotations
@@ -35,14 +38,16 @@ import torch  # noqa: E402
 
 from agent.lanes.baselines import LaneField, gt_field  # noqa: E402
 from agent.lanes.config import LaneGraphConfig, LaneMapConfig  # noqa: E402
-from agent.lanes.evaluation import SampleEvaluator, sample_truth, summarise  # noqa: E402
+from agent.lanes.evaluation import SampleEvaluator, sample_truth, summarise, summarise_by  # noqa: E402
 from agent.lanes.fit import LaneGraphFitter  # noqa: E402
 from agent.lanes.geojson import geojson_to_lanes  # noqa: E402
 from agent.lanes.graph import Lanes  # noqa: E402
 from agent.lanes.lane_map import LaneMap  # noqa: E402
 from agent.lanes.map_metrics import lanes_within, map_scores  # noqa: E402
+from agent.lanes.metrics import graph_scores  # noqa: E402
 from agent.lanes.panel import panel_row, write_panel  # noqa: E402
 from agent.lanes.raster import T_world_grid  # noqa: E402
+from agent.lanes.scenes import KINDS, classify  # noqa: E402
 from agent.model import DslpNet, network_input  # noqa: E402
 from learner.config import AugmentConfig, LabelConfig  # noqa: E402
 from learner.dataset import region_score  # noqa: E402
@@ -121,7 +126,7 @@ def clean(value):
 class RunEvaluation:
     """Scores the sources of every evaluated sample and fuses their fields into offline lane maps."""
 
-    def __init__(self, model: DslpNet | None, panels: int) -> None:
+    def __init__(self, model: DslpNet | None, panels: int, worst: bool = False) -> None:
         labels = LabelConfig()  # METHOD.md 10: always the 256 px, 0.2 m/px grid
         self.maker = LabelMaker(labels, AugmentConfig(), train=False)
         self.grid = self.maker.grid
@@ -132,8 +137,10 @@ class RunEvaluation:
         self.maps = {s: LaneMap(LaneMapConfig(), self.fitter) for s in self.sources if s != "uninformed"}
         self.scores: dict[str, list] = {s: [] for s in self.sources}
         self.per_sample: list[dict] = []
-        self.rows: list[np.ndarray] = []
-        self._panels = panels
+        self.rows: list[tuple[float, np.ndarray]] = []  # (IoU of the first source, panel row)
+        self.groups: list[list[str]] = []  # per sample: its scene type, "multi_lane", "all"
+        self.ceiling: list[float] = []  # per sample: IoU of the GT lanes drawn as the prediction
+        self._panels, self._worst = panels, worst
         self.without_gt = 0
 
     def add(self, sample: Sample) -> None:
@@ -145,7 +152,11 @@ class RunEvaluation:
         ex = self.maker.make(sample, np.random.default_rng(0))
         feasible = ex.bev[0] >= 0.5  # F: observed road or unobserved (METHOD.md 9, no world model)
         truth = sample_truth(gt, ex.drivable, self.grid)
-        record = {"robot_id": sample.robot_id, "seq": sample.seq, "stamp_ns": sample.stamp_ns, "sources": {}}
+        scene = classify(truth.gt_xy_m, self.grid.extent_m)
+        self.groups.append([scene.kind, "all"] + (["multi_lane"] if scene.multi_lane else []))
+        self.ceiling.append(graph_scores(truth.gt_xy_m, truth.gt_xy_m, truth.drivable, self.grid).iou)
+        record = {"robot_id": sample.robot_id, "seq": sample.seq, "stamp_ns": sample.stamp_ns,
+                  "scene": asdict(scene), "ceiling_iou": self.ceiling[-1], "sources": {}}  # fmt: skip
         for source in self.sources:
             field = self._field(source, ex.bev, gt, feasible)
             scores, graph = self.evaluator.score(field, truth)
@@ -154,9 +165,20 @@ class RunEvaluation:
             if source in self.maps:  # observed: road seen (D) or non-road seen (r < 0.5)
                 self.maps[source].accumulate(field.slp, field.dp, field.feasible, sample.T_world_sample,
                                              observed=ex.drivable | ~feasible)  # fmt: skip
-            if source == self.sources[0] and len(self.rows) < self._panels:
-                self.rows.append(panel_row(ex.bev, field.slp, field.dp, graph, truth.gt_xy_m, self.grid))
+            if source == self.sources[0] and (self._worst or len(self.rows) < self._panels):
+                self.rows.append((scores.iou, panel_row(ex.bev, field.slp, field.dp, graph, truth.gt_xy_m, self.grid)))
+                if self._worst:  # keep the lowest IoU (NaN: empty union, last)
+                    self.rows = sorted(self.rows, key=lambda r: np.nan_to_num(r[0], nan=2.0))[: self._panels]
         self.per_sample.append(record)
+
+    def by_scene(self) -> dict:
+        """Per scene type: every source's summary and the protocol's ceiling IoU."""
+        ceiling = {g: [c for c, gs in zip(self.ceiling, self.groups, strict=True) if g in gs]
+                   for g in sorted({g for gs in self.groups for g in gs})}  # fmt: skip
+        return {
+            "sources": {s: summarise_by(v, self.groups) for s, v in self.scores.items()},
+            "ceiling_iou": {g: float(np.nanmean(v)) if np.isfinite(v).any() else None for g, v in ceiling.items()},
+        }
 
     def _field(self, source: str, bev: np.ndarray, gt: list[np.ndarray], feasible: np.ndarray) -> LaneField:
         if source == "model":
@@ -200,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--spacing-m", type=float, default=10.0, help="min distance between evaluated samples")
     parser.add_argument("--limit", type=int, default=200, help="evaluate at most this many samples")
     parser.add_argument("--panels", type=int, default=4, help="samples drawn in the PNG panel")
+    parser.add_argument("--worst", action="store_true", help="panel the samples with the lowest IoU")
     parser.add_argument("--held-out", type=float, metavar="SHARE",
                         help="only the regions a learner with [learner] val_region_share = SHARE holds out")
     parser.add_argument("-v", "--verbose", action="store_true")
@@ -212,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
         model, manifest = load_weights(args.weights) if args.weights else (None, None)
         reader = ReplayReader(replay)
         samples = spaced_samples(reader, args.spacing_m, args.limit, args.held_out)
-        evaluation = RunEvaluation(model, args.panels)
+        evaluation = RunEvaluation(model, args.panels, args.worst)
         for sample in samples:
             evaluation.add(sample)
         if not evaluation.per_sample:
@@ -229,13 +252,15 @@ def main(argv: list[str] | None = None) -> int:
             "samples": {"stored": len(reader), "evaluated": len(evaluation.per_sample),
                         "without_gt": evaluation.without_gt},
             "fields": {s: summarise(v) for s, v in evaluation.scores.items()},
+            "by_scene": evaluation.by_scene(),
             "map": map_section(args.run_dir, evaluation, area),
             "per_sample": evaluation.per_sample,
             "panel": "evaluation.png",
         }  # fmt: skip
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "evaluation.json").write_text(json.dumps(clean(report), indent=1))
-        write_panel(evaluation.rows, out_dir / "evaluation.png")
+        if evaluation.rows:
+            write_panel([row for _, row in evaluation.rows], out_dir / "evaluation.png")
     except DslpError as e:
         print(f"evaluate: {e}", file=sys.stderr)
         return 1
@@ -244,7 +269,32 @@ def main(argv: list[str] | None = None) -> int:
     print(f"evaluated {len(evaluation.per_sample)} samples -> {out_dir / 'evaluation.json'}")
     for source, m in means.items():
         print(f"  {source:10s} " + "  ".join(f"{k} {v:.3f}" if v is not None else f"{k} -" for k, v in m.items()))
+    print_scene_table(report["by_scene"])
+    print_map(report["map"])
     return 0
+
+
+def print_scene_table(by_scene: dict) -> None:
+    """Mean IoU / F1 / paper F1 per scene type and source, with counts and the protocol's ceiling IoU."""
+    groups = [g for g in (*KINDS, "multi_lane", "all") if g in by_scene["ceiling_iou"]]
+    for source, table in by_scene["sources"].items():
+        print(f"{source}: {'scene':11s} {'n':>4s} {'IoU':>6s} {'F1':>6s} {'F1pap':>6s} | ceiling IoU")
+        for g in groups:
+            row = table[g]
+            cells = " ".join(_num(row[k]["mean"]) for k in ("iou", "f1", "f1_paper"))
+            ceiling = _num(by_scene["ceiling_iou"][g])
+            print(f"{'':{len(source) + 2}s}{g:11s} {row['iou']['samples']:4d} {cells} | {ceiling}")
+
+
+def print_map(section: dict) -> None:
+    """GEO / TOPO F1 of each lane map against the GT lanes in the evaluated area."""
+    for name, m in section.items():
+        if isinstance(m, dict) and "geo_f1" in m:
+            print(f"  map {name:18s} GEO F1 {_num(m['geo_f1'])}  TOPO F1 {_num(m['topo_f1'])}  ({m['lanes']} lanes)")
+
+
+def _num(v: float | None) -> str:
+    return f"{v:6.3f}" if v is not None and math.isfinite(v) else "     -"
 
 
 if __name__ == "__main__":

@@ -105,3 +105,9 @@ def summarise(scores: Sequence[SampleScores]) -> dict[str, dict[str, float | int
             "skipped": int(len(v) - len(ok)),
         }
     return out
+
+
+def summarise_by(scores: Sequence[SampleScores], groups: Sequence[Sequence[str]]) -> dict[str, dict]:
+    """`summarise` per group; sample i belongs to every group named in groups[i] (e.g. its scene type)."""
+    names = sorted({g for gs in groups for g in gs})
+    return {name: summarise([s for s, gs in zip(scores, groups, strict=True) if name in gs]) for name in names}
