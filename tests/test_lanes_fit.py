@@ -169,3 +169,22 @@ def _deviation_from_gt(xy: np.ndarray, lanes: Lanes) -> float:
                 chains.append(np.vstack(parts))
     chains = chains or list(lanes.xy_m)
     return min(max_deviation_m(xy, chain) for chain in chains)
+
+
+def test_a_flat_dp_leaves_no_border_points_to_pair() -> None:
+    # a uniform DP passes the direction test on every strip cell (half the mass, 0.5 > 0.4), so
+    # the method's rule finds entries and exits all along a road; none has direction support, so
+    # none is paired (thousands of hopeless pairs took seconds per field, issue 6)
+    road = gt_field(synthetic.four_way(), GRID).feasible
+    n = GRID.size_px
+    slp, dp = np.full((n, n), 0.5, np.float32), np.full((36, n, n), 1 / 36, np.float32)
+    border = find_border_points(np.where(road, slp, 0), dp, CFG, PixelParams.of(CFG, GRID))
+    assert len(border.entries_rc) >= 8 and len(border.exits_rc) >= 8
+    supported = FITTER._supported(border, dp)
+    assert supported.entries_rc.shape == supported.exits_rc.shape == (0, 2)
+    f = gt_field(synthetic.four_way(), GRID)  # the GT field's border points all have support
+    border = find_border_points(np.where(f.feasible, f.slp, 0), f.dp, CFG, PixelParams.of(CFG, GRID))
+    supported = FITTER._supported(border, f.dp)
+    np.testing.assert_array_equal(supported.entries_rc, border.entries_rc)
+    np.testing.assert_array_equal(supported.exits_rc, border.exits_rc)
+    assert FITTER.fit(slp, dp, road).paths == ()

@@ -1,8 +1,11 @@
 """Benchmark: lane graph fit time per 256^2 field on every synthetic scene (median, p95), and the lane map.
 
-Also times a reference-style fit on the same field (a Python loop over pairs and control points,
-one curve at a time, as the reference code does) and prints the ratio. Run on an idle machine for
-numbers to quote: `PYTHONPATH=. python tools/bench_lanes.py --runs 30` from the repository root.
+Wall and CPU time (one thread) per fit; the last line is the acceptance number, the four-way
+intersection against DESIGN.md's budget (<= 50 ms median on 2 cores), with the load average it was
+taken under. Also times a reference-style fit on the same field (a Python loop over pairs and
+control points, one curve at a time, as the reference code does) and prints the ratio. Run on an
+idle machine for numbers to quote: `PYTHONPATH=. python tools/bench_lanes.py --runs 50` from the
+repository root; `--only four_way` for the acceptance number alone.
 """
 
 from __future__ import annotations
@@ -27,7 +30,8 @@ from agent.lanes.fit import LaneGraphFitter  # noqa: E402
 from agent.lanes.graph import Lanes  # noqa: E402
 from agent.lanes.lane_map import LaneMap  # noqa: E402
 from agent.lanes.paths import EPS, PathSearch  # noqa: E402
-from agent.lanes.raster import Grid, heading_to_bin  # noqa: E402
+from agent.lanes.raster import Grid, T_world_grid, heading_to_bin  # noqa: E402
+from agent.poses import planar_pose  # noqa: E402
 
 
 def fields(grid: Grid) -> dict[str, LaneField]:
@@ -38,14 +42,16 @@ def fields(grid: Grid) -> dict[str, LaneField]:
     return out
 
 
-def time_fit(fitter: LaneGraphFitter, f: LaneField, runs: int) -> np.ndarray:
-    fitter.fit(f.slp, f.dp, f.feasible)  # warm-up
-    out = []
+def time_fit(fitter: LaneGraphFitter, f: LaneField, runs: int) -> tuple[np.ndarray, np.ndarray]:
+    """(wall ms, CPU ms) of `runs` fits after one warm-up."""
+    fitter.fit(f.slp, f.dp, f.feasible)
+    wall, cpu = [], []
     for _ in range(runs):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fitter.fit(f.slp, f.dp, f.feasible)
-        out.append(time.perf_counter() - t0)
-    return np.array(out) * 1e3
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return np.array(wall) * 1e3, np.array(cpu) * 1e3
 
 
 def reference_style_fit(f: LaneField, cfg: LaneGraphConfig, grid: Grid) -> tuple[float, int]:
@@ -89,10 +95,8 @@ def time_lane_map(fitter: LaneGraphFitter, steps: int, update_every: int) -> tup
     lane_map = LaneMap(LaneMapConfig(), fitter)
     acc, upd = [], []
     for k in range(steps):
-        T = np.eye(4)
-        T[:2, :2] = [[0.0, 1.0], [-1.0, 0.0]]  # heading east: the sample frame's y axis is world x
-        T[0, 3] = 2.0 * k
-        inv = np.linalg.inv(T)
+        T = planar_pose(2.0 * k, 0.0, 0.0)  # the ego pose heading east, as samples carry it
+        inv = np.linalg.inv(T_world_grid(T))  # into the heading-up sample frame
         f = gt_field(
             Lanes(tuple(p @ inv[:2, :2].T + inv[:2, 3] for p in road.xy_m), road.successors), fitter.grid
         )
@@ -109,16 +113,21 @@ def time_lane_map(fitter: LaneGraphFitter, steps: int, update_every: int) -> tup
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=20, help="timed fits per field")
+    parser.add_argument("--only", choices=["four_way"], help="time only the acceptance field")
     args = parser.parse_args()
     grid, cfg = Grid(), LaneGraphConfig()
     fitter = LaneGraphFitter(cfg, grid)
     print(f"lane graph fit, {grid.size_px}^2 at {grid.resolution_m} m/px, {args.runs} runs, 1 thread")
-    for name, f in fields(grid).items():
-        ms = time_fit(fitter, f, args.runs)
+    all_fields = fields(grid)
+    if args.only:
+        print(acceptance_line(fitter, all_fields["four_way"], args.runs))
+        return
+    for name, f in all_fields.items():
+        wall, cpu = time_fit(fitter, f, args.runs)
         graph = fitter.fit(f.slp, f.dp, f.feasible)
         print(
-            f"  {name:32s} median {np.median(ms):6.1f} ms  p95 {np.percentile(ms, 95):6.1f} ms"
-            f"  ({len(graph.paths)} paths, {len(graph.edges)} edges)"
+            f"  {name:32s} wall median {np.median(wall):6.1f} ms  p95 {np.percentile(wall, 95):6.1f} ms"
+            f"  CPU median {np.median(cpu):6.1f} ms  ({len(graph.paths)} paths, {len(graph.edges)} edges)"
         )
     for every in (1, 5):
         acc, upd = time_lane_map(fitter, max(6, args.runs // 2) * every, every)
@@ -127,13 +136,25 @@ def main() -> None:
             f" {np.median(acc):.0f} ms (p95 {np.percentile(acc, 95):.0f}), update median {np.median(upd):.0f} ms"
             f" (p95 {np.percentile(upd, 95):.0f})"
         )
-    f = fields(grid)["four_way"]
+    f = all_fields["four_way"]
     ref_s, pairs = reference_style_fit(f, cfg, grid)
-    ours = np.median(time_fit(fitter, f, max(3, args.runs // 4)))
+    ours = np.median(time_fit(fitter, f, max(3, args.runs // 4))[0])
     print(
         f"reference-style loop on four_way: {ref_s * 1e3:.0f} ms for {pairs} pairs"
         f" ({ref_s * 1e3 / max(pairs, 1):.0f} ms per pair); ours {ours:.1f} ms,"
         f" {ref_s * 1e3 / ours:.0f}x faster"
+    )
+    print(acceptance_line(fitter, f, args.runs))
+
+
+def acceptance_line(fitter: LaneGraphFitter, f: LaneField, runs: int) -> str:
+    """The issue 6 benchmark: four-way fit time, median and p95, against the DESIGN.md budget."""
+    wall, cpu = time_fit(fitter, f, runs)
+    load = " ".join(f"{v:.2f}" for v in os.getloadavg())
+    return (
+        f"ACCEPTANCE four_way 256^2 fit: wall median {np.median(wall):.1f} ms, p95 {np.percentile(wall, 95):.1f} ms;"
+        f" CPU median {np.median(cpu):.1f} ms, p95 {np.percentile(cpu, 95):.1f} ms; budget <= 50 ms median"
+        f" (DESIGN.md); {runs} runs; load average {load}"
     )
 
 

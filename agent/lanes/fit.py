@@ -36,7 +36,7 @@ class LaneGraphFitter:
         costs = self._costs(slp, dp, feasible)
         slp_f = costs.slp.reshape(slp.shape)
         border = find_border_points(slp_f, dp, self.cfg, self._px, known)
-        border = _snap(border, slp_f, self._px.search_factor)
+        border = self._supported(_snap(border, slp_f, self._px.search_factor), dp)
         paths = self._best_paths(border, dp, costs)
         nodes, edges = build_topology(paths, self.cfg, lambda xys: self._score(xys, costs), self._to_pixel)
         return LaneGraph(grid=self.grid, nodes=nodes, edges=edges, paths=tuple(paths))
@@ -102,6 +102,24 @@ class LaneGraphFitter:
             self.cfg.max_nll_per_m,
         )
         return paths
+
+    def _supported(self, border: BorderPoints, dp: np.ndarray) -> BorderPoints:
+        """Ours: only border points whose DP supports a heading into (entries) or out of (exits) the frame.
+
+        A flat DP passes METHOD.md 9's direction test everywhere (half the mass, 0.5 > 0.4), so an
+        uninformed field makes every strip cell an entry and an exit; no path from a point without
+        direction support could be kept (support.py), and searching their thousands of pairs took
+        seconds per field (issue 6).
+        """
+        keep = []
+        for rc, inward in ((border.entries_rc, True), (border.exits_rc, False)):
+            step = _dp_heading(dp, rc, inward=inward)
+            seg = np.stack([rc, rc + step if inward else rc - step], axis=1)  # (K, 2, 2), driving direction
+            if not inward:
+                seg = seg[:, ::-1]
+            gap = unsupported_m(seg, dp, self.cfg.support_half_bins, self.grid.resolution_m)
+            keep.append(rc[gap == 0])
+        return BorderPoints(entries_rc=keep[0], exits_rc=keep[1])
 
     def _drop_lane_changes(self, paths: list[LanePath]) -> list[LanePath]:
         """Ours: of paths sharing one end whose other ends lie within lane_change_m, keep the lowest S-bar."""
