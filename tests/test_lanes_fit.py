@@ -12,7 +12,8 @@ from agent.lanes.fit import LaneGraphFitter
 from agent.lanes.graph import Lanes
 from agent.lanes.metrics import graph_scores
 from agent.lanes.paths import cubic
-from agent.lanes.raster import Grid, metric_to_pixel
+from agent.lanes.raster import Grid, metric_to_pixel, pixel_to_metric
+from agent.lanes.ridge import snap_to_ridge
 from agent.lanes.support import unsupported_m
 
 GRID = Grid()
@@ -188,3 +189,31 @@ def test_a_flat_dp_leaves_no_border_points_to_pair() -> None:
     np.testing.assert_array_equal(supported.entries_rc, border.entries_rc)
     np.testing.assert_array_equal(supported.exits_rc, border.exits_rc)
     assert FITTER.fit(slp, dp, road).paths == ()
+
+
+def test_a_path_beside_its_lane_moves_onto_it_and_a_crossing_lane_does_not_pull() -> None:
+    east = np.array([[-40.0, 0.1], [40.0, 0.1]])  # on cell centres (row 127), so the ridge is exact
+    north = np.array([[6.1, -40.0], [6.1, 40.0]])  # crosses it at x = 6.1 m
+    f = gt_field(one_way(east, north), GRID)
+    x = np.arange(-20.0, 20.01, 0.5)
+    beside = metric_to_pixel(np.stack([x, np.full_like(x, 0.6)], axis=1), GRID)  # 0.5 m to the left
+    kw = {"half_width_px": 3.0, "smooth_px": 10.0, "half_bins": 1}
+    (once,) = snap_to_ridge([beside], np.where(f.feasible, f.slp, 0), f.dp, iterations=1, **kw)
+    (moved,) = snap_to_ridge([beside], np.where(f.feasible, f.slp, 0), f.dp, iterations=5, **kw)
+    once, moved = pixel_to_metric(once, GRID), pixel_to_metric(moved, GRID)
+    assert np.abs(once[:, 1] - 0.1).max() == pytest.approx(0.295, abs=0.01)  # a window off the ridge sees it lopsided
+    assert np.abs(moved[:, 1] - 0.1).max() < 0.06
+    assert np.abs(moved[:, 0] - x).max() < 0.03  # vertices move across the path only
+
+
+def test_turns_through_a_junction_lie_on_their_lanes() -> None:
+    # one Bezier from border to border cannot bend twice: a turn lies up to 0.7 m off its lanes on
+    # both arms; moved onto the SLP ridge every path lies within a quarter of a lane of the GT
+    lanes = synthetic.four_way()
+    f = gt_field(lanes, GRID)
+    bezier = LaneGraphFitter(CFG.model_copy(update={"ridge_iterations": 0}), GRID).fit(*_arrays(f))
+    assert max(_deviation_from_gt(p.xy_m, lanes) for p in bezier.paths) > 0.6
+    graph = FITTER.fit(*_arrays(f))
+    assert len(graph.paths) == 12
+    assert max(_deviation_from_gt(p.xy_m, lanes) for p in graph.paths) < 0.35
+    assert graph_scores(graph.edge_polylines_m(), lanes.xy_m, f.feasible, GRID).iou > 0.97

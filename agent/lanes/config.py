@@ -45,6 +45,9 @@ class LaneGraphConfig(Section):
     u_turn_angle_deg: float = Field(150.0, gt=90, le=180)
     lane_change_m: float = Field(4.0, ge=0)  # ours: paths sharing one end, other ends this close: keep one
     edge_step_m: float = Field(0.5, gt=0)  # vertex spacing of output polylines
+    ridge_half_width_m: float = Field(0.6, ge=0)  # ours: kept paths move onto the SLP ridge within this (ridge.py)
+    ridge_smooth_m: float = Field(2.0, gt=0)  # ours: ... with their moves smoothed over this length
+    ridge_iterations: int = Field(5, ge=0)  # ours: ... in this many rounds; 0 = keep the Bezier curves
     seed: int = 0  # control points are drawn once per fitter from this seed
     chunk_mib: float = Field(64.0, gt=0)  # working-memory bound of the vectorised path search
 

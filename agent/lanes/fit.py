@@ -11,6 +11,7 @@ from agent.lanes.entries import BorderPoints, find_border_points
 from agent.lanes.graph import LaneGraph, LanePath, resample
 from agent.lanes.paths import FieldCosts, PathSearch, cubic, resample_equal_arc, score_points
 from agent.lanes.raster import Grid, bin_centres, metric_to_pixel, pixel_heading, pixel_to_metric
+from agent.lanes.ridge import snap_to_ridge
 from agent.lanes.support import unsupported_m
 from agent.lanes.topology import build_topology
 
@@ -89,11 +90,12 @@ class LaneGraphFitter:
         turn = self._u_turns(dense[:, 0], dense[:, -1], dense[:, 1] - dense[:, 0], dense[:, -1] - dense[:, -2])
         gap_m = unsupported_m(dense[:, ::2], dp, self.cfg.support_half_bins, self.grid.resolution_m)  # ~1 px
         ok = ~turn & (gap_m <= self.cfg.max_unsupported_m)
+        kept = keep[ok]
+        slp = costs.slp.reshape(self.grid.size_px, self.grid.size_px)
         paths = [
-            LanePath(int(ei[k]), int(xi[k]), resample(pixel_to_metric(rc, self.grid), self.cfg.edge_step_m),
-                     float(found.nll[k]), float(found.length_m[k]))
-            for k, rc in zip(keep[ok], dense[ok], strict=True)
-        ]  # fmt: skip
+            LanePath(int(ei[k]), int(xi[k]), xy, float(found.nll[k]), float(found.length_m[k]))
+            for k, xy in zip(kept, self._polylines(dense[ok], slp, dp), strict=True)
+        ]
         paths = self._drop_lane_changes(paths)
         log.debug(
             "%d pairs, %d kept after S-bar <= %.2f, u-turns, direction support and lane changes",
@@ -102,6 +104,19 @@ class LaneGraphFitter:
             self.cfg.max_nll_per_m,
         )
         return paths
+
+    def _polylines(self, dense_rc: np.ndarray, slp: np.ndarray, dp: np.ndarray) -> list[np.ndarray]:
+        """(K_i, 2) sample-frame metres every edge_step_m of the kept curves (K, T, 2) px, moved onto
+        their lanes (ours, ridge.py)."""
+        cfg, res = self.cfg, self.grid.resolution_m
+        xy = [resample(pixel_to_metric(rc, self.grid), cfg.edge_step_m) for rc in dense_rc]
+        if cfg.ridge_iterations == 0:
+            return xy
+        rc = snap_to_ridge(
+            [self._to_pixel(p) for p in xy], slp, dp, half_width_px=cfg.ridge_half_width_m / res,
+            smooth_px=cfg.ridge_smooth_m / res, iterations=cfg.ridge_iterations, half_bins=cfg.support_half_bins,
+        )  # fmt: skip
+        return [resample(pixel_to_metric(p, self.grid), cfg.edge_step_m) for p in rc]
 
     def _supported(self, border: BorderPoints, dp: np.ndarray) -> BorderPoints:
         """Ours: only border points whose DP supports a heading into (entries) or out of (exits) the frame.
