@@ -4,9 +4,12 @@ The rule reads only the GT lane geometry inside the evaluation frame:
 - A *crossing* is a GT lane piece's end on the frame border (within `BORDER_M`), with its inward
   heading: the lane's heading where it enters, reversed where it leaves.
 - *Arms* are runs of crossings in order along the border perimeter: a new arm starts where the
-  next crossing lies more than `ARM_GAP_M` to the side of the last one (across their mean inward
-  heading, so oblique roads are not split) or its inward heading differs by more than
-  `ARM_ANGLE_DEG`; the perimeter is cyclic, so the run that wraps past the start is one arm.
+  next crossing lies more than `ARM_GAP_M` further along the border (a road's lanes are 3.2 m
+  apart, about 6 m along the border where they leave it at 60 deg; sim roads may miss a lane
+  between the directions) or, on another side of the frame, its inward heading differs by more
+  than `ARM_ANGLE_DEG` (two roads at a corner). Junction lanes that cross the border at odd
+  angles where a junction lies on it stay in their road's arm. The perimeter is cyclic, so the
+  run that wraps past its start is one arm.
 - 2 arms: `curve` when the two inward headings are more than `CURVE_DEG` from opposite, else
   `straight`; 3 arms: `t_junction`; 4 arms: `four_way`; anything else (no lane, a dead end,
   five or more arms) is `other`.
@@ -25,8 +28,8 @@ import shapely
 log = logging.getLogger(__name__)
 
 BORDER_M = 0.5  # a piece end this close to the frame border crosses it
-ARM_GAP_M = 6.0  # two lane widths: crossings further apart along the border belong to different arms
-ARM_ANGLE_DEG = 30.0  # inward headings of one arm's lanes agree within this
+ARM_GAP_M = 8.0  # crossings further apart along the border belong to different arms
+ARM_ANGLE_DEG = 45.0  # around a corner, one arm's inward headings agree within this
 CURVE_DEG = 20.0  # heading change through a two-arm crop that makes it a curve
 KINDS = ("straight", "curve", "t_junction", "four_way", "other")
 
@@ -43,7 +46,6 @@ class Scene:
 @dataclass(frozen=True, slots=True)
 class _Crossing:
     s_m: float  # position along the perimeter, counter-clockwise from the bottom-left corner
-    xy_m: np.ndarray  # (2,) float64 sample frame
     inward_rad: float  # heading pointing into the frame
     entering: bool
 
@@ -52,7 +54,7 @@ def classify(gt_xy_m: Sequence[np.ndarray], extent_m: float) -> Scene:
     """The scene type of GT centrelines (K, 2) sample-frame metres, in driving direction, in a frame of `extent_m`."""
     h = extent_m / 2
     crossings = sorted(_crossings(gt_xy_m, h), key=lambda c: c.s_m)
-    arms = _arms(crossings)
+    arms = _arms(crossings, 4 * extent_m)
     multi = any(
         sum(c.entering for c in arm) >= 2 or sum(not c.entering for c in arm) >= 2 for arm in arms
     )
@@ -75,7 +77,7 @@ def _crossings(gt_xy_m: Sequence[np.ndarray], h: float) -> list[_Crossing]:
                 continue
             for end, step, entering in ((xy[0], xy[1] - xy[0], True), (xy[-1], xy[-2] - xy[-1], False)):
                 if h - np.abs(end).max() <= BORDER_M:  # on the border: the inward step points into the frame
-                    out.append(_Crossing(_perimeter_m(end, h), end, float(np.arctan2(step[1], step[0])), entering))
+                    out.append(_Crossing(_perimeter_m(end, h), float(np.arctan2(step[1], step[0])), entering))
     return out
 
 
@@ -87,21 +89,20 @@ def _perimeter_m(xy: np.ndarray, h: float) -> float:
     return side * 2 * h + float(along)
 
 
-def _apart(a: _Crossing, b: _Crossing) -> bool:
-    """Crossings of different arms: headings apart, or side by side further than a road's lanes."""
-    if _angle_between(a.inward_rad, b.inward_rad) > np.radians(ARM_ANGLE_DEG):
+def _apart(a: _Crossing, b: _Crossing, perimeter_m: float) -> bool:
+    """Consecutive crossings of different arms (module docstring)."""
+    if (b.s_m - a.s_m) % perimeter_m > ARM_GAP_M:
         return True
-    mean = _mean_heading([a.inward_rad, b.inward_rad])
-    d = b.xy_m - a.xy_m
-    return bool(abs(d[1] * np.cos(mean) - d[0] * np.sin(mean)) > ARM_GAP_M)
+    other_side = int(a.s_m // (perimeter_m / 4)) != int(b.s_m // (perimeter_m / 4))
+    return other_side and _angle_between(a.inward_rad, b.inward_rad) > np.radians(ARM_ANGLE_DEG)
 
 
-def _arms(crossings: list[_Crossing]) -> list[list[_Crossing]]:
+def _arms(crossings: list[_Crossing], perimeter_m: float) -> list[list[_Crossing]]:
     """Runs of crossings that belong together (module docstring), on the cyclic perimeter."""
     if not crossings:
         return []
     n = len(crossings)
-    breaks = [k for k in range(n) if n == 1 or _apart(crossings[k], crossings[(k + 1) % n])]
+    breaks = [k for k in range(n) if n == 1 or _apart(crossings[k], crossings[(k + 1) % n], perimeter_m)]
     if not breaks:  # one arm all the way round
         return [crossings]
     start = breaks[-1] + 1  # the run that wraps past the perimeter's start is one arm
