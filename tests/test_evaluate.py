@@ -94,7 +94,8 @@ def test_evaluate_writes_a_report_and_a_panel(run_dir) -> None:
     m = report["map"]
     assert m["run_lane_map"]["geo_precision"] == pytest.approx(1.0)  # its lane is a GT lane
     assert m["run_lane_map"]["geo_recall"] == pytest.approx(0.5, abs=0.01)  # one of two
-    assert m["offline_gt_field"]["geo_f1"] > 0.8
+    assert m["offline_gt_field"]["geo_f1"] > 0.8 and m["offline_gt_field"]["apls"] > 0.8
+    assert m["run_lane_map"]["apls_pred_to_gt"] == pytest.approx(1.0)  # its one lane's paths are all in the GT
     panel = cv2.imread(str(run_dir / "evaluation.png"))
     assert panel.shape == (2 * 256 + 2, 4 * 256 + 3 * 2, 3)  # 2 samples x (input, SLP, DP, graph)
 

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from agent.lanes.apls import apls
 from agent.lanes.graph import Lanes
 from agent.lanes.map_metrics import map_scores
 from agent.lanes.metrics import directional_accuracy, graph_scores, nll_dp, nll_slp, raster_scores
@@ -44,9 +45,17 @@ def test_rasters_must_be_two_dimensional() -> None:
 
 
 def test_graph_scores_of_a_perfect_axis_aligned_prediction() -> None:
-    lane = [np.array([[-30.0, 0.1], [30.0, 0.1]])]
+    lane = [np.array([[-30.0, 0.1], [30.0, 0.1]])]  # on cell centres (row 127)
     s = graph_scores(lane, lane, np.ones((256, 256), bool), GRID)
-    assert s.iou > 0.95 and s.f1 > 0.97
+    assert (s.iou, s.f1, s.f1_paper) == (1.0, 1.0, 1.0)  # opencv's 7 px line covers 9 rows, as G does
+
+
+def test_the_protocol_caps_a_perfect_diagonal_prediction() -> None:
+    # G's 3x3 dilations grow a diagonal line by sqrt(2) more than P's round 7 px pen (METHOD.md 10):
+    # the GT drawn as the prediction scores IoU 0.76 at 45 deg; no fit can beat the protocol there
+    lane = [np.array([[-20.1, -20.1], [20.1, 20.1]])]
+    s = graph_scores(lane, lane, np.ones((256, 256), bool), GRID)
+    assert s.iou == pytest.approx(0.7616, abs=1e-4) and s.f1 == pytest.approx(0.8647, abs=1e-4)
 
 
 def test_nll_slp_by_hand() -> None:
@@ -118,3 +127,17 @@ def test_topo_sees_a_missing_connection() -> None:
     s = map_scores(broken, gt)
     assert s.geo_f1 == 1.0
     assert s.topo_recall < 0.9 and s.topo_precision == pytest.approx(1.0)
+
+
+def test_apls_by_hand() -> None:
+    # 0.4 m points, control points every 4 m: lane 0 has 11 (x = 0, 4, .., 40), lane 1 has 10
+    # (x = 43.6, .., 79.6); every one of the 21 * 20 / 2 = 210 forward pairs is within 80 m
+    gt = _lanes([[0, 0], [40, 0]], [[40, 0], [80, 0]], successors=((1,), ()))
+    same = apls(gt, gt)
+    assert (same.apls, same.gt_pairs, same.pred_pairs) == (1.0, 210, 210)
+    broken = apls(_lanes([[0, 0], [40, 0]], [[40, 0], [80, 0]]), gt)  # no link: 11 * 10 pairs lost
+    assert broken.gt_to_pred == pytest.approx(1 - 110 / 210) and broken.pred_to_gt == 1.0
+    assert broken.apls == pytest.approx(2 * (100 / 210) / (100 / 210 + 1))
+    assert apls(_lanes([[80, 0], [0, 0]]), gt).apls == 0.0  # the wrong way: no heading matches
+    empty = apls(_lanes(), gt)
+    assert empty.apls == 0.0 and empty.pred_pairs == 0

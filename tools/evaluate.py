@@ -9,7 +9,7 @@ directional accuracy, IoU, F1 and paper-protocol F1 of the graph fitted to
 the model and the uninformed field with the sample's feasible set F = {r >= 0.5} (METHOD.md 9, no world model),
 and the protocol's own ceiling (the GT lanes drawn as the prediction). The same per scene type of the
 sample's GT lanes (agent/lanes/scenes.py: straight, curve, t_junction, four_way, other; multi_lane on top).
-Map level (agent/lanes/map_metrics.py, GEO/TOPO): the run's lane_map.geojson, and lane maps
+Map level (agent/lanes/map_metrics.py GEO/TOPO, agent/lanes/apls.py APLS): the run's lane_map.geojson, and lane maps
 fused here from the evaluated samples' fields, against gt/lanes.geojson inside the area the
 evaluated samples' frames cover.
 
@@ -36,6 +36,7 @@ import numpy as np  # noqa: E402
 import shapely  # noqa: E402
 import torch  # noqa: E402
 
+from agent.lanes.apls import apls  # noqa: E402
 from agent.lanes.baselines import LaneField, gt_field  # noqa: E402
 from agent.lanes.config import LaneGraphConfig, LaneMapConfig  # noqa: E402
 from agent.lanes.evaluation import SampleEvaluator, sample_truth, summarise, summarise_by  # noqa: E402
@@ -203,14 +204,21 @@ def map_section(run_dir: Path, evaluation: RunEvaluation, area: shapely.Geometry
     run_map = run_dir / "lane_map.geojson"
     if run_map.exists():
         pred = lanes_within(geojson_to_lanes(run_map.read_text()), area)
-        out["run_lane_map"] = asdict(map_scores(pred, gt)) | {"lanes": len(pred.xy_m)}
+        out["run_lane_map"] = map_entry(pred, gt)
     else:
         out["run_lane_map"] = {"missing": str(run_map)}
     for source, lane_map in evaluation.maps.items():
         lane_map.update()
         pred = lanes_within(lane_map.as_lanes(), area)
-        out[f"offline_{source}"] = asdict(map_scores(pred, gt)) | {"lanes": len(pred.xy_m)}
+        out[f"offline_{source}"] = map_entry(pred, gt)
     return out
+
+
+def map_entry(pred: Lanes, gt: Lanes) -> dict:
+    """GEO/TOPO (map_metrics.py) and APLS (apls.py) of one lane map, and its lane count."""
+    a = apls(pred, gt)
+    return asdict(map_scores(pred, gt)) | {"apls": a.apls, "apls_gt_to_pred": a.gt_to_pred,
+                                           "apls_pred_to_gt": a.pred_to_gt, "lanes": len(pred.xy_m)}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -287,10 +295,11 @@ def print_scene_table(by_scene: dict) -> None:
 
 
 def print_map(section: dict) -> None:
-    """GEO / TOPO F1 of each lane map against the GT lanes in the evaluated area."""
+    """GEO / TOPO F1 and APLS of each lane map against the GT lanes in the evaluated area."""
     for name, m in section.items():
         if isinstance(m, dict) and "geo_f1" in m:
-            print(f"  map {name:18s} GEO F1 {_num(m['geo_f1'])}  TOPO F1 {_num(m['topo_f1'])}  ({m['lanes']} lanes)")
+            print(f"  map {name:18s} GEO F1 {_num(m['geo_f1'])}  TOPO F1 {_num(m['topo_f1'])}  APLS {_num(m['apls'])}"
+                  f"  ({m['lanes']} lanes)")
 
 
 def _num(v: float | None) -> str:

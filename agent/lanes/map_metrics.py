@@ -8,7 +8,7 @@ points reachable within 400 px of travel from the seed in each graph, matches th
 same way, and TOPO P/R = GEO P/R x the mean per-seed P/R. We use the same numbers on our 0.2 m/px
 evaluation grid (0.4 m interpolation, 1.6 m radius, 80 m reach) and two changes for directed lanes:
 a match also needs headings within 45 deg, and reachability follows the driving direction
-(lane successors), where ULG propagates undirected. APLS is not implemented.
+(lane successors), where ULG propagates undirected. APLS lives in apls.py.
 """
 
 from __future__ import annotations
