@@ -8,6 +8,7 @@ import shapely
 
 from agent.gt_lanes import GroundTruthLanes
 from agent.lanes import synthetic
+from agent.lanes.apls import apls
 from agent.lanes.baselines import gt_field
 from agent.lanes.config import LaneGraphConfig, LaneMapConfig
 from agent.lanes.fit import LaneGraphFitter
@@ -168,8 +169,11 @@ def test_a_drive_of_heading_up_crops_fuses_onto_the_world_lanes() -> None:
     lane_map.update()
     h = GRID.extent_m / 2 - 2.0  # the fused windows end inside each frame's border strip
     area = shapely.union_all([frame(T, h) for T in poses])
-    scores = map_scores(lanes_within(lane_map.as_lanes(), area), lanes_within(world, area))
+    pred, truth = lanes_within(lane_map.as_lanes(), area), lanes_within(world, area)
+    scores = map_scores(pred, truth)
     assert scores.geo_precision > 0.9 and scores.geo_recall > 0.9
+    # edges meeting at a junction's split and merge nodes are linked whatever their end headings
+    assert scores.topo_f1 > 0.85 and apls(pred, truth).apls > 0.85
 
 
 def frame(T_world_sample: np.ndarray, half_m: float) -> shapely.Polygon:

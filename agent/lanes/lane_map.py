@@ -180,7 +180,7 @@ class LaneMap:
         return out
 
     def _link(self) -> None:
-        """Successors: lanes whose start lies within join_distance_m of a lane's end, heading alike."""
+        """Successors: lanes starting at a lane's end node, or within join_distance_m of its end heading alike."""
         lanes = self.lanes()
         if not lanes:
             return
@@ -190,9 +190,13 @@ class LaneMap:
         for lane in lanes:
             out_dir = lane.xy_m[-1] - lane.xy_m[-2]
             near = tree.query_ball_point(lane.xy_m[-1], self.cfg.join_distance_m)
+            # edges of one fitted graph meeting at a node share its exact point: successors whatever the
+            # headings of their last and first few centimetres; pieces from different windows must agree
             ahead = [
-                k for k in near if _angle(out_dir, lanes[k].xy_m[1] - lanes[k].xy_m[0]) < _MAX_JOIN_TURN_RAD
-            ]
+                k for k in near
+                if np.array_equal(starts[k], lane.xy_m[-1])
+                or _angle(out_dir, lanes[k].xy_m[1] - lanes[k].xy_m[0]) < _MAX_JOIN_TURN_RAD
+            ]  # fmt: skip
             succ[lane.id] = tuple(sorted(lanes[k].id for k in ahead if lanes[k].id != lane.id))
         for key, ls in self._lanes.items():
             self._lanes[key] = [replace(lane, successors=succ[lane.id]) for lane in ls]
