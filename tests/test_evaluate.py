@@ -38,8 +38,11 @@ def pose_east(x: float) -> np.ndarray:
     return planar_pose(x, -1.6, 0.0)
 
 
-def make_sample(seq: int, T: np.ndarray) -> Sample:
-    """A fully observed heading-up sample: road where the GT lanes run (3.2 m wide), colour grey there."""
+def make_sample(seq: int, T: np.ndarray, T_stored: np.ndarray | None = None) -> Sample:
+    """A fully observed heading-up sample: road where the GT lanes run (3.2 m wide), colour grey there.
+
+    `T_stored`: the pose the sample claims, where it differs from the one its crop was cut at.
+    """
     inv = np.linalg.inv(T_world_grid(T))
     local = Lanes(tuple(p @ inv[:2, :2].T + inv[:2, 3] for p in WORLD.xy_m), WORLD.successors)
     half = GRID.extent_m / 2
@@ -52,7 +55,7 @@ def make_sample(seq: int, T: np.ndarray) -> Sample:
     count = np.full((GRID.size_px, GRID.size_px), 4, np.uint8)
     return Sample(
         robot_id="sim", seq=seq, stamp_ns=seq * 10**9, region="r0", resolution_m=GRID.resolution_m,
-        T_world_sample=T, present=to_unit_u8(bev), full=to_unit_u8(bev),
+        T_world_sample=T if T_stored is None else T_stored, present=to_unit_u8(bev), full=to_unit_u8(bev),
         present_count=count, full_count=count,
         static_vehicles=np.zeros((GRID.size_px, GRID.size_px), np.uint8), trajectories=(),
         gt_lanes=tuple(LanePolyline(f"l{i}", p.astype(np.float32)) for i, p in enumerate(inside.xy_m)),
@@ -64,6 +67,8 @@ def run_dir(tmp_path_factory):
     run = tmp_path_factory.mktemp("run")
     writer = ReplayWriter(run / "replay", ReplayConfig(initial_map_mib=64))
     writer.append([Encoded.of(make_sample(i, pose_east(x))) for i, x in enumerate(EGO_X_M)])
+    # another run's sample in the same store: its GT lanes are not where this run's world has them
+    writer.append([Encoded.of(make_sample(len(EGO_X_M), pose_east(40.0), planar_pose(40.0, 18.4, 0.0)))])
     writer.close()
     world = [MapLane(i, p, WORLD.successors[i], 0.0, "") for i, p in enumerate(WORLD.xy_m)]
     (run / "gt").mkdir()
@@ -78,7 +83,8 @@ def test_evaluate_writes_a_report_and_a_panel(run_dir) -> None:
     assert evaluate.main([str(run_dir), "--weights", str(run_dir / "weights"), "--panels", "2"]) == 0
     report = json.loads((run_dir / "evaluation.json").read_text())
     assert report["weights"]["version"] == 1
-    assert report["samples"] == {"stored": 5, "evaluated": 4, "without_gt": 0}  # 8 m is < 10 m from 6 m
+    # 8 m is < 10 m from 6 m; the foreign sample is skipped
+    assert report["samples"] == {"stored": 6, "evaluated": 4, "without_gt": 0, "misplaced": 1}
     fields = report["fields"]
     assert set(fields) == {"model", "gt_field", "uninformed"}
     assert fields["gt_field"]["iou"]["mean"] >= 0.8 and fields["gt_field"]["f1"]["mean"] >= 0.85

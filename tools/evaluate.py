@@ -39,7 +39,13 @@ import torch  # noqa: E402
 from agent.lanes.apls import apls  # noqa: E402
 from agent.lanes.baselines import LaneField, gt_field  # noqa: E402
 from agent.lanes.config import LaneGraphConfig, LaneMapConfig  # noqa: E402
-from agent.lanes.evaluation import SampleEvaluator, sample_truth, summarise, summarise_by  # noqa: E402
+from agent.lanes.evaluation import (  # noqa: E402
+    SampleEvaluator,
+    WorldTruth,
+    sample_truth,
+    summarise,
+    summarise_by,
+)
 from agent.lanes.fit import LaneGraphFitter  # noqa: E402
 from agent.lanes.geojson import geojson_to_lanes  # noqa: E402
 from agent.lanes.graph import Lanes  # noqa: E402
@@ -61,6 +67,7 @@ from replay.store import ReplayReader  # noqa: E402
 
 log = logging.getLogger("evaluate")
 
+MISPLACED_M = 0.5  # median distance of a sample's GT lanes from the run's world GT beyond which it is skipped
 _VERSION_FILE = re.compile(r"^v(\d{6})\.(json|safetensors)$")
 
 
@@ -127,7 +134,9 @@ def clean(value):
 class RunEvaluation:
     """Scores the sources of every evaluated sample and fuses their fields into offline lane maps."""
 
-    def __init__(self, model: DslpNet | None, panels: int, worst: bool = False) -> None:
+    def __init__(
+        self, model: DslpNet | None, panels: int, worst: bool = False, world: WorldTruth | None = None
+    ) -> None:
         labels = LabelConfig()  # METHOD.md 10: always the 256 px, 0.2 m/px grid
         self.maker = LabelMaker(labels, AugmentConfig(), train=False)
         self.grid = self.maker.grid
@@ -141,8 +150,10 @@ class RunEvaluation:
         self.rows: list[tuple[float, np.ndarray]] = []  # (IoU of the first source, panel row)
         self.groups: list[list[str]] = []  # per sample: its scene type, "multi_lane", "all"
         self.ceiling: list[float] = []  # per sample: IoU of the GT lanes drawn as the prediction
-        self._panels, self._worst = panels, worst
+        self._panels, self._worst, self._world = panels, worst, world
         self.without_gt = 0
+        self.misplaced = 0  # GT lanes not where gt/lanes.geojson has them: another run's samples in the store
+        self.poses: list[np.ndarray] = []  # (4, 4) ego poses of the evaluated samples
 
     def add(self, sample: Sample) -> None:
         """Score one sample under every source (samples without GT lanes are counted and skipped)."""
@@ -150,6 +161,10 @@ class RunEvaluation:
         if not gt:
             self.without_gt += 1
             return
+        if self._world is not None and self._world.misplacement_m(gt, sample.T_world_sample) > MISPLACED_M:
+            self.misplaced += 1
+            return
+        self.poses.append(sample.T_world_sample)
         ex = self.maker.make(sample, np.random.default_rng(0))
         feasible = ex.bev[0] >= 0.5  # F: observed road or unobserved (METHOD.md 9, no world model)
         truth = sample_truth(gt, ex.drivable, self.grid)
@@ -243,12 +258,14 @@ def main(argv: list[str] | None = None) -> int:
         model, manifest = load_weights(args.weights) if args.weights else (None, None)
         reader = ReplayReader(replay)
         samples = spaced_samples(reader, args.spacing_m, args.limit, args.held_out)
-        evaluation = RunEvaluation(model, args.panels, args.worst)
+        gt_path = args.run_dir / "gt" / "lanes.geojson"
+        world = WorldTruth(geojson_to_lanes(gt_path.read_text()).xy_m) if gt_path.exists() else None
+        evaluation = RunEvaluation(model, args.panels, args.worst, world)
         for sample in samples:
             evaluation.add(sample)
         if not evaluation.per_sample:
             raise DslpError(f"none of the {len(samples)} samples of {replay} carries GT lanes (simulation only)")
-        area = shapely.union_all([frame_polygon(s.T_world_sample, evaluation.grid.extent_m) for s in samples])
+        area = shapely.union_all([frame_polygon(T, evaluation.grid.extent_m) for T in evaluation.poses])
         report = {
             "run_dir": str(args.run_dir),
             "replay": str(replay),
@@ -258,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
             "spacing_m": args.spacing_m,
             "held_out_share": args.held_out,
             "samples": {"stored": len(reader), "evaluated": len(evaluation.per_sample),
-                        "without_gt": evaluation.without_gt},
+                        "without_gt": evaluation.without_gt, "misplaced": evaluation.misplaced},
             "fields": {s: summarise(v) for s, v in evaluation.scores.items()},
             "by_scene": evaluation.by_scene(),
             "map": map_section(args.run_dir, evaluation, area),
@@ -274,7 +291,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     means = {s: {k: v["mean"] for k, v in m.items() if k in ("iou", "f1", "nll_slp", "nll_dp")}
              for s, m in report["fields"].items()}  # fmt: skip
-    print(f"evaluated {len(evaluation.per_sample)} samples -> {out_dir / 'evaluation.json'}")
+    print(f"evaluated {len(evaluation.per_sample)} samples -> {out_dir / 'evaluation.json'}"
+          f" ({evaluation.misplaced} skipped: their GT lanes are not this run's)")
     for source, m in means.items():
         print(f"  {source:10s} " + "  ".join(f"{k} {v:.3f}" if v is not None else f"{k} -" for k, v in m.items()))
     print_scene_table(report["by_scene"])

@@ -16,12 +16,13 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
+import shapely
 
 from agent.lanes.baselines import LaneField
 from agent.lanes.fit import LaneGraphFitter
 from agent.lanes.graph import LaneGraph
 from agent.lanes.metrics import densify, directional_accuracy, graph_scores, gt_raster, nll_dp, nll_slp
-from agent.lanes.raster import Grid, direction_target
+from agent.lanes.raster import Grid, T_world_grid, direction_target
 
 log = logging.getLogger(__name__)
 
@@ -111,3 +112,24 @@ def summarise_by(scores: Sequence[SampleScores], groups: Sequence[Sequence[str]]
     """`summarise` per group; sample i belongs to every group named in groups[i] (e.g. its scene type)."""
     names = sorted({g for gs in groups for g in gs})
     return {name: summarise([s for s, gs in zip(scores, groups, strict=True) if name in gs]) for name in names}
+
+
+class WorldTruth:
+    """The run's world-frame GT lanes (gt/lanes.geojson), to check where a sample's GT lanes land."""
+
+    def __init__(self, world_xy_m: Sequence[np.ndarray]) -> None:
+        self._tree = shapely.STRtree([shapely.LineString(p) for p in world_xy_m if len(p) >= 2])
+
+    def misplacement_m(self, gt_xy_m: Sequence[np.ndarray], T_world_sample: np.ndarray) -> float:
+        """Median distance (m) from a sample's GT lane vertices, placed by its ego pose, to the world GT lanes.
+
+        About 0 for the run's own samples; metres for samples of another run that shared the store
+        (or a frame bug like issue 6's); NaN without GT vertices.
+        """
+        pts = [np.asarray(p, np.float64) for p in gt_xy_m if len(p)]
+        if not pts:
+            return float("nan")
+        T = T_world_grid(T_world_sample)
+        world = np.concatenate(pts) @ T[:2, :2].T + T[:2, 3]
+        _, dist = self._tree.query_nearest(shapely.points(world), return_distance=True, all_matches=False)
+        return float(np.median(dist))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import logging
 
 import numpy as np
@@ -16,6 +17,8 @@ from agent.lanes.support import unsupported_m
 from agent.lanes.topology import build_topology
 
 log = logging.getLogger(__name__)
+
+_SUPPORT_TOL = 1e-5  # float32 sums of a uniform pmf land on either side of (2k + 1) / M (support.py)
 
 
 class LaneGraphFitter:
@@ -119,22 +122,32 @@ class LaneGraphFitter:
         return [resample(pixel_to_metric(p, self.grid), cfg.edge_step_m) for p in rc]
 
     def _supported(self, border: BorderPoints, dp: np.ndarray) -> BorderPoints:
-        """Ours: only border points whose DP supports a heading into (entries) or out of (exits) the frame.
+        """Ours: only border points whose DP supports some heading into (entries) or out of (exits) the frame.
 
         A flat DP passes METHOD.md 9's direction test everywhere (half the mass, 0.5 > 0.4), so an
         uninformed field makes every strip cell an entry and an exit; no path from a point without
-        direction support could be kept (support.py), and searching their thousands of pairs took
+        direction support could be kept (support.py: more mass within +-k bins of a heading than a
+        uniform pmf, at the cell or a neighbour), and searching their thousands of pairs took
         seconds per field (issue 6).
         """
-        keep = []
-        for rc, inward in ((border.entries_rc, True), (border.exits_rc, False)):
-            step = _dp_heading(dp, rc, inward=inward)
-            seg = np.stack([rc, rc + step if inward else rc - step], axis=1)  # (K, 2, 2), driving direction
-            if not inward:
-                seg = seg[:, ::-1]
-            gap = unsupported_m(seg, dp, self.cfg.support_half_bins, self.grid.resolution_m)
-            keep.append(rc[gap == 0])
-        return BorderPoints(entries_rc=keep[0], exits_rc=keep[1])
+        return BorderPoints(
+            entries_rc=border.entries_rc[self._supports(border.entries_rc, dp, inward=True)],
+            exits_rc=border.exits_rc[self._supports(border.exits_rc, dp, inward=False)],
+        )
+
+    def _supports(self, rc: np.ndarray, dp: np.ndarray, *, inward: bool) -> np.ndarray:
+        """(K,) bool: the DP at cells rc (K, 2) or a neighbour supports a heading into (out of) the frame."""
+        bins, n = dp.shape[0], dp.shape[1]
+        k = self.cfg.support_half_bins
+        cells = np.clip(np.rint(rc).astype(int), 0, n - 1)
+        to_centre = pixel_heading((n - 1) / 2 - rc)  # (K,)
+        half = (np.cos(bin_centres(bins)[:, None] - to_centre[None, :]) > 0) == inward  # (M, K)
+        ok = np.zeros(len(rc), dtype=bool)
+        for dr, dc in itertools.product((-1, 0, 1), repeat=2):
+            w = dp[:, np.clip(cells[:, 0] + dr, 0, n - 1), np.clip(cells[:, 1] + dc, 0, n - 1)]  # (M, K)
+            window = sum(np.roll(w, s, axis=0) for s in range(-k, k + 1))  # mass within +-k bins of each bin
+            ok |= (np.where(half, window, 0.0) > (2 * k + 1) / bins + _SUPPORT_TOL).any(axis=0)
+        return ok
 
     def _drop_lane_changes(self, paths: list[LanePath]) -> list[LanePath]:
         """Ours: of paths sharing one end whose other ends lie within lane_change_m, keep the lowest S-bar."""
