@@ -17,8 +17,9 @@ from agent.lanes.graph import Lanes
 from agent.lanes.lane_map import MapLane
 from agent.lanes.map_metrics import crop_lanes, lanes_within
 from agent.lanes.metrics import densify
-from agent.lanes.raster import Grid, draw_polylines
+from agent.lanes.raster import Grid, T_world_grid, draw_polylines
 from agent.model import DslpNet, ModelArgs
+from agent.poses import planar_pose
 from learner.weights import WeightsDir
 from replay.config import ReplayConfig
 from replay.schema import LanePolyline, Sample, to_unit_u8
@@ -33,16 +34,16 @@ EGO_X_M = (-30.0, -18.0, -6.0, 6.0, 8.0)  # driving east; the last is within 10 
 
 
 def pose_east(x: float) -> np.ndarray:
-    """T_world_sample of an ego heading east at (x, -1.6) (the eastbound lane): sample y is world x."""
-    T = np.eye(4)
-    T[:2, :2] = [[0.0, 1.0], [-1.0, 0.0]]
-    T[:2, 3] = [x, -1.6]
-    return T
+    """T_world_sample (the ego pose, as samples carry it) of an ego heading east at (x, -1.6), the eastbound lane."""
+    return planar_pose(x, -1.6, 0.0)
 
 
-def make_sample(seq: int, T: np.ndarray) -> Sample:
-    """A fully observed sample: road where the GT lanes run (3.2 m wide), colour grey there."""
-    inv = np.linalg.inv(T)
+def make_sample(seq: int, T: np.ndarray, T_stored: np.ndarray | None = None) -> Sample:
+    """A fully observed heading-up sample: road where the GT lanes run (3.2 m wide), colour grey there.
+
+    `T_stored`: the pose the sample claims, where it differs from the one its crop was cut at.
+    """
+    inv = np.linalg.inv(T_world_grid(T))
     local = Lanes(tuple(p @ inv[:2, :2].T + inv[:2, 3] for p in WORLD.xy_m), WORLD.successors)
     half = GRID.extent_m / 2
     inside = crop_lanes(local, np.array([-half, -half]), np.array([half, half]))
@@ -54,7 +55,7 @@ def make_sample(seq: int, T: np.ndarray) -> Sample:
     count = np.full((GRID.size_px, GRID.size_px), 4, np.uint8)
     return Sample(
         robot_id="sim", seq=seq, stamp_ns=seq * 10**9, region="r0", resolution_m=GRID.resolution_m,
-        T_world_sample=T, present=to_unit_u8(bev), full=to_unit_u8(bev),
+        T_world_sample=T if T_stored is None else T_stored, present=to_unit_u8(bev), full=to_unit_u8(bev),
         present_count=count, full_count=count,
         static_vehicles=np.zeros((GRID.size_px, GRID.size_px), np.uint8), trajectories=(),
         gt_lanes=tuple(LanePolyline(f"l{i}", p.astype(np.float32)) for i, p in enumerate(inside.xy_m)),
@@ -66,6 +67,8 @@ def run_dir(tmp_path_factory):
     run = tmp_path_factory.mktemp("run")
     writer = ReplayWriter(run / "replay", ReplayConfig(initial_map_mib=64))
     writer.append([Encoded.of(make_sample(i, pose_east(x))) for i, x in enumerate(EGO_X_M)])
+    # another run's sample in the same store: its GT lanes are not where this run's world has them
+    writer.append([Encoded.of(make_sample(len(EGO_X_M), pose_east(40.0), planar_pose(40.0, 18.4, 0.0)))])
     writer.close()
     world = [MapLane(i, p, WORLD.successors[i], 0.0, "") for i, p in enumerate(WORLD.xy_m)]
     (run / "gt").mkdir()
@@ -80,7 +83,8 @@ def test_evaluate_writes_a_report_and_a_panel(run_dir) -> None:
     assert evaluate.main([str(run_dir), "--weights", str(run_dir / "weights"), "--panels", "2"]) == 0
     report = json.loads((run_dir / "evaluation.json").read_text())
     assert report["weights"]["version"] == 1
-    assert report["samples"] == {"stored": 5, "evaluated": 4, "without_gt": 0}  # 8 m is < 10 m from 6 m
+    # 8 m is < 10 m from 6 m; the foreign sample is skipped
+    assert report["samples"] == {"stored": 6, "evaluated": 4, "without_gt": 0, "misplaced": 1}
     fields = report["fields"]
     assert set(fields) == {"model", "gt_field", "uninformed"}
     assert fields["gt_field"]["iou"]["mean"] >= 0.8 and fields["gt_field"]["f1"]["mean"] >= 0.85
@@ -88,10 +92,16 @@ def test_evaluate_writes_a_report_and_a_panel(run_dir) -> None:
     for source in fields.values():
         assert source["nll_slp"]["samples"] == 4 and np.isfinite(source["nll_slp"]["mean"])
     assert len(report["per_sample"]) == 4 and set(report["per_sample"][0]["sources"]) == set(fields)
+    assert report["per_sample"][0]["scene"] == {"kind": "straight", "arms": 2, "multi_lane": False}
+    by_scene = report["by_scene"]  # every sample sees the same straight two-way road
+    assert set(by_scene["ceiling_iou"]) == {"straight", "all"} and by_scene["ceiling_iou"]["straight"] == 1.0
+    straight = by_scene["sources"]["gt_field"]["straight"]
+    assert straight["iou"]["samples"] == 4 and straight["iou"]["mean"] == fields["gt_field"]["iou"]["mean"]
     m = report["map"]
     assert m["run_lane_map"]["geo_precision"] == pytest.approx(1.0)  # its lane is a GT lane
     assert m["run_lane_map"]["geo_recall"] == pytest.approx(0.5, abs=0.01)  # one of two
-    assert m["offline_gt_field"]["geo_f1"] > 0.8
+    assert m["offline_gt_field"]["geo_f1"] > 0.8 and m["offline_gt_field"]["apls"] > 0.8
+    assert m["run_lane_map"]["apls_pred_to_gt"] == pytest.approx(1.0)  # its one lane's paths are all in the GT
     panel = cv2.imread(str(run_dir / "evaluation.png"))
     assert panel.shape == (2 * 256 + 2, 4 * 256 + 3 * 2, 3)  # 2 samples x (input, SLP, DP, graph)
 

@@ -6,13 +6,16 @@ directional accuracy, IoU, F1 and paper-protocol F1 of the graph fitted to
   model       the field predicted from the present crop by the weights given with --weights,
   gt_field    a field rendered from the sample's GT lanes (upper bound of the fitting alone, every cell feasible),
   uninformed  SLP 0.5 and a uniform DP (lower bound),
-the model and the uninformed field with the sample's feasible set F = {r >= 0.5} (METHOD.md 9, no world model).
-Map level (agent/lanes/map_metrics.py, GEO/TOPO): the run's lane_map.geojson, and lane maps
+the model and the uninformed field with the sample's feasible set F = {r >= 0.5} (METHOD.md 9, no world model),
+and the protocol's own ceiling (the GT lanes drawn as the prediction). The same per scene type of the
+sample's GT lanes (agent/lanes/scenes.py: straight, curve, t_junction, four_way, other; multi_lane on top).
+Map level (agent/lanes/map_metrics.py GEO/TOPO, agent/lanes/apls.py APLS): the run's lane_map.geojson, and lane maps
 fused here from the evaluated samples' fields, against gt/lanes.geojson inside the area the
 evaluated samples' frames cover.
 
-`PYTHONPATH=. python tools/evaluate.py RUN_DIR [--weights W] [--replay PATH] [--out DIR]` writes
-evaluation.json and evaluation.png (input | SLP | DP wheel | graph over GT, one row per sample).
+`PYTHONPATH=. python tools/evaluate.py RUN_DIR [--weights W] [--replay PATH] [--out DIR] [--worst]` writes
+evaluation.json and evaluation.png (input | SLP | DP wheel | graph over GT, one row per sample; with
+--worst the samples where the first source's graph has the lowest IoU).
 """
 
 from __future__ import annotations
@@ -33,15 +36,25 @@ import numpy as np  # noqa: E402
 import shapely  # noqa: E402
 import torch  # noqa: E402
 
+from agent.lanes.apls import apls  # noqa: E402
 from agent.lanes.baselines import LaneField, gt_field  # noqa: E402
 from agent.lanes.config import LaneGraphConfig, LaneMapConfig  # noqa: E402
-from agent.lanes.evaluation import SampleEvaluator, sample_truth, summarise  # noqa: E402
+from agent.lanes.evaluation import (  # noqa: E402
+    SampleEvaluator,
+    WorldTruth,
+    sample_truth,
+    summarise,
+    summarise_by,
+)
 from agent.lanes.fit import LaneGraphFitter  # noqa: E402
 from agent.lanes.geojson import geojson_to_lanes  # noqa: E402
 from agent.lanes.graph import Lanes  # noqa: E402
 from agent.lanes.lane_map import LaneMap  # noqa: E402
 from agent.lanes.map_metrics import lanes_within, map_scores  # noqa: E402
+from agent.lanes.metrics import graph_scores  # noqa: E402
 from agent.lanes.panel import panel_row, write_panel  # noqa: E402
+from agent.lanes.raster import T_world_grid  # noqa: E402
+from agent.lanes.scenes import KINDS, classify  # noqa: E402
 from agent.model import DslpNet, network_input  # noqa: E402
 from learner.config import AugmentConfig, LabelConfig  # noqa: E402
 from learner.dataset import region_score  # noqa: E402
@@ -54,6 +67,7 @@ from replay.store import ReplayReader  # noqa: E402
 
 log = logging.getLogger("evaluate")
 
+MISPLACED_M = 0.5  # median distance of a sample's GT lanes from the run's world GT beyond which it is skipped
 _VERSION_FILE = re.compile(r"^v(\d{6})\.(json|safetensors)$")
 
 
@@ -97,10 +111,11 @@ def spaced_samples(reader: ReplayReader, spacing_m: float, limit: int, held_out_
 
 
 def frame_polygon(T_world_sample: np.ndarray, extent_m: float) -> shapely.Polygon:
-    """The sample's square frame in the world."""
+    """The sample's square heading-up frame in the world (T_world_sample is the ego pose, x ahead)."""
     h = extent_m / 2
     corners = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
-    return shapely.Polygon(corners @ T_world_sample[:2, :2].T + T_world_sample[:2, 3])
+    T = T_world_grid(T_world_sample)
+    return shapely.Polygon(corners @ T[:2, :2].T + T[:2, 3])
 
 
 def clean(value):
@@ -119,7 +134,9 @@ def clean(value):
 class RunEvaluation:
     """Scores the sources of every evaluated sample and fuses their fields into offline lane maps."""
 
-    def __init__(self, model: DslpNet | None, panels: int) -> None:
+    def __init__(
+        self, model: DslpNet | None, panels: int, worst: bool = False, world: WorldTruth | None = None
+    ) -> None:
         labels = LabelConfig()  # METHOD.md 10: always the 256 px, 0.2 m/px grid
         self.maker = LabelMaker(labels, AugmentConfig(), train=False)
         self.grid = self.maker.grid
@@ -130,9 +147,13 @@ class RunEvaluation:
         self.maps = {s: LaneMap(LaneMapConfig(), self.fitter) for s in self.sources if s != "uninformed"}
         self.scores: dict[str, list] = {s: [] for s in self.sources}
         self.per_sample: list[dict] = []
-        self.rows: list[np.ndarray] = []
-        self._panels = panels
+        self.rows: list[tuple[float, np.ndarray]] = []  # (IoU of the first source, panel row)
+        self.groups: list[list[str]] = []  # per sample: its scene type, "multi_lane", "all"
+        self.ceiling: list[float] = []  # per sample: IoU of the GT lanes drawn as the prediction
+        self._panels, self._worst, self._world = panels, worst, world
         self.without_gt = 0
+        self.misplaced = 0  # GT lanes not where gt/lanes.geojson has them: another run's samples in the store
+        self.poses: list[np.ndarray] = []  # (4, 4) ego poses of the evaluated samples
 
     def add(self, sample: Sample) -> None:
         """Score one sample under every source (samples without GT lanes are counted and skipped)."""
@@ -140,10 +161,18 @@ class RunEvaluation:
         if not gt:
             self.without_gt += 1
             return
+        if self._world is not None and self._world.misplacement_m(gt, sample.T_world_sample) > MISPLACED_M:
+            self.misplaced += 1
+            return
+        self.poses.append(sample.T_world_sample)
         ex = self.maker.make(sample, np.random.default_rng(0))
         feasible = ex.bev[0] >= 0.5  # F: observed road or unobserved (METHOD.md 9, no world model)
         truth = sample_truth(gt, ex.drivable, self.grid)
-        record = {"robot_id": sample.robot_id, "seq": sample.seq, "stamp_ns": sample.stamp_ns, "sources": {}}
+        scene = classify(truth.gt_xy_m, self.grid.extent_m)
+        self.groups.append([scene.kind, "all"] + (["multi_lane"] if scene.multi_lane else []))
+        self.ceiling.append(graph_scores(truth.gt_xy_m, truth.gt_xy_m, truth.drivable, self.grid).iou)
+        record = {"robot_id": sample.robot_id, "seq": sample.seq, "stamp_ns": sample.stamp_ns,
+                  "scene": asdict(scene), "ceiling_iou": self.ceiling[-1], "sources": {}}  # fmt: skip
         for source in self.sources:
             field = self._field(source, ex.bev, gt, feasible)
             scores, graph = self.evaluator.score(field, truth)
@@ -152,9 +181,20 @@ class RunEvaluation:
             if source in self.maps:  # observed: road seen (D) or non-road seen (r < 0.5)
                 self.maps[source].accumulate(field.slp, field.dp, field.feasible, sample.T_world_sample,
                                              observed=ex.drivable | ~feasible)  # fmt: skip
-            if source == self.sources[0] and len(self.rows) < self._panels:
-                self.rows.append(panel_row(ex.bev, field.slp, field.dp, graph, truth.gt_xy_m, self.grid))
+            if source == self.sources[0] and (self._worst or len(self.rows) < self._panels):
+                self.rows.append((scores.iou, panel_row(ex.bev, field.slp, field.dp, graph, truth.gt_xy_m, self.grid)))
+                if self._worst:  # keep the lowest IoU (NaN: empty union, last)
+                    self.rows = sorted(self.rows, key=lambda r: np.nan_to_num(r[0], nan=2.0))[: self._panels]
         self.per_sample.append(record)
+
+    def by_scene(self) -> dict:
+        """Per scene type: every source's summary and the protocol's ceiling IoU."""
+        ceiling = {g: [c for c, gs in zip(self.ceiling, self.groups, strict=True) if g in gs]
+                   for g in sorted({g for gs in self.groups for g in gs})}  # fmt: skip
+        return {
+            "sources": {s: summarise_by(v, self.groups) for s, v in self.scores.items()},
+            "ceiling_iou": {g: float(np.nanmean(v)) if np.isfinite(v).any() else None for g, v in ceiling.items()},
+        }
 
     def _field(self, source: str, bev: np.ndarray, gt: list[np.ndarray], feasible: np.ndarray) -> LaneField:
         if source == "model":
@@ -179,14 +219,21 @@ def map_section(run_dir: Path, evaluation: RunEvaluation, area: shapely.Geometry
     run_map = run_dir / "lane_map.geojson"
     if run_map.exists():
         pred = lanes_within(geojson_to_lanes(run_map.read_text()), area)
-        out["run_lane_map"] = asdict(map_scores(pred, gt)) | {"lanes": len(pred.xy_m)}
+        out["run_lane_map"] = map_entry(pred, gt)
     else:
         out["run_lane_map"] = {"missing": str(run_map)}
     for source, lane_map in evaluation.maps.items():
         lane_map.update()
         pred = lanes_within(lane_map.as_lanes(), area)
-        out[f"offline_{source}"] = asdict(map_scores(pred, gt)) | {"lanes": len(pred.xy_m)}
+        out[f"offline_{source}"] = map_entry(pred, gt)
     return out
+
+
+def map_entry(pred: Lanes, gt: Lanes) -> dict:
+    """GEO/TOPO (map_metrics.py) and APLS (apls.py) of one lane map, and its lane count."""
+    a = apls(pred, gt)
+    return asdict(map_scores(pred, gt)) | {"apls": a.apls, "apls_gt_to_pred": a.gt_to_pred,
+                                           "apls_pred_to_gt": a.pred_to_gt, "lanes": len(pred.xy_m)}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -198,6 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--spacing-m", type=float, default=10.0, help="min distance between evaluated samples")
     parser.add_argument("--limit", type=int, default=200, help="evaluate at most this many samples")
     parser.add_argument("--panels", type=int, default=4, help="samples drawn in the PNG panel")
+    parser.add_argument("--worst", action="store_true", help="panel the samples with the lowest IoU")
     parser.add_argument("--held-out", type=float, metavar="SHARE",
                         help="only the regions a learner with [learner] val_region_share = SHARE holds out")
     parser.add_argument("-v", "--verbose", action="store_true")
@@ -210,12 +258,14 @@ def main(argv: list[str] | None = None) -> int:
         model, manifest = load_weights(args.weights) if args.weights else (None, None)
         reader = ReplayReader(replay)
         samples = spaced_samples(reader, args.spacing_m, args.limit, args.held_out)
-        evaluation = RunEvaluation(model, args.panels)
+        gt_path = args.run_dir / "gt" / "lanes.geojson"
+        world = WorldTruth(geojson_to_lanes(gt_path.read_text()).xy_m) if gt_path.exists() else None
+        evaluation = RunEvaluation(model, args.panels, args.worst, world)
         for sample in samples:
             evaluation.add(sample)
         if not evaluation.per_sample:
             raise DslpError(f"none of the {len(samples)} samples of {replay} carries GT lanes (simulation only)")
-        area = shapely.union_all([frame_polygon(s.T_world_sample, evaluation.grid.extent_m) for s in samples])
+        area = shapely.union_all([frame_polygon(T, evaluation.grid.extent_m) for T in evaluation.poses])
         report = {
             "run_dir": str(args.run_dir),
             "replay": str(replay),
@@ -225,24 +275,53 @@ def main(argv: list[str] | None = None) -> int:
             "spacing_m": args.spacing_m,
             "held_out_share": args.held_out,
             "samples": {"stored": len(reader), "evaluated": len(evaluation.per_sample),
-                        "without_gt": evaluation.without_gt},
+                        "without_gt": evaluation.without_gt, "misplaced": evaluation.misplaced},
             "fields": {s: summarise(v) for s, v in evaluation.scores.items()},
+            "by_scene": evaluation.by_scene(),
             "map": map_section(args.run_dir, evaluation, area),
             "per_sample": evaluation.per_sample,
             "panel": "evaluation.png",
         }  # fmt: skip
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "evaluation.json").write_text(json.dumps(clean(report), indent=1))
-        write_panel(evaluation.rows, out_dir / "evaluation.png")
+        if evaluation.rows:
+            write_panel([row for _, row in evaluation.rows], out_dir / "evaluation.png")
     except DslpError as e:
         print(f"evaluate: {e}", file=sys.stderr)
         return 1
     means = {s: {k: v["mean"] for k, v in m.items() if k in ("iou", "f1", "nll_slp", "nll_dp")}
              for s, m in report["fields"].items()}  # fmt: skip
-    print(f"evaluated {len(evaluation.per_sample)} samples -> {out_dir / 'evaluation.json'}")
+    print(f"evaluated {len(evaluation.per_sample)} samples -> {out_dir / 'evaluation.json'}"
+          f" ({evaluation.misplaced} skipped: their GT lanes are not this run's)")
     for source, m in means.items():
         print(f"  {source:10s} " + "  ".join(f"{k} {v:.3f}" if v is not None else f"{k} -" for k, v in m.items()))
+    print_scene_table(report["by_scene"])
+    print_map(report["map"])
     return 0
+
+
+def print_scene_table(by_scene: dict) -> None:
+    """Mean IoU / F1 / paper F1 per scene type and source, with counts and the protocol's ceiling IoU."""
+    groups = [g for g in (*KINDS, "multi_lane", "all") if g in by_scene["ceiling_iou"]]
+    for source, table in by_scene["sources"].items():
+        print(f"{source}: {'scene':11s} {'n':>4s} {'IoU':>6s} {'F1':>6s} {'F1pap':>6s} | ceiling IoU")
+        for g in groups:
+            row = table[g]
+            cells = " ".join(_num(row[k]["mean"]) for k in ("iou", "f1", "f1_paper"))
+            ceiling = _num(by_scene["ceiling_iou"][g])
+            print(f"{'':{len(source) + 2}s}{g:11s} {row['iou']['samples']:4d} {cells} | {ceiling}")
+
+
+def print_map(section: dict) -> None:
+    """GEO / TOPO F1 and APLS of each lane map against the GT lanes in the evaluated area."""
+    for name, m in section.items():
+        if isinstance(m, dict) and "geo_f1" in m:
+            print(f"  map {name:18s} GEO F1 {_num(m['geo_f1'])}  TOPO F1 {_num(m['topo_f1'])}  APLS {_num(m['apls'])}"
+                  f"  ({m['lanes']} lanes)")
+
+
+def _num(v: float | None) -> str:
+    return f"{v:6.3f}" if v is not None and math.isfinite(v) else "     -"
 
 
 if __name__ == "__main__":

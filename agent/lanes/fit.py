@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import logging
 
 import numpy as np
@@ -11,10 +12,13 @@ from agent.lanes.entries import BorderPoints, find_border_points
 from agent.lanes.graph import LaneGraph, LanePath, resample
 from agent.lanes.paths import FieldCosts, PathSearch, cubic, resample_equal_arc, score_points
 from agent.lanes.raster import Grid, bin_centres, metric_to_pixel, pixel_heading, pixel_to_metric
+from agent.lanes.ridge import snap_to_ridge
 from agent.lanes.support import unsupported_m
 from agent.lanes.topology import build_topology
 
 log = logging.getLogger(__name__)
+
+_SUPPORT_TOL = 1e-5  # float32 sums of a uniform pmf land on either side of (2k + 1) / M (support.py)
 
 
 class LaneGraphFitter:
@@ -36,7 +40,7 @@ class LaneGraphFitter:
         costs = self._costs(slp, dp, feasible)
         slp_f = costs.slp.reshape(slp.shape)
         border = find_border_points(slp_f, dp, self.cfg, self._px, known)
-        border = _snap(border, slp_f, self._px.search_factor)
+        border = self._supported(_snap(border, slp_f, self._px.search_factor), dp)
         paths = self._best_paths(border, dp, costs)
         nodes, edges = build_topology(paths, self.cfg, lambda xys: self._score(xys, costs), self._to_pixel)
         return LaneGraph(grid=self.grid, nodes=nodes, edges=edges, paths=tuple(paths))
@@ -89,11 +93,12 @@ class LaneGraphFitter:
         turn = self._u_turns(dense[:, 0], dense[:, -1], dense[:, 1] - dense[:, 0], dense[:, -1] - dense[:, -2])
         gap_m = unsupported_m(dense[:, ::2], dp, self.cfg.support_half_bins, self.grid.resolution_m)  # ~1 px
         ok = ~turn & (gap_m <= self.cfg.max_unsupported_m)
+        kept = keep[ok]
+        slp = costs.slp.reshape(self.grid.size_px, self.grid.size_px)
         paths = [
-            LanePath(int(ei[k]), int(xi[k]), resample(pixel_to_metric(rc, self.grid), self.cfg.edge_step_m),
-                     float(found.nll[k]), float(found.length_m[k]))
-            for k, rc in zip(keep[ok], dense[ok], strict=True)
-        ]  # fmt: skip
+            LanePath(int(ei[k]), int(xi[k]), xy, float(found.nll[k]), float(found.length_m[k]))
+            for k, xy in zip(kept, self._polylines(dense[ok], slp, dp), strict=True)
+        ]
         paths = self._drop_lane_changes(paths)
         log.debug(
             "%d pairs, %d kept after S-bar <= %.2f, u-turns, direction support and lane changes",
@@ -102,6 +107,47 @@ class LaneGraphFitter:
             self.cfg.max_nll_per_m,
         )
         return paths
+
+    def _polylines(self, dense_rc: np.ndarray, slp: np.ndarray, dp: np.ndarray) -> list[np.ndarray]:
+        """(K_i, 2) sample-frame metres every edge_step_m of the kept curves (K, T, 2) px, moved onto
+        their lanes (ours, ridge.py)."""
+        cfg, res = self.cfg, self.grid.resolution_m
+        xy = [resample(pixel_to_metric(rc, self.grid), cfg.edge_step_m) for rc in dense_rc]
+        if cfg.ridge_iterations == 0:
+            return xy
+        rc = snap_to_ridge(
+            [self._to_pixel(p) for p in xy], slp, dp, half_width_px=cfg.ridge_half_width_m / res,
+            smooth_px=cfg.ridge_smooth_m / res, iterations=cfg.ridge_iterations, half_bins=cfg.support_half_bins,
+        )  # fmt: skip
+        return [resample(pixel_to_metric(p, self.grid), cfg.edge_step_m) for p in rc]
+
+    def _supported(self, border: BorderPoints, dp: np.ndarray) -> BorderPoints:
+        """Ours: only border points whose DP supports some heading into (entries) or out of (exits) the frame.
+
+        A flat DP passes METHOD.md 9's direction test everywhere (half the mass, 0.5 > 0.4), so an
+        uninformed field makes every strip cell an entry and an exit; no path from a point without
+        direction support could be kept (support.py: more mass within +-k bins of a heading than a
+        uniform pmf, at the cell or a neighbour), and searching their thousands of pairs took
+        seconds per field (issue 6).
+        """
+        return BorderPoints(
+            entries_rc=border.entries_rc[self._supports(border.entries_rc, dp, inward=True)],
+            exits_rc=border.exits_rc[self._supports(border.exits_rc, dp, inward=False)],
+        )
+
+    def _supports(self, rc: np.ndarray, dp: np.ndarray, *, inward: bool) -> np.ndarray:
+        """(K,) bool: the DP at cells rc (K, 2) or a neighbour supports a heading into (out of) the frame."""
+        bins, n = dp.shape[0], dp.shape[1]
+        k = self.cfg.support_half_bins
+        cells = np.clip(np.rint(rc).astype(int), 0, n - 1)
+        to_centre = pixel_heading((n - 1) / 2 - rc)  # (K,)
+        half = (np.cos(bin_centres(bins)[:, None] - to_centre[None, :]) > 0) == inward  # (M, K)
+        ok = np.zeros(len(rc), dtype=bool)
+        for dr, dc in itertools.product((-1, 0, 1), repeat=2):
+            w = dp[:, np.clip(cells[:, 0] + dr, 0, n - 1), np.clip(cells[:, 1] + dc, 0, n - 1)]  # (M, K)
+            window = sum(np.roll(w, s, axis=0) for s in range(-k, k + 1))  # mass within +-k bins of each bin
+            ok |= (np.where(half, window, 0.0) > (2 * k + 1) / bins + _SUPPORT_TOL).any(axis=0)
+        return ok
 
     def _drop_lane_changes(self, paths: list[LanePath]) -> list[LanePath]:
         """Ours: of paths sharing one end whose other ends lie within lane_change_m, keep the lowest S-bar."""
