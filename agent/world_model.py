@@ -3,11 +3,18 @@
 Pure torch: the agent runs it, the learner trains it (learner/world_model_objectives.py). Two
 bottom-up encoders with one architecture, q_theta on the full world x*_full (5 channels) and q_phi
 on the partial observation x (5 channels + mask m); one top-down path whose stochastic layers each
-have a prior head and one posterior head per encoder; a decoder to a discretised logistic mixture
-factorised as p(r) p(eps|r) p(B|r) p(G|B,r) p(R|G,B,r). `complete` is the agent's rejection sampler.
+have a prior head and one posterior head per encoder; a head to the discretised logistic mixture of
+agent/world_model_mixture.py. `complete_batch` is the agent's rejection sampler.
 
-Ours (METHOD.md 12, budget): the hierarchy runs at N / stem_stride px, so there are no latents and no
-bias map at full resolution; only the mixture head works at N x N.
+Ours (METHOD.md 12, budget; issue 8): the model works at n = N / scale px (32 px, 1.6 m/px, for the
+256 px, 0.2 m/px crop). Inputs and targets are area-reduced to that grid (`reduce`), and a sample is
+upsampled back and fills only the cells x did not observe (`composite`): our roads are 6-13 m wide
+(4-8 cells), so the completion that matters (how roads continue) survives at 1.6 m, while the 0.2 m
+detail DSLP uses in observed cells (lane markings) is kept exactly. At 0.8 m (scale 4) one training
+step costs ~3x more, too much to learn within the learner's CPU rounds. Road enters the model as its
+decision (r > 0.5 -> 1, else 0): the paper's x*_full is a completed road mask, and a Beta posterior
+(0.64-0.96 on our road cells) would never reach r_hat = 1, so neither F (METHOD.md 9) nor the
+rejection test could hold.
 """
 
 from __future__ import annotations
@@ -23,16 +30,11 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional
 
-from agent.model import network_input
+from agent.world_model_mixture import N_COEFFS, Mixture, R, quantise, sample_mixture, split_head
 
 log = logging.getLogger(__name__)
 
 ROAD_ONE = 254.5 / 255  # r_hat counts as 1 from here: quantised values, never float equality (METHOD.md 9)
-LEVELS = 255  # the mixture is discretised to 256 levels over [-1, 1] (METHOD.md 12)
-# mean coefficients of the factorised output, in chain order: eps|r, B|r, G|r, G|B, R|r, R|B, R|G
-N_COEFFS = 7
-MIN_LOG_SCALE = -7.0
-R, EPS, RED, GREEN, BLUE = range(5)  # channel order of the BEV (METHOD.md 2)
 
 
 @dataclass(frozen=True, slots=True)
@@ -40,20 +42,19 @@ class WorldModelArgs:
     """Architecture of the world model; it travels with every weights file (like agent.model.ModelArgs)."""
 
     map_channels: int = 5  # r, eps, R, G, B (METHOD.md 2); q_phi sees one more, the mask m
-    stem_stride: int = 2  # the hierarchy runs at N / stem_stride px (128 at 256)
-    widths: tuple[int, ...] = (32, 48, 64, 64, 64, 64)  # channels of level l, at N / (stem_stride 2^l) px
-    latents: tuple[int, ...] = (0, 2, 3, 3, 2, 2)  # stochastic layers of level l (12: METHOD.md 12 asks 8-16)
+    scale: int = 8  # the model works at N / scale px (32 px at 1.6 m/px for the 256 px crop)
+    widths: tuple[int, ...] = (32, 48, 64, 64)  # channels of level l, at N / (scale 2^l) px
+    latents: tuple[int, ...] = (2, 3, 4, 3)  # stochastic layers of level l (12: METHOD.md 12 asks 8-16)
     enc_blocks: int = 1  # residual blocks per level in each bottom-up encoder
     z_channels: int = 8  # channels of every z_k
     bottleneck_ratio: float = 0.25  # inner width of the residual blocks / their width
     mixtures: int = 10  # logistic components of p(x|z)
-    out_features: int = 16  # channels of the full-resolution layer before the mixture head
 
     def __post_init__(self) -> None:
         if len(self.widths) != len(self.latents) or not self.widths:
             raise ValueError(f"widths {self.widths} and latents {self.latents} need one entry per level")
-        if self.stem_stride not in (1, 2, 4) or sum(self.latents) < 1:
-            raise ValueError("stem_stride must be 1, 2 or 4, and there must be at least one latent layer")
+        if self.scale not in (1, 2, 4, 8) or sum(self.latents) < 1:
+            raise ValueError("scale must be 1, 2, 4 or 8, and there must be at least one latent layer")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able fields, for the weights manifest."""
@@ -66,8 +67,8 @@ class WorldModelArgs:
 
     @property
     def multiple_px(self) -> int:
-        """The grid side must be a multiple of this (the stem, then one halving per level but the last)."""
-        return self.stem_stride * 2 ** (len(self.widths) - 1)
+        """The grid side N must be a multiple of this (the reduction, then one halving per level but the last)."""
+        return self.scale * 2 ** (len(self.widths) - 1)
 
 
 class Gaussian(NamedTuple):
@@ -90,19 +91,10 @@ class LayerDists(NamedTuple):
     partial: Gaussian  # q_phi(z_k | z_>k, x, m)
 
 
-class Mixture(NamedTuple):
-    """Per-cell parameters of the discretised logistic mixture, K components, at N x N."""
-
-    logits: Tensor  # (B, K, N, N) mixture weights, shared by the five channels
-    means: Tensor  # (B, 5, K, N, N) unconditioned means mu_c in [-1, 1] space
-    log_scales: Tensor  # (B, 5, K, N, N)
-    coeffs: Tensor  # (B, 7, K, N, N) raw; tanh maps them to (-1, 1), N_COEFFS order
-
-
 class TrainOutput(NamedTuple):
     """What the training pass gives the objectives."""
 
-    mixture: Mixture
+    mixture: Mixture  # at n x n
     layers: list[LayerDists]  # top (coarsest) first
 
 
@@ -130,12 +122,12 @@ def _mid(args: WorldModelArgs, width: int) -> int:
 
 
 class BottomUp(nn.Module):
-    """A bottom-up encoder: stem to N / stem_stride, residual blocks, average-pool down; activations by level."""
+    """A bottom-up encoder on the reduced grid: stem, residual blocks, average-pool down; activations by level."""
 
     def __init__(self, args: WorldModelArgs, in_channels: int) -> None:
         super().__init__()
         w = args.widths
-        self.stem = nn.Conv2d(in_channels, w[0], 3, stride=args.stem_stride, padding=1)
+        self.stem = nn.Conv2d(in_channels, w[0], 3, padding=1)
         self.levels = nn.ModuleList(
             nn.Sequential(*(Bottleneck(c, _mid(args, c), c, residual=True) for _ in range(args.enc_blocks)))
             for c in w
@@ -143,7 +135,7 @@ class BottomUp(nn.Module):
         self.widen = nn.ModuleList(nn.Conv2d(w[i], w[i + 1], 1) for i in range(len(w) - 1))
 
     def forward(self, x: Tensor) -> list[Tensor]:
-        """(B, C, N, N) -> activations of level l, (B, widths[l], N / (stem_stride 2^l), same)."""
+        """(B, C, n, n) -> activations of level l, (B, widths[l], n / 2^l, same)."""
         h = self.stem(x)
         acts = []
         for level, block in enumerate(self.levels):
@@ -194,7 +186,7 @@ class LatentLayer(nn.Module):
 
 
 class TopDown(nn.Module):
-    """From a learned per-channel bias at the coarsest level up to N / stem_stride; then the mixture head."""
+    """From a learned per-channel bias at the coarsest level down to the model grid n; then the mixture head."""
 
     def __init__(self, args: WorldModelArgs) -> None:
         super().__init__()
@@ -206,10 +198,9 @@ class TopDown(nn.Module):
         )
         self.res = nn.ModuleList(Bottleneck(c, _mid(args, c), c, residual=True, out_scale=scale) for c in w)
         self.narrow = nn.ModuleList(nn.Conv2d(w[i + 1], w[i], 1) for i in range(len(w) - 1))
-        self.stem_stride = args.stem_stride
         self.k = args.mixtures
-        self.out = nn.Conv2d(w[0], args.out_features, 3, padding=1)
-        self.head = nn.Conv2d(args.out_features, args.mixtures * (1 + 5 + 5 + N_COEFFS), 1)
+        self.out = nn.Conv2d(w[0], w[0], 3, padding=1)
+        self.head = nn.Conv2d(w[0], args.mixtures * (1 + 5 + 5 + N_COEFFS), 1)
 
     def run(self, acts: list[Tensor], step: Callable[[LatentLayer, Tensor, int], Tensor]) -> Mixture:
         """Top-down over the levels, coarsest first; `step(layer, h, level)` advances one stochastic layer."""
@@ -220,22 +211,11 @@ class TopDown(nn.Module):
             h = self.res[level](h)
             if level > 0:
                 h = self.narrow[level - 1](functional.interpolate(h, scale_factor=2.0, mode="nearest"))
-        return self.mixture(h)
-
-    def mixture(self, h: Tensor) -> Mixture:
-        """(B, widths[0], n, n) -> mixture parameters at N = n * stem_stride."""
-        h = functional.gelu(self.out(h))  # the 3 x 3 runs at n x n, only the 1 x 1 head at N x N
-        if self.stem_stride > 1:
-            h = functional.interpolate(h, scale_factor=float(self.stem_stride), mode="bilinear", align_corners=False)
-        out = self.head(h)
-        b, _, n, m = out.shape
-        out = out.view(b, 1 + 5 + 5 + N_COEFFS, self.k, n, m)  # parameter-major: each block is contiguous
-        # log-scales are floored at -7, as in PixelCNN++ and VDVAE: a point mass would blow up the gradients
-        return Mixture(out[:, 0], out[:, 1:6], out[:, 6:11].clamp(min=MIN_LOG_SCALE), out[:, 11:])
+        return split_head(self.head(functional.gelu(self.out(h))), self.k)
 
 
 class WorldModelNet(nn.Module):
-    """The HVAE: `forward` is the training pass, `encode` + `sample` the inference path."""
+    """The HVAE on the reduced grid: `forward` is the training pass, `encode` + `sample` the inference path."""
 
     def __init__(self, args: WorldModelArgs = WorldModelArgs()) -> None:
         super().__init__()
@@ -245,12 +225,13 @@ class WorldModelNet(nn.Module):
         self.decoder = TopDown(args)
 
     def _check(self, x: Tensor) -> None:
-        n = self.args.multiple_px
+        n = 2 ** (len(self.args.widths) - 1)
         if x.shape[-1] % n or x.shape[-2] % n:
-            raise ValueError(f"grid {tuple(x.shape[-2:])} is not a multiple of {n} px for these world-model args")
+            raise ValueError(f"reduced grid {tuple(x.shape[-2:])} is not a multiple of {n} px for these "
+                             f"world-model args: the crop side must be a multiple of {self.args.multiple_px} px")
 
     def forward(self, x_full: Tensor, x_cond: Tensor) -> TrainOutput:
-        """Training: x_full (B, 5, N, N) and x_cond (B, 6, N, N), both from `full_input` / `condition`."""
+        """Training: x_full (B, 5, n, n) from `full_input` and x_cond (B, 6, n, n) from `condition`."""
         self._check(x_full)
         acts_full, acts_partial = self.enc_full(x_full), self.enc_partial(x_cond)
         layers: list[LayerDists] = []
@@ -268,68 +249,38 @@ class WorldModelNet(nn.Module):
         return self.enc_partial(x_cond)
 
     def sample(self, acts: list[Tensor], generator: torch.Generator | None = None) -> Tensor:
-        """One top-down pass with z ~ q_phi and a draw from p(x|z): (B, 5, N, N) in [0, 1], quantised k/255."""
+        """One top-down pass with z ~ q_phi and a draw from p(x|z): (B, 5, n, n) in [0, 1], quantised k/255."""
         mixture = self.decoder.run(acts, lambda layer, h, level: layer.sample_step(h, acts[level], generator))
         return sample_mixture(mixture, generator)
 
 
-def conditional_means(mix: Mixture, x: Tensor) -> Tensor:
-    """(B, 5, K, N, N) means of each channel given the earlier channels of x (B, 5, N, N) in [-1, 1].
+def reduce(bev: Tensor, observed: Tensor, scale: int) -> tuple[Tensor, Tensor]:
+    """Area-reduce a BEV to the model grid: x (B, 5, n, n) in [-1, 1] on the 256 levels, observed share (B, n, n).
 
-    Chain order r -> eps|r, B|r -> G|B,r -> R|G,B,r (METHOD.md 12, ours: the paper's order).
+    A reduced cell is road (1) when most of its observed cells have r > 0.5, else 0, and 0.5 where
+    nothing was seen; eps and RGB are the means over the observed cells, with eps := 0.5 where
+    r <= 0.5 and the fill values where nothing was seen (METHOD.md 2).
+
+    Args:
+        bev: (B, 5, N, N) in [0, 1], N = n * scale.
+        observed: (B, N, N) bool m, from the counts.
     """
-    mu, c = mix.means, torch.tanh(mix.coeffs)
-    r, red, green, blue = (x[:, i : i + 1] for i in (R, RED, GREEN, BLUE))
-    eps_m = mu[:, EPS] + c[:, 0] * r
-    blue_m = mu[:, BLUE] + c[:, 1] * r
-    green_m = mu[:, GREEN] + c[:, 2] * r + c[:, 3] * blue
-    red_m = mu[:, RED] + c[:, 4] * r + c[:, 5] * blue + c[:, 6] * green
-    return torch.stack([mu[:, R], eps_m, red_m, green_m, blue_m], dim=1)
+    m = observed[:, None].to(bev.dtype)
+    share = functional.avg_pool2d(m, scale)
+    road = (bev[:, R : R + 1] > 0.5).to(bev.dtype)
+    mean = functional.avg_pool2d(torch.cat([road, bev[:, 1:]], dim=1) * m, scale) / share.clamp(min=1e-6)
+    seen = share > 0
+    r = torch.where(seen, (mean[:, :1] > 0.5).to(bev.dtype), torch.full_like(share, 0.5))
+    eps = torch.where(r > 0.5, mean[:, 1:2], torch.full_like(share, 0.5))
+    rgb = torch.where(seen, mean[:, 2:], torch.zeros_like(mean[:, 2:]))
+    return quantise(torch.cat([r, eps, rgb], dim=1) * 2 - 1), share[:, 0]
 
 
-def sample_mixture(mix: Mixture, generator: torch.Generator | None = None) -> Tensor:
-    """Draw x ~ p(x|z) channel by channel in chain order; (B, 5, N, N) in [0, 1], quantised to k/255."""
-    comp = _gumbel_argmax(mix.logits, generator)[:, None, None]  # (B, 1, 1, N, N)
-
-    def pick(t: Tensor) -> Tensor:  # (B, C, K, N, N) -> (B, C, N, N) at the drawn component
-        return t.gather(2, comp.expand(-1, t.shape[1], -1, -1, -1))[:, :, 0]
-
-    means, scales, coeffs = pick(mix.means), pick(mix.log_scales).exp(), torch.tanh(pick(mix.coeffs))
-    noise = torch.rand(means.shape, generator=generator).clamp(1e-5, 1 - 1e-5)
-    noise = scales * (torch.log(noise) - torch.log1p(-noise))  # logistic
-
-    def draw(mean: Tensor, ch: int) -> Tensor:
-        return quantise(mean + noise[:, ch])
-
-    r = draw(means[:, R], R)
-    eps = draw(means[:, EPS] + coeffs[:, 0] * r, EPS)
-    blue = draw(means[:, BLUE] + coeffs[:, 1] * r, BLUE)
-    green = draw(means[:, GREEN] + coeffs[:, 2] * r + coeffs[:, 3] * blue, GREEN)
-    red = draw(means[:, RED] + coeffs[:, 4] * r + coeffs[:, 5] * blue + coeffs[:, 6] * green, RED)
-    return (torch.stack([r, eps, red, green, blue], dim=1) + 1) / 2
-
-
-def _gumbel_argmax(logits: Tensor, generator: torch.Generator | None) -> Tensor:
-    """(B, K, N, N) logits -> (B, N, N) int64 component draws; a running max over K (argmax over dim 1 is slow)."""
-    u = torch.rand(logits.shape, generator=generator).clamp(1e-5, 1 - 1e-5)
-    scores = logits - torch.log(-torch.log(u))
-    best, comp = scores[:, 0], torch.zeros(scores[:, 0].shape, dtype=torch.int64)
-    for k in range(1, scores.shape[1]):
-        better = scores[:, k] > best
-        best = torch.where(better, scores[:, k], best)
-        comp = torch.where(better, k, comp)
-    return comp
-
-
-def quantise(x: Tensor) -> Tensor:
-    """Values in [-1, 1] space -> the nearest of the 256 levels 2k/255 - 1 (clamped to [-1, 1])."""
-    return torch.round((x.clamp(-1, 1) + 1) * (LEVELS / 2)) * (2 / LEVELS) - 1
-
-
-def full_input(bev_full: Tensor) -> Tensor:
-    """x*_full (B, 5, N, N) in [0, 1] -> q_theta's input and the distortion target: eps := 0.5 where
-    r <= 0.5, in [-1, 1], quantised to the 256 levels (METHOD.md 2, 12)."""
-    return quantise(network_input(bev_full))
+def full_input(bev_full: Tensor, full_observed: Tensor, scale: int) -> tuple[Tensor, Tensor]:
+    """x*_full on the model grid (q_theta's input and the distortion target, (B, 5, n, n)) and its
+    observed cells (B, n, n) bool: those with at least half their area seen."""
+    x, share = reduce(bev_full, full_observed, scale)
+    return x, share >= 0.5
 
 
 def dilate3(cells: Tensor) -> Tensor:
@@ -337,18 +288,28 @@ def dilate3(cells: Tensor) -> Tensor:
     return functional.max_pool2d(cells[:, None].float(), 3, stride=1, padding=1)[:, 0] > 0
 
 
-def condition(bev: Tensor, observed: Tensor, traj: Tensor) -> Tensor:
-    """q_phi's input (B, 6, N, N): eps := 0.5 where r <= 0.5, m, then r := 1 on the trajectory cells
-    dilated 3 x 3, the maps in [-1, 1] (METHOD.md 12, Inference 1).
+def condition(bev: Tensor, observed: Tensor, traj: Tensor, scale: int) -> Tensor:
+    """q_phi's input (B, 6, n, n): the reduced maps with r := 1 where the trajectory cells dilated 3 x 3
+    fall, then the observed share as m (METHOD.md 12, Inference 1).
 
     Args:
         bev: (B, 5, N, N) present BEV in [0, 1].
         observed: (B, N, N) bool m, from the counts (METHOD.md 2).
         traj: (B, N, N) bool cells of the trajectories observed up to t_s (undilated).
     """
-    x = network_input(bev)
-    road = torch.where(dilate3(traj), torch.ones_like(x[:, R]), x[:, R])
-    return torch.cat([road[:, None], x[:, 1:], observed[:, None].to(x.dtype)], dim=1)
+    x, share = reduce(bev, observed, scale)
+    painted = functional.max_pool2d(dilate3(traj)[:, None].to(x.dtype), scale)[:, 0] > 0
+    road = torch.where(painted, torch.ones_like(share), x[:, R])
+    return torch.cat([road[:, None], x[:, 1:], share[:, None]], dim=1)
+
+
+def composite(sample: Tensor, bev: Tensor, observed: Tensor, traj: Tensor) -> Tensor:
+    """x_hat (B, 5, N, N) in [0, 1]: the observation where x saw the cell (road as its decision, the
+    dilated trajectory cells as road), the upsampled sample (B, 5, n, n) elsewhere (module docstring)."""
+    up = functional.interpolate(sample, size=bev.shape[-2:], mode="nearest")
+    road = ((bev[:, R] > 0.5) | dilate3(traj)).to(bev.dtype)
+    seen = torch.cat([road[:, None], bev[:, 1:]], dim=1)
+    return torch.where(observed[:, None], seen, up)
 
 
 def coverage(bev_hat: Tensor, traj: Tensor) -> Tensor:
@@ -372,17 +333,18 @@ def complete_batch(
 
     Encodes once, then repeats the top-down pass for the samples not yet accepted, up to `tries`
     times; a sample is accepted when r_hat = 1 on every trajectory cell, otherwise it keeps its best try.
-    Returns x_hat (B, 5, N, N) in [0, 1] quantised k/255, coverage (B,) and tries used (B,) int.
+    Inputs as in `condition`. Returns x_hat (B, 5, N, N) in [0, 1] (`composite`), coverage (B,) and
+    tries used (B,) int.
     """
     if tries < 1:
         raise ValueError(f"tries must be >= 1, got {tries}")
-    acts = model.encode(condition(bev, observed, traj))
+    acts = model.encode(condition(bev, observed, traj, model.args.scale))
     best = torch.zeros_like(bev)
     best_cov = torch.full((len(bev),), -1.0)
     used = torch.zeros(len(bev), dtype=torch.int64)
     todo = torch.arange(len(bev))
     for _ in range(tries):
-        x_hat = model.sample([a[todo] for a in acts], generator)
+        x_hat = composite(model.sample([a[todo] for a in acts], generator), bev[todo], observed[todo], traj[todo])
         cov = coverage(x_hat, traj[todo])
         better = cov > best_cov[todo]
         best[todo[better]], best_cov[todo[better]] = x_hat[better], cov[better]
@@ -397,7 +359,7 @@ def complete_batch(
 class Completion:
     """One completed world x_hat, the DSLP input when the world model is on."""
 
-    bev: np.ndarray  # (5, N, N) float32 in [0, 1], quantised to k/255, sample frame
+    bev: np.ndarray  # (5, N, N) float32 in [0, 1], sample frame; quantised k/255 where x saw nothing
     coverage: float  # share of trajectory cells with r_hat = 1; 1.0 = accepted
     tries: int  # top-down passes it took
 

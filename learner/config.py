@@ -79,6 +79,7 @@ class WorldModelTrainConfig(Section):
     betas: tuple[float, float] = (0.9, 0.9)
     weight_decay: float = Field(0.01, ge=0)
     warmup_steps: int = Field(100, ge=0)
+    kl_warmup_steps: int = Field(500, ge=0)
     grad_clip_norm: float = Field(130.0, gt=0)
     skip_grad_norm: float = Field(1000.0, gt=0)
     ema_decay: float = Field(0.999, ge=0, lt=1)

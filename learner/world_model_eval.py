@@ -1,11 +1,13 @@
 """How well completions x_hat agree with x_full, and how diverse they are (issue 8, acceptance; METHOD.md 12).
 
 Road is r > 0.5. On every pair, cells observed in x_full are split into *observed* (also seen in x)
-and *unobserved* (seen only later); on each split the road of x_full is compared with two
+and *unobserved* (seen only later); on each split the road of x_full is compared with three
 candidates: the partial observation as DSLP would see it without the world model (road observed in
-x, plus the dilated conditioning trajectories) and each of `draws` completions. IoU is per pair,
-then averaged over pairs with a non-empty union (METHOD.md 10 does the same for graphs). Diversity
-is the mean share of cells where two completions of the same input disagree on road.
+x, plus the dilated conditioning trajectories), each of `draws` completions x_hat, and each raw
+sample (the model's draw upsampled, before `composite` puts the observation back: on observed cells
+x_hat equals the partial observation by construction). IoU is per pair, then averaged over pairs
+with a non-empty union (METHOD.md 10 does the same for graphs). Diversity of the raw samples'
+road: the mean share of cells where two draws disagree, and the mean per-cell std over the draws.
 Works on any pairs: synthetic ones in tests and tools, replay samples through `PairMaker` later.
 """
 
@@ -18,8 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from torch.nn import functional
 
-from agent.world_model import WorldModelNet, complete_batch, dilate3
+from agent.world_model import WorldModelNet, complete_batch, condition, dilate3
 from learner.world_model_data import Pair
 
 log = logging.getLogger(__name__)
@@ -32,10 +35,13 @@ class CompletionScores:
     pairs: int
     iou_observed_partial: float
     iou_observed_completed: float
+    iou_observed_sample: float
     iou_unobserved_partial: float
     iou_unobserved_completed: float
     diversity_observed: float  # mean pairwise share of cells where two draws disagree on road
     diversity_unobserved: float
+    std_observed: float  # mean per-cell std of road (0/1) over the draws
+    std_unobserved: float
     coverage: float  # mean share of trajectory cells with r_hat = 1
     accepted: float  # share of completions with full coverage within the tries
 
@@ -54,10 +60,24 @@ def disagreement(roads: np.ndarray, region: np.ndarray) -> float:
     return float(np.mean([(roads[i] != roads[j])[region].mean() for i, j in pairs]))
 
 
+def road_std(roads: np.ndarray, region: np.ndarray) -> float:
+    """Mean over `region` of the per-cell std of (D, N, N) road maps; NaN if empty."""
+    return float(roads.std(axis=0)[region].mean()) if region.sum() else float("nan")
+
+
 def partial_road(pair: Pair) -> np.ndarray:
     """(N, N) bool road known without a world model: observed road and the dilated trajectory cells."""
     traj = dilate3(torch.from_numpy(pair.traj)[None])[0].numpy()
     return (pair.observed & (pair.present[0] > 0.5)) | traj
+
+
+@torch.inference_mode()
+def raw_samples(model: WorldModelNet, bev: torch.Tensor, observed: torch.Tensor, traj: torch.Tensor, *,
+                generator: torch.Generator) -> np.ndarray:
+    """(B, N, N) bool road of one raw draw per input, upsampled to the input grid (no rejection, no composite)."""
+    acts = model.encode(condition(bev, observed, traj, model.args.scale))
+    road = model.sample(acts, generator)[:, :1]
+    return functional.interpolate(road, size=bev.shape[-2:], mode="nearest")[:, 0].numpy() > 0.5
 
 
 def completion_scores(
@@ -71,16 +91,20 @@ def completion_scores(
         rep = [torch.from_numpy(np.repeat(a[None], draws, axis=0)) for a in (pair.present, pair.observed, pair.traj)]
         x_hat, cov, _ = complete_batch(model, *rep, tries=tries, generator=generator)
         roads = x_hat[:, 0].numpy() > 0.5
+        raw = raw_samples(model, *rep, generator=generator)
         truth = pair.full_observed & (pair.full[0] > 0.5)
         seen, unseen = pair.full_observed & pair.observed, pair.full_observed & ~pair.observed
         known = partial_road(pair)
         rows.append([
             iou(known, truth, seen),
             np.nanmean([iou(r, truth, seen) for r in roads]),
+            np.nanmean([iou(r, truth, seen) for r in raw]),
             iou(known, truth, unseen),
             np.nanmean([iou(r, truth, unseen) for r in roads]),
-            disagreement(roads, seen),
-            disagreement(roads, unseen),
+            disagreement(raw, seen),
+            disagreement(raw, unseen),
+            road_std(raw, seen),
+            road_std(raw, unseen),
             float(cov.mean()),
             float((cov >= 1.0).float().mean()),
         ])

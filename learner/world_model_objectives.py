@@ -2,9 +2,15 @@
 
     L_WM = distortion(x*_full | z) + sum_k KL(q_theta || p) / n_dims + w_pm sum_k KL(q_theta || q_phi) / n_dims
 
-with z ~ q_theta. The distortion is the negative log-likelihood of the factorised discretised logistic
-mixture, masked to the cells observed in x_full and normalised by (observed cells x 5) (ours: x_full
-is itself partial); n_dims = H W 5. The posterior-matching KL is not detached, so it pulls on q_theta too.
+with z ~ q_theta, all on the model's reduced grid (agent/world_model.py). The distortion is the negative
+log-likelihood of the factorised discretised logistic mixture, masked to the cells observed in x_full
+and normalised by (observed cells x 5) (ours: x_full is itself partial); n_dims = H W 5. The
+posterior-matching KL is not detached, so it pulls on q_theta too.
+
+Ours (issue 8): during a warm-up both KLs' pull on q_theta is weighted by kl_weight < 1, while q_phi
+always learns from the full posterior-matching KL (through a detached copy of q_theta for the rest).
+Without it the two KLs collapse the posterior within ~100 steps: z goes unused and the decoder
+settles on per-cell marginals, even on a fixed batch of four pairs. At kl_weight = 1 it is L_WM.
 Pure functions on batched tensors; every term is a per-sample value, the losses their batch means.
 """
 
@@ -18,7 +24,8 @@ import torch
 from torch import Tensor
 from torch.nn import functional
 
-from agent.world_model import LEVELS, Gaussian, LayerDists, Mixture, TrainOutput, conditional_means
+from agent.world_model import Gaussian, LayerDists, TrainOutput
+from agent.world_model_mixture import LEVELS, Mixture, conditional_means
 
 log = logging.getLogger(__name__)
 
@@ -69,24 +76,29 @@ def gaussian_kl(q: Gaussian, p: Gaussian) -> Tensor:
     return kl.sum(dim=(1, 2, 3))
 
 
-def kl_terms(layers: list[LayerDists], n_dims: int) -> tuple[Tensor, Tensor]:
-    """(B,) sum_k KL(q_theta || p) / n_dims and (B,) sum_k KL(q_theta || q_phi) / n_dims."""
+def kl_terms(layers: list[LayerDists], n_dims: int) -> tuple[Tensor, Tensor, Tensor]:
+    """(B,) sum_k KL(q_theta || p) / n_dims, (B,) sum_k KL(q_theta || q_phi) / n_dims, and the latter
+    with q_theta detached (its gradient reaches q_phi only)."""
     prior = torch.stack([gaussian_kl(d.full, d.prior) for d in layers]).sum(dim=0)
     match = torch.stack([gaussian_kl(d.full, d.partial) for d in layers]).sum(dim=0)
-    return prior / n_dims, match / n_dims
+    to_phi = torch.stack([gaussian_kl(Gaussian(*(t.detach() for t in d.full)), d.partial) for d in layers]).sum(0)
+    return prior / n_dims, match / n_dims, to_phi / n_dims
 
 
-def world_model_loss(out: TrainOutput, x_full: Tensor, full_observed: Tensor, *, pm_weight: float = 1.0) -> WmLossParts:
-    """L_WM of METHOD.md 12, batch means.
+def world_model_loss(
+    out: TrainOutput, x_full: Tensor, full_observed: Tensor, *, pm_weight: float = 1.0, kl_weight: float = 1.0
+) -> WmLossParts:
+    """L_WM of METHOD.md 12, batch means; `total` is warmed up by `kl_weight` (module docstring), the parts are not.
 
     Args:
         out: the training pass on (x*_full, x_cond).
-        x_full: (B, 5, N, N) target on the 256 levels in [-1, 1] (`agent.world_model.full_input`).
-        full_observed: (B, N, N) bool, cells observed in x_full.
+        x_full: (B, 5, n, n) target on the 256 levels in [-1, 1] (`agent.world_model.full_input`).
+        full_observed: (B, n, n) bool, cells observed in x_full (the same function's second output).
         pm_weight: w_pm of the posterior-matching term (1 in the reference).
+        kl_weight: weight of both KLs' pull on q_theta (1 = L_WM; below 1 only during the warm-up).
     """
     n_dims = x_full.shape[-1] * x_full.shape[-2] * MAP_CHANNELS
     dist = distortion(out.mixture, x_full, full_observed)
-    kl_prior, kl_match = kl_terms(out.layers, n_dims)
-    total = dist + kl_prior + pm_weight * kl_match
+    kl_prior, kl_match, kl_to_phi = kl_terms(out.layers, n_dims)
+    total = dist + kl_weight * kl_prior + pm_weight * (kl_weight * kl_match + (1 - kl_weight) * kl_to_phi)
     return WmLossParts(total.mean(), dist.mean(), kl_prior.mean(), kl_match.mean())

@@ -3,7 +3,8 @@
 It runs in the same learner rounds as the DSLP `Learner` (same `step()` / `run(num_steps)` verbs),
 with the reference recipe scaled to a CPU: decoupled weight decay, linear warm-up then a constant
 rate, global-norm clipping, an update skipped when the gradient norm is not finite or above a bound,
-and an EMA of the weights that inference uses and the weights store publishes.
+and an EMA of the weights that inference uses and the weights store publishes. Ours (issue 8): the
+prior KL's weight ramps linearly from 0 to 1 over `kl_warmup_steps`, against posterior collapse.
 """
 
 from __future__ import annotations
@@ -90,9 +91,11 @@ class WorldModelLearner:
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         self.model.train()
-        x_full = full_input(batch.full)
-        out = self.model(x_full, condition(batch.present, batch.observed, batch.traj))
-        parts = world_model_loss(out, x_full, batch.full_observed, pm_weight=cfg.pm_weight)
+        scale = self.model.args.scale
+        x_full, full_observed = full_input(batch.full, batch.full_observed, scale)
+        out = self.model(x_full, condition(batch.present, batch.observed, batch.traj, scale))
+        kl_weight = warmup_lr(1.0, self.global_step, cfg.kl_warmup_steps)  # the prior KL ramps up (issue 8)
+        parts = world_model_loss(out, x_full, full_observed, pm_weight=cfg.pm_weight, kl_weight=kl_weight)
         self.optimizer.zero_grad(set_to_none=True)
         parts.total.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip_norm).item()

@@ -1,4 +1,5 @@
-"""The world model of METHOD.md 12: shapes, args, input conditioning, sampling and the rejection sampler."""
+"""The world model of METHOD.md 12: shapes, args, the reduced grid, input conditioning, the composite and the
+rejection sampler."""
 
 import numpy as np
 import pytest
@@ -10,15 +11,17 @@ from agent.world_model import (
     WorldModelNet,
     complete,
     complete_batch,
+    composite,
     condition,
     count_parameters,
     coverage,
     full_input,
-    quantise,
+    reduce,
 )
+from agent.world_model_mixture import quantise
 
 torch.set_num_threads(1)
-TINY = WorldModelArgs(widths=(8, 8, 8), latents=(1, 1, 1), z_channels=4, mixtures=3, out_features=8)
+TINY = WorldModelArgs(scale=2, widths=(8, 8, 8), latents=(1, 1, 1), z_channels=4, mixtures=3)
 N = 16
 
 
@@ -50,55 +53,87 @@ def inputs(b: int = 1):
 
 
 def test_shapes_of_the_training_and_inference_passes() -> None:
-    net = tiny()
+    net, n = tiny(), N // 2
     bev, observed, traj = inputs(2)
-    out = net(full_input(bev), condition(bev, observed, traj))
-    assert out.mixture.logits.shape == (2, 3, N, N)
-    assert out.mixture.means.shape == out.mixture.log_scales.shape == (2, 5, 3, N, N)
-    assert out.mixture.coeffs.shape == (2, 7, 3, N, N)
+    x_full, full_observed = full_input(bev, observed, 2)
+    x_cond = condition(bev, observed, traj, 2)
+    assert x_full.shape == (2, 5, n, n) and full_observed.shape == (2, n, n) and x_cond.shape == (2, 6, n, n)
+    out = net(x_full, x_cond)
+    assert out.mixture.logits.shape == (2, 3, n, n)
+    assert out.mixture.means.shape == out.mixture.log_scales.shape == (2, 5, 3, n, n)
+    assert out.mixture.coeffs.shape == (2, 7, 3, n, n)
     assert len(out.layers) == 3  # one per stochastic layer, coarsest first
-    assert [d.prior.mean.shape[-1] for d in out.layers] == [2, 4, 8]  # N / (stem 2 * 2^l)
+    assert [d.prior.mean.shape[-1] for d in out.layers] == [2, 4, 8]  # n / 2^l
     assert all(d.full.mean.shape == d.partial.log_std.shape == (2, 4, *d.prior.mean.shape[-2:]) for d in out.layers)
     with torch.inference_mode():
-        x_hat = net.sample(net.encode(condition(bev, observed, traj)))
-    assert x_hat.shape == (2, 5, N, N) and x_hat.min() >= 0 and x_hat.max() <= 1
-    assert torch.allclose(x_hat * 255, torch.round(x_hat * 255), atol=1e-4)  # quantised to k/255
+        sample = net.sample(net.encode(x_cond))
+    assert sample.shape == (2, 5, n, n) and sample.min() >= 0 and sample.max() <= 1
+    assert torch.allclose(sample * 255, torch.round(sample * 255), atol=1e-4)  # quantised to k/255
 
 
 def test_default_args_and_grid_rule() -> None:
     args = WorldModelArgs()
-    assert args.multiple_px == 64 and sum(args.latents) == 12 and args.latents[0] == 0
+    assert args.multiple_px == 64 and args.scale == 8 and sum(args.latents) == 12  # 256 px works at 32 px
     assert WorldModelArgs.from_dict(args.to_dict()) == args
-    assert WorldModelArgs.from_dict({**args.to_dict(), "widths": [32, 48, 64, 64, 64, 64]}) == args
+    assert WorldModelArgs.from_dict({**args.to_dict(), "widths": [32, 48, 64, 64]}) == args
     net = WorldModelNet()
     assert count_parameters(net, inference_only=True) < count_parameters(net)
-    with pytest.raises(ValueError, match="not a multiple of 8"):
-        tiny().encode(torch.zeros(1, 6, 12, 12))
+    with pytest.raises(ValueError, match="multiple of 8 px"):
+        tiny().encode(torch.zeros(1, 6, 6, 6))
     with pytest.raises(ValueError, match="one entry per level"):
         WorldModelArgs(widths=(8, 8), latents=(1,))
 
 
-def test_condition_paints_trajectories_after_the_mask() -> None:
-    bev, observed, traj = inputs()
-    bev[:, 0] = 0.2  # no road anywhere: eps := 0.5, i.e. 0 in [-1, 1]
-    x = condition(bev, observed, traj)
-    assert x.shape == (1, 6, N, N)
-    painted = torch.zeros(N, N, dtype=torch.bool)
-    painted[1:15, 7:10] = True  # the trajectory cells dilated 3 x 3
-    assert torch.equal(x[0, 0] == 1.0, painted)
-    assert torch.allclose(x[0, 0][~painted], torch.tensor(-0.6))
-    assert torch.all(x[0, 1] == 0.0)
-    assert torch.equal(x[0, 5], observed[0].float())  # m from the counts, not from the painted road
-    assert torch.allclose(x[0, 2:5], bev[0, 2:5] * 2 - 1)
+def reduction_case():
+    """A 4 x 4 crop in 2 x 2 blocks: all seen, 3 of 4 road | half seen, 1 of 2 road | unseen | a quarter seen, road."""
+    bev = torch.zeros(1, 5, 4, 4)
+    bev[0, 0] = torch.tensor([[0.9, 0.8, 0.7, 0.2], [0.6, 0.3, 0.3, 0.1], [0.9, 0.9, 0.9, 0.2], [0.9, 0.9, 0.4, 0.9]])
+    bev[0, 1] = 0.2
+    bev[0, 1, 0, 0] = 0.6
+    bev[0, 2:] = 0.4
+    observed = torch.tensor([[1, 1, 1, 0], [1, 1, 1, 0], [0, 0, 0, 0], [0, 0, 0, 1]], dtype=torch.bool)[None]
+    return bev, observed
 
 
-def test_full_input_is_on_the_256_levels() -> None:
-    bev = torch.tensor([0.0, 0.5, 1.0, 0.2, 0.7]).view(1, 5, 1, 1).expand(1, 5, 2, 2).clone()
-    x = full_input(bev)
-    assert torch.allclose((x + 1) * 127.5, torch.round((x + 1) * 127.5), atol=1e-4)
-    # r <= 0.5, so eps := 0.5, whose nearest level is 128/255
-    assert x[0, 0, 0, 0] == -1.0 and x[0, 1, 0, 0] == pytest.approx(1 / 255, abs=1e-6)
+def test_reduce_to_the_model_grid() -> None:
+    bev, observed = reduction_case()
+    x, share = reduce(bev, observed, 2)
+    assert share[0].tolist() == [[1.0, 0.5], [0.0, 0.25]]
+    level = 2 / 255  # spacing of the 256 levels in [-1, 1]
+    # road by majority of the seen cells; unseen: the level at 0.5
+    assert torch.allclose(x[0, 0], torch.tensor([[1.0, -1.0], [1 / 255, 1.0]]), atol=1e-6)
+    # eps: the mean over the seen cells (0.3 -> -0.4) on road, else the 0.5 fill
+    assert torch.allclose(x[0, 1], torch.tensor([[-0.4, 1 / 255], [1 / 255, -0.6]]), atol=level / 2)
+    assert torch.allclose(x[0, 2], torch.tensor([[-0.2, -0.2], [-1.0, -0.2]]), atol=level / 2)  # no colour unseen
+    assert torch.allclose((x + 1) * 127.5, torch.round((x + 1) * 127.5), atol=1e-4)  # on the 256 levels
+    x_full, full_observed = full_input(bev, observed, 2)
+    assert torch.equal(x_full, x) and full_observed[0].tolist() == [[True, True], [False, False]]
     assert quantise(torch.tensor([-2.0, 2.0, 0.0])).tolist() == pytest.approx([-1.0, 1.0, 1 / 255], abs=1e-6)
+
+
+def test_condition_paints_trajectories_and_keeps_the_share() -> None:
+    bev, observed = reduction_case()
+    traj = torch.zeros(1, 4, 4, dtype=torch.bool)
+    traj[0, 3, 0] = True  # dilated 3 x 3 it reaches only the unseen block (1, 0)
+    x = condition(bev, observed, traj, 2)
+    assert x.shape == (1, 6, 2, 2)
+    assert x[0, 0].tolist() == [[1.0, -1.0], [1.0, 1.0]]  # r := 1 in the painted block, unseen before
+    assert torch.equal(x[0, 5], reduce(bev, observed, 2)[1][0])  # m: the observed share, not the painted road
+    assert torch.equal(x[0, 1:5], reduce(bev, observed, 2)[0][0, 1:])
+
+
+def test_composite_keeps_the_observation_and_fills_the_rest() -> None:
+    bev, observed = reduction_case()
+    traj = torch.zeros(1, 4, 4, dtype=torch.bool)
+    traj[0, 0, 3] = True
+    sample = torch.arange(20, dtype=torch.float32).view(1, 5, 2, 2) / 20
+    x_hat = composite(sample, bev, observed, traj)
+    assert x_hat.shape == (1, 5, 4, 4)
+    road = (bev[0, 0] > 0.5) | torch.tensor([[0, 0, 1, 1], [0, 0, 1, 1], [0, 0, 0, 0], [0, 0, 0, 0]], dtype=torch.bool)
+    up = sample[0].repeat_interleave(2, 1).repeat_interleave(2, 2)
+    assert torch.equal(x_hat[0, 0][observed[0]], road[observed[0]].float())  # the decision, trajectories as road
+    assert torch.equal(x_hat[0, 1:][:, observed[0]], bev[0, 1:][:, observed[0]])
+    assert torch.equal(x_hat[0][:, ~observed[0]], up[:, ~observed[0]])  # the sample, upsampled, elsewhere
 
 
 def test_sampler_accepts_the_first_try_that_covers_the_trajectory() -> None:
@@ -106,22 +141,22 @@ def test_sampler_accepts_the_first_try_that_covers_the_trajectory() -> None:
     bev, observed, traj = inputs()
     x_hat, cov, used = complete_batch(net, bev, observed, traj, tries=10)
     assert cov.tolist() == [1.0] and used.tolist() == [1]
-    assert torch.all(x_hat[0, 0] >= ROAD_ONE)
+    assert torch.all(x_hat[0, 0][~observed[0]] >= ROAD_ONE)  # the sample fills what x did not see
 
 
 def test_sampler_keeps_the_best_try_when_none_is_accepted() -> None:
     bev, observed, traj = inputs()
-    never = with_road(tiny(), mean=-2.0, log_scale=-5.0)  # r_hat = 0 everywhere
+    never = with_road(tiny(), mean=-2.0, log_scale=-5.0)  # r_hat = 0 wherever the sample fills in
     _, cov, used = complete_batch(never, bev, observed, traj, tries=4)
-    assert cov.tolist() == [0.0] and used.tolist() == [4]
-    # r_hat = 1 on each cell with probability ~1/2: replay the tries with the same generator
-    sometimes = with_road(tiny(), mean=1.0, log_scale=-3.0)
+    assert cov.tolist() == [0.5] and used.tolist() == [4]  # only the 6 observed (painted) of 12 trajectory cells
+    # r_hat = 1 on each filled-in cell with probability ~0.3: replay the tries with the same generator
+    sometimes = with_road(tiny(), mean=0.95, log_scale=-3.0)
     seeded = torch.Generator().manual_seed(3)
     x_hat, cov, used = complete_batch(sometimes, bev, observed, traj, tries=5, generator=seeded)
     gen = torch.Generator().manual_seed(3)
     with torch.inference_mode():
-        acts = sometimes.encode(condition(bev, observed, traj))
-        draws = [sometimes.sample(acts, gen) for _ in range(5)]
+        acts = sometimes.encode(condition(bev, observed, traj, TINY.scale))
+        draws = [composite(sometimes.sample(acts, gen), bev, observed, traj) for _ in range(5)]
     covs = [coverage(d, traj).item() for d in draws]
     assert max(covs) < 1.0 and used.tolist() == [5]
     best = int(np.argmax(covs))  # the first of the best

@@ -1,4 +1,5 @@
-"""L_WM of METHOD.md 12 on tiny tensors: the mixture likelihood, the KL terms, posterior matching, masking."""
+"""L_WM of METHOD.md 12 on tiny tensors: the mixture likelihood, the KL terms, posterior matching, masking,
+and the KL warm-up (issue 8)."""
 
 import math
 
@@ -6,7 +7,8 @@ import pytest
 import torch
 from torch.distributions import Normal, kl_divergence
 
-from agent.world_model import Gaussian, Mixture, WorldModelArgs, WorldModelNet, condition, full_input
+from agent.world_model import Gaussian, WorldModelArgs, WorldModelNet, condition, full_input
+from agent.world_model_mixture import Mixture
 from learner.world_model_objectives import distortion, gaussian_kl, kl_terms, log_likelihood, world_model_loss
 
 torch.set_num_threads(1)
@@ -57,14 +59,14 @@ def test_gaussian_kl_matches_torch() -> None:
     assert gaussian_kl(one, zero).item() == pytest.approx(0.5)
 
 
-def tiny_pass(seed: int = 0):
+def tiny_pass(seed: int = 0, latents: tuple[int, ...] = (1, 1)):
     torch.manual_seed(seed)
-    net = WorldModelNet(WorldModelArgs(widths=(8, 8), latents=(1, 1), z_channels=2, mixtures=2, out_features=4))
+    net = WorldModelNet(WorldModelArgs(scale=1, widths=(8, 8), latents=latents, z_channels=2, mixtures=2))
     bev = torch.rand(2, 5, 8, 8)
     observed = torch.zeros(2, 8, 8, dtype=torch.bool)
     observed[:, :4] = True
-    x_full = full_input(bev)
-    out = net(x_full, condition(bev, observed, torch.zeros_like(observed)))
+    x_full, _ = full_input(bev, torch.ones_like(observed), 1)
+    out = net(x_full, condition(bev, observed, torch.zeros_like(observed), 1))
     return net, out, x_full
 
 
@@ -85,6 +87,32 @@ def test_elbo_plus_posterior_matching_adds_up() -> None:
     assert kl_terms(out.layers, n_dims)[0].shape == (2,)
 
 
+def test_kl_warmup_weights_the_pull_on_q_theta_only() -> None:
+    _, out, x_full = tiny_pass()
+    full_obs = torch.ones(2, 8, 8, dtype=torch.bool)
+    n_dims = 8 * 8 * 5
+    kl_p, kl_m, to_phi = kl_terms(out.layers, n_dims)
+    assert torch.allclose(to_phi, kl_m)  # the same value, only the gradient differs
+    warm = world_model_loss(out, x_full, full_obs, kl_weight=0.25)
+    cold = world_model_loss(out, x_full, full_obs)
+    assert warm.kl_prior.item() == cold.kl_prior.item() and warm.kl_match.item() == cold.kl_match.item()
+    assert warm.total.item() == pytest.approx((warm.distortion + 0.25 * kl_p.mean() + kl_m.mean()).item(), rel=1e-5)
+
+    def grads(weight: float) -> tuple[float, float]:
+        net, out, x_full = tiny_pass(latents=(0, 1))  # one layer: no later KL sees z_1 through the top-down state
+        _, _, to_phi = kl_terms(out.layers, n_dims)
+        parts = world_model_loss(out, x_full, full_obs, kl_weight=weight)
+        (parts.total - parts.distortion).backward()  # the KL terms alone
+        per = [sum(p.grad.abs().sum().item() for n, p in net.named_parameters() if key in n and p.grad is not None)
+               for key in ("q_full", "q_partial")]
+        return per[0], per[1]
+
+    full_at_0, partial_at_0 = grads(0.0)
+    full_at_1, partial_at_1 = grads(1.0)
+    assert full_at_0 == 0 and full_at_1 > 0  # at weight 0 no KL pulls on q_theta's heads
+    assert partial_at_0 == pytest.approx(partial_at_1, rel=1e-5)  # q_phi learns at full strength throughout
+
+
 def test_distortion_is_masked_and_normalised_per_observed_dimension() -> None:
     _, out, x_full = tiny_pass()
     mask = torch.zeros(2, 8, 8, dtype=torch.bool)
@@ -100,7 +128,7 @@ def test_distortion_is_masked_and_normalised_per_observed_dimension() -> None:
 
 def test_posterior_matching_pulls_on_both_encoders() -> None:
     net, out, x_full = tiny_pass()
-    _, kl_match = kl_terms(out.layers, 8 * 8 * 5)
+    _, kl_match, _ = kl_terms(out.layers, 8 * 8 * 5)
     kl_match.mean().backward()
     grad_full = sum(p.grad.abs().sum() for n, p in net.named_parameters() if "q_full" in n and p.grad is not None)
     grad_partial = sum(p.grad.abs().sum() for n, p in net.named_parameters() if "q_partial" in n and p.grad is not None)

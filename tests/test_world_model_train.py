@@ -20,7 +20,7 @@ from learner.world_model_train import WorldModelLearner, warmup_lr
 from replay.errors import ReplayError, WeightsError
 
 torch.set_num_threads(1)
-TINY = WorldModelArgs(widths=(8, 8, 8), latents=(1, 1, 1), z_channels=4, mixtures=3, out_features=8)
+TINY = WorldModelArgs(scale=2, widths=(8, 8, 8), latents=(1, 1, 1), z_channels=4, mixtures=3)
 GRID = Grid(size_px=32, resolution_m=1.6)
 CFG = WorldModelTrainConfig(lr=1e-2, warmup_steps=0, ema_decay=0.5, batch_size=2)
 

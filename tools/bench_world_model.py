@@ -1,8 +1,9 @@
 """Benchmark world-model inference on CPU, 256 x 256 (issue 8 budget: <= 100 ms per sample on 2 cores).
 
-One try = the q_phi encoder once, one top-down pass, the mixture head and one draw; each further
-rejection try repeats only the top-down pass and the draw. Prints parameters (all, and the
-inference path), GMAC (convolutions only) and median / p95 wall-clock ms per thread count. Run with
+One try = the reduction to the model grid and the q_phi encoder once, one top-down pass, the mixture
+head, one draw, the upsampling and the composite with the observation; each further rejection try
+repeats all but the reduction and the encoder. Prints parameters (all, and the inference path), GMAC
+(convolutions only) and median / p95 wall-clock ms per thread count, and the load average. Run with
 OMP_WAIT_POLICY=PASSIVE on a shared machine (LIBRARIES.md 7):
 
     OMP_WAIT_POLICY=PASSIVE python -m tools.bench_world_model --threads 1 2 --runs 20
@@ -11,14 +12,17 @@ OMP_WAIT_POLICY=PASSIVE on a shared machine (LIBRARIES.md 7):
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
-from agent.world_model import WorldModelArgs, WorldModelNet, complete_batch, condition, count_parameters
+from agent.weights_check import load_weights
+from agent.world_model import WorldModelArgs, WorldModelNet, complete_batch, composite, condition, count_parameters
 
 
 def conv_macs(model: nn.Module, run: Callable[[], object]) -> int:
@@ -51,19 +55,20 @@ def time_ms(fn: Callable[[], object], runs: int, warmup: int) -> np.ndarray:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--side", type=int, default=256, help="grid side in px (a multiple of 64)")
+    parser.add_argument("--weights", type=Path, help="time these world-model weights (wm-vNNNNNN.json) instead")
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch intra-op thread counts")
     parser.add_argument("--runs", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=3)
     args = parser.parse_args()
     torch.manual_seed(0)
-    net = WorldModelNet(WorldModelArgs()).eval()
+    net = load_weights(args.weights)[0] if args.weights else WorldModelNet(WorldModelArgs()).eval()
     n = args.side
     bev = torch.rand(1, 5, n, n)
     observed = torch.zeros(1, n, n, dtype=torch.bool)
     observed[:, n // 2 :] = True
     traj = torch.zeros(1, n, n, dtype=torch.bool)
     traj[:, n // 2 :, n // 2] = True
-    x_cond = condition(bev, observed, traj)
+    x_cond = condition(bev, observed, traj, net.args.scale)
     gen = torch.Generator().manual_seed(0)
     with torch.inference_mode():
         acts = net.encode(x_cond)
@@ -77,12 +82,14 @@ def main() -> None:
         with torch.inference_mode():
             one_try = time_ms(lambda: complete_batch(net, bev, observed, traj, tries=1, generator=gen),
                               args.runs, args.warmup)
-            encoder = time_ms(lambda: net.encode(condition(bev, observed, traj)), args.runs, args.warmup)
-            per_try = time_ms(lambda: net.sample(acts, gen), args.runs, args.warmup)
+            encoder = time_ms(lambda: net.encode(condition(bev, observed, traj, net.args.scale)), args.runs,
+                              args.warmup)
+            per_try = time_ms(lambda: composite(net.sample(acts, gen), bev, observed, traj), args.runs, args.warmup)
         for name, ms in (("one try (encode + top-down + draw)", one_try), ("encoder alone", encoder),
                          ("each further try (top-down + draw)", per_try)):
             p50, p95 = np.median(ms), np.percentile(ms, 95)
             print(f"{threads} thread(s)  {name:36s} median {p50:7.1f} ms   p95 {p95:7.1f} ms")
+    print("load average (1, 5, 15 min): {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
 
 
 if __name__ == "__main__":
