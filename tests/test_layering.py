@@ -5,7 +5,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 FORBIDDEN = {"replay": {"agent", "learner"}, "agent": {"learner"}, "learner": set()}
-TORCH_OK = {"agent/model.py", "agent/world_model.py", "agent/inference.py", "agent/weights_check.py"}
+TORCH_OK = {"agent/model.py", "agent/world_model.py", "agent/world_model_mixture.py", "agent/inference.py",
+            "agent/weights_check.py"}
 
 
 def imports(path: Path) -> set[str]:
