@@ -28,6 +28,7 @@ from agent.lanes.lane_map import LaneMap, MapLane
 from agent.lanes.raster import Grid
 from agent.model import DslpNet, network_input
 from agent.weights_check import Manifest, load_weights
+from agent.world_model_live import CompletedInput, PartialInput
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +42,8 @@ class Job:
     T_world_base: np.ndarray  # (4, 4) float64 optimised pose at the frame; the field's sample frame
     bev: np.ndarray  # (5, N, N) float32 in [0, 1], prepared by agent/bev_input.py `live_bev`
     offered_s: float  # time.monotonic() when offered
+    observed: np.ndarray | None = None  # (N, N) bool m from the crop's counts; the world model needs it
+    traj: np.ndarray | None = None  # (N, N) bool trajectory cells observed up to now; the world model needs it
 
 
 @dataclass(frozen=True, slots=True)
@@ -95,12 +98,14 @@ class Inference:
     """Verbs: `offer` a frame (never blocks), `offer_weights` a verified model; `close` joins the thread."""
 
     def __init__(self, cfg: InferenceConfig, fitter: LaneGraphFitter, lane_map: LaneMap, model: LiveModel,
-                 sink: Callable[[InferenceResult], None], stop: threading.Event) -> None:
+                 sink: Callable[[InferenceResult], None], stop: threading.Event, *,
+                 dslp_input: PartialInput | CompletedInput | None = None) -> None:
         if fitter.grid != Grid(cfg.grid_px, cfg.resolution_m):
             raise ValueError("the lane fitter's grid must be the inference grid")
         torch.set_num_threads(cfg.torch_threads)
         self._cfg, self._fitter, self._map, self._sink, self._stop = cfg, fitter, lane_map, sink, stop
         self.model = model
+        self.dslp_input = dslp_input or PartialInput()  # x, or the world model's x_hat (METHOD.md 12)
         self._cond = threading.Condition()
         self._job: Job | None = None
         self._next: tuple[LiveModel, float] | None = None
@@ -168,16 +173,16 @@ class Inference:
                 "live_unix_s": round(time.time(), 3), "announce_to_live_s": round(latency_s, 3)}
 
     def _infer(self, job: Job) -> InferenceResult:
-        # DSLP field -> local graph -> global map (DESIGN.md stage 7; no world model yet)
+        # completion (with the world model) -> DSLP field -> local graph -> global map (DESIGN.md stage 7)
         model = self.model
+        tw = time.perf_counter()
+        inp = self.dslp_input.prepare(job.bev, job.observed, job.traj)
         t0 = time.perf_counter()
-        slp, dp = predict(model.net, job.bev)
+        slp, dp = predict(model.net, inp.bev)
         t1 = time.perf_counter()
-        feasible = job.bev[0] >= 0.5  # F: observed road or unobserved (METHOD.md 9, no world model)
-        graph = self._fitter.fit(slp, dp, feasible)
+        graph = self._fitter.fit(slp, dp, inp.feasible)
         t2 = time.perf_counter()
-        drivable = job.bev[0] > 0.5  # observed road: quantised r is never exactly the 0.5 fill (bev_input.py)
-        self._map.accumulate(slp, dp, feasible, job.T_world_base, observed=drivable | ~feasible,
+        self._map.accumulate(slp, dp, inp.feasible, job.T_world_base, observed=inp.drivable | ~inp.feasible,
                              model_version=model.version)
         changed = None
         if time.monotonic() - self._last_map_s >= self._cfg.lane_map_update_s:
@@ -186,6 +191,7 @@ class Inference:
         t3 = time.perf_counter()
         self.done += 1
         self.lag_s.append(time.monotonic() - job.offered_s)
-        timing = {"dslp_ms": 1e3 * (t1 - t0), "lane_fit_ms": 1e3 * (t2 - t1), "lane_map_ms": 1e3 * (t3 - t2)}
+        timing = {"world_model_ms": 1e3 * (t0 - tw), "dslp_ms": 1e3 * (t1 - t0),
+                  "lane_fit_ms": 1e3 * (t2 - t1), "lane_map_ms": 1e3 * (t3 - t2)}
         return InferenceResult(job, slp, dp, graph, graph_lanes(graph, job.T_world_base, model.version), changed,
                                model.version, timing)

@@ -26,6 +26,7 @@ from agent.lanes.lane_map import LaneMap
 from agent.lanes.raster import Grid
 from agent.viz import make_viz
 from agent.weights_watch import WeightsWatcher, hmac_key_from_env
+from agent.world_model_live import make_dslp_input, trajectory_cells
 from replay.schema import Frame
 
 log = logging.getLogger(__name__)
@@ -43,11 +44,13 @@ class LiveLoop:
         model = make_live_model(weights, key)
         self.start_weights = str(weights) if weights is not None else "untrained (random init, seed 0)"
         grid = Grid(cfg.grid_px, cfg.resolution_m)
+        self._grid, self._past_ns = grid, int(settings.agent.world_model.trajectory_past_s * 1e9)
+        dslp_input = make_dslp_input(settings.agent.world_model, weights, key)
         fitter = LaneGraphFitter(settings.agent.lanes.graph, grid)
         self.bus = AgentBus(session, self._robot, cfg.resolution_m)
         self.viz = make_viz(settings.viz, run_dir, self._robot)
         self.inference = Inference(cfg, fitter, LaneMap(settings.agent.lanes.map, fitter), model, self._publish,
-                                   stop)
+                                   stop, dslp_input=dslp_input)
         local = weights if weights is not None and weights.is_dir() else None
         current = model.manifest.version if model.manifest else 0
         self.watcher = WeightsWatcher(session, self.inference.offer_weights, current=current, hmac_key=key,
@@ -71,7 +74,10 @@ class LiveLoop:
         if self._next_infer_ns is None or frame.stamp_ns >= self._next_infer_ns:
             self._next_infer_ns = frame.stamp_ns + int(1e9 / self._cfg.rate_hz)
             crop = frontend.bev.crop_layers(T_world_base, self._cfg.grid_px, self._cfg.resolution_m)
-            self.inference.offer(Job(idx, frame.stamp_ns, T_world_base, live_bev(crop), time.monotonic()))
+            paths = frontend.paths(frame.stamp_ns - self._past_ns, frame.stamp_ns)
+            traj = trajectory_cells(paths, T_world_base, frame.stamp_ns, self._past_ns, self._grid)
+            self.inference.offer(Job(idx, frame.stamp_ns, T_world_base, live_bev(crop), time.monotonic(),
+                                     crop.count > 0, traj))
         if time.monotonic() >= self._next_status_s:
             self._next_status_s = time.monotonic() + 1.0
             status = self.status(frontend)

@@ -16,3 +16,4 @@ class WorldModelConfig(Section):
 
     enabled: bool = False
     tries: int = Field(10, ge=1, le=100)  # rejection-sampling top-down passes per completion
+    trajectory_past_s: float = Field(10.0, gt=0)  # live conditioning: tracks of this long before now

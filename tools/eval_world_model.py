@@ -1,17 +1,22 @@
-"""Train the world model briefly on synthetic (x_present, x_full) pairs on CPU, then score its completions
-on held-out synthetic samples (issue 8 acceptance: road IoU vs x_full on observed / unobserved cells, diversity).
+"""Train the world model on CPU on (x_present, x_full) pairs, then score its completions on held-out pairs
+(issue 8 acceptance: road IoU vs x_full road on observed / unobserved cells, diversity of the draws).
 
-Training and held-out samples come from disjoint seeds of `learner/world_model_synthetic.py`; the
-scores come from `learner/world_model_eval.completion_scores`, which takes any pairs, so the same
-measurement runs on replay samples once the agent produces them:
+With --replay, pairs come from a run's replay store, split by region exactly as the learner splits
+it (learner/dataset.py, `[learner] val_region_share`): the model trains on the training regions and
+is scored on the held-out ones. Without it, from disjoint seeds of learner/world_model_synthetic.py.
+Pairs are cut once, unaugmented on the 256 px grid (slow: ~0.5 s each on a busy core; --cache keeps
+them), and each training batch turns them by a random multiple of 90 degrees. Scores come from
+learner/world_model_eval.completion_scores. The curve goes to stdout and to --curve as JSON lines:
 
-    OMP_WAIT_POLICY=PASSIVE python -m tools.eval_world_model --steps 600 --png /tmp/wm.png
+    OMP_WAIT_POLICY=PASSIVE python -m tools.eval_world_model --replay RUN/replay --cache /tmp/pairs \
+        --minutes 15 --weights /tmp/wm_weights --png /tmp/wm.png
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
+import json
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,21 +27,51 @@ import torch
 
 from agent.lanes.raster import Grid
 from agent.world_model import WorldModelArgs, WorldModelNet, complete_batch
-from learner.config import AugmentConfig, WorldModelTrainConfig
+from learner.config import AugmentConfig, LearnerConfig, WorldModelTrainConfig
+from learner.dataset import split_keys
 from learner.weights import WeightsDir
-from learner.world_model_data import Pair, PairMaker, pair_batches
+from learner.world_model_data import Pair, PairBatch, PairMaker
 from learner.world_model_eval import completion_scores, partial_road
 from learner.world_model_synthetic import synthetic_sample
 from learner.world_model_train import WorldModelLearner
+from replay.store import ReplayReader
 
 HELD_OUT_SEED = 10_000
+FIELDS = PairBatch._fields
 
 
-def stream(seed: int, grid: Grid) -> Iterator:
-    """Endless synthetic samples from one seed."""
+def replay_pairs(path: Path, grid: Grid, train_every: int, cache: Path | None) -> tuple[list[Pair], list[Pair]]:
+    """(training pairs: every `train_every`-th training key, held-out pairs: every held-out key), cached."""
+    files = [cache / f"{name}.npz" for name in ("train", "val")] if cache else []
+    if files and all(f.exists() for f in files):
+        loaded = [[np.load(f)[name] for name in FIELDS] for f in files]  # each field decompressed once
+        return tuple([Pair(*(a[i] for a in arrays)) for i in range(len(arrays[0]))] for arrays in loaded)
+    reader = ReplayReader(path)
+    train, val = split_keys(reader, LearnerConfig().val_region_share)
+    maker = PairMaker(grid, AugmentConfig(), train=False, condition="present")
+    rng = np.random.default_rng(0)
+    out = [[maker.make(reader.load(*k), rng) for k in keys] for keys in (train[::train_every], val)]
+    reader.close()
+    if cache:
+        cache.mkdir(parents=True, exist_ok=True)
+        for f, pairs in zip(files, out, strict=True):
+            np.savez_compressed(f, **{name: np.stack([getattr(p, name) for p in pairs]) for name in FIELDS})
+    return out[0], out[1]
+
+
+def synthetic_pairs(grid: Grid, count: int, seed: int) -> list[Pair]:
+    """`count` unaugmented synthetic pairs from one seed."""
     rng = np.random.default_rng(seed)
-    for i in itertools.count():
-        yield synthetic_sample(rng, grid, seq=i)
+    maker = PairMaker(grid, AugmentConfig(), train=False, condition="present")
+    return [maker.make(synthetic_sample(rng, grid, seq=i), np.random.default_rng(0)) for i in range(count)]
+
+
+def turned_batches(pairs: list[Pair], batch_size: int, rng: np.random.Generator) -> Iterator[PairBatch]:
+    """Endless batches of random pairs, each turned by a random multiple of 90 degrees (the grid's own symmetry)."""
+    while True:
+        chosen = [(pairs[i], int(rng.integers(4))) for i in rng.integers(len(pairs), size=batch_size)]
+        yield PairBatch(*(torch.from_numpy(np.stack([np.rot90(getattr(p, f), k, axes=(-2, -1)).copy()
+                                                     for p, k in chosen])) for f in FIELDS))
 
 
 def picture(model: WorldModelNet, pairs: list[Pair], path: Path, draws: int = 3) -> None:
@@ -45,62 +80,85 @@ def picture(model: WorldModelNet, pairs: list[Pair], path: Path, draws: int = 3)
     for i, pair in enumerate(pairs):
         rep = [torch.from_numpy(np.repeat(a[None], draws, axis=0)) for a in (pair.present, pair.observed, pair.traj)]
         x_hat, _, _ = complete_batch(model, *rep, tries=10, generator=torch.Generator().manual_seed(i))
-        known = np.where(pair.observed, pair.present[0], 0.5)
-        tiles = [np.repeat(known[..., None], 3, axis=2), np.repeat(pair.full[0][..., None], 3, axis=2)]
+        known = np.where(pair.observed, pair.present[0] > 0.5, 0.5).astype(np.float32)
+        full = np.where(pair.full_observed, pair.full[0] > 0.5, 0.5).astype(np.float32)
+        tiles = [np.repeat(known[..., None], 3, axis=2), np.repeat(full[..., None], 3, axis=2)]
         tiles[0][pair.traj] = (0, 0, 1)  # BGR red
         tiles += [np.repeat(x[0][..., None], 3, axis=2) for x in x_hat.numpy()]
         rows.append(np.concatenate([np.pad(t, ((1, 1), (1, 1), (0, 0)), constant_values=0.3) for t in tiles], 1))
-    img = (np.concatenate(rows, 0) * 255).astype(np.uint8)
-    cv2.imwrite(str(path), cv2.resize(img, None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST))
+    cv2.imwrite(str(path), (np.concatenate(rows, 0) * 255).astype(np.uint8))
+
+
+def train(pairs: list[Pair], cfg: WorldModelTrainConfig, args: argparse.Namespace) -> WorldModelLearner:
+    """Train until --steps or --minutes, printing and recording the curve."""
+    torch.manual_seed(0)
+    learner = WorldModelLearner(cfg, turned_batches(pairs, cfg.batch_size, np.random.default_rng(1)),
+                                model=WorldModelNet(WorldModelArgs()))
+    curve = args.curve.open("w") if args.curve else None
+    t0 = time.perf_counter()
+    for i in itertools.count():
+        s = learner.step()
+        elapsed = time.perf_counter() - t0
+        done = i + 1 >= args.steps or elapsed > 60 * args.minutes
+        if i % 25 == 0 or done:
+            print(f"step {s.step:5d}  loss {s.loss:.4f}  distortion {s.distortion:.4f}  KL prior {s.kl_prior:.5f}  "
+                  f"KL match {s.kl_match:.5f}  |g| {s.grad_norm:6.1f}  {elapsed:6.0f} s", flush=True)
+            if curve:
+                curve.write(json.dumps({"step": s.step, "loss": s.loss, "distortion": s.distortion,
+                                        "kl_prior": s.kl_prior, "kl_match": s.kl_match, "s": round(elapsed, 1)}) + "\n")
+                curve.flush()
+        if done:
+            return learner
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=600)
-    parser.add_argument("--size-px", type=int, default=64, help="grid side (a multiple of 64)")
-    parser.add_argument("--resolution-m", type=float, default=0.8, help="m/px; 64 x 0.8 = the 51.2 m frame")
-    parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--replay", type=Path, help="a run's replay store (else synthetic pairs)")
+    parser.add_argument("--cache", type=Path, help="directory keeping the cut pairs (train.npz, val.npz)")
+    parser.add_argument("--train-every", type=int, default=4, help="use every k-th training sample")
+    parser.add_argument("--steps", type=int, default=100_000)
+    parser.add_argument("--minutes", type=float, default=15.0, help="stop training after this wall time")
+    parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--ema-decay", type=float, default=0.99)
-    parser.add_argument("--augment", action="store_true", help="geometric augmentation of the training pairs")
-    parser.add_argument("--eval-samples", type=int, default=32)
-    parser.add_argument("--draws", type=int, default=4)
+    parser.add_argument("--eval-samples", type=int, default=64)
+    parser.add_argument("--draws", type=int, default=8)
     parser.add_argument("--tries", type=int, default=10)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--weights", type=Path, help="save the EMA weights into this weights directory")
+    parser.add_argument("--load", type=Path, help="score these world-model weights (wm-vNNNNNN.json) instead")
+    parser.add_argument("--curve", type=Path, help="write the training curve here (JSON lines)")
     parser.add_argument("--png", type=Path, help="write a picture of held-out completions here")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    grid = Grid(size_px=args.size_px, resolution_m=args.resolution_m)
-    cfg = WorldModelTrainConfig(batch_size=args.batch, lr=args.lr, ema_decay=args.ema_decay)
-    train_maker = PairMaker(grid, AugmentConfig(geometric=args.augment), train=True, condition="present")
-    batches = pair_batches(stream(0, grid), train_maker, cfg.batch_size, np.random.default_rng(1))
-    torch.manual_seed(0)
-    learner = WorldModelLearner(cfg, batches, model=WorldModelNet(WorldModelArgs()))
-    t0 = time.perf_counter()
-    for i in range(args.steps):
-        s = learner.step()
-        if i % 50 == 0 or i == args.steps - 1:
-            print(f"step {s.step:5d}  loss {s.loss:.4f}  distortion {s.distortion:.4f}  KL prior {s.kl_prior:.5f}  "
-                  f"KL match {s.kl_match:.5f}  |g| {s.grad_norm:6.1f}  {time.perf_counter() - t0:6.0f} s", flush=True)
-    model = learner.inference_model
-    if args.weights:
-        m = WeightsDir(args.weights, kind="world_model").save(model, parent=None, step=learner.global_step)
-        print(f"saved world-model weights v{m.version} in {args.weights}")
-    eval_maker = PairMaker(grid, AugmentConfig(), train=False, condition="present")
-    held_out = [eval_maker.make(s, np.random.default_rng(0))
-                for s in itertools.islice(stream(HELD_OUT_SEED, grid), args.eval_samples)]
+    grid = Grid(size_px=256, resolution_m=0.2)
+    if args.replay:
+        train_pairs, held_out = replay_pairs(args.replay, grid, args.train_every, args.cache)
+    else:
+        train_pairs, held_out = synthetic_pairs(grid, 256, 0), synthetic_pairs(grid, args.eval_samples, HELD_OUT_SEED)
+    held_out = held_out[:: max(1, len(held_out) // args.eval_samples)][: args.eval_samples]
+    print(f"{len(train_pairs)} training pairs, {len(held_out)} held-out pairs", flush=True)
+    if args.load:
+        model = WeightsDir(args.load.parent, kind="world_model").load(int(args.load.stem.split("v")[-1]))[0]
+    else:
+        cfg = WorldModelTrainConfig(batch_size=args.batch, lr=args.lr, ema_decay=args.ema_decay)
+        learner = train(train_pairs, cfg, args)
+        model = learner.inference_model
+        if args.weights:
+            m = WeightsDir(args.weights, kind="world_model").save(model, parent=None, step=learner.global_step)
+            print(f"saved world-model weights v{m.version} in {args.weights}")
     scores = completion_scores(model, held_out, draws=args.draws, tries=args.tries)
-    print(f"\nheld-out synthetic samples: {scores.pairs}, {args.draws} completions each, up to {args.tries} tries")
+    print(f"\nheld-out pairs: {scores.pairs}, {args.draws} completions each, up to {args.tries} tries")
     print("road IoU vs x_full road      observed cells   unobserved cells")
     print(f"  partial observation         {scores.iou_observed_partial:13.3f}   {scores.iou_unobserved_partial:16.3f}")
     print(f"  completion x_hat            {scores.iou_observed_completed:13.3f}   "
           f"{scores.iou_unobserved_completed:16.3f}")
-    print(f"diversity (pairwise road disagreement): observed {scores.diversity_observed:.3f}, "
-          f"unobserved {scores.diversity_unobserved:.3f}")
+    print(f"  raw sample (no composite)   {scores.iou_observed_sample:13.3f}")
+    print(f"diversity of the raw draws: pairwise road disagreement observed {scores.diversity_observed:.3f}, "
+          f"unobserved {scores.diversity_unobserved:.3f}; per-cell road std observed {scores.std_observed:.3f}, "
+          f"unobserved {scores.std_unobserved:.3f}")
     print(f"trajectory coverage {scores.coverage:.3f}, accepted within the tries {scores.accepted:.3f}")
-    road_share = np.mean([partial_road(p).mean() for p in held_out])
-    print(f"(partial road covers {road_share:.3f} of the frame on average)")
+    print(f"(partial road covers {np.mean([partial_road(p).mean() for p in held_out]):.3f} of the frame on average)")
     if args.png:
         picture(model, held_out[:6], args.png)
         print(f"wrote {args.png}")

@@ -6,6 +6,8 @@ directional accuracy, IoU, F1 and paper-protocol F1 of the graph fitted to
   model       the field predicted from the present crop by the weights given with --weights,
   gt_field    a field rendered from the sample's GT lanes (upper bound of the fitting alone, every cell feasible),
   uninformed  SLP 0.5 and a uniform DP (lower bound),
+  model_wm    with --world-model: the same DSLP weights on a world-model completion x_hat of the present
+              crop, with F = {r_hat = 1} (METHOD.md 9 and 12; the ablation of METHOD.md 11, row 2),
 the model and the uninformed field with the sample's feasible set F = {r >= 0.5} (METHOD.md 9, no world model).
 Map level (agent/lanes/map_metrics.py, GEO/TOPO): the run's lane_map.geojson, and lane maps
 fused here from the evaluated samples' fields, against gt/lanes.geojson inside the area the
@@ -43,10 +45,12 @@ from agent.lanes.lane_map import LaneMap  # noqa: E402
 from agent.lanes.map_metrics import lanes_within, map_scores  # noqa: E402
 from agent.lanes.panel import panel_row, write_panel  # noqa: E402
 from agent.model import DslpNet, network_input  # noqa: E402
+from agent.world_model import ROAD_ONE, WorldModelNet, complete  # noqa: E402
 from learner.config import AugmentConfig, LabelConfig  # noqa: E402
 from learner.dataset import region_score  # noqa: E402
 from learner.labels import LabelMaker  # noqa: E402
 from learner.weights import Manifest, WeightsDir  # noqa: E402
+from learner.world_model_data import PairMaker  # noqa: E402
 from replay.cliutil import setup_logging  # noqa: E402
 from replay.errors import DslpError  # noqa: E402
 from replay.schema import Sample  # noqa: E402
@@ -65,6 +69,14 @@ def load_weights(path: Path) -> tuple[DslpNet, Manifest]:
     if path.is_dir():
         return WeightsDir(path).load()
     raise DslpError(f"--weights {path}: give a learner weights directory or one of its vNNNNNN.json files")
+
+
+def load_world_model(path: Path) -> WorldModelNet:
+    """Verified world-model weights from one wm-vNNNNNN.json (or .safetensors) of a weights directory."""
+    m = re.match(r"^wm-v(\d{6})\.(json|safetensors)$", path.name)
+    if not (path.is_file() and m):
+        raise DslpError(f"--world-model {path}: give one wm-vNNNNNN.json of a learner's weights directory")
+    return WeightsDir(path.parent, kind="world_model").load(int(m.group(1)))[0]
 
 
 def predict(model: DslpNet, bev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -119,14 +131,17 @@ def clean(value):
 class RunEvaluation:
     """Scores the sources of every evaluated sample and fuses their fields into offline lane maps."""
 
-    def __init__(self, model: DslpNet | None, panels: int) -> None:
+    def __init__(self, model: DslpNet | None, panels: int, world_model: WorldModelNet | None = None) -> None:
         labels = LabelConfig()  # METHOD.md 10: always the 256 px, 0.2 m/px grid
         self.maker = LabelMaker(labels, AugmentConfig(), train=False)
         self.grid = self.maker.grid
         self.fitter = LaneGraphFitter(LaneGraphConfig(), self.grid)
         self.evaluator = SampleEvaluator(self.fitter)
         self.model = model
-        self.sources = (["model"] if model is not None else []) + ["gt_field", "uninformed"]
+        self.world_model = world_model
+        self.pairs = PairMaker(self.grid, AugmentConfig(), train=False, condition="present")
+        with_wm = ["model_wm"] if model is not None and world_model is not None else []
+        self.sources = (["model"] if model is not None else []) + with_wm + ["gt_field", "uninformed"]
         self.maps = {s: LaneMap(LaneMapConfig(), self.fitter) for s in self.sources if s != "uninformed"}
         self.scores: dict[str, list] = {s: [] for s in self.sources}
         self.per_sample: list[dict] = []
@@ -145,7 +160,7 @@ class RunEvaluation:
         truth = sample_truth(gt, ex.drivable, self.grid)
         record = {"robot_id": sample.robot_id, "seq": sample.seq, "stamp_ns": sample.stamp_ns, "sources": {}}
         for source in self.sources:
-            field = self._field(source, ex.bev, gt, feasible)
+            field = self._completed(sample) if source == "model_wm" else self._field(source, ex.bev, gt, feasible)
             scores, graph = self.evaluator.score(field, truth)
             self.scores[source].append(scores)
             record["sources"][source] = scores.as_dict()
@@ -155,6 +170,14 @@ class RunEvaluation:
             if source == self.sources[0] and len(self.rows) < self._panels:
                 self.rows.append(panel_row(ex.bev, field.slp, field.dp, graph, truth.gt_xy_m, self.grid))
         self.per_sample.append(record)
+
+    def _completed(self, sample: Sample) -> LaneField:
+        # x_hat from the present crop and its present trajectories, seeded per sample (METHOD.md 12, Inference)
+        pair = self.pairs.make(sample, np.random.default_rng(0))
+        x_hat = complete(self.world_model, pair.present, pair.observed, pair.traj,
+                         generator=torch.Generator().manual_seed(sample.seq)).bev
+        slp, dp = predict(self.model, x_hat)
+        return LaneField(slp, dp, x_hat[0] >= ROAD_ONE)
 
     def _field(self, source: str, bev: np.ndarray, gt: list[np.ndarray], feasible: np.ndarray) -> LaneField:
         if source == "model":
@@ -193,6 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run_dir", type=Path, help="the run directory (config.toml, gt/, replay/, lane_map.geojson)")
     parser.add_argument("--weights", type=Path, help="learner weights directory or one vNNNNNN.json in it")
+    parser.add_argument("--world-model", type=Path, help="world-model weights wm-vNNNNNN.json: adds model_wm")
     parser.add_argument("--replay", type=Path, help="replay store (default: RUN_DIR/replay)")
     parser.add_argument("--out", type=Path, help="where evaluation.json and .png go (default: RUN_DIR)")
     parser.add_argument("--spacing-m", type=float, default=10.0, help="min distance between evaluated samples")
@@ -210,7 +234,8 @@ def main(argv: list[str] | None = None) -> int:
         model, manifest = load_weights(args.weights) if args.weights else (None, None)
         reader = ReplayReader(replay)
         samples = spaced_samples(reader, args.spacing_m, args.limit, args.held_out)
-        evaluation = RunEvaluation(model, args.panels)
+        world_model = load_world_model(args.world_model) if args.world_model else None
+        evaluation = RunEvaluation(model, args.panels, world_model)
         for sample in samples:
             evaluation.add(sample)
         if not evaluation.per_sample:

@@ -1,0 +1,89 @@
+"""The live DSLP input (agent/world_model_live.py): x or x_hat with their F and D, the world model's own
+version line loaded and swapped between completions, and the live conditioning trajectories."""
+
+import numpy as np
+import pytest
+import torch
+
+from agent.lanes.raster import Grid
+from agent.model import DslpNet
+from agent.trajectories import WorldPath
+from agent.world_model import ROAD_ONE, WorldModelArgs, WorldModelNet
+from agent.world_model_config import WorldModelConfig
+from agent.world_model_live import CompletedInput, PartialInput, load_world_model, make_dslp_input, trajectory_cells
+from learner.weights import WeightsDir
+from replay.errors import WeightsError
+
+torch.set_num_threads(1)
+TINY = WorldModelArgs(scale=2, widths=(8, 8, 8), latents=(1, 1, 1), z_channels=4, mixtures=3)
+N = 16
+
+
+def tiny(seed: int) -> WorldModelNet:
+    torch.manual_seed(seed)
+    return WorldModelNet(TINY).eval()
+
+
+def crop():
+    rng = np.random.default_rng(0)
+    bev = rng.random((5, N, N)).astype(np.float32)
+    observed = np.zeros((N, N), bool)
+    observed[N // 2 :] = True
+    traj = np.zeros((N, N), bool)
+    traj[2:14, 8] = True
+    return bev, observed, traj
+
+
+def test_partial_input_is_x_with_the_no_world_model_sets() -> None:
+    bev, observed, traj = crop()
+    inp = PartialInput().prepare(bev, observed, traj)
+    assert inp.bev is bev and inp.tries == 0
+    assert np.array_equal(inp.feasible, bev[0] >= 0.5) and np.array_equal(inp.drivable, bev[0] > 0.5)
+
+
+def test_completed_input_loads_its_own_line_and_swaps_between_completions(tmp_path) -> None:
+    store = WeightsDir(tmp_path, kind="world_model")
+    store.save(tiny(0), parent=None, step=1)
+    WeightsDir(tmp_path).save(DslpNet(), parent=None, step=1)
+    model, manifest = load_world_model(tmp_path)  # the newest wm-v file, not the DSLP v000001
+    assert manifest.kind == "world_model" and manifest.version == 1
+    live = make_dslp_input(WorldModelConfig(enabled=True, tries=3), tmp_path, None)
+    assert isinstance(live, CompletedInput) and live.version == "wm-v1"
+    bev, observed, traj = crop()
+    torch.manual_seed(5)
+    inp = live.prepare(bev, observed, traj)
+    assert inp.bev.shape == (5, N, N) and 1 <= inp.tries <= 3
+    assert np.array_equal(inp.feasible, inp.bev[0] >= ROAD_ONE) and np.array_equal(inp.drivable, inp.bev[0] > 0)
+    assert np.all(inp.feasible[observed] == ((bev[0] > 0.5) | _dilated(traj))[observed])  # x kept where seen
+    m2 = store.save(tiny(1), parent=1, step=2)
+    live.offer(*store.load(m2.version))
+    assert live.version == "wm-v1"  # offered, not live until the next completion starts
+    torch.manual_seed(5)
+    swapped = live.prepare(bev, observed, traj)
+    assert live.version == "wm-v2" and not np.array_equal(swapped.bev, inp.bev)
+
+
+def _dilated(cells: np.ndarray) -> np.ndarray:
+    padded = np.pad(cells, 1)
+    return np.any([padded[1 + dr : N + 1 + dr, 1 + dc : N + 1 + dc] for dr in (-1, 0, 1) for dc in (-1, 0, 1)], 0)
+
+
+def test_make_dslp_input_fails_at_the_edge() -> None:
+    assert isinstance(make_dslp_input(WorldModelConfig(), None, None), PartialInput)
+    with pytest.raises(WeightsError, match="needs --weights"):
+        make_dslp_input(WorldModelConfig(enabled=True), None, None)
+    bev, observed, _ = crop()
+    with pytest.raises(ValueError, match="trajectory cells"):
+        CompletedInput(tiny(0), None, 2).prepare(bev, observed, None)
+
+
+def test_trajectory_cells_keep_only_the_past_in_the_heading_up_crop() -> None:
+    grid = Grid(size_px=64, resolution_m=0.5)
+    stamps = np.arange(0, 21) * 10**9  # 1 s apart
+    east = WorldPath(7, "car", stamps, np.stack([np.arange(-10.0, 11.0), np.full(21, 5.25)], 1), np.zeros(21))
+    T_world_base = np.eye(4)  # heading east: east is up in the crop, north is left
+    cells = trajectory_cells([east], T_world_base, stamp_ns=10 * 10**9, past_ns=5 * 10**9, grid=grid)
+    rows, cols = np.nonzero(cells)
+    # t in [5, 10] s only: world x from -5 to 0 m is 10 px below the centre row up to it; y = 5.25 m is col 21
+    assert set(cols.tolist()) == {21}
+    assert 31 <= rows.min() <= 32 and 41 <= rows.max() <= 42  # nothing ahead (the future), nothing before 5 s
