@@ -30,6 +30,7 @@ from learner.publisher import WeightsPublisher
 from learner.train import Learner
 from learner.validate import passes_gate, validate
 from learner.weights import Manifest, WeightsDir
+from learner.world_model_round import WorldModelRounds
 from replay.bus import open_session
 from replay.errors import ReplayError
 from replay.store import ReplayReader
@@ -75,6 +76,9 @@ class LearnerDaemon:
             load_optimizer(self._optim_path(self.live.version), self.learner.optimizer, self._module)
             if self._publisher:
                 self._publisher.announce(self.live)  # a restarted learner re-announces what is live
+        # [learner.world_model] enabled: the world model trains first each round, DSLP on its x_hat (METHOD.md 12)
+        self.world_model = (WorldModelRounds(self._cfg, self._replay_path, self.weights.path, hmac_key=key)
+                            if self._cfg.world_model.enabled else None)
         self._seen = self._reader.state().inserted if self._store_ready() else 0
         self._last_round_s = time.monotonic()
         self._round = 0
@@ -104,7 +108,11 @@ class LearnerDaemon:
         new = [k for k in train if k in fresh]
         self._round += 1
         seed = hash((self._cfg.seed, self._round, self._rank)) % 2**32
-        self.learner.feed(training_batches(self._replay_path, new, train, self._cfg, seed))
+        if self.world_model is not None:
+            self.world_model.train(train, steps, seed)
+            self.learner.feed(self.world_model.dslp_batches(train, seed))
+        else:
+            self.learner.feed(training_batches(self._replay_path, new, train, self._cfg, seed))
         t0 = time.perf_counter()
         with Progress(TextColumn("round {task.fields[round]}"), BarColumn(), MofNCompleteColumn(),
                       TextColumn("loss {task.fields[loss]:.3f}  {task.fields[rate]:.2f} samples/s"),

@@ -49,7 +49,7 @@ def warmup_lr(base_lr: float, step: int, warmup_steps: int) -> float:
 
 
 class WorldModelLearner:
-    """Trains a world model on pair batches; `step()` once, `run(num_steps)` for a round."""
+    """Trains a world model on pair batches; `step()` once, `run(num_steps)` for a round, `feed` between rounds."""
 
     def __init__(
         self,
@@ -72,6 +72,10 @@ class WorldModelLearner:
         self._ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay), use_buffers=True)
         self.global_step = step
         self.skipped = 0
+
+    def feed(self, batches: Iterable[PairBatch]) -> None:
+        """Train on `batches` from now on (a new round's pairs)."""
+        self._batches = iter(batches)
 
     @property
     def inference_model(self) -> WorldModelNet:

@@ -1,0 +1,40 @@
+"""The world model in the learner's rounds (learner/world_model_round.py): it trains on pairs from a real
+LMDB store, saves its own wm-v line beside the DSLP one, and DSLP batches come from its completions."""
+
+import numpy as np
+import torch
+
+from agent.lanes.raster import Grid
+from learner.config import LabelConfig, LearnerConfig, OptimConfig, WorldModelTrainConfig
+from learner.weights import WeightsDir
+from learner.world_model_round import WorldModelRounds
+from learner.world_model_synthetic import synthetic_sample
+from replay.config import ReplayConfig
+from replay.store import Encoded, ReplayWriter
+
+torch.set_num_threads(1)
+GRID = Grid(size_px=128, resolution_m=0.4)  # the fast profile: the world model works at 16 px
+
+
+def store(tmp_path):
+    rng = np.random.default_rng(0)
+    writer = ReplayWriter(tmp_path / "replay", ReplayConfig(initial_map_mib=16, min_free_disk_mib=0))
+    writer.append([Encoded.of(synthetic_sample(rng, GRID, seq=i)) for i in range(4)])
+    writer.close()
+    return tmp_path / "replay", [("synthetic", i) for i in range(4)]
+
+
+def test_a_round_trains_saves_and_completes(tmp_path) -> None:
+    path, keys = store(tmp_path)
+    cfg = LearnerConfig(labels=LabelConfig(size_px=128, resolution_m=0.4), optim=OptimConfig(batch_size=2),
+                        world_model=WorldModelTrainConfig(enabled=True, batch_size=2, tries=2, warmup_steps=0))
+    rounds = WorldModelRounds(cfg, path, tmp_path / "weights")
+    m1 = rounds.train(keys, steps=2, seed=0)
+    assert (m1.kind, m1.version, m1.step) == ("world_model", 1, 2) and rounds.learner.global_step == 2
+    assert WeightsDir(tmp_path / "weights").versions() == []  # the DSLP line is untouched
+    batch = next(rounds.dslp_batches(keys, seed=0))
+    assert batch.bev.shape == (2, 5, 128, 128)
+    assert torch.equal(batch.drivable, batch.bev[:, 0] > 0)  # D = {r_hat > 0} (METHOD.md 6)
+    again = WorldModelRounds(cfg, path, tmp_path / "weights")  # a restarted learner resumes the line
+    assert again.live.version == 1 and again.learner.global_step == 2
+    assert again.train(keys, steps=1, seed=1).parent == 1
