@@ -21,8 +21,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from agent.weights_check import load_weights
 from agent.world_model import WorldModelArgs, WorldModelNet, complete_batch, composite, condition, count_parameters
+from agent.world_model_live import load_world_model
 
 
 def conv_macs(model: nn.Module, run: Callable[[], object]) -> int:
@@ -61,7 +61,7 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=3)
     args = parser.parse_args()
     torch.manual_seed(0)
-    net = load_weights(args.weights)[0] if args.weights else WorldModelNet(WorldModelArgs()).eval()
+    net = load_world_model(args.weights)[0].eval() if args.weights else WorldModelNet(WorldModelArgs()).eval()
     n = args.side
     bev = torch.rand(1, 5, n, n)
     observed = torch.zeros(1, n, n, dtype=torch.bool)
