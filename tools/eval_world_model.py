@@ -120,6 +120,9 @@ def main() -> None:
     parser.add_argument("--minutes", type=float, default=15.0, help="stop training after this wall time")
     parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--beta2", type=float, default=0.9, help="AdamW beta2 ([learner.world_model] betas)")
+    parser.add_argument("--kl-warmup", type=int, default=WorldModelTrainConfig().kl_warmup_steps,
+                        help="steps over which the KLs' pull on q_theta ramps up")
     parser.add_argument("--ema-decay", type=float, default=0.99)
     parser.add_argument("--eval-samples", type=int, default=64)
     parser.add_argument("--draws", type=int, default=8)
@@ -141,7 +144,8 @@ def main() -> None:
     if args.load:
         model = WeightsDir(args.load.parent, kind="world_model").load(int(args.load.stem.split("v")[-1]))[0]
     else:
-        cfg = WorldModelTrainConfig(batch_size=args.batch, lr=args.lr, ema_decay=args.ema_decay)
+        cfg = WorldModelTrainConfig(batch_size=args.batch, lr=args.lr, ema_decay=args.ema_decay,
+                                    betas=(0.9, args.beta2), kl_warmup_steps=args.kl_warmup)
         learner = train(train_pairs, cfg, args)
         model = learner.inference_model
         if args.weights:
