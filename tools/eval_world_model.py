@@ -8,8 +8,8 @@ Pairs are cut once, unaugmented on the 256 px grid (slow: ~0.5 s each on a busy 
 them), and each training batch turns them by a random multiple of 90 degrees. Scores come from
 learner/world_model_eval.completion_scores. The curve goes to stdout and to --curve as JSON lines:
 
-    OMP_WAIT_POLICY=PASSIVE python -m tools.eval_world_model --replay RUN/replay --cache /tmp/pairs \
-        --minutes 15 --weights /tmp/wm_weights --png /tmp/wm.png
+    OMP_WAIT_POLICY=PASSIVE python -m tools.eval_world_model --replay RUN/replay --cache PAIRS_DIR \
+        --minutes 15 --weights WEIGHTS_DIR --curve curve.jsonl --png completions.png
 """
 
 from __future__ import annotations
