@@ -91,13 +91,21 @@ class LaneGraphFitter:
         keep = np.flatnonzero(np.isfinite(found.nll) & (found.nll <= self.cfg.max_nll_per_m * found.length_m))
         dense = cubic(found.controls_rc[keep], np.linspace(0, 1, 4 * self.cfg.bezier_steps))  # (K, T, 2)
         turn = self._u_turns(dense[:, 0], dense[:, -1], dense[:, 1] - dense[:, 0], dense[:, -1] - dense[:, -2])
-        gap_m = unsupported_m(dense[:, ::2], dp, self.cfg.support_half_bins, self.grid.resolution_m)  # ~1 px
-        ok = ~turn & (gap_m <= self.cfg.max_unsupported_m)
-        kept = keep[ok]
         slp = costs.slp.reshape(self.grid.size_px, self.grid.size_px)
+        kept = keep[~turn]
+        polylines = self._polylines(dense[~turn], slp, dp)
+        # direction support of the final geometry: a Bezier that cuts a sharp bend by a metre or two is
+        # unsupported there, the same path moved onto its lane is not; a lane switch stays unsupported
+        step_m = self.grid.resolution_m  # ~1 px, as unsupported_m wants
+        gap_m = np.array([
+            unsupported_m(self._to_pixel(resample(xy, step_m))[None], dp, self.cfg.support_half_bins, step_m)[0]
+            for xy in polylines
+        ])  # fmt: skip
+        ok = gap_m <= self.cfg.max_unsupported_m
         paths = [
             LanePath(int(ei[k]), int(xi[k]), xy, float(found.nll[k]), float(found.length_m[k]))
-            for k, xy in zip(kept, self._polylines(dense[ok], slp, dp), strict=True)
+            for k, xy, good in zip(kept, polylines, ok, strict=True)
+            if good
         ]
         paths = self._drop_lane_changes(paths)
         log.debug(
