@@ -96,12 +96,7 @@ class LaneGraphFitter:
         polylines = self._polylines(dense[~turn], slp, dp)
         # direction support of the final geometry: a Bezier that cuts a sharp bend by a metre or two is
         # unsupported there, the same path moved onto its lane is not; a lane switch stays unsupported
-        step_m = self.grid.resolution_m  # ~1 px, as unsupported_m wants
-        gap_m = np.array([
-            unsupported_m(self._to_pixel(resample(xy, step_m))[None], dp, self.cfg.support_half_bins, step_m)[0]
-            for xy in polylines
-        ])  # fmt: skip
-        ok = gap_m <= self.cfg.max_unsupported_m
+        ok = self._supported_paths(polylines, dp)
         paths = [
             LanePath(int(ei[k]), int(xi[k]), xy, float(found.nll[k]), float(found.length_m[k]))
             for k, xy, good in zip(kept, polylines, ok, strict=True)
@@ -115,6 +110,17 @@ class LaneGraphFitter:
             self.cfg.max_nll_per_m,
         )
         return paths
+
+    def _supported_paths(self, polylines_m: list[np.ndarray], dp: np.ndarray) -> np.ndarray:
+        """(K,) bool: no stretch of a path (K_i, 2) m longer than max_unsupported_m lacks DP support (support.py)."""
+        if not polylines_m:
+            return np.zeros(0, dtype=bool)
+        step_m = self.grid.resolution_m  # ~1 px, as unsupported_m wants
+        rc = [self._to_pixel(resample(xy, step_m)) for xy in polylines_m]
+        t = max(len(p) for p in rc)
+        # padded by repeating the last vertex: zero-length segments add no length to any stretch
+        padded = np.stack([np.concatenate([p, np.repeat(p[-1:], t - len(p), axis=0)]) for p in rc])
+        return unsupported_m(padded, dp, self.cfg.support_half_bins, step_m) <= self.cfg.max_unsupported_m
 
     def _polylines(self, dense_rc: np.ndarray, slp: np.ndarray, dp: np.ndarray) -> list[np.ndarray]:
         """(K_i, 2) sample-frame metres every edge_step_m of the kept curves (K, T, 2) px, moved onto
