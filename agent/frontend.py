@@ -52,6 +52,7 @@ class Frontend:
         self._run_dir = run_dir
         self.timings_s: dict[str, Growable] = {s: Growable() for s in STAGES}
         self.skipped = 0
+        self.moved: dict[int, np.ndarray] = {}  # {node: new T_world_node} of the last closure (the lane map follows)
         self._truth = TruthLog(TRACK_EVAL_RANGE_M)
 
     def step(self, frame: Frame) -> dict[str, float]:
@@ -69,6 +70,7 @@ class Frontend:
         idx = len(self.graph.anchors) - 1
         T_before = self.graph.world_pose(anchor)
         moved = self.graph.close_loops()
+        self.moved = {n: self.graph.T_world_node(n) for n in moved}
         if moved:
             self.bev.reanchor(moved, self.graph.T_world_node)
             self.tracker.shift(self.graph.world_pose(anchor) @ np.linalg.inv(T_before))
@@ -123,6 +125,7 @@ class Frontend:
     def finish(self, closure_timeout_s: float = 60.0) -> dict:
         """Apply the last closures, write poses_odom.tum / poses.tum; return the summary entries."""
         moved = self.graph.finish(closure_timeout_s)
+        self.moved = {n: self.graph.T_world_node(n) for n in moved}
         if moved:
             self.bev.reanchor(moved, self.graph.T_world_node)
         if self._closer is not None:

@@ -44,6 +44,8 @@ class Job:
     offered_s: float  # time.monotonic() when offered
     observed: np.ndarray | None = None  # (N, N) bool m from the crop's counts; the world model needs it
     traj: np.ndarray | None = None  # (N, N) bool trajectory cells observed up to now; the world model needs it
+    anchor: int = 0  # pose-graph node the frame hangs from: the lane map's evidence moves with it (issue 6)
+    T_world_anchor: np.ndarray | None = None  # (4, 4) that node's pose when the frame was offered
 
 
 @dataclass(frozen=True, slots=True)
@@ -109,6 +111,7 @@ class Inference:
         self._cond = threading.Condition()
         self._job: Job | None = None
         self._next: tuple[LiveModel, float] | None = None
+        self._moved: dict[int, np.ndarray] = {}  # node poses a loop closure changed, not yet applied to the map
         self._last_map_s = 0.0
         self._closing = False
         self.offered = self.skipped = self.done = 0
@@ -132,6 +135,11 @@ class Inference:
             self._next = (model, announced_s)
             self._cond.notify()
 
+    def reanchor(self, T_world_node: dict[int, np.ndarray]) -> None:
+        """A loop closure moved these nodes: the lane map follows before the next inference (never during one)."""
+        with self._cond:
+            self._moved |= T_world_node
+
     def close(self, timeout_s: float = 30.0) -> None:
         """Stop after the inference in progress."""
         with self._cond:
@@ -140,7 +148,9 @@ class Inference:
         self._thread.join(timeout_s)
 
     def final_map(self) -> tuple[MapLane, ...]:
-        """After `close`: refit what changed since the last update and return the whole lane map."""
+        """After `close`: follow the last closures, refit what changed since the last update, return the whole map."""
+        if self._moved:
+            self._map.reanchor(self._moved)
         self._map.update()
         return self._map.lanes()
 
@@ -154,6 +164,9 @@ class Inference:
                         return
                     job, self._job = self._job, None
                     swap, self._next = self._next, None
+                    moved, self._moved = self._moved, {}
+                if moved:
+                    self._map.reanchor(moved)
                 if swap is not None:
                     self._swap(*swap)  # between two inferences, never during one
                 if job is not None:
@@ -183,7 +196,7 @@ class Inference:
         graph = self._fitter.fit(slp, dp, inp.feasible)
         t2 = time.perf_counter()
         self._map.accumulate(slp, dp, inp.feasible, job.T_world_base, observed=inp.drivable | ~inp.feasible,
-                             model_version=model.version)
+                             anchor=job.anchor, T_world_anchor=job.T_world_anchor, model_version=model.version)
         changed = None
         if time.monotonic() - self._last_map_s >= self._cfg.lane_map_update_s:
             self._last_map_s = time.monotonic()

@@ -77,6 +77,8 @@ class LiveLoop:
         idx = len(graph.anchors) - 1
         self._frames += 1
         self.bus.publish_pose(frame.stamp_ns, T_world_base)
+        if frontend.moved:
+            self.inference.reanchor(frontend.moved)
         T_world_lidar = T_world_base @ frame.T_base_lidar
         points = frame.sweep.points @ T_world_lidar[:3, :3].T + T_world_lidar[:3, 3]
         tracks = {t.track_id: t.x[:2] for t in frontend.tracker.all_tracks() if t.last_ns == frame.stamp_ns}
@@ -86,8 +88,9 @@ class LiveLoop:
             crop = frontend.bev.crop_layers(T_world_base, self._cfg.grid_px, self._cfg.resolution_m)
             paths = frontend.paths(frame.stamp_ns - self._past_ns, frame.stamp_ns)
             traj = trajectory_cells(paths, T_world_base, frame.stamp_ns, self._past_ns, self._grid)
+            node = graph.anchors[-1].node_id
             self.inference.offer(Job(idx, frame.stamp_ns, T_world_base, live_bev(crop), time.monotonic(),
-                                     crop.count > 0, traj))
+                                     crop.count > 0, traj, node, graph.T_world_node(node).copy()))
         if time.monotonic() >= self._next_status_s:
             self._next_status_s = time.monotonic() + 1.0
             status = self.status(frontend)
@@ -115,6 +118,7 @@ class LiveLoop:
         """Stop the watcher and the thread, write lane_map.geojson, close viz and bus; summary entries."""
         self.watcher.close()
         self.inference.close()
+        self.inference.reanchor(frontend.moved)  # the closures `frontend.finish` applied (the thread has stopped)
         by_version = self.version_maps.close()
         geojson = self.bus.publish_lane_map(self.inference.final_map())
         (self._run_dir / "lane_map.geojson").write_text(geojson)

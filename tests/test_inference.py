@@ -87,6 +87,28 @@ def test_the_newest_frame_is_always_inferred_and_overwritten_ones_are_counted() 
     assert r.model_version == "" and inference.live[0]["version"] == "untrained"
 
 
+def test_a_loop_closure_moves_the_live_lane_map_with_its_node() -> None:
+    results: list = []
+    inference = make_inference(LiveModel(small_net(0), "", None), results)
+    j = job(0)
+    inference.offer(Job(j.seq, j.stamp_ns, j.T_world_base, j.bev, j.offered_s, anchor=3, T_world_anchor=np.eye(4)))
+    wait_for(lambda: inference.done == 1)
+    tiles = inference._map.field.tiles
+    assert tiles and all(t.anchor == 3 for t in tiles.values())
+    shift = np.eye(4)
+    shift[0, 3] = 6.4  # the pose graph moved node 3 one tile east
+    before = {(i + 1, k) for i, k in tiles}
+    inference.reanchor({3: shift, 7: np.eye(4)})  # a node no tile hangs from changes nothing
+    far = np.eye(4)
+    far[1, 3] = 100.0  # the next frame, far away: its evidence takes none of the moved tiles
+    j = job(1)
+    inference.offer(Job(j.seq, j.stamp_ns, far, j.bev, j.offered_s))  # the move is applied before this inference
+    wait_for(lambda: inference.done == 2)
+    inference.close()
+    moved = {key for key, t in inference._map.field.tiles.items() if t.anchor == 3}
+    assert moved == before and all(np.allclose(inference._map.field.tiles[k].T_world_anchor, shift) for k in moved)
+
+
 def test_start_weights_from_a_directory_take_its_newest_version(tmp_path) -> None:
     weights = WeightsDir(tmp_path / "weights")
     weights.save(small_net(1), parent=None, step=1)
