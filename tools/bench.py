@@ -63,10 +63,12 @@ def sim_rows(j: dict) -> list[Row]:
 
 
 def slam_rows(j: dict) -> list[Row]:
-    med, p95 = _ms(j["sum"])
-    rows = [Row("odometry + pose graph + tracker + BEV update, per sweep", "≤ 50 ms median", med, p95, "ms",
-                med <= 50)]
-    rows += [Row(f"  {k}", "", *_ms(v), "ms", None) for k, v in j["stages"].items()]
+    med, p95 = _ms(j["budget"])
+    rows = [Row("odometry + pose graph + tracker + BEV update, per sweep (wall)", "≤ 50 ms median", med, p95, "ms",
+                med <= 50, f"CPU time of the whole step: {j['step_cpu']['median_ms']:.0f} ms median; "
+                f"{j['points_per_sweep']} points/sweep; ATE {j['runs'][0]['ate_rmse_m']} m")]
+    rows += [Row(f"  {k}", "", *_ms(j[k]), "ms", None) for k in ("odometry", "pose_graph", "tracker", "bev", "samples")
+             if k in j]
     return rows
 
 
@@ -110,19 +112,22 @@ def train_rows(j: dict) -> list[Row]:
 
 
 def loop_rows(j: dict) -> list[Row]:
-    frames, dropped = j["frames"], j["dropped_frames"]
-    swaps = j.get("announce_to_live_s", [])
+    frames, dropped = j["frames_delivered"], j["frames_dropped"]
+    swaps, lag = j["announce_to_live_s"], j["inference_lag_s"] or {"median": float("nan"), "p95": float("nan")}
+    agent_rss = sum(v for k, v in j["rss_mib_end"].items())
     rows = [
-        Row(f"sustained loop {j['duration_s'] / 60:.0f} min: frames dropped", "0", dropped, None, "frames",
-            dropped == 0, f"of {frames}; {j['processes']}"),
-        Row("inference lag (frame → published lane graph)", "", j["inference_lag_s"]["median"],
-            j["inference_lag_s"]["p95"], "s", None, f"{j['inference_skips']} frames skipped by inference"),
-        Row("agent RSS at the end", "≤ 2 GiB after 1 h", j["rss_mib"]["agent"], None, "MiB",
-            j["rss_mib"]["agent"] <= 2048, f"slope {j['rss_slope_mib_per_min']:.1f} MiB/min"),
+        Row(f"sustained loop, {j['sim_time_s'] / 60:.0f} min {j['pace']}{' + learner' if j['learner'] else ''}: "
+            "frames dropped", "0 (10 Hz sensor)", dropped, None, "frames", dropped == 0,
+            f"of {frames} ({100 * j['frames_dropped_share']:.1f} %); {j['samples']} samples"),
+        Row("inference lag (frame → lane graph published)", "", lag["median"], lag["p95"], "s", None,
+            f"{j['frames_skipped_by_inference']} of {j['inference_offered']} offers skipped (2 Hz target)"),
+        Row("RSS of the agent and its children at the end", "≤ 2 GiB after 1 h (agent)", agent_rss, None, "MiB",
+            None, ", ".join(f"{k.split()[0]} {v:.0f}" for k, v in j["rss_mib_end"].items())),
     ]
     if swaps:
-        rows.append(Row(f"weights announcement → live ({len(swaps)} swaps)", "≤ 1 s", sorted(swaps)[len(swaps) // 2],
-                        max(swaps), "s", max(swaps) <= 1.0))
+        rows.append(Row(f"weights announcement → live ({len(swaps)} swaps)", "≤ 1 s",
+                        sorted(swaps)[len(swaps) // 2], max(swaps), "s", max(swaps) <= 1.0,
+                        f"versions live: {j['versions_live']}"))
     return rows
 
 

@@ -79,6 +79,7 @@ def main() -> int:
     parser.add_argument("--config", type=Path, help="config.toml to start from (default: the code's defaults)")
     parser.add_argument("--no-learner", action="store_true", help="baseline: agent and replay daemon only")
     parser.add_argument("--out", type=Path, help="run directory (default: runs/bench-loop-<time>)")
+    parser.add_argument("--json", type=Path, help="also write the report here")
     args = parser.parse_args()
     out = args.out or ROOT / "runs" / f"bench-loop-{datetime.now():%Y%m%d-%H%M%S}"
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -117,10 +118,14 @@ def main() -> int:
         "frames_skipped_by_inference": summary["frames_skipped_by_inference"],
         "inference_lag_s": summary["inference_lag_s"], "samples": summary["samples"],
         "versions_live": [e["version"] for e in summary["versions_live"]],
+        "announce_to_live_s": [e["announce_to_live_s"] for e in summary["versions_live"] if "announce_to_live_s" in e],
+        "wall_per_sim_s": round(wall_s / max(summary["sim_time_s"], 1e-9), 2),
         "stage_ms": {k: v for k, v in summary["timings"].items() if k in ("frame", "odometry", "bev", "lidar")},
         "rss_mib_end": last, "rss_mib_peak": peak, "lane_map_by_version": summary.get("lane_map_by_version"),
     }
     (out / "bench_loop.json").write_text(json.dumps(report, indent=2) + "\n")
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
     print(json.dumps(report, indent=2))
     return 0
 

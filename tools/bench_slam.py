@@ -29,9 +29,10 @@ from agent.config import AgentSettings  # noqa: E402
 from agent.frontend import STAGES, Frontend  # noqa: E402
 from agent.pipeline import default_cache_dir  # noqa: E402
 from agent.sources.sim.source import SimSource  # noqa: E402
-from replay.codec import decode, encode  # noqa: E402
+from agent.sources.sim.worlds import build_world  # noqa: E402
+from replay.codec import CODEC_VERSION, decode, encode  # noqa: E402
 from replay.config import load  # noqa: E402
-from replay.schema import Frame  # noqa: E402
+from replay.schema import SCHEMA_VERSION, Frame  # noqa: E402
 
 BUDGET_STAGES = ("odometry", "pose_graph", "tracker", "bev")
 
@@ -50,7 +51,9 @@ class CountingSink:
 def cached_frames(settings: AgentSettings, n: int, cache_dir: Path) -> list[Frame]:
     """The first n lockstep frames of the configured world, cast once and kept codec-encoded on disk."""
     sim = settings.agent.sim
-    path = cache_dir / f"frames-{sim.world}-{sim.seed}-{n}.bin"
+    # the world's content key and the codec versions name the file: a rebuilt world or a new schema casts anew
+    world_key = build_world(sim.world, sim.seed, sim.netgen, default_cache_dir(sim.cache_dir)).key
+    path = cache_dir / f"frames-{world_key}-s{SCHEMA_VERSION}c{CODEC_VERSION}-{sim.seed}-{n}.bin"
     if not path.is_file():
         cache_dir.mkdir(parents=True, exist_ok=True)
         source = SimSource(sim, default_cache_dir(sim.cache_dir))
@@ -112,6 +115,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "dslp" / "bench")
     ap.add_argument("--profile", action="store_true", help="cProfile the front end, print the top 25")
+    ap.add_argument("--json", type=Path, help="also write the report here")
     args = ap.parse_args()
     settings = load(AgentSettings, None, {"agent.sim.world": args.world, "agent.sim.seed": args.seed,
                                           "agent.sim.pace": "lockstep"})
@@ -124,6 +128,8 @@ def main() -> None:
     for key in (*STAGES, "budget", "step_cpu"):
         report[key] = {m: round(float(np.median([r[key][m] for r in runs])), 2) for m in ("median_ms", "p95_ms")}
     print(json.dumps(report, indent=2))
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
     if profile is not None:
         pstats.Stats(profile, stream=sys.stderr).sort_stats("tottime").print_stats(25)
 

@@ -12,6 +12,7 @@ OMP_WAIT_POLICY=PASSIVE on a shared machine (LIBRARIES.md 7):
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import time
 from collections.abc import Callable
@@ -59,8 +60,10 @@ def main() -> None:
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch intra-op thread counts")
     parser.add_argument("--runs", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--json", type=Path, help="also write one try's median / p95 per thread count here")
     args = parser.parse_args()
     torch.manual_seed(0)
+    report: dict = {"side": args.side, "threads": {}}
     net = load_world_model(args.weights)[0].eval() if args.weights else WorldModelNet(WorldModelArgs()).eval()
     n = args.side
     bev = torch.rand(1, 5, n, n)
@@ -89,7 +92,12 @@ def main() -> None:
                          ("each further try (top-down + draw)", per_try)):
             p50, p95 = np.median(ms), np.percentile(ms, 95)
             print(f"{threads} thread(s)  {name:36s} median {p50:7.1f} ms   p95 {p95:7.1f} ms")
+        report["threads"][str(threads)] = {"median_ms": round(float(np.median(one_try)), 2),
+                                           "p95_ms": round(float(np.percentile(one_try, 95)), 2),
+                                           "further_try_median_ms": round(float(np.median(per_try)), 2)}
     print("load average (1, 5, 15 min): {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
 
 
 if __name__ == "__main__":
