@@ -11,8 +11,10 @@ repository root; `--only four_way` for the acceptance number alone.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import time
+from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -114,6 +116,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=20, help="timed fits per field")
     parser.add_argument("--only", choices=["four_way"], help="time only the acceptance field")
+    parser.add_argument("--json", type=Path, help="also write the four-way numbers and the reference ratio here")
     args = parser.parse_args()
     grid, cfg = Grid(), LaneGraphConfig()
     fitter = LaneGraphFitter(cfg, grid)
@@ -145,6 +148,14 @@ def main() -> None:
         f" {ref_s * 1e3 / ours:.0f}x faster"
     )
     print(acceptance_line(fitter, f, args.runs))
+    if args.json:
+        wall, cpu = time_fit(fitter, f, args.runs)
+        args.json.write_text(json.dumps({
+            "four_way": {"median_ms": round(float(np.median(wall)), 2),
+                         "p95_ms": round(float(np.percentile(wall, 95)), 2),
+                         "cpu_median_ms": round(float(np.median(cpu)), 2)},
+            "reference_style_four_way_ms": round(ref_s * 1e3, 1), "reference_pairs": pairs,
+            "load_avg_1m": round(os.getloadavg()[0], 2)}, indent=2) + "\n")
 
 
 def acceptance_line(fitter: LaneGraphFitter, f: LaneField, runs: int) -> str:
