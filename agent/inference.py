@@ -28,6 +28,7 @@ from agent.lanes.lane_map import LaneMap, MapLane
 from agent.lanes.raster import Grid
 from agent.model import DslpNet, network_input
 from agent.weights_check import Manifest, load_weights
+from replay.errors import WeightsError
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +92,16 @@ def predict(net: DslpNet, bev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return torch.sigmoid(out.slp)[0, 0].numpy(), torch.softmax(out.dp, dim=1)[0].numpy()
 
 
+def grid_mismatch(model: LiveModel, cfg: InferenceConfig) -> str | None:
+    """Why `model` cannot run on the inference crop, or None: a net sees the grid it was trained on (METHOD.md 1)."""
+    args = model.net.args
+    if model.manifest is None or (args.grid_px, args.resolution_m) == (cfg.grid_px, cfg.resolution_m):
+        return None  # an untrained net has no grid
+    return (f"weights {model.version} were trained on a {args.grid_px} px, {args.resolution_m} m/px grid, "
+            f"[agent.inference] crops {cfg.grid_px} px at {cfg.resolution_m} m/px: set grid_px and resolution_m to "
+            f"the learner's [learner.labels] size_px and resolution_m")
+
+
 class Inference:
     """Verbs: `offer` a frame (never blocks), `offer_weights` a verified model; `close` joins the thread."""
 
@@ -98,6 +109,8 @@ class Inference:
                  sink: Callable[[InferenceResult], None], stop: threading.Event) -> None:
         if fitter.grid != Grid(cfg.grid_px, cfg.resolution_m):
             raise ValueError("the lane fitter's grid must be the inference grid")
+        if (problem := grid_mismatch(model, cfg)) is not None:
+            raise WeightsError(problem)
         torch.set_num_threads(cfg.torch_threads)
         self._cfg, self._fitter, self._map, self._sink, self._stop = cfg, fitter, lane_map, sink, stop
         self.model = model
@@ -122,7 +135,10 @@ class Inference:
             self._cond.notify()
 
     def offer_weights(self, model: LiveModel, announced_s: float) -> None:
-        """Keep a verified model for the next swap (only the newest waits)."""
+        """Keep a verified model for the next swap (only the newest waits); one for another grid is refused."""
+        if (problem := grid_mismatch(model, self._cfg)) is not None:
+            log.warning("weights refused, the current ones stay: %s", problem)
+            return
         with self._cond:
             self._next = (model, announced_s)
             self._cond.notify()

@@ -11,8 +11,8 @@ class InferenceConfig(Section):
     """`[agent.inference]`."""
 
     rate_hz: float = Field(2.0, gt=0)  # inferences per second of sensor time
-    grid_px: int = Field(256, ge=16)  # N of the crop the net sees (METHOD.md 1)
-    resolution_m: float = Field(0.2, gt=0)
+    grid_px: int = Field(128, ge=16)  # N of the crop the net sees (METHOD.md 1): the learner's [learner.labels] grid
+    resolution_m: float = Field(0.4, gt=0)
     torch_threads: int = Field(1, ge=1)
     lane_map_update_s: float = Field(1.0, gt=0)  # wall seconds between lane-map refits
     fetch_timeout_s: float = Field(5.0, gt=0)  # a weights query gives up after this

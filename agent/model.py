@@ -30,6 +30,9 @@ class ModelArgs:
     features: int = 32  # channels of the decoder output the heads see
     bins: int = 36  # M direction bins of the DP head (METHOD.md 4)
     negative_slope: float = 0.01  # LeakyReLU
+    # the grid the net was trained on: inference must crop the same (METHOD.md 1; the fast profile is 128, 0.4)
+    grid_px: int = 256
+    resolution_m: float = 0.2
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able fields, for the weights manifest."""

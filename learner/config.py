@@ -15,8 +15,8 @@ from replay.config import BusConfig, ReplayConfig, Section, load
 class LabelConfig(Section):
     """`[learner.labels]`: the training grid and the targets drawn on it (METHOD.md 1, 3, 4)."""
 
-    size_px: int = Field(256, gt=0, multiple_of=128)
-    resolution_m: float = Field(0.2, gt=0)
+    size_px: int = Field(128, gt=0, multiple_of=128)  # the fast profile: the CPU learns ~6x more samples/s
+    resolution_m: float = Field(0.4, gt=0)
     direction_width_m: float = Field(0.4, gt=0)
     direction_disc_m: float = Field(0.4, gt=0)
     kappa: float = Field(88.0, gt=0)

@@ -22,12 +22,12 @@ import torch.distributed as dist
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from torch.nn.parallel import DistributedDataParallel
 
-from agent.model import DslpNet, ModelArgs
+from agent.model import DslpNet
 from learner.checkpoint import load_optimizer, save_optimizer
 from learner.config import LearnerSettings
 from learner.dataset import split_keys, training_batches, validation_examples
 from learner.publisher import WeightsPublisher
-from learner.train import Learner
+from learner.train import Learner, fresh_model
 from learner.validate import passes_gate, validate
 from learner.weights import Manifest, WeightsDir
 from replay.bus import open_session
@@ -147,8 +147,7 @@ class LearnerDaemon:
 
     def _resume(self) -> tuple[DslpNet, Manifest | None]:
         if self.weights.latest() is None:
-            torch.manual_seed(self._cfg.seed)
-            return DslpNet(ModelArgs()), None
+            return fresh_model(self._cfg), None
         model, manifest = self.weights.load()
         log.info("resuming from weights v%d at step %d", manifest.version, manifest.step)
         return model, manifest

@@ -21,7 +21,7 @@ from torch import Tensor
 from agent.model import DslpNet, ModelArgs, network_input
 from learner.config import LearnerConfig
 from learner.objectives import total_loss
-from replay.errors import ReplayError
+from replay.errors import ConfigError, ReplayError
 
 if TYPE_CHECKING:  # the trainer needs only their shape, not the rasteriser behind them
     from learner.labels import Example, LabelMaker
@@ -76,6 +76,12 @@ def sample_batches(
         yield collate([maker.make(s, rng) for s in chunk])
 
 
+def fresh_model(cfg: LearnerConfig) -> DslpNet:
+    """An untrained DSLP net (seeded by `cfg.seed`) for the training grid of `[learner.labels]`."""
+    torch.manual_seed(cfg.seed)
+    return DslpNet(ModelArgs(grid_px=cfg.labels.size_px, resolution_m=cfg.labels.resolution_m))
+
+
 def round_lr(base_lr: float, i: int, steps: int, power: float, floor_ratio: float) -> float:
     """Polynomial decay over a round's planned steps, never below floor_ratio * base (METHOD.md 7, ours)."""
     return base_lr * max((1 - min(i, steps) / steps) ** power, floor_ratio)
@@ -97,10 +103,15 @@ class Learner:
         self._cfg = cfg
         self._batches = iter(batches)
         self._device = torch.device(device)
-        if model is None:
-            torch.manual_seed(cfg.seed)
-            model = DslpNet(ModelArgs())
-        self.model = model.to(self._device)
+        model = fresh_model(cfg) if model is None else model
+        args, labels = getattr(model, "module", model).args, cfg.labels  # DDP wraps the net
+        if (args.grid_px, args.resolution_m) != (labels.size_px, labels.resolution_m):
+            raise ConfigError(
+                f"the weights were trained on a {args.grid_px} px, {args.resolution_m} m/px grid but [learner.labels] "
+                f"says {labels.size_px} px, {labels.resolution_m} m/px: set them back, or start from fresh weights"
+            )
+        # channels_last: -35 % CPU per training step at 128 px (tools/bench_train.py), as for inference (LIBRARIES.md 7)
+        self.model = model.to(self._device, memory_format=torch.channels_last)
         opt = cfg.optim
         # torch Adam adds weight_decay * w to the gradient: L2, not decoupled (METHOD.md 7)
         self.optimizer = torch.optim.Adam(
@@ -126,7 +137,7 @@ class Learner:
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         self.model.train()
-        out = self.model(network_input(batch.bev))
+        out = self.model(network_input(batch.bev).contiguous(memory_format=torch.channels_last))
         parts = total_loss(
             out.slp, out.dp, batch.slp_label, batch.drivable, batch.dp_target, batch.dp_mask,
             slp_weight=obj.slp_weight, alpha=obj.alpha, alpha_value=obj.alpha_value, scope=obj.negative_scope,

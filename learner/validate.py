@@ -29,7 +29,7 @@ def validate(model: DslpNet, examples: Sequence[Example], cfg: LearnerConfig, ba
     correct = labelled = 0
     for i in range(0, len(examples), batch):
         b = collate(examples[i:i + batch])
-        out = model(network_input(b.bev))
+        out = model(network_input(b.bev).contiguous(memory_format=torch.channels_last))  # as the trainer lays it out
         parts = total_loss(out.slp, out.dp, b.slp_label, b.drivable, b.dp_target, b.dp_mask,
                            slp_weight=obj.slp_weight, alpha=obj.alpha, alpha_value=obj.alpha_value,
                            scope=obj.negative_scope)

@@ -2,6 +2,7 @@
 
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -28,9 +29,10 @@ from replay.errors import WeightsError
 from replay.schema import Sample, saturating_u8, to_unit_u8
 from tests.support import private_bus_toml
 
-SMALL = ModelArgs(encoder="1x8,1x8,1x16", decoder="1x8,1x8,1x8", features=8)
 GRID_PX = 64
 CFG = InferenceConfig(grid_px=GRID_PX, lane_map_update_s=0.01)
+SMALL = ModelArgs(encoder="1x8,1x8,1x16", decoder="1x8,1x8,1x8", features=8, grid_px=GRID_PX,
+                  resolution_m=CFG.resolution_m)
 
 
 def small_net(seed: int) -> DslpNet:
@@ -66,7 +68,8 @@ def test_live_input_is_what_the_learner_trains_on() -> None:
                     present=to_unit_u8(channels), full=to_unit_u8(channels), present_count=saturating_u8(count),
                     full_count=saturating_u8(count), static_vehicles=np.zeros((canvas, canvas), np.uint8),
                     trajectories=())
-    expected = LabelMaker(LabelConfig(), AugmentConfig(), train=False).make(sample, rng).bev
+    labels = LabelConfig(size_px=256, resolution_m=0.2)
+    expected = LabelMaker(labels, AugmentConfig(), train=False).make(sample, rng).bev
     c = np.s_[128:384, 128:384]
     live = live_bev(BevCrop(channels[:, c[0], c[1]], count[c], np.zeros((256, 256), np.float32)))
     np.testing.assert_array_equal(live, expected)
@@ -134,3 +137,19 @@ def test_an_announced_version_goes_live_between_inferences_and_a_bad_one_is_refu
     assert results[-1].model_version == "v1"
     assert [e["version"] for e in inference.live] == ["untrained", "v1"]
     assert 0 <= inference.live[1]["announce_to_live_s"] < 30
+
+
+def test_weights_for_another_grid_are_refused(tmp_path) -> None:
+    weights = WeightsDir(tmp_path / "weights")
+    torch.manual_seed(3)
+    other = weights.save(DslpNet(replace(SMALL, grid_px=256, resolution_m=0.2)).eval(), parent=None, step=1)
+    model = make_live_model(tmp_path / "weights", None)
+    with pytest.raises(WeightsError, match="trained on a 256 px, 0.2 m/px grid"):
+        make_inference(model, [])
+    results: list = []
+    inference = make_inference(LiveModel(small_net(0), "", None), results)
+    inference.offer_weights(model, time.monotonic())  # refused: the untrained net stays
+    inference.offer(job(0))
+    wait_for(lambda: inference.done == 1)
+    inference.close()
+    assert other.version == 1 and results[-1].model_version == "" and len(inference.live) == 1

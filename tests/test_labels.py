@@ -107,6 +107,7 @@ def test_training_on_samples_lowers_the_loss() -> None:
     samples = itertools.cycle([synthetic_sample(seed=0), synthetic_sample(seed=1)])
     maker = LabelMaker(cfg.labels, cfg.augment, train=True)
     batches = sample_batches(samples, maker, 2, np.random.default_rng(0))
-    small = ModelArgs(encoder="1x8,1x8,1x16", decoder="1x8,1x8,1x8", features=8)
+    small = ModelArgs(encoder="1x8,1x8,1x16", decoder="1x8,1x8,1x8", features=8, grid_px=LABELS.size_px,
+                      resolution_m=LABELS.resolution_m)
     stats = Learner(cfg, batches, model=DslpNet(small)).run(8)
     assert np.mean([s.loss for s in stats[-3:]]) < 0.95 * stats[0].loss

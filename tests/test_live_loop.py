@@ -15,6 +15,7 @@ import pytest
 import torch
 import zenoh
 
+from agent.inference_config import InferenceConfig
 from agent.model import DslpNet, ModelArgs
 from learner.publisher import WeightsPublisher
 from learner.weights import WeightsDir
@@ -34,7 +35,9 @@ def test_agent_swaps_weights_publishes_lane_graphs_and_records(tmp_path) -> None
     config.write_text(bus_toml + '\n[viz]\nrerun = "save"\n')
     torch.manual_seed(1)
     weights = WeightsDir(tmp_path / "weights")
-    v1 = weights.save(DslpNet(ModelArgs(encoder="1x8,1x8,1x16", decoder="1x8,1x8,1x8", features=8)).eval(),
+    grid = InferenceConfig()  # the learner's grid, which the agent crops
+    v1 = weights.save(DslpNet(ModelArgs(encoder="1x8,1x8,1x16", decoder="1x8,1x8,1x8", features=8,
+                                        grid_px=grid.grid_px, resolution_m=grid.resolution_m)).eval(),
                       parent=None, step=1)
     out = tmp_path / "run"
     cmd = [sys.executable, "-c", "from agent.cli import main; main()", "run", "--config", str(config), "--world",

@@ -8,13 +8,14 @@ import pytest
 import torch
 
 from agent.model import DslpNet, ModelArgs
-from learner.config import LearnerConfig, LearnerSettings, load_learner_settings
-from learner.train import Learner, collate, round_lr
-from replay.errors import ReplayError
+from learner.config import LabelConfig, LearnerConfig, LearnerSettings, load_learner_settings
+from learner.train import Learner, collate, fresh_model, round_lr
+from replay.errors import ConfigError, ReplayError
 
 torch.set_num_threads(1)
 REPO_CONFIG = Path(__file__).resolve().parents[1] / "config.toml"
-SMALL = ModelArgs(encoder="1x8,1x8,1x16", decoder="1x8,1x8,1x8", features=8)
+SMALL = ModelArgs(encoder="1x8,1x8,1x16", decoder="1x8,1x8,1x8", features=8, grid_px=LabelConfig().size_px,
+                  resolution_m=LabelConfig().resolution_m)
 N = 32
 
 
@@ -77,3 +78,13 @@ def test_exhausted_batches_raise() -> None:
 
 def test_repo_config_matches_the_learner_defaults() -> None:
     assert load_learner_settings(REPO_CONFIG) == LearnerSettings()
+
+
+def test_a_fresh_net_is_built_for_the_training_grid_and_other_grids_are_refused() -> None:
+    cfg = LearnerConfig.model_validate({"labels": {"size_px": 256, "resolution_m": 0.2}})
+    net = fresh_model(cfg)
+    assert (net.args.grid_px, net.args.resolution_m) == (256, 0.2)
+    assert Learner(cfg, batches(), model=net).model.encoder.blocks[0][0][0].weight.is_contiguous(
+        memory_format=torch.channels_last)
+    with pytest.raises(ConfigError, match="trained on a 256 px, 0.2 m/px grid"):
+        Learner(LearnerConfig(), batches(), model=fresh_model(cfg))

@@ -24,7 +24,7 @@ import math
 import os
 import re
 import sys
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -41,6 +41,7 @@ from agent.lanes.geojson import geojson_to_lanes  # noqa: E402
 from agent.lanes.graph import Lanes  # noqa: E402
 from agent.lanes.lane_map import LaneMap  # noqa: E402
 from agent.lanes.map_metrics import lanes_within, map_scores  # noqa: E402
+from agent.lanes.metrics import graph_scores  # noqa: E402
 from agent.lanes.panel import panel_row, write_panel  # noqa: E402
 from agent.model import DslpNet, network_input  # noqa: E402
 from learner.config import AugmentConfig, LabelConfig  # noqa: E402
@@ -119,15 +120,22 @@ def clean(value):
 class RunEvaluation:
     """Scores the sources of every evaluated sample and fuses their fields into offline lane maps."""
 
-    def __init__(self, model: DslpNet | None, panels: int) -> None:
-        labels = LabelConfig()  # METHOD.md 10: always the 256 px, 0.2 m/px grid
+    def __init__(self, model: DslpNet | None, panels: int, *, baselines: bool = True) -> None:
+        labels = LabelConfig(size_px=256, resolution_m=0.2)  # METHOD.md 10: always the 256 px, 0.2 m/px grid
         self.maker = LabelMaker(labels, AugmentConfig(), train=False)
         self.grid = self.maker.grid
         self.fitter = LaneGraphFitter(LaneGraphConfig(), self.grid)
         self.evaluator = SampleEvaluator(self.fitter)
         self.model = model
-        self.sources = (["model"] if model is not None else []) + ["gt_field", "uninformed"]
-        self.maps = {s: LaneMap(LaneMapConfig(), self.fitter) for s in self.sources if s != "uninformed"}
+        # the model sees, and its graph is fitted on, the grid it was trained on, as in the agent (fast
+        # profile: 128 px, 0.4 m/px); its edges are polylines in metres, scored on the 256 px grid (METHOD.md 10)
+        net_grid = LabelConfig(size_px=model.args.grid_px, resolution_m=model.args.resolution_m) if model else labels
+        self.net_maker = LabelMaker(net_grid, AugmentConfig(), train=False)
+        self.net_fitter = LaneGraphFitter(LaneGraphConfig(), self.net_maker.grid)
+        self.net_evaluator = SampleEvaluator(self.net_fitter)
+        self.sources = (["model"] if model is not None else []) + (["gt_field", "uninformed"] if baselines else [])
+        self.maps = {s: LaneMap(LaneMapConfig(), self.net_fitter if s == "model" else self.fitter)
+                     for s in self.sources if s != "uninformed"}
         self.scores: dict[str, list] = {s: [] for s in self.sources}
         self.per_sample: list[dict] = []
         self.rows: list[np.ndarray] = []
@@ -145,21 +153,34 @@ class RunEvaluation:
         truth = sample_truth(gt, ex.drivable, self.grid)
         record = {"robot_id": sample.robot_id, "seq": sample.seq, "stamp_ns": sample.stamp_ns, "sources": {}}
         for source in self.sources:
-            field = self._field(source, ex.bev, gt, feasible)
-            scores, graph = self.evaluator.score(field, truth)
+            bev, grid = ex.bev, self.grid
+            if source == "model":
+                scores, graph, field, seen, bev = self._score_model(sample, gt, truth)
+                grid = self.net_maker.grid
+            else:
+                field = self._field(source, ex.bev, gt, feasible)
+                scores, graph = self.evaluator.score(field, truth)
+                seen = ex.drivable | ~feasible  # observed: road seen (D) or non-road seen (r < 0.5)
             self.scores[source].append(scores)
             record["sources"][source] = scores.as_dict()
-            if source in self.maps:  # observed: road seen (D) or non-road seen (r < 0.5)
-                self.maps[source].accumulate(field.slp, field.dp, field.feasible, sample.T_world_sample,
-                                             observed=ex.drivable | ~feasible)  # fmt: skip
+            if source in self.maps:
+                self.maps[source].accumulate(field.slp, field.dp, field.feasible, sample.T_world_sample, observed=seen)
             if source == self.sources[0] and len(self.rows) < self._panels:
-                self.rows.append(panel_row(ex.bev, field.slp, field.dp, graph, truth.gt_xy_m, self.grid))
+                self.rows.append(panel_row(bev, field.slp, field.dp, graph, truth.gt_xy_m, grid))
         self.per_sample.append(record)
 
+    def _score_model(self, sample: Sample, gt: list[np.ndarray], truth) -> tuple:
+        """(scores, graph, field, observed, input BEV) of the model on its own grid; graph scores on the 256 px grid."""
+        ex = self.net_maker.make(sample, np.random.default_rng(0))
+        feasible = ex.bev[0] >= 0.5
+        field = LaneField(*predict(self.model, ex.bev), feasible)
+        scores, graph = self.net_evaluator.score(field, sample_truth(gt, ex.drivable, self.net_maker.grid))
+        if self.net_maker.grid != self.grid:
+            raster = graph_scores(graph.edge_polylines_m(), truth.gt_xy_m, truth.drivable, self.grid)
+            scores = replace(scores, iou=raster.iou, f1=raster.f1, f1_paper=raster.f1_paper)
+        return scores, graph, field, ex.drivable | ~feasible, ex.bev
+
     def _field(self, source: str, bev: np.ndarray, gt: list[np.ndarray], feasible: np.ndarray) -> LaneField:
-        if source == "model":
-            slp, dp = predict(self.model, bev)
-            return LaneField(slp, dp, feasible)
         if source == "gt_field":
             # the fitting alone: no observation-based F, which on sim crops cuts GT lanes where the segmenter's
             # noisy road posterior dips below 0.5 (IoU 0.30 with F = {r >= 0.5}, about 0.8 without)
