@@ -103,6 +103,19 @@ def test_without_weights_only_the_baselines_are_reported(run_dir, tmp_path) -> N
     assert report["samples"]["evaluated"] == 1
 
 
+def test_a_fast_profile_model_sees_its_own_grid_and_is_scored_on_the_256_px_grid(run_dir, tmp_path) -> None:
+    torch.manual_seed(0)
+    weights = WeightsDir(tmp_path / "weights")
+    weights.save(DslpNet(ModelArgs(grid_px=128, resolution_m=0.4)), parent=None, step=0)
+    assert evaluate.main([str(run_dir), "--weights", str(tmp_path / "weights"), "--out", str(tmp_path),
+                          "--panels", "1"]) == 0
+    report = json.loads((tmp_path / "evaluation.json").read_text())
+    assert report["grid"] == {"size_px": 256, "resolution_m": 0.2}
+    assert report["fields"]["model"]["f1"]["samples"] == 4 and "offline_model" in report["map"]
+    panel = cv2.imread(str(tmp_path / "evaluation.png"))
+    assert panel.shape == (128, 4 * 128 + 3 * 2, 3)  # input, SLP, DP, graph on the model's 128 px grid
+
+
 def test_a_missing_replay_is_one_line_and_exit_code_1(tmp_path, capsys) -> None:
     assert evaluate.main([str(tmp_path)]) == 1
     assert "no replay store" in capsys.readouterr().err

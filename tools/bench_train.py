@@ -1,9 +1,12 @@
-"""Benchmark training on CPU: Learner.step samples/s, and the label/augmentation loader samples/s alone.
+"""Benchmark training on CPU: samples per CPU second of the loader (labels + augmentation) and of Learner.step.
 
 Synthetic samples (a 512 px canvas at 0.2 m/px with a few random trajectories) go through the same
-LabelMaker the learner uses (augmentation on), then through Learner.step at the configured grid:
+LabelMaker the learner uses (augmentation on), then through Learner.step, for the paper's grid
+(256 px, 0.2 m/px) and the fast profile (128 px, 0.4 m/px), with the net in NCHW and channels_last.
+Times are CPU seconds of this process (one torch thread), so a busy shared machine changes them
+less than wall time; still quote medians and the load average:
 
-    OMP_WAIT_POLICY=PASSIVE python -m tools.bench_train --threads 2 --batch 16 --steps 5
+    OMP_WAIT_POLICY=PASSIVE OMP_NUM_THREADS=1 python -m tools.bench_train --batch 16 --steps 3
 """
 
 from __future__ import annotations
@@ -11,16 +14,19 @@ from __future__ import annotations
 import argparse
 import itertools
 import math
+import os
 import time
 
 import numpy as np
 import torch
 
 from learner.augment import UNOBSERVED
-from learner.config import LearnerConfig
+from learner.config import LabelConfig, LearnerConfig
 from learner.labels import LabelMaker
-from learner.train import Learner, collate
+from learner.train import Batch, Learner, collate, fresh_model
 from replay.schema import Sample, Trajectory, to_unit_u8
+
+PROFILES = {"paper": (256, 0.2), "fast": (128, 0.4)}
 
 
 def synthetic_sample(rng: np.random.Generator, side: int = 512, tracks: int = 8) -> Sample:
@@ -47,35 +53,53 @@ def synthetic_sample(rng: np.random.Generator, side: int = 512, tracks: int = 8)
     )
 
 
+def cpu_s(fn) -> float:
+    """CPU seconds of this process spent in `fn()`."""
+    t0 = time.process_time()
+    fn()
+    return time.process_time() - t0
+
+
+def step_cpu_s(cfg: LearnerConfig, batch: Batch, steps: int, channels_last: bool) -> float:
+    """Median CPU seconds of one Learner.step on `batch` (after one warm-up step)."""
+    learner = Learner(cfg, itertools.repeat(batch), model=fresh_model(cfg))
+    if not channels_last:  # the layout the trainer used before (NCHW), for comparison
+        learner.model.to(memory_format=torch.contiguous_format)
+        learner.model.forward = _nchw(learner.model.forward)
+    learner.step()
+    return float(np.median([cpu_s(learner.step) for _ in range(steps)]))
+
+
+def _nchw(forward):
+    return lambda x: forward(x.contiguous())
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--batch", type=int, default=16)
-    parser.add_argument("--steps", type=int, default=5, help="timed training steps (after one warm-up)")
-    parser.add_argument("--loader-samples", type=int, default=40)
+    parser.add_argument("--steps", type=int, default=3, help="timed training steps per variant (after one warm-up)")
+    parser.add_argument("--loader-samples", type=int, default=20)
+    parser.add_argument("--profiles", nargs="+", default=list(PROFILES), choices=list(PROFILES))
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    cfg = LearnerConfig()
+    torch.set_num_threads(1)
     rng = np.random.default_rng(0)
     samples = [synthetic_sample(rng) for _ in range(4)]
-    maker = LabelMaker(cfg.labels, cfg.augment, train=True)
-
-    times = []
-    for s in itertools.islice(itertools.cycle(samples), args.loader_samples):
-        t0 = time.perf_counter()
-        maker.make(s, rng)
-        times.append(time.perf_counter() - t0)
-    ms = np.array(times) * 1e3
-    side = cfg.labels.size_px
-    print(f"loader (labels + augmentation, 512 canvas -> {side}^2): median {np.median(ms):.1f} ms, "
-          f"{1e3 / np.median(ms):.1f} samples/s on one core")
-
-    batch = collate([maker.make(s, rng) for s in itertools.islice(itertools.cycle(samples), args.batch)])
-    learner = Learner(cfg, itertools.repeat(batch))
-    learner.step()  # warm-up
-    step_s = np.array([learner.step().seconds for _ in range(args.steps)])
-    print(f"train step, batch {args.batch} at {cfg.labels.size_px}^2, {args.threads} thread(s): "
-          f"median {np.median(step_s):.2f} s, {args.batch / np.median(step_s):.2f} samples/s")
+    print(f"load average {os.getloadavg()[0]:.1f}; CPU seconds of one process, one torch thread")
+    for name in args.profiles:
+        side, res = PROFILES[name]
+        cfg = LearnerConfig(labels=LabelConfig(size_px=side, resolution_m=res))
+        maker = LabelMaker(cfg.labels, cfg.augment, train=True)
+        loads = [cpu_s(lambda s=s, m=maker: m.make(s, rng))
+                 for s in itertools.islice(itertools.cycle(samples), args.loader_samples)]
+        load_s = float(np.median(loads))
+        batch = collate([maker.make(s, rng) for s in itertools.islice(itertools.cycle(samples), args.batch)])
+        print(f"{name} {side}^2 at {res} m/px: loader {1e3 * load_s:.1f} ms/sample ({1 / load_s:.1f} samples/cpu-s)")
+        for channels_last in (False, True):
+            step = step_cpu_s(cfg, batch, args.steps, channels_last)
+            both = args.batch / (step + args.batch * load_s)
+            print(f"  step, batch {args.batch}, {'channels_last' if channels_last else 'NCHW         '}: "
+                  f"{step:.2f} cpu-s, {args.batch / step:.2f} samples/cpu-s; with the loader in the same process "
+                  f"{both:.2f} samples/cpu-s")
 
 
 if __name__ == "__main__":

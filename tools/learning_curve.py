@@ -10,7 +10,8 @@ the lane map fused from the evaluated fields (agent/lanes/map_metrics.py).
     OMP_WAIT_POLICY=PASSIVE OMP_NUM_THREADS=1 python -m tools.learning_curve RUN_DIR --out DIR \\
         --rounds 8 --steps 40
 
-writes DIR/weights/, DIR/metrics.jsonl (the daemon's) and DIR/learning_curve.json, and prints the table.
+writes DIR/weights/, DIR/metrics.jsonl (the daemon's), DIR/rounds.jsonl (timings) and DIR/learning_curve.json,
+and prints the table; `--rounds 0` only scores the versions already in DIR.
 """
 
 from __future__ import annotations
@@ -41,24 +42,27 @@ from tools.evaluate import RunEvaluation, clean, frame_polygon, map_section, spa
 log = logging.getLogger("learning_curve")
 
 
-def train(run_dir: Path, replay: Path, out: Path, config: Path | None, rounds: int, steps: int) -> list[dict]:
-    """Run `rounds` daemon rounds of `steps` steps; one row per round with cumulative wall and CPU seconds."""
+def train(replay: Path, out: Path, config: Path | None, rounds: int, steps: int) -> None:
+    """Run `rounds` daemon rounds of `steps` steps; each appends a line with cumulative wall and CPU seconds
+    to OUT/rounds.jsonl, so a stopped run can still be scored (--rounds 0)."""
     settings = load_learner_settings(default_config(config))
     out.mkdir(parents=True, exist_ok=True)
     daemon = LearnerDaemon(settings, replay, out, announce=False)
-    rows, wall0, cpu0 = [], time.perf_counter(), time.process_time()
+    wall0, cpu0 = time.perf_counter(), time.process_time()
     try:
-        for _ in range(rounds):
-            result = daemon.round(steps)
-            rows.append({"round": result.round, "step": daemon.learner.global_step,
-                         "version": result.published.version if result.published else None,
-                         "wall_s": round(time.perf_counter() - wall0, 1), "cpu_s": round(time.process_time() - cpu0, 1),
-                         "samples_per_s": round(result.samples_per_s, 3), "train_loss": result.loss,
-                         "val_loss": result.metrics.get("loss")})
-            log.info("round %s", rows[-1])
+        with (out / "rounds.jsonl").open("a") as f:
+            for _ in range(rounds):
+                result = daemon.round(steps)
+                row = {"round": result.round, "step": daemon.learner.global_step,
+                       "version": result.published.version if result.published else None,
+                       "wall_s": round(time.perf_counter() - wall0, 1), "cpu_s": round(time.process_time() - cpu0, 1),
+                       "samples_per_s": round(result.samples_per_s, 3), "train_loss": result.loss,
+                       "val_loss": result.metrics.get("loss")}
+                f.write(json.dumps(row) + "\n")
+                f.flush()
+                log.info("round %s", row)
     finally:
         daemon.close()
-    return rows
 
 
 def score(run_dir: Path, replay: Path, model: torch.nn.Module, held_out: float, spacing_m: float, limit: int) -> dict:
@@ -95,7 +99,10 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.verbose)
     torch.set_num_threads(1)  # one core for the learner, as beside the agent (LIBRARIES.md 7)
     replay = args.replay or args.run_dir / "replay"
-    rounds = train(args.run_dir, replay, args.out, args.config, args.rounds, args.steps) if args.rounds else []
+    if args.rounds:
+        train(replay, args.out, args.config, args.rounds, args.steps)
+    log_path = args.out / "rounds.jsonl"
+    rounds = [json.loads(line) for line in log_path.read_text().splitlines()] if log_path.exists() else []
     settings = load_learner_settings(default_config(args.config))
     held_out = settings.learner.val_region_share
     weights = WeightsDir(args.out / "weights")
