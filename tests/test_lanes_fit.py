@@ -82,8 +82,9 @@ def test_connections_are_rejected_by_nll_per_metre() -> None:
     weak = ((f.slp * scale).astype(np.float32), f.dp, f.feasible)
     paths = LaneGraphFitter(CFG.model_copy(update={"max_nll_per_m": 10.0}), GRID).fit(*weak).paths
     east, west = sorted(paths, key=lambda p: p.xy_m[0, 0])  # eastbound starts on the left
-    assert east.nll_per_m < CFG.max_nll_per_m < west.nll_per_m
-    assert [p.nll_per_m for p in FITTER.fit(*weak).paths] == [east.nll_per_m]  # S-bar <= tau_m is kept
+    tau = CFG.model_copy(update={"max_nll_per_m": 1.5})  # between the two lanes' S-bar, whatever the default
+    assert east.nll_per_m < tau.max_nll_per_m < west.nll_per_m
+    assert [p.nll_per_m for p in LaneGraphFitter(tau, GRID).fit(*weak).paths] == [east.nll_per_m]  # S-bar <= tau_m
     strict = LaneGraphFitter(CFG.model_copy(update={"max_nll_per_m": east.nll_per_m - 1e-6}), GRID)
     assert strict.fit(*weak).paths == ()
 

@@ -53,7 +53,7 @@ def test_a_few_steps_lower_the_loss() -> None:
 
 
 def test_schedule_and_clipping_follow_the_config() -> None:
-    cfg = LearnerConfig.model_validate({"optim": {"grad_clip_norm": 1e-3, "lr": 0.01}})
+    cfg = LearnerConfig.model_validate({"optim": {"grad_clip_norm": 1e-3, "lr": 0.01, "lr_power": 0.9}})
     learner = Learner(cfg, batches(), model=DslpNet(SMALL), step=100)
     stats = learner.run(4)
     assert [s.lr for s in stats] == pytest.approx([0.01 * max((1 - i / 4) ** 0.9, 0.1) for i in range(4)])

@@ -37,7 +37,7 @@ class LaneGraphConfig(Section):
     coarse_keep: int = Field(16, ge=1)  # ours: per pair and family, the coarse best that get the exact S
     refine_sigmas_m: tuple[float, ...] = (1.0, 0.3)  # ours: perturbation rounds around each winner
     refine_samples: int = Field(64, ge=1)  # perturbations per round and pair
-    max_nll_per_m: float = Field(1.5, gt=0)  # tau_m, METHOD.md 9 (b)
+    max_nll_per_m: float = Field(2.0, gt=0)  # tau_m, METHOD.md 9 (b): 0.93 x the uninformed field's 2.14 nats/m
     support_half_bins: int = Field(1, ge=0)  # ours: the DP supports a heading with mass in +-this many bins
     max_unsupported_m: float = Field(1.0, ge=0)  # ours: longest stretch of a kept path without that support
     split_distance_m: float = Field(1.0, gt=0)
