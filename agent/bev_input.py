@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import math
 
+import cv2
 import numpy as np
 
 from agent.bev import BevCrop
@@ -30,6 +31,19 @@ def stored_bev(maps: np.ndarray, counts: np.ndarray) -> np.ndarray:
     return bev
 
 
-def live_bev(crop: BevCrop) -> np.ndarray:
-    """A live heading-up crop (5, N, N) as the learner sees its samples: quantised like storage, then filled."""
-    return stored_bev(to_unit_u8(crop.channels), crop.count)
+def live_bev(crop: BevCrop, factor: int = 1) -> np.ndarray:
+    """A live heading-up crop as the learner sees its samples: quantised like storage, filled, then resampled.
+
+    `crop` is taken at the stored resolution (`factor` x finer than the net's grid, 2 for the fast
+    profile) and sampled like the learner's unaugmented crop of a stored canvas: bilinearly at the
+    net's cell centres, so at factor 2 each cell is the mean of its four filled cells. Sampling the
+    world cells at the coarse grid instead (one of four) costs a model trained at 0.4 m/px most of
+    its graph F1 (0.50 -> 0.17 per sample on held-out sim samples).
+    """
+    bev = stored_bev(to_unit_u8(crop.channels), crop.count)
+    if factor == 1:
+        return bev
+    n = bev.shape[-1] // factor
+    src = (factor * np.arange(n) + (factor - 1) / 2).astype(np.float32)  # net cell centre on the fine grid
+    map_col, map_row = np.meshgrid(src, src)
+    return np.stack([cv2.remap(ch, map_col, map_row, cv2.INTER_LINEAR) for ch in bev])

@@ -26,6 +26,7 @@ from agent.lanes.lane_map import LaneMap
 from agent.lanes.raster import Grid
 from agent.viz import make_viz
 from agent.weights_watch import WeightsWatcher, hmac_key_from_env
+from replay.errors import ConfigError
 from replay.schema import Frame
 
 log = logging.getLogger(__name__)
@@ -39,6 +40,11 @@ class LiveLoop:
         cfg = settings.agent.inference
         self._cfg, self._run_dir = cfg, run_dir
         self._robot = settings.agent.robot_id
+        self._bev_res_m = settings.agent.bev.resolution_m
+        self._factor = round(cfg.resolution_m / self._bev_res_m)
+        if self._factor < 1 or abs(self._factor * self._bev_res_m - cfg.resolution_m) > 1e-9:
+            raise ConfigError(f"[agent.inference] resolution_m = {cfg.resolution_m} must be a whole multiple of "
+                              f"[agent.bev] resolution_m = {self._bev_res_m}")
         key = hmac_key_from_env(cfg.hmac_key_env)
         model = make_live_model(weights, key)
         self.start_weights = str(weights) if weights is not None else "untrained (random init, seed 0)"
@@ -70,8 +76,10 @@ class LiveLoop:
         self.viz.log_frame(idx, frame.stamp_ns, T_world_base, points, tracks)
         if self._next_infer_ns is None or frame.stamp_ns >= self._next_infer_ns:
             self._next_infer_ns = frame.stamp_ns + int(1e9 / self._cfg.rate_hz)
-            crop = frontend.bev.crop_layers(T_world_base, self._cfg.grid_px, self._cfg.resolution_m)
-            self.inference.offer(Job(idx, frame.stamp_ns, T_world_base, live_bev(crop), time.monotonic()))
+            # cropped at the map's resolution and resampled like the learner's crops (bev_input.py)
+            crop = frontend.bev.crop_layers(T_world_base, self._cfg.grid_px * self._factor, self._bev_res_m)
+            bev = live_bev(crop, self._factor)
+            self.inference.offer(Job(idx, frame.stamp_ns, T_world_base, bev, time.monotonic()))
         if time.monotonic() >= self._next_status_s:
             self._next_status_s = time.monotonic() + 1.0
             status = self.status(frontend)

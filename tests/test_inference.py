@@ -75,6 +75,23 @@ def test_live_input_is_what_the_learner_trains_on() -> None:
     np.testing.assert_array_equal(live, expected)
 
 
+def test_a_fast_profile_live_crop_is_the_learners_unaugmented_crop() -> None:
+    rng = np.random.default_rng(1)
+    canvas = 512
+    channels = rng.random((5, canvas, canvas)).astype(np.float32)
+    count = rng.integers(0, 3, (canvas, canvas)).astype(np.float32)
+    sample = Sample(robot_id="r1", seq=0, stamp_ns=0, region="0_0", resolution_m=0.2, T_world_sample=np.eye(4),
+                    present=to_unit_u8(channels), full=to_unit_u8(channels), present_count=saturating_u8(count),
+                    full_count=saturating_u8(count), static_vehicles=np.zeros((canvas, canvas), np.uint8),
+                    trajectories=())
+    labels = LabelConfig(size_px=128, resolution_m=0.4)
+    expected = LabelMaker(labels, AugmentConfig(), train=False).make(sample, rng).bev
+    c = np.s_[128:384, 128:384]  # the live crop is taken at 0.2 m/px, twice the net's side
+    live = live_bev(BevCrop(channels[:, c[0], c[1]], count[c], np.zeros((256, 256), np.float32)), factor=2)
+    assert live.shape == (5, 128, 128)
+    np.testing.assert_allclose(live, expected, atol=1e-6)
+
+
 def test_the_newest_frame_is_always_inferred_and_overwritten_ones_are_counted() -> None:
     results: list = []
     inference = make_inference(LiveModel(small_net(0), "", None), results)
