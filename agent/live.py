@@ -32,6 +32,7 @@ from agent.version_maps import make_version_maps
 from agent.viz import make_viz
 from agent.weights_watch import WeightsWatcher, hmac_key_from_env
 from agent.world_model_live import make_dslp_input, trajectory_cells
+from replay.errors import ConfigError
 from replay.schema import Frame
 
 log = logging.getLogger(__name__)
@@ -49,6 +50,11 @@ class LiveLoop:
         self._cfg, self._run_dir = cfg, run_dir
         self._learners, self._replay = learners, replay
         self._robot = settings.agent.robot_id
+        self._bev_res_m = settings.agent.bev.resolution_m
+        self._factor = round(cfg.resolution_m / self._bev_res_m)
+        if self._factor < 1 or abs(self._factor * self._bev_res_m - cfg.resolution_m) > 1e-9:
+            raise ConfigError(f"[agent.inference] resolution_m = {cfg.resolution_m} must be a whole multiple of "
+                              f"[agent.bev] resolution_m = {self._bev_res_m}")
         key = hmac_key_from_env(cfg.hmac_key_env)
         model = make_live_model(weights, key)
         self.start_weights = str(weights) if weights is not None else "untrained (random init, seed 0)"
@@ -85,12 +91,15 @@ class LiveLoop:
         self.viz.log_frame(idx, frame.stamp_ns, T_world_base, points, tracks)
         if self._next_infer_ns is None or frame.stamp_ns >= self._next_infer_ns:
             self._next_infer_ns = frame.stamp_ns + int(1e9 / self._cfg.rate_hz)
-            crop = frontend.bev.crop_layers(T_world_base, self._cfg.grid_px, self._cfg.resolution_m)
+            # cropped at the map's resolution and resampled like the learner's crops (bev_input.py)
+            f, n = self._factor, self._cfg.grid_px
+            crop = frontend.bev.crop_layers(T_world_base, n * f, self._bev_res_m)
+            seen = crop.count.reshape(n, f, n, f).max(axis=(1, 3)) > 0  # a net cell with any seen map cell
             paths = frontend.paths(frame.stamp_ns - self._past_ns, frame.stamp_ns)
             traj = trajectory_cells(paths, T_world_base, frame.stamp_ns, self._past_ns, self._grid)
             node = graph.anchors[-1].node_id
-            self.inference.offer(Job(idx, frame.stamp_ns, T_world_base, live_bev(crop), time.monotonic(),
-                                     crop.count > 0, traj, node, graph.T_world_node(node).copy()))
+            self.inference.offer(Job(idx, frame.stamp_ns, T_world_base, live_bev(crop, f), time.monotonic(),
+                                     seen, traj, node, graph.T_world_node(node).copy()))
         if time.monotonic() >= self._next_status_s:
             self._next_status_s = time.monotonic() + 1.0
             status = self.status(frontend)

@@ -15,8 +15,8 @@ from replay.config import BusConfig, ReplayConfig, Section, load
 class LabelConfig(Section):
     """`[learner.labels]`: the training grid and the targets drawn on it (METHOD.md 1, 3, 4)."""
 
-    size_px: int = Field(256, gt=0, multiple_of=128)
-    resolution_m: float = Field(0.2, gt=0)
+    size_px: int = Field(128, gt=0, multiple_of=128)  # the fast profile: the CPU learns ~6x more samples/s
+    resolution_m: float = Field(0.4, gt=0)
     direction_width_m: float = Field(0.4, gt=0)
     direction_disc_m: float = Field(0.4, gt=0)
     kappa: float = Field(88.0, gt=0)
@@ -36,11 +36,11 @@ class OptimConfig(Section):
     """`[learner.optim]`: Adam with L2 weight decay, polynomial schedule per round (METHOD.md 7)."""
 
     batch_size: int = Field(16, gt=0)
-    lr: float = Field(1e-3, gt=0)
+    lr: float = Field(2e-3, gt=0)  # ours: short continual rounds (50 steps: val loss 46.9 vs 51.7 at 1e-3, poly 0.9)
     betas: tuple[float, float] = (0.9, 0.999)
     weight_decay: float = Field(1e-4, ge=0)
     grad_clip_norm: float = Field(35.0, gt=0)
-    lr_power: float = Field(0.9, ge=0)
+    lr_power: float = Field(0.0, ge=0)  # 0 = constant within a round
     lr_floor_ratio: float = Field(0.1, gt=0, le=1)
 
 

@@ -29,7 +29,7 @@ import math
 import os
 import re
 import sys
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -147,18 +147,26 @@ class RunEvaluation:
     """Scores the sources of every evaluated sample and fuses their fields into offline lane maps."""
 
     def __init__(self, model: DslpNet | None, panels: int, worst: bool = False, world: WorldTruth | None = None,
-                 world_model: WorldModelNet | None = None) -> None:
-        labels = LabelConfig()  # METHOD.md 10: always the 256 px, 0.2 m/px grid
+                 world_model: WorldModelNet | None = None, *, baselines: bool = True) -> None:
+        labels = LabelConfig(size_px=256, resolution_m=0.2)  # METHOD.md 10: always the 256 px, 0.2 m/px grid
         self.maker = LabelMaker(labels, AugmentConfig(), train=False)
         self.grid = self.maker.grid
         self.fitter = LaneGraphFitter(LaneGraphConfig(), self.grid)
         self.evaluator = SampleEvaluator(self.fitter)
         self.model = model
-        self.world_model = world_model
-        self.pairs = PairMaker(self.grid, AugmentConfig(), train=False, condition="present")
+        # the model sees, and its graph is fitted on, the grid it was trained on, as in the agent (fast
+        # profile: 128 px, 0.4 m/px); its edges are polylines in metres, scored on the 256 px grid (METHOD.md 10)
+        net_grid = LabelConfig(size_px=model.args.grid_px, resolution_m=model.args.resolution_m) if model else labels
+        self.net_maker = LabelMaker(net_grid, AugmentConfig(), train=False)
+        self.net_fitter = LaneGraphFitter(LaneGraphConfig(), self.net_maker.grid)
+        self.net_evaluator = SampleEvaluator(self.net_fitter)
+        self.world_model = world_model  # completes the model's input on the model's grid, as in the agent
+        self.pairs = PairMaker(self.net_maker.grid, AugmentConfig(), train=False, condition="present")
         with_wm = ["model_wm"] if model is not None and world_model is not None else []
-        self.sources = (["model"] if model is not None else []) + with_wm + ["gt_field", "uninformed"]
-        self.maps = {s: LaneMap(LaneMapConfig(), self.fitter) for s in self.sources if s != "uninformed"}
+        self.sources = ((["model"] if model is not None else []) + with_wm
+                        + (["gt_field", "uninformed"] if baselines else []))  # fmt: skip
+        self.maps = {s: LaneMap(LaneMapConfig(), self.net_fitter if s.startswith("model") else self.fitter)
+                     for s in self.sources if s != "uninformed"}
         self.scores: dict[str, list] = {s: [] for s in self.sources}
         self.per_sample: list[dict] = []
         self.rows: list[tuple[float, np.ndarray]] = []  # (IoU of the first source, panel row)
@@ -188,15 +196,20 @@ class RunEvaluation:
         record = {"robot_id": sample.robot_id, "seq": sample.seq, "stamp_ns": sample.stamp_ns,
                   "scene": asdict(scene), "ceiling_iou": self.ceiling[-1], "sources": {}}  # fmt: skip
         for source in self.sources:
-            field = self._completed(sample) if source == "model_wm" else self._field(source, ex.bev, gt, feasible)
-            scores, graph = self.evaluator.score(field, truth)
+            bev, grid = ex.bev, self.grid
+            if source.startswith("model"):
+                scores, graph, field, seen, bev = self._score_model(sample, gt, truth, source == "model_wm")
+                grid = self.net_maker.grid
+            else:
+                field = self._field(source, ex.bev, gt, feasible)
+                scores, graph = self.evaluator.score(field, truth)
+                seen = ex.drivable | ~feasible  # observed: road seen (D) or non-road seen (r < 0.5)
             self.scores[source].append(scores)
             record["sources"][source] = scores.as_dict()
-            if source in self.maps:  # observed: road seen (D) or non-road seen (r < 0.5)
-                self.maps[source].accumulate(field.slp, field.dp, field.feasible, sample.T_world_sample,
-                                             observed=ex.drivable | ~feasible)  # fmt: skip
+            if source in self.maps:
+                self.maps[source].accumulate(field.slp, field.dp, field.feasible, sample.T_world_sample, observed=seen)
             if source == self.sources[0] and (self._worst or len(self.rows) < self._panels):
-                self.rows.append((scores.iou, panel_row(ex.bev, field.slp, field.dp, graph, truth.gt_xy_m, self.grid)))
+                self.rows.append((scores.iou, panel_row(bev, field.slp, field.dp, graph, truth.gt_xy_m, grid)))
                 if self._worst:  # keep the lowest IoU (NaN: empty union, last)
                     self.rows = sorted(self.rows, key=lambda r: np.nan_to_num(r[0], nan=2.0))[: self._panels]
         self.per_sample.append(record)
@@ -210,18 +223,27 @@ class RunEvaluation:
             "ceiling_iou": {g: float(np.nanmean(v)) if np.isfinite(v).any() else None for g, v in ceiling.items()},
         }
 
-    def _completed(self, sample: Sample) -> LaneField:
-        # x_hat from the present crop and its present trajectories, seeded per sample (METHOD.md 12, Inference)
-        pair = self.pairs.make(sample, np.random.default_rng(0))
-        x_hat = complete(self.world_model, pair.present, pair.observed, pair.traj,
-                         generator=torch.Generator().manual_seed(sample.seq)).bev
-        slp, dp = predict(self.model, x_hat)
-        return LaneField(slp, dp, x_hat[0] >= ROAD_ONE)
+    def _score_model(self, sample: Sample, gt: list[np.ndarray], truth, completed: bool) -> tuple:
+        """(scores, graph, field, observed, input BEV) of the model on its own grid; graph scores on the 256 px grid.
+
+        `completed`: DSLP on a world-model completion x_hat of the present crop, with F = {r_hat = 1}
+        (METHOD.md 9 and 12; the ablation of METHOD.md 11), seeded per sample.
+        """
+        ex = self.net_maker.make(sample, np.random.default_rng(0))
+        bev, feasible = ex.bev, ex.bev[0] >= 0.5
+        if completed:
+            pair = self.pairs.make(sample, np.random.default_rng(0))
+            bev = complete(self.world_model, pair.present, pair.observed, pair.traj,
+                           generator=torch.Generator().manual_seed(sample.seq)).bev
+            feasible = bev[0] >= ROAD_ONE
+        field = LaneField(*predict(self.model, bev), feasible)
+        scores, graph = self.net_evaluator.score(field, sample_truth(gt, ex.drivable, self.net_maker.grid))
+        if self.net_maker.grid != self.grid:
+            raster = graph_scores(graph.edge_polylines_m(), truth.gt_xy_m, truth.drivable, self.grid)
+            scores = replace(scores, iou=raster.iou, f1=raster.f1, f1_paper=raster.f1_paper)
+        return scores, graph, field, ex.drivable | ~feasible, bev
 
     def _field(self, source: str, bev: np.ndarray, gt: list[np.ndarray], feasible: np.ndarray) -> LaneField:
-        if source == "model":
-            slp, dp = predict(self.model, bev)
-            return LaneField(slp, dp, feasible)
         if source == "gt_field":
             # the fitting alone: no observation-based F, which on sim crops cuts GT lanes where the segmenter's
             # noisy road posterior dips below 0.5 (IoU 0.30 with F = {r >= 0.5}, about 0.8 without)
