@@ -75,8 +75,9 @@ def slam_rows(j: dict) -> list[Row]:
 def model_rows(j: dict) -> list[Row]:
     ours, ref = j["variants"][j["agent_variant"]], j["variants"][j["reference_variant"]]
     med, p95 = _ms(ours)
-    return [Row(f"DSLP forward 1×5×256×256 ({j['agent_variant']}, {j['threads']} threads)", "≤ 40 ms median",
-                med, p95, "ms", med <= 40, f"reference-style {j['reference_variant']}: {ref['median_ms']:.1f} ms "
+    budget, ok = ("≤ 40 ms median", med <= 40) if j["side"] == 256 else ("(agent's fast profile)", None)
+    return [Row(f"DSLP forward 1×5×{j['side']}², {j['agent_variant']}, {j['threads']} threads", budget, med, p95,
+                "ms", ok, f"reference-style {j['reference_variant']}: {ref['median_ms']:.1f} ms "
                 f"= {ref['median_ms'] / med:.1f}× slower")]
 
 
@@ -107,8 +108,9 @@ def world_model_rows(j: dict) -> list[Row]:
 
 
 def train_rows(j: dict) -> list[Row]:
-    return [Row(f"learner step, batch {j['batch']}, {j['threads']} threads", "", j["samples_per_s"], None,
-                "samples/s", None)]
+    return [Row(f"learner training, {name} profile {p['side']}² (batch {j['batch']}, loader in-process, 1 thread)",
+                "", p["channels_last"], None, "samples/CPU-s", None, f"NCHW: {p['nchw']:.2f}")
+            for name, p in j["profiles"].items()]
 
 
 def loop_rows(j: dict) -> list[Row]:
@@ -136,13 +138,14 @@ STEPS = [
     Step("slam", "bench_slam.py", ["--frames", "200", "--repeats", "3"], ["--frames", "60", "--repeats", "1"],
          slam_rows),
     Step("model", "bench_model.py", ["--threads", "2", "--runs", "30"], ["--threads", "2", "--runs", "8"], model_rows),
+    Step("model_fast", "bench_model.py", ["--side", "128", "--threads", "1", "--runs", "30"],
+         ["--side", "128", "--threads", "1", "--runs", "8"], model_rows),
     Step("lanes", "bench_lanes.py", ["--runs", "30"], ["--runs", "5"], lanes_rows),
     Step("replay", "bench_replay.py", ["--runs", "3"], ["--runs", "1", "--inserts", "160", "--e2e", "0"],
          replay_rows),
     Step("world_model", "bench_world_model.py", ["--threads", "1", "2", "--runs", "20"],
          ["--threads", "2", "--runs", "5"], world_model_rows),
-    Step("train", "bench_train.py", ["--threads", "1", "--steps", "5"], ["--threads", "1", "--steps", "2"],
-         train_rows),
+    Step("train", "bench_train.py", ["--steps", "3"], ["--steps", "1", "--loader-samples", "5"], train_rows),
     Step("loop", "bench_loop.py", ["--duration", "10m"], ["--duration", "2m"], loop_rows),
 ]
 

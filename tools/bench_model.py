@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -37,6 +39,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--runs", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--json", type=Path, help="also write median / p95 per variant here")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -54,9 +57,16 @@ def main() -> None:
     diff = max((ref.slp - out.slp).abs().max().item(), (ref.dp - out.dp).abs().max().item())
     print(f"DSLP forward 1x5x{args.side}x{args.side}, {args.threads} thread(s), {args.runs} runs")
     print(f"max |NCHW - channels_last| over both heads: {diff:.2e}")
+    report = {"side": args.side, "threads": args.threads, "variants": {},
+              "agent_variant": "inference_mode, channels_last",  # what agent/inference.py `predict` runs
+              "reference_variant": "eager fp32 NCHW, autograd on"}
     for name, (model, inp, inference) in variants.items():
         ms = time_forward(model, inp, args.runs, args.warmup, inference)
         print(f"{name:32s} median {np.median(ms):7.1f} ms   p95 {np.percentile(ms, 95):7.1f} ms")
+        report["variants"][name] = {"median_ms": round(float(np.median(ms)), 2),
+                                    "p95_ms": round(float(np.percentile(ms, 95)), 2)}
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
 
 
 if __name__ == "__main__":

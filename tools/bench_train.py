@@ -13,9 +13,11 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import json
 import math
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -80,7 +82,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3, help="timed training steps per variant (after one warm-up)")
     parser.add_argument("--loader-samples", type=int, default=20)
     parser.add_argument("--profiles", nargs="+", default=list(PROFILES), choices=list(PROFILES))
+    parser.add_argument("--json", type=Path, help="also write samples per CPU-second per profile here")
     args = parser.parse_args()
+    report: dict = {"batch": args.batch, "profiles": {}}
     torch.set_num_threads(1)
     rng = np.random.default_rng(0)
     samples = [synthetic_sample(rng) for _ in range(4)]
@@ -100,6 +104,10 @@ def main() -> None:
             print(f"  step, batch {args.batch}, {'channels_last' if channels_last else 'NCHW         '}: "
                   f"{step:.2f} cpu-s, {args.batch / step:.2f} samples/cpu-s; with the loader in the same process "
                   f"{both:.2f} samples/cpu-s")
+            layout = "channels_last" if channels_last else "nchw"
+            report["profiles"].setdefault(name, {"side": side, "resolution_m": res})[layout] = round(both, 2)
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
 
 
 if __name__ == "__main__":
