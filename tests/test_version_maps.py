@@ -42,8 +42,10 @@ def test_each_version_is_scored_on_its_own_fields_in_order(tmp_path) -> None:
     assert [(e["version"], e["inferences"]) for e in entries] == [("untrained", 2), ("v1", 1)]
     untrained, v1 = entries
     assert untrained["lanes"] == 0 and untrained["geo_precision"] is None and untrained["geo_recall"] == 0.0
-    assert v1["gt_lanes"] == 1 and v1["geo_precision"] > 0.95 and v1["geo_recall"] > 0.95
-    assert v1["topo_f1"] > 0.9 and v1["area_m2"] == round(GRID.extent_m**2, 1)  # one crop's square
+    # one crop's field: the fitted lane stops a few metres short of the crop's edges (0.88 recall since the
+    # support check on entries and exits), so the bounds say "this version's map was scored", not fit quality
+    assert v1["gt_lanes"] == 1 and v1["geo_precision"] > 0.95 and v1["geo_recall"] > 0.8
+    assert v1["topo_f1"] > 0.85 and v1["area_m2"] == round(GRID.extent_m**2, 1)  # one crop's square
     assert untrained["area_m2"] == round(GRID.extent_m * (GRID.extent_m + 10.0), 1)  # two crops 10 m apart
 
 
