@@ -96,9 +96,9 @@ class LearnerConfig(Section):
     """`[learner]`: training of the DSLP model, continually, in rounds."""
 
     seed: int = 0
-    retrain_every_samples: int = Field(200, gt=0)
+    retrain_every_samples: int = Field(100, gt=0)
     retrain_every_s: float = Field(600.0, gt=0)
-    steps_per_round: int = Field(200, gt=0)
+    steps_per_round: int = Field(50, gt=0)
     min_train_samples: int = Field(32, gt=0)
     new_share: float = Field(0.5, ge=0, le=1)
     val_region_share: float = Field(0.2, gt=0, lt=1)
