@@ -22,11 +22,11 @@ log = logging.getLogger(__name__)
 class OdometryConfig(Section):
     """`[agent.odometry]`: kiss-icp settings (LIBRARIES.md section 4)."""
 
-    voxel_size_m: float = Field(1.0, gt=0)
+    voxel_size_m: float = Field(1.25, gt=0)
     max_range_m: float = Field(60.0, gt=0)
     min_range_m: float = Field(2.0, ge=0)
     deskew: bool = True
-    max_points_per_voxel: int = Field(10, ge=1)
+    max_points_per_voxel: int = Field(5, ge=1)
     threads: int = Field(1, ge=0)
     min_points: int = Field(500, ge=1)
 
