@@ -118,7 +118,7 @@ def main() -> int:
         "frames_skipped_by_inference": summary["frames_skipped_by_inference"],
         "inference_lag_s": summary["inference_lag_s"], "samples": summary["samples"],
         "versions_live": [e["version"] for e in summary["versions_live"]],
-        "announce_to_live_s": [e["announce_to_live_s"] for e in summary["versions_live"] if "announce_to_live_s" in e],
+        "announce_to_live_s": [e["announce_to_live_s"] for e in summary["versions_live"][1:]],  # [0]: the start weights
         "wall_per_sim_s": round(wall_s / max(summary["sim_time_s"], 1e-9), 2),
         "stage_ms": {k: v for k, v in summary["timings"].items() if k in ("frame", "odometry", "bev", "lidar")},
         "rss_mib_end": last, "rss_mib_peak": peak, "lane_map_by_version": summary.get("lane_map_by_version"),
