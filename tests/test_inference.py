@@ -59,15 +59,20 @@ def wait_for(cond, timeout_s: float = 30.0) -> None:
         time.sleep(0.02)
 
 
-def test_live_input_is_what_the_learner_trains_on() -> None:
-    rng = np.random.default_rng(0)
-    canvas = 512
+def canvas_sample(rng: np.random.Generator, canvas: int = 512) -> tuple[np.ndarray, np.ndarray, Sample]:
+    """Random BEV layers and counts on a stored canvas, and the sample that stores them."""
     channels = rng.random((5, canvas, canvas)).astype(np.float32)
     count = rng.integers(0, 3, (canvas, canvas)).astype(np.float32)
     sample = Sample(robot_id="r1", seq=0, stamp_ns=0, region="0_0", resolution_m=0.2, T_world_sample=np.eye(4),
                     present=to_unit_u8(channels), full=to_unit_u8(channels), present_count=saturating_u8(count),
                     full_count=saturating_u8(count), static_vehicles=np.zeros((canvas, canvas), np.uint8),
                     trajectories=())
+    return channels, count, sample
+
+
+def test_live_input_is_what_the_learner_trains_on() -> None:
+    rng = np.random.default_rng(0)
+    channels, count, sample = canvas_sample(rng)
     labels = LabelConfig(size_px=256, resolution_m=0.2)
     expected = LabelMaker(labels, AugmentConfig(), train=False).make(sample, rng).bev
     c = np.s_[128:384, 128:384]
@@ -77,13 +82,7 @@ def test_live_input_is_what_the_learner_trains_on() -> None:
 
 def test_a_fast_profile_live_crop_is_the_learners_unaugmented_crop() -> None:
     rng = np.random.default_rng(1)
-    canvas = 512
-    channels = rng.random((5, canvas, canvas)).astype(np.float32)
-    count = rng.integers(0, 3, (canvas, canvas)).astype(np.float32)
-    sample = Sample(robot_id="r1", seq=0, stamp_ns=0, region="0_0", resolution_m=0.2, T_world_sample=np.eye(4),
-                    present=to_unit_u8(channels), full=to_unit_u8(channels), present_count=saturating_u8(count),
-                    full_count=saturating_u8(count), static_vehicles=np.zeros((canvas, canvas), np.uint8),
-                    trajectories=())
+    channels, count, sample = canvas_sample(rng)
     labels = LabelConfig(size_px=128, resolution_m=0.4)
     expected = LabelMaker(labels, AugmentConfig(), train=False).make(sample, rng).bev
     c = np.s_[128:384, 128:384]  # the live crop is taken at 0.2 m/px, twice the net's side
