@@ -182,12 +182,16 @@ def newest_manifest_path(path: Path) -> Path:
 
 def load_weights(path: Path, *, hmac_key: bytes | None = None) -> tuple[nn.Module, Manifest]:
     """Read and verify the weights `path` names (see `newest_manifest_path`); WeightsError on any problem."""
-    manifest_path = newest_manifest_path(Path(path))
+    return read_verified(newest_manifest_path(Path(path)), "dslp", f"--weights {path}", hmac_key)
+
+
+def read_verified(manifest_path: Path, kind: str, label: str, hmac_key: bytes | None) -> tuple[nn.Module, Manifest]:
+    """A manifest and the safetensors beside it, of weights `kind`, verified; WeightsError starting with `label`."""
     try:
         manifest = Manifest.from_json(manifest_path.read_text())
         blob = manifest_path.with_suffix(".safetensors").read_bytes()
     except OSError as e:
-        raise WeightsError(f"--weights {path}: cannot read {e.filename}: {e.strerror}") from None
-    if manifest.kind != "dslp":
-        raise WeightsError(f"--weights {path}: {manifest_path.name} holds '{manifest.kind}' weights, not a DSLP net")
+        raise WeightsError(f"{label}: cannot read {e.filename}: {e.strerror}") from None
+    if manifest.kind != kind:
+        raise WeightsError(f"{label}: {manifest_path.name} holds '{manifest.kind}' weights, not '{kind}' weights")
     return verify(blob, manifest, hmac_key=hmac_key), manifest

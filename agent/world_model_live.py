@@ -19,7 +19,7 @@ import numpy as np
 
 from agent.lanes.raster import Grid, draw_polylines
 from agent.trajectories import WorldPath, to_sample
-from agent.weights_check import Manifest, verify
+from agent.weights_check import Manifest, read_verified
 from agent.world_model import ROAD_ONE, WorldModelNet, complete
 from agent.world_model_config import WorldModelConfig
 from replay.errors import WeightsError
@@ -86,14 +86,7 @@ def load_world_model(path: Path, hmac_key: bytes | None = None) -> tuple[WorldMo
             raise WeightsError(f"{path}: no wm-vNNNNNN.json in it; train the world model first or turn "
                                "[agent.world_model] enabled off")
         path = path / names[-1]
-    try:
-        manifest = Manifest.from_json(path.read_text())
-        blob = path.with_suffix(".safetensors").read_bytes()
-    except OSError as e:
-        raise WeightsError(f"world-model weights {path}: cannot read {e.filename}: {e.strerror}") from None
-    if manifest.kind != "world_model":
-        raise WeightsError(f"{path} holds '{manifest.kind}' weights, not a world model")
-    return verify(blob, manifest, hmac_key=hmac_key), manifest
+    return read_verified(path, "world_model", f"world-model weights {path}", hmac_key)
 
 
 def make_dslp_input(cfg: WorldModelConfig, weights: Path | None,
