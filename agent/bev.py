@@ -96,7 +96,10 @@ class BevMap:
         # node raster: half-size cells in the node frame, summed per sweep
         xy_node = p[:, :2] @ anchor.T_node_base[:2, :2].T + anchor.T_node_base[:2, 3]
         keys, sums = _cell_sums(np.floor(xy_node / (self._cfg.resolution_m / 2)).astype(np.int64), vals)
-        self._pending.setdefault(anchor.node_id, []).append((keys, sums))
+        pending = self._pending.setdefault(anchor.node_id, [])
+        pending.append((keys, sums))
+        if len(pending) >= _FOLD_SWEEPS:
+            self._node_cells(anchor.node_id)  # folded as we go: closing a node never folds hundreds at once
         if anchor.node_id != self._open_node:
             previous, self._open_node = self._open_node, anchor.node_id
             self._close_node(previous)
@@ -251,6 +254,9 @@ class BevMap:
 
 
 _OFFSET = 1 << 28  # cells of up to ±2.7e8 px; (2 * _OFFSET) << 32 stays below 2**63
+# pending sweeps of a node folded into its raster this often: a robot standing at a light for a minute
+# left 600 sweeps to fold when it drove on, a 1 s stall that cost realtime frames (issue 3)
+_FOLD_SWEEPS = 10
 
 
 def _cell_sums(cells: np.ndarray, vals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -2,8 +2,9 @@
 
 The frame loop `offer`s a prepared crop at `[agent.inference] rate_hz` of sensor time and never
 waits: the one-slot mailbox keeps the newest job and counts the ones it overwrote as skips. The
-thread runs the DSLP net, fits the local lane graph (METHOD.md 9), fuses the field into the
-global lane map (refit about once a second) and hands an `InferenceResult` to its sink.
+thread runs the DSLP net, has the lanes (agent/lane_worker.py, a child process in the live agent)
+fit the local lane graph (METHOD.md 9) and fuse the field into the global lane map (refit about
+once a second), and hands an `InferenceResult` to its sink.
 `offer_weights` (from the weights worker) only stores a verified model; the thread swaps that one
 reference at the top of its loop, so an inference always runs on one set of weights.
 """
@@ -21,10 +22,10 @@ import numpy as np
 import torch
 
 from agent.inference_config import InferenceConfig
-from agent.lanes.fit import LaneGraphFitter
+from agent.lane_worker import Field, LaneWorker, LocalLanes
 from agent.lanes.geojson import graph_lanes
 from agent.lanes.graph import LaneGraph
-from agent.lanes.lane_map import LaneMap, MapLane
+from agent.lanes.lane_map import MapLane
 from agent.lanes.raster import Grid
 from agent.model import DslpNet, network_input
 from agent.weights_check import Manifest, load_weights
@@ -110,15 +111,15 @@ def grid_mismatch(model: LiveModel, cfg: InferenceConfig) -> str | None:
 class Inference:
     """Verbs: `offer` a frame (never blocks), `offer_weights` a verified model; `close` joins the thread."""
 
-    def __init__(self, cfg: InferenceConfig, fitter: LaneGraphFitter, lane_map: LaneMap, model: LiveModel,
+    def __init__(self, cfg: InferenceConfig, lanes: LocalLanes | LaneWorker, model: LiveModel,
                  sink: Callable[[InferenceResult], None], stop: threading.Event, *,
                  dslp_input: PartialInput | CompletedInput | None = None) -> None:
-        if fitter.grid != Grid(cfg.grid_px, cfg.resolution_m):
+        if lanes.grid != Grid(cfg.grid_px, cfg.resolution_m):
             raise ValueError("the lane fitter's grid must be the inference grid")
         if (problem := grid_mismatch(model, cfg)) is not None:
             raise WeightsError(problem)
         torch.set_num_threads(cfg.torch_threads)
-        self._cfg, self._fitter, self._map, self._sink, self._stop = cfg, fitter, lane_map, sink, stop
+        self._cfg, self._lanes, self._sink, self._stop = cfg, lanes, sink, stop
         self.model = model
         self.dslp_input = dslp_input or PartialInput()  # x, or the world model's x_hat (METHOD.md 12)
         self._cond = threading.Condition()
@@ -166,9 +167,8 @@ class Inference:
     def final_map(self) -> tuple[MapLane, ...]:
         """After `close`: follow the last closures, refit what changed since the last update, return the whole map."""
         if self._moved:
-            self._map.reanchor(self._moved)
-        self._map.update()
-        return self._map.lanes()
+            self._lanes.reanchor(self._moved)
+        return self._lanes.final_map()
 
     def _run(self) -> None:
         try:
@@ -182,7 +182,7 @@ class Inference:
                     swap, self._next = self._next, None
                     moved, self._moved = self._moved, {}
                 if moved:
-                    self._map.reanchor(moved)
+                    self._lanes.reanchor(moved)
                 if swap is not None:
                     self._swap(*swap)  # between two inferences, never during one
                 if job is not None:
@@ -209,18 +209,16 @@ class Inference:
         t0 = time.perf_counter()
         slp, dp = predict(model.net, inp.bev)
         t1 = time.perf_counter()
-        graph = self._fitter.fit(slp, dp, inp.feasible)
-        t2 = time.perf_counter()
-        self._map.accumulate(slp, dp, inp.feasible, job.T_world_base, observed=inp.drivable | ~inp.feasible,
-                             anchor=job.anchor, T_world_anchor=job.T_world_anchor, model_version=model.version)
-        changed = None
-        if time.monotonic() - self._last_map_s >= self._cfg.lane_map_update_s:
+        update_map = time.monotonic() - self._last_map_s >= self._cfg.lane_map_update_s
+        if update_map:
             self._last_map_s = time.monotonic()
-            changed = self._map.lanes() if self._map.update() else None
-        t3 = time.perf_counter()
+        fitted = self._lanes.fit(Field(slp, dp, inp.feasible, inp.drivable | ~inp.feasible, job.T_world_base,
+                                       job.anchor, job.T_world_anchor, model.version), update_map)
+        t2 = time.perf_counter()
         self.done += 1
         self.lag_s.append(time.monotonic() - job.offered_s)
-        timing = {"world_model_ms": 1e3 * (t0 - tw), "dslp_ms": 1e3 * (t1 - t0),
-                  "lane_fit_ms": 1e3 * (t2 - t1), "lane_map_ms": 1e3 * (t3 - t2)}
-        return InferenceResult(job, slp, dp, graph, graph_lanes(graph, job.T_world_base, model.version), changed,
-                               model.version, timing)
+        timing = {"world_model_ms": 1e3 * (t0 - tw), "dslp_ms": 1e3 * (t1 - t0), "lanes_ms": 1e3 * (t2 - t1),
+                  "lane_fit_cpu_ms": fitted.fit_ms, "lane_map_cpu_ms": fitted.map_ms}
+        graph = fitted.graph
+        return InferenceResult(job, slp, dp, graph, graph_lanes(graph, job.T_world_base, model.version),
+                               fitted.lane_map, model.version, timing)

@@ -132,7 +132,9 @@ class LearnerLink:
         env = os.environ | {k: os.environ.get(k, v) for k, v in CHILD_ENV.items()}
         with self.log_path.open("ab") as out:
             child = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
-                                     start_new_session=True)  # its own group: `stop_child` ends all of it
+                                     process_group=0)  # its own group: `stop_child` ends all of it
+        # a process group, not a new session: with the kernel's autogroup scheduling every session is
+        # a scheduling group of its own, which would get half the cores whatever its nice
         with contextlib.suppress(psutil.NoSuchProcess):  # it failed at once: `state` reports the exit code
             psutil.Process(child.pid).nice(CHILD_NICE)  # before it starts threads, which inherit it
         log.info("no learner answered: started one (pid %d), log %s", child.pid, self.log_path)

@@ -23,8 +23,7 @@ from agent.bus import AgentBus
 from agent.config import AgentSettings
 from agent.frontend import Frontend
 from agent.inference import Inference, InferenceResult, Job, make_live_model
-from agent.lanes.fit import LaneGraphFitter
-from agent.lanes.lane_map import LaneMap
+from agent.lane_worker import LaneWorker
 from agent.lanes.raster import Grid
 from agent.learner_link import LearnerLink
 from agent.replay_link import ReplayLink
@@ -61,12 +60,11 @@ class LiveLoop:
         grid = Grid(cfg.grid_px, cfg.resolution_m)
         self._grid, self._past_ns = grid, int(settings.agent.world_model.trajectory_past_s * 1e9)
         dslp_input = make_dslp_input(settings.agent.world_model, weights, key)
-        fitter = LaneGraphFitter(settings.agent.lanes.graph, grid)
         self.bus = AgentBus(session, self._robot, cfg.resolution_m)
         self.viz = make_viz(settings.viz, run_dir, self._robot)
         self.version_maps = make_version_maps(settings.agent.lanes, grid, run_dir / "gt" / "lanes.geojson")
-        self.inference = Inference(cfg, fitter, LaneMap(settings.agent.lanes.map, fitter), model, self._publish,
-                                   stop, dslp_input=dslp_input)
+        self._lanes = LaneWorker(settings.agent.lanes, grid, cfg.lane_map_max_refits, cfg.lanes_nice)
+        self.inference = Inference(cfg, self._lanes, model, self._publish, stop, dslp_input=dslp_input)
         local = weights if weights is not None and weights.is_dir() else None
         current = model.manifest.version if model.manifest else 0
         self.watcher = WeightsWatcher(session, self.inference.offer_weights, current=current, hmac_key=key,
@@ -130,6 +128,7 @@ class LiveLoop:
         self.inference.reanchor(frontend.moved)  # the closures `frontend.finish` applied (the thread has stopped)
         by_version = self.version_maps.close()
         geojson = self.bus.publish_lane_map(self.inference.final_map())
+        self._lanes.close()
         (self._run_dir / "lane_map.geojson").write_text(geojson)
         self.viz.close()
         status = self.status(frontend)

@@ -66,6 +66,9 @@ class Timings:
                     "p95_ms": round(float(np.percentile(v.view(), 95)), 3)} for k, v in self.total.items() if len(v)}
 
 
+_STALL_S = 0.5  # a frame that takes longer than this is logged with its stage times
+
+
 def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | None,
               weights: Path | None = None, learner: LearnerPlan | None = None) -> Path:
     """Drive until `duration_s` of sensor time (or a signal, or the source's end); returns the run directory."""
@@ -108,9 +111,13 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
     try:
         for frame in frames:
             # stage order (DESIGN.md): odometry -> pose graph -> tracker -> BEV -> samples -> inference
+            t0 = time.monotonic()
             stage_s = frontend.step(frame)
             if stage_s:
                 live.step(frame, frontend)
+            if (took := time.monotonic() - t0) > _STALL_S:  # realtime frames are dropped meanwhile (issue 3)
+                log.warning("frame %d took %.2f s: %s", frame.seq, took,
+                            ", ".join(f"{k} {1e3 * v:.0f} ms" for k, v in stage_s.items()))
             timings.add({**_source_timing_ms(source), **{k: v * 1e3 for k, v in stage_s.items()}})
             points.append(len(frame.sweep.points))
             sensor_s = frame.stamp_ns * 1e-9  # sensor clocks start at 0 (the sim's, KITTI's times.txt)

@@ -3,7 +3,8 @@
 Issue 7 asks for the lane map's precision/recall at the first and the last model version. The
 global lane map fuses the fields of every version with a recency weight, so its score at a swap
 mixes versions. Instead each version gets a map of its own, fed only with the fields it inferred;
-when the next version goes live (on a worker thread) or the run ends, that map is fitted and
+when the next version goes live (in a child process at low priority: fitting a whole map holds the
+GIL for seconds, which would stall the frame loop, issue 3) or the run ends, that map is fitted and
 scored (GEO/TOPO P/R/F1, agent/lanes/map_metrics.py) against the ground-truth lanes inside the
 area its crops covered, the way tools/evaluate.py scores a run's map, and dropped. So at most one
 extra map is held. Simulation only: without gt/lanes.geojson there is nothing to score against.
@@ -13,7 +14,9 @@ from __future__ import annotations
 
 import logging
 import math
-from concurrent.futures import Future, ThreadPoolExecutor
+import multiprocessing as mp
+import os
+from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -30,6 +33,8 @@ from agent.lanes.map_metrics import lanes_within, map_scores
 from agent.lanes.raster import Grid
 
 log = logging.getLogger(__name__)
+
+_NICE = 10  # scoring is bookkeeping: it yields the cores to the frame loop and inference
 
 
 @dataclass
@@ -61,10 +66,11 @@ class VersionMaps:
 
     def __init__(self, cfg: LanesSection, grid: Grid, gt: Lanes) -> None:
         self._cfg, self._grid, self._gt = cfg, grid, gt
-        self._fitter = LaneGraphFitter(cfg.graph, grid)  # its own: the inference thread's fitter is busy
+        self._fitter = LaneGraphFitter(cfg.graph, grid)  # its own: the live one is in the lane worker
         self._current: _VersionMap | None = None
         self._done: list[tuple[str, int, Future]] = []
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="version-maps")
+        self._pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"), initializer=os.nice,
+                                         initargs=(_NICE,))
 
     def add(self, result: InferenceResult) -> None:
         """Fuse one inference into its version's map; a new version retires the previous map."""

@@ -13,9 +13,8 @@ from agent.bev import BevCrop
 from agent.bev_input import live_bev
 from agent.inference import Inference, Job, LiveModel, make_live_model
 from agent.inference_config import InferenceConfig
-from agent.lanes.config import LaneGraphConfig, LaneMapConfig
-from agent.lanes.fit import LaneGraphFitter
-from agent.lanes.lane_map import LaneMap
+from agent.lane_worker import LocalLanes
+from agent.lanes.config import LaneGraphConfig, LaneMapConfig, LanesSection
 from agent.lanes.raster import Grid
 from agent.model import DslpNet, ModelArgs
 from agent.weights_watch import WeightsWatcher
@@ -41,9 +40,9 @@ def small_net(seed: int) -> DslpNet:
 
 
 def make_inference(model: LiveModel, results: list) -> Inference:
-    fitter = LaneGraphFitter(LaneGraphConfig(control_points=50), Grid(GRID_PX, CFG.resolution_m))
-    lane_map = LaneMap(LaneMapConfig(tile_m=6.4), fitter)
-    return Inference(CFG, fitter, lane_map, model, results.append, threading.Event())
+    lanes = LocalLanes(LanesSection(graph=LaneGraphConfig(control_points=50), map=LaneMapConfig(tile_m=6.4)),
+                       Grid(GRID_PX, CFG.resolution_m), CFG.lane_map_max_refits)
+    return Inference(CFG, lanes, model, results.append, threading.Event())
 
 
 def job(seq: int) -> Job:
@@ -112,7 +111,7 @@ def test_a_loop_closure_moves_the_live_lane_map_with_its_node() -> None:
     j = job(0)
     inference.offer(Job(j.seq, j.stamp_ns, j.T_world_base, j.bev, j.offered_s, anchor=3, T_world_anchor=np.eye(4)))
     wait_for(lambda: inference.done == 1)
-    tiles = inference._map.field.tiles
+    tiles = inference._lanes._map.field.tiles
     assert tiles and all(t.anchor == 3 for t in tiles.values())
     shift = np.eye(4)
     shift[0, 3] = 6.4  # the pose graph moved node 3 one tile east
@@ -124,8 +123,9 @@ def test_a_loop_closure_moves_the_live_lane_map_with_its_node() -> None:
     inference.offer(Job(j.seq, j.stamp_ns, far, j.bev, j.offered_s))  # the move is applied before this inference
     wait_for(lambda: inference.done == 2)
     inference.close()
-    moved = {key for key, t in inference._map.field.tiles.items() if t.anchor == 3}
-    assert moved == before and all(np.allclose(inference._map.field.tiles[k].T_world_anchor, shift) for k in moved)
+    tiles = inference._lanes._map.field.tiles
+    moved = {key for key, t in tiles.items() if t.anchor == 3}
+    assert moved == before and all(np.allclose(tiles[k].T_world_anchor, shift) for k in moved)
 
 
 def test_start_weights_from_a_directory_take_its_newest_version(tmp_path) -> None:

@@ -7,7 +7,7 @@ import time
 import pytest
 
 from agent.sources.sim.config import NetgenConfig, SimConfig, TrafficConfig
-from agent.sources.sim.process import SimProcess
+from agent.sources.sim.process import DEPTH, SimProcess
 from agent.sources.sim.source import SimSource
 from replay import codec
 from replay.errors import SensorError
@@ -46,9 +46,9 @@ def test_realtime_frames_the_agent_could_not_take_are_counted_as_dropped(worlds)
     try:
         for frame in proc:
             seqs.append(frame.seq)
-            if len(seqs) == 5:
+            if len(seqs) == DEPTH + 3:
                 break
-            time.sleep(0.5)  # a consumer at 2 Hz behind a 10 Hz sensor
+            time.sleep(0.5)  # a consumer at 2 Hz behind a 10 Hz sensor: past the DEPTH buffered, frames are lost
         stats = proc.stats
     finally:
         proc.close()

@@ -120,6 +120,9 @@ def find_border_points(
         typed = _break_ties(peaks & flags, slp_s, px.nms_half_px)
         rc = np.concatenate([typed, _region_centroids(flags, peaks & flags)])
         rc = rc[slp_s[rc[:, 0], rc[:, 1]] > cfg.min_slp] if len(rc) else rc
+        # ours: the strongest max_border_points by SLP; an untrained net's field passes the direction test
+        # almost everywhere, and the pairs (hence the fit time) grow with the square of the points (issue 3)
+        rc = rc[np.argsort(-slp_s[rc[:, 0], rc[:, 1]], kind="stable")[: cfg.max_border_points]]
         out.append(rc.astype(np.float64) * px.search_factor + (px.search_factor - 1) / 2)
     log.debug("border points: %d entries, %d exits", len(out[0]), len(out[1]))
     return BorderPoints(entries_rc=out[0], exits_rc=out[1])

@@ -54,6 +54,8 @@ class LaneMap:
         self._lanes: dict[Tile, list[MapLane]] = {}
         self._stale: dict[Tile, list[MapLane]] = {}  # moved lanes waiting to hand their ids on
         self._version: dict[Tile, str] = {}
+        self._fit_at: dict[Tile, int] = {}  # tile -> the update that last fitted it
+        self._updates = 0
         self._next_id = 0
 
     def accumulate(
@@ -85,18 +87,26 @@ class LaneMap:
                 self._stale.setdefault(self._tile_of(xy[len(xy) // 2]), []).append(replace(lane, xy_m=xy))
             self._fitted.pop(key, None)
 
-    def update(self) -> bool:
-        """Refit every tile whose evidence changed, then relink; True if any lane changed."""
-        dirty = [k for k in self.field.tiles if self._changed(k)]
-        dirty += [k for k in self._stale if k not in self.field.tiles]  # moved away: lanes vanish
+    def update(self, max_refits: int | None = None) -> bool:
+        """Refit tiles whose evidence changed (at most `max_refits`, longest unfitted first), relink;
+        True if any lane changed.
+
+        The live loop bounds the refits per update so one inference costs a bounded time (issue 3:
+        a drive into new ground dirties many tiles at once); the rest stay changed for the next update.
+        """
+        dirty = sorted((k for k in self.field.tiles if self._changed(k)), key=lambda k: self._fit_at.get(k, -1))
+        dirty = dirty[:max_refits] if max_refits is not None else dirty
+        dirty += [k for k in self._stale if k not in self.field.tiles]  # moved away: lanes vanish, no fit
         if not dirty:
             return False
+        self._updates += 1
         for key in dirty:
             old = self._lanes.pop(key, []) + self._stale.pop(key, [])
             new = self._fit_tile(key) if key in self.field.tiles else []
             self._lanes[key] = self._keep_ids(new, old)
             if key in self.field.tiles:
                 self._fitted[key] = self._snapshot(key)
+                self._fit_at[key] = self._updates
         self._link()
         log.debug("lane map: %d tiles refitted, %d lanes", len(dirty), len(self.lanes()))
         return True

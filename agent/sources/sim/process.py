@@ -32,7 +32,9 @@ from replay.schema import Frame
 
 log = logging.getLogger(__name__)
 
-DEPTH = 2  # frames in flight: one being processed, one ready; more only adds latency in realtime
+# frames in flight. Realtime: a few ready frames absorb the agent's short stalls (a closure, a node
+# written to disk) that would otherwise cost consecutive sweeps, and the odometry with them (issue 3)
+DEPTH = 5
 POLL_S = 0.1  # how often a blocked side looks at the stop flag and the other side's health
 
 
