@@ -130,15 +130,18 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
         error = str(e) if isinstance(e, DslpError) else f"{type(e).__name__}: {e}"
         raise
     finally:
-        frames.close()  # stops the simulator process or the reader thread
-        _close(source)
-        metrics.close()
-        slam = frontend.finish()
-        slam |= live.close(frontend)
-        slam |= learners.close()  # before the replay daemon it reads from
-        slam |= link.close()
-        session.close()
-        restore()
+        # in this order, each step even when one before it failed (a full disk failed poses.tum, and the
+        # threads and children that the later steps stop kept the agent from ever exiting)
+        steps = (("source", frames.close), ("source", lambda: _close(source)), ("metrics", metrics.close),
+                 ("front end", frontend.finish), ("live loop", lambda: live.close(frontend)),
+                 ("learner", learners.close),  # before the replay daemon it reads from
+                 ("replay link", link.close), ("bus", session.close), ("signals", restore))
+        for name, close in steps:
+            try:
+                slam |= close() or {}
+            except Exception as e:
+                log.exception("closing the %s failed; closing the rest", name)
+                error = error or f"closing the {name} failed: {type(e).__name__}: {e}"
         write_json(run_dir / "summary.json", {
             **_source_summary(source, settings.agent), "sim_time_s": round(sensor_s, 3),
             "wall_time_s": round(time.monotonic() - wall_start, 3), "rss_mib": _rss_mib(),
