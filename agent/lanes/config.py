@@ -40,6 +40,8 @@ class LaneGraphConfig(Section):
     max_nll_per_m: float = Field(2.0, gt=0)  # tau_m, METHOD.md 9 (b): 0.93 x the uninformed field's 2.14 nats/m
     support_half_bins: int = Field(1, ge=0)  # ours: the DP supports a heading with mass in +-this many bins
     max_unsupported_m: float = Field(1.0, ge=0)  # ours: longest stretch of a kept path without that support
+    trace_half_width_m: float = Field(4.0, ge=0)  # ours: unsupported paths re-traced within this of the Bezier; 0 off
+    trace_step_m: float = Field(1.0, gt=0)  # ours: ... with a vertex this often (trace.py)
     split_distance_m: float = Field(1.0, gt=0)
     split_angle_deg: float = Field(30.0, gt=0, le=180)
     u_turn_angle_deg: float = Field(150.0, gt=90, le=180)

@@ -15,6 +15,7 @@ from agent.lanes.raster import Grid, bin_centres, metric_to_pixel, pixel_heading
 from agent.lanes.ridge import snap_to_ridge
 from agent.lanes.support import unsupported_m
 from agent.lanes.topology import build_topology
+from agent.lanes.trace import MIN_RADIUS_M, trace_paths
 
 log = logging.getLogger(__name__)
 
@@ -97,9 +98,12 @@ class LaneGraphFitter:
         # direction support of the final geometry: a Bezier that cuts a sharp bend by a metre or two is
         # unsupported there, the same path moved onto its lane is not; a lane switch stays unsupported
         ok = self._supported_paths(polylines, dp)
+        nll, length = found.nll[kept], found.length_m[kept]
+        if self.cfg.trace_half_width_m > 0 and not ok.all():
+            polylines, ok, nll, length = self._retrace(dense[~turn], polylines, ok, nll, length, slp, dp, costs)
         paths = [
-            LanePath(int(ei[k]), int(xi[k]), xy, float(found.nll[k]), float(found.length_m[k]))
-            for k, xy, good in zip(kept, polylines, ok, strict=True)
+            LanePath(int(ei[k]), int(xi[k]), xy, float(s), float(ln))
+            for k, xy, good, s, ln in zip(kept, polylines, ok, nll, length, strict=True)
             if good
         ]
         paths = self._drop_lane_changes(paths)
@@ -110,6 +114,26 @@ class LaneGraphFitter:
             self.cfg.max_nll_per_m,
         )
         return paths
+
+    def _retrace(self, dense_rc, polylines, ok, nll, length, slp, dp, costs: FieldCosts) -> tuple:
+        """Ours: the unsupported paths re-traced along their lanes (trace.py); a trace replaces its Bezier
+        if it is supported and keeps S-bar <= tau_m, with its own S and length (METHOD.md 9 (b))."""
+        cfg, res = self.cfg, self.grid.resolution_m
+        redo = np.flatnonzero(~ok)
+        traced = trace_paths(
+            [dense_rc[j] for j in redo], slp, dp, step_px=cfg.trace_step_m / res,
+            half_width_px=cfg.trace_half_width_m / res, min_radius_px=MIN_RADIUS_M / res,
+            half_bins=cfg.support_half_bins,
+        )  # fmt: skip
+        traced = self._polylines(traced, slp, dp)
+        s, ln = self._score(traced, costs)
+        good = self._supported_paths(traced, dp) & (s <= cfg.max_nll_per_m * ln)
+        polylines, ok, nll, length = list(polylines), ok.copy(), nll.copy(), length.copy()
+        for j, xy, g, sj, lj in zip(redo, traced, good, s, ln, strict=True):
+            if g:
+                polylines[j], ok[j], nll[j], length[j] = xy, True, sj, lj
+        log.debug("re-traced %d unsupported paths, %d now supported", len(redo), int(good.sum()))
+        return polylines, ok, nll, length
 
     def _supported_paths(self, polylines_m: list[np.ndarray], dp: np.ndarray) -> np.ndarray:
         """(K,) bool: no stretch of a path (K_i, 2) m longer than max_unsupported_m lacks DP support (support.py)."""
@@ -122,9 +146,9 @@ class LaneGraphFitter:
         padded = np.stack([np.concatenate([p, np.repeat(p[-1:], t - len(p), axis=0)]) for p in rc])
         return unsupported_m(padded, dp, self.cfg.support_half_bins, step_m) <= self.cfg.max_unsupported_m
 
-    def _polylines(self, dense_rc: np.ndarray, slp: np.ndarray, dp: np.ndarray) -> list[np.ndarray]:
-        """(K_i, 2) sample-frame metres every edge_step_m of the kept curves (K, T, 2) px, moved onto
-        their lanes (ours, ridge.py)."""
+    def _polylines(self, dense_rc, slp: np.ndarray, dp: np.ndarray) -> list[np.ndarray]:
+        """(K_i, 2) sample-frame metres every edge_step_m of the kept curves (K of (T_i, 2) px), moved
+        onto their lanes (ours, ridge.py)."""
         cfg, res = self.cfg, self.grid.resolution_m
         xy = [resample(pixel_to_metric(rc, self.grid), cfg.edge_step_m) for rc in dense_rc]
         if cfg.ridge_iterations == 0:
