@@ -45,7 +45,8 @@ class LaneGraphConfig(Section):
     split_distance_m: float = Field(1.0, gt=0)
     split_angle_deg: float = Field(30.0, gt=0, le=180)
     u_turn_angle_deg: float = Field(150.0, gt=90, le=180)
-    lane_change_m: float = Field(4.0, ge=0)  # ours: paths sharing one end, other ends this close: keep one
+    lane_change_m: float = Field(4.0, ge=0)  # ours: paths into one exit from entries this close: keep one
+    fan_out_m: float = Field(2.5, ge=0)  # ours: ... and from one entry to exits this close (under a lane)
     edge_step_m: float = Field(0.5, gt=0)  # vertex spacing of output polylines
     ridge_half_width_m: float = Field(0.6, ge=0)  # ours: kept paths move onto the SLP ridge within this (ridge.py)
     ridge_smooth_m: float = Field(2.0, gt=0)  # ours: ... with their moves smoothed over this length

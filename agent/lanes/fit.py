@@ -188,14 +188,22 @@ class LaneGraphFitter:
         return ok
 
     def _drop_lane_changes(self, paths: list[LanePath]) -> list[LanePath]:
-        """Ours: of paths sharing one end whose other ends lie within lane_change_m, keep the lowest S-bar."""
+        """Ours: of paths into one exit from entries within lane_change_m, or from one entry to exits within
+        fan_out_m, keep the lowest S-bar.
+
+        The two differ because one lane may feed the two lanes of the road it turns into, or fork into a
+        turn lane beside itself (a 4 m rule on that side too cost the GT-field four-ways of a grid drive
+        0.03 IoU, issue 6); two entry lanes into one exit lane are rare, and that is how a lane switch
+        at a crossing shows (tests/test_lanes_fit.py, spurious turns).
+        """
+        cfg = self.cfg
         order = sorted(range(len(paths)), key=lambda i: paths[i].nll_per_m)
         kept: list[int] = []
         for i in order:
             p = paths[i]
             clash = any(
-                (p.entry == paths[j].entry and _close(p.xy_m[-1], paths[j].xy_m[-1], self.cfg.lane_change_m))
-                or (p.exit == paths[j].exit and _close(p.xy_m[0], paths[j].xy_m[0], self.cfg.lane_change_m))
+                (p.entry == paths[j].entry and _close(p.xy_m[-1], paths[j].xy_m[-1], cfg.fan_out_m))
+                or (p.exit == paths[j].exit and _close(p.xy_m[0], paths[j].xy_m[0], cfg.lane_change_m))
                 for j in kept
             )
             if not clash:
