@@ -218,3 +218,40 @@ def test_turns_through_a_junction_lie_on_their_lanes() -> None:
     assert len(graph.paths) == 12
     assert max(_deviation_from_gt(p.xy_m, lanes) for p in graph.paths) < 0.35
     assert graph_scores(graph.edge_polylines_m(), lanes.xy_m, f.feasible, GRID).iou > 0.97
+
+
+def _smoothstep(y: np.ndarray, start_m: float, length_m: float) -> np.ndarray:
+    s = np.clip((y - start_m) / length_m, 0, 1)
+    return 3 * s**2 - 2 * s**3
+
+
+def test_a_lane_that_jogs_before_its_turn_is_re_traced() -> None:
+    # northbound, 3.2 m to the left over 8 m (a sim turn lane opening), then a left turn of radius 8 m:
+    # no one Bezier follows both bends, so its heading goes unsupported; the trace follows the lane
+    y = np.arange(-30.0, 2.0, 0.25)
+    approach = np.stack([-1.6 - 3.2 * _smoothstep(y, -12.0, 8.0), y], axis=1)
+    phi = np.linspace(0, np.pi / 2, 60)
+    arc = np.stack([-12.8 + 8.0 * np.cos(phi), 2.0 + 8.0 * np.sin(phi)], axis=1)
+    leave = np.stack([np.arange(-12.8, -30.0, -0.25), np.full(69, 10.0)], axis=1)
+    lane = np.vstack([approach, arc, leave])
+    f = gt_field(one_way(lane), GRID, drivable=np.ones((GRID.size_px,) * 2, bool))
+    untraced = LaneGraphFitter(CFG.model_copy(update={"trace_half_width_m": 0.0}), GRID).fit(*_arrays(f))
+    assert untraced.paths == ()
+    (path,) = FITTER.fit(*_arrays(f)).paths
+    assert max_deviation_m(path.xy_m, lane) < 0.3
+    assert path.nll_per_m < CFG.max_nll_per_m
+
+
+def test_a_lane_forking_into_a_turn_lane_keeps_both_ways() -> None:
+    # one entry, two exits a lane apart: the fork is a split, not a lane change (fan_out_m < 3.2 m)
+    y = np.arange(-30.0, 30.01, 0.5)
+    through = np.stack([np.full_like(y, -1.6), y], axis=1)
+    fork = np.stack([-1.6 - 3.2 * _smoothstep(y, 5.0, 8.0), y], axis=1)
+    f = gt_field(one_way(through, fork), GRID)
+    graph = FITTER.fit(*_arrays(f))
+    assert len(graph.paths) == 2
+    assert sorted(n.kind for n in graph.nodes) == ["entry", "exit", "exit", "split"]
+    for p in graph.paths:
+        assert min(max_deviation_m(p.xy_m, lane) for lane in (through, fork)) < 0.35
+    strict = LaneGraphFitter(CFG.model_copy(update={"fan_out_m": 4.0}), GRID).fit(*_arrays(f))
+    assert len(strict.paths) == 1
