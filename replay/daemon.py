@@ -96,9 +96,8 @@ class ReplayDaemon:
             item = Encoded.parse(smp.payload.to_bytes())
         except CodecError as e:
             return self._drop("undecodable", sender, str(e))
-        s = item.sample
-        if s.robot_id != sender or not _ROBOT_ID.match(s.robot_id) or not 0 <= s.seq < 2**63:
-            return self._drop("bad_key", sender, f"sample ({s.robot_id!r}, {s.seq}) on the key of {sender!r}")
+        if item.robot_id != sender or not _ROBOT_ID.match(item.robot_id) or not 0 <= item.seq < 2**63:
+            return self._drop("bad_key", sender, f"sample ({item.robot_id!r}, {item.seq}) on the key of {sender!r}")
         return item
 
     def _drop(self, reason: str, sender: str, detail: str) -> None:
@@ -130,7 +129,7 @@ class ReplayDaemon:
             self.disk_full = ""
         seqs: dict[str, list[int]] = defaultdict(list)
         for item in batch:
-            seqs[item.sample.robot_id].append(item.sample.seq)
+            seqs[item.robot_id].append(item.seq)
         for robot, robot_seqs in seqs.items():
             ack = Ack(robot, np.array(robot_seqs, np.int64))
             self._session.put(key(REPLAY_ACK, robot=robot), codec.encode(ack))

@@ -24,6 +24,7 @@ from replay.config import ReplayConfig
 from replay.errors import ReplayError
 from replay.eviction import EvictionPolicy, Member
 from replay.layout import STATE_KEY, Entry, State, from_u64, open_env, region_key, sample_key, split_key, u64
+from replay.malloc import keep_freed_memory
 from replay.schema import Sample
 
 log = logging.getLogger(__name__)
@@ -33,20 +34,32 @@ T = TypeVar("T")
 
 @dataclass(frozen=True, slots=True)
 class Encoded:
-    """A Sample with its codec bytes, so that what arrived on the bus is stored without encoding again."""
+    """A Sample's codec bytes and what the store indexes it by, so that what arrived on the bus is stored without
+    encoding again. The decoded arrays are not kept: the store needs none of them, and a batch of 32 would hold
+    27 MiB of them until it commits."""
 
-    sample: Sample
-    blob: bytes
+    robot_id: str
+    seq: int
+    stamp_ns: int
+    region: str
+    blob: bytes  # codec bytes of the Sample
+    crc32: int  # zlib.crc32 of blob
 
     @classmethod
     def of(cls, sample: Sample) -> Encoded:
         """Encode a sample."""
-        return cls(sample, codec.encode(sample))
+        return cls._of(sample, codec.encode(sample))
 
     @classmethod
     def parse(cls, blob: bytes) -> Encoded:
         """Decode bytes that must hold a Sample (raises CodecError)."""
-        return cls(codec.decode(blob, Sample), bytes(blob))
+        blob = bytes(blob)
+        return cls._of(codec.decode(blob, Sample), blob)
+
+    @classmethod
+    def _of(cls, s: Sample, blob: bytes) -> Encoded:
+        # the CRC right after the codec pass, while the bytes are still in the CPU cache
+        return cls(s.robot_id, s.seq, s.stamp_ns, s.region, blob, zlib.crc32(blob))
 
 
 class ReplayWriter:
@@ -55,6 +68,7 @@ class ReplayWriter:
     def __init__(self, path: Path, cfg: ReplayConfig, rng: np.random.Generator | None = None) -> None:
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
+        keep_freed_memory()
         self._env, self._dbs = open_env(self.path, readonly=False, map_size=cfg.initial_map_mib << 20)
         self._batch = cfg.batch_samples
         self._policy = EvictionPolicy(cfg.capacity_samples, int(cfg.capacity_gib * 2**30), cfg.recent_share,
@@ -138,25 +152,25 @@ class _WriteView:
 
     def insert(self, item: Encoded) -> bool:
         """Put one sample into every index; False (and nothing written) if its key is already stored."""
-        s, st, txn = item.sample, self._state, self._txn
-        key = sample_key(s.robot_id, s.seq)
+        st, txn = self._state, self._txn
+        key = sample_key(item.robot_id, item.seq)
         if txn.get(key, db=self._dbs["entries"]) is not None:
             st.duplicates += 1
             return False
-        entry = Entry(st.next_insert, st.count, s.region, len(item.blob), zlib.crc32(item.blob), s.stamp_ns)
+        entry = Entry(st.next_insert, st.count, item.region, len(item.blob), item.crc32, item.stamp_ns)
         txn.put(key, item.blob, db=self._dbs["samples"])
         txn.put(key, entry.pack(), db=self._dbs["entries"])
         txn.put(u64(entry.insert_no), key, db=self._dbs["order"])
         txn.put(u64(entry.slot), key, db=self._dbs["slots"])
-        txn.put(region_key(s.region, key), b"", db=self._dbs["regions"])
+        txn.put(region_key(item.region, key), b"", db=self._dbs["regions"])
         st.next_insert += 1
         st.count += 1
         st.recent_count += 1
         st.inserted += 1
         st.bytes += entry.nbytes
-        st.regions[s.region] = st.regions.get(s.region, 0) + 1
-        robot = st.robots.setdefault(s.robot_id, [0, s.seq])
-        robot[0], robot[1] = robot[0] + 1, max(robot[1], s.seq)
+        st.regions[item.region] = st.regions.get(item.region, 0) + 1
+        robot = st.robots.setdefault(item.robot_id, [0, item.seq])
+        robot[0], robot[1] = robot[0] + 1, max(robot[1], item.seq)
         return True
 
     def save(self) -> None:
@@ -317,6 +331,7 @@ class ReplayReader:
 
     def _open(self) -> lmdb.Environment:
         if self._env is None:
+            keep_freed_memory()
             self._env, self._dbs = _acquire(self.path)
             self._pid = os.getpid()
         elif self._pid != os.getpid():

@@ -1,8 +1,10 @@
 """The LMDB store: exact round trips, indexes, dedup, map growth seen from another process, verify."""
 
 import pickle
+import platform
 import subprocess
 import sys
+import zlib
 
 import lmdb
 import msgpack
@@ -99,6 +101,41 @@ def test_a_reader_in_another_process_survives_map_growth(tmp_path) -> None:
     env = lmdb.open(str(tmp_path), readonly=True, lock=False, max_dbs=8)
     assert env.info()["map_size"] >= 8 << 20
     env.close()
+
+
+def test_parsed_bytes_are_indexed_and_checksummed_as_the_sample_itself(tmp_path) -> None:
+    item = Encoded.of(make_sample("r2", 5, region="g1"))
+    parsed = Encoded.parse(memoryview(item.blob))  # as the daemon gets it: a buffer, copied once
+    assert parsed == item and type(parsed.blob) is bytes
+    assert (parsed.robot_id, parsed.seq, parsed.stamp_ns, parsed.region) == ("r2", 5, 5_000, "g1")
+    assert parsed.crc32 == zlib.crc32(item.blob)
+    writer = ReplayWriter(tmp_path, ReplayConfig())
+    assert writer.append([parsed]) == [True]
+    writer.close()
+    assert verify(tmp_path) == []
+    assert_same(ReplayReader(tmp_path).load("r2", 5), make_sample("r2", 5, region="g1"))
+
+
+_FAULTS = """
+import resource, sys
+from pathlib import Path
+from replay.store import ReplayReader
+reader = ReplayReader(Path(sys.argv[1]))
+for i in range(8):
+    reader.get(i % 4)  # warm: the map's pages are touched and the heap has grown
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for i in range(40):
+    reader.get(i % 4)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="heap thresholds are set through glibc's mallopt")
+def test_warm_reads_take_no_page_faults(tmp_path) -> None:
+    write(tmp_path, [make_sample("r1", i, n=256) for i in range(4)])  # 0.8 MiB each, as in the field
+    out = subprocess.run([sys.executable, "-c", _FAULTS, str(tmp_path)], capture_output=True, text=True, cwd=ROOT,
+                         check=True)
+    assert int(out.stdout) < 40  # glibc trimmed the heap after each read and faulted ~64 pages back in (issue 4)
 
 
 def test_a_reader_pickles_as_its_path(tmp_path) -> None:
