@@ -14,7 +14,8 @@ import dataclasses
 import math
 import types
 import typing
-from functools import cache
+from collections.abc import Callable
+from functools import cache, lru_cache
 from typing import Any, TypeVar
 
 import msgpack
@@ -71,7 +72,10 @@ def decode(blob: bytes | bytearray | memoryview, expect: type[T] | None = None) 
         raise CodecError(f"unknown record type {msg['type']!r}; known: {', '.join(RECORDS)}")
     if expect is not None and cls is not expect:
         raise CodecError(f"expected a {expect.__name__} message, got {cls.__name__}")
-    return _from_plain(cls, msg["body"], cls.__name__)
+    try:
+        return _read_record(cls, msg["body"])
+    except _FieldError as e:
+        raise CodecError(f"{cls.__name__}{e.path}: {e}") from None
 
 
 def _pack_array(obj: Any) -> msgpack.ExtType:
@@ -88,20 +92,40 @@ def _unpack_array(code: int, data: bytes) -> np.ndarray:
     # layout: 1 byte header length L, L bytes msgpack [dtype, shape], then the raw little-endian bytes
     if code != _EXT_ARRAY:
         raise CodecError(f"unknown msgpack extension type {code}")
+    if not data:
+        raise CodecError("corrupt array header: no header length")
+    offset = 1 + data[0]
+    dtype, shape, nbytes = _array_header(data[1:offset])
+    if len(data) - offset != nbytes:
+        raise CodecError(f"array {dtype.name}{shape} needs {nbytes} bytes, message has {len(data) - offset}")
+    return np.ndarray(shape, dtype, data, offset)  # a read-only view of the bytes (a third of frombuffer + reshape)
+
+
+@lru_cache(maxsize=1024)
+def _array_header(head: bytes) -> tuple[np.dtype, tuple[int, ...], int]:
+    """dtype, shape and byte size of an array header; cached, as a stream repeats the same few (issue 4)."""
     try:
-        offset = 1 + data[0]
-        dtype_name, shape = msgpack.unpackb(data[1:offset])
-    except (IndexError, ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as e:
+        dtype_name, shape = msgpack.unpackb(head)
+    except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as e:
         raise CodecError(f"corrupt array header: {e}") from None
     dtype = _LE_DTYPES.get(dtype_name) if isinstance(dtype_name, str) else None
     if dtype is None:
         raise CodecError(f"array of dtype {dtype_name!r} refused; allowed: {', '.join(sorted(_DTYPES))}")
     if not isinstance(shape, list) or not all(isinstance(n, int) and n >= 0 for n in shape):
         raise CodecError(f"corrupt array shape {shape!r}")
-    expected = math.prod(shape) * dtype.itemsize
-    if len(data) - offset != expected:
-        raise CodecError(f"array {dtype_name}{tuple(shape)} needs {expected} bytes, message has {len(data) - offset}")
-    return np.frombuffer(data, dtype=dtype, offset=offset).reshape(shape)
+    return dtype, tuple(shape), math.prod(shape) * dtype.itemsize
+
+
+class _FieldError(Exception):
+    """A value that does not fit its field; `path` (".field", "[i]") grows as it propagates up to `decode`."""
+
+    def __init__(self, problem: str) -> None:
+        super().__init__(problem)
+        self.path = ""
+
+    def at(self, part: str) -> _FieldError:
+        self.path = part + self.path
+        return self
 
 
 # A field's plan, compiled once per annotation: ("array", Array, dtype) | ("scalar", type) | ("record", cls)
@@ -133,10 +157,12 @@ def _fields(cls: type) -> tuple[tuple[str, tuple], ...]:
 
 def _to_plain(record: Any) -> dict[str, Any]:
     out = {}
-    name_of = type(record).__name__
     for name, plan in _fields(type(record)):
         value = getattr(record, name)
-        _check(plan, value, f"{name_of}.{name}")
+        try:
+            _checker(plan)(value)
+        except _FieldError as e:
+            raise CodecError(f"{type(record).__name__}.{name}: {e}") from None
         out[name] = _plain_value(value)
     return out
 
@@ -151,54 +177,106 @@ def _plain_value(value: Any) -> Any:
     return value
 
 
-def _from_plain(cls: type, body: Any, where: str) -> Any:
-    if not isinstance(body, dict):
-        raise CodecError(f"{where}: expected a map of fields, got {type(body).__name__}")
+# Decoding runs one reader function per field, built once per plan; a sample with 10 trajectories is ~80 fields,
+# and the generic walk over plans cost a third of a replay read (issue 4).
+@cache
+def _record_readers(cls: type) -> tuple[frozenset[str], tuple[tuple[str, Callable[[Any], Any]], ...]]:
     fields = _fields(cls)
-    if len(body) != len(fields) or any(n not in body for n, _ in fields):
-        missing = [n for n, _ in fields if n not in body]
-        extra = sorted(set(body) - {n for n, _ in fields})
-        raise CodecError(f"{where}: fields do not match schema {SCHEMA_VERSION} (missing {missing}, unknown {extra})")
-    return cls(**{name: _value(plan, body[name], where, name) for name, plan in fields})
+    return frozenset(name for name, _ in fields), tuple((name, _reader(plan)) for name, plan in fields)
 
 
-def _value(plan: tuple, raw: Any, where: str, name: str = "") -> Any:
+def _read_record(cls: type, body: Any) -> Any:
+    if not isinstance(body, dict):
+        raise _FieldError(f"expected a map of fields, got {type(body).__name__}")
+    names, readers = _record_readers(cls)
+    if body.keys() != names:
+        missing = [n for n, _ in readers if n not in body]
+        raise _FieldError(f"fields do not match schema {SCHEMA_VERSION} (missing {missing}, "
+                        f"unknown {sorted(set(body) - names)})")
+    values = {}
+    for name, read in readers:
+        try:
+            values[name] = read(body[name])
+        except _FieldError as e:
+            raise e.at(f".{name}") from None
+    return cls(**values)
+
+
+@cache
+def _reader(plan: tuple) -> Callable[[Any], Any]:
+    """The function that turns a field's decoded msgpack value into the field's value (raises _FieldError)."""
     kind = plan[0]
     if kind == "record":
-        return _from_plain(plan[1], raw, f"{where}.{name}")
+        cls = plan[1]
+        return lambda raw: _read_record(cls, raw)
     if kind == "tuple":
-        if not isinstance(raw, list):
-            raise CodecError(f"{where}.{name}: expected a list, got {type(raw).__name__}")
-        return tuple(_value(plan[1], v, f"{where}.{name}[{i}]") for i, v in enumerate(raw))
+        return _tuple_reader(_reader(plan[1]))
     if kind == "optional":
-        return None if raw is None else _value(plan[1], raw, where, name)
-    _check(plan, raw, f"{where}.{name}" if name else where)
-    return raw
+        inner = _reader(plan[1])
+        return lambda raw: None if raw is None else inner(raw)
+    check = _checker(plan)
+
+    def read(raw: Any) -> Any:
+        check(raw)
+        return raw
+
+    return read
 
 
-def _check(plan: tuple, value: Any, where: str) -> None:
-    """Raise CodecError unless `value` fits the field's plan (containers are checked element by element)."""
+def _tuple_reader(item: Callable[[Any], Any]) -> Callable[[Any], tuple]:
+    def read(raw: Any) -> tuple:
+        if not isinstance(raw, list):
+            raise _FieldError(f"expected a list, got {type(raw).__name__}")
+        out = []
+        for i, v in enumerate(raw):
+            try:
+                out.append(item(v))
+            except _FieldError as e:
+                raise e.at(f"[{i}]") from None
+        return tuple(out)
+
+    return read
+
+
+@cache
+def _checker(plan: tuple) -> Callable[[Any], None]:
+    """A function that raises _FieldError unless a value fits the plan of an array or scalar field (else no check)."""
     kind = plan[0]
     if kind == "array":
-        _check_array(plan[1], plan[2], value, where)
-    elif kind == "scalar":
-        hint = plan[1]
-        if hint is float:
-            ok = isinstance(value, int | float | np.floating) and not isinstance(value, bool)
-        elif hint is int:
-            ok = isinstance(value, int | np.integer) and not isinstance(value, bool)
-        else:
-            ok = isinstance(value, hint)
-        if not ok:
-            raise CodecError(f"{where}: expected {hint.__name__}, got {type(value).__name__}")
+        return _array_checker(plan[1], plan[2])
+    if kind == "scalar":
+        return _scalar_checker(plan[1])
+    return lambda value: None
 
 
-def _check_array(spec: Array, dtype: np.dtype, value: Any, where: str) -> None:
-    if not isinstance(value, np.ndarray):
-        raise CodecError(f"{where}: expected an ndarray, got {type(value).__name__}")
-    if value.dtype != dtype:
-        raise CodecError(f"{where}: dtype {value.dtype} but the schema says {spec.dtype}")
-    shape = value.shape
-    if len(shape) != len(spec.shape) or any(w is not None and g != w for g, w in zip(shape, spec.shape, strict=True)):
-        want = tuple("N" if s is None else s for s in spec.shape)
-        raise CodecError(f"{where}: shape {shape} but the schema says {want}")
+def _scalar_checker(hint: type) -> Callable[[Any], None]:
+    if hint is float:
+        accepted: tuple[type, ...] = (int, float, np.floating)
+    elif hint is int:
+        accepted = (int, np.integer)
+    else:
+        accepted = (hint,)
+    refuse_bool = hint in (float, int)  # bool is an int subclass, and never a number here
+
+    def check(value: Any) -> None:
+        if not isinstance(value, accepted) or (refuse_bool and isinstance(value, bool)):
+            raise _FieldError(f"expected {hint.__name__}, got {type(value).__name__}")
+
+    return check
+
+
+def _array_checker(spec: Array, dtype: np.dtype) -> Callable[[Any], None]:
+    rank = len(spec.shape)
+    fixed = tuple((axis, n) for axis, n in enumerate(spec.shape) if n is not None)
+    want = tuple("N" if n is None else n for n in spec.shape)
+
+    def check(value: Any) -> None:
+        if not isinstance(value, np.ndarray):
+            raise _FieldError(f"expected an ndarray, got {type(value).__name__}")
+        if value.dtype != dtype:
+            raise _FieldError(f"dtype {value.dtype} but the schema says {spec.dtype}")
+        shape = value.shape
+        if len(shape) != rank or any(shape[axis] != n for axis, n in fixed):
+            raise _FieldError(f"shape {shape} but the schema says {want}")
+
+    return check
