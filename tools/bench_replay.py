@@ -3,8 +3,9 @@
     python tools/bench_replay.py [--runs 3] [--inserts 640] [--readers 2] [--e2e 300]
 
 1. Compression: codec bytes of one realistic sample raw vs zlib (levels 1 and 6), and the cost.
-2. Store: one writer process appends pre-encoded samples exactly as the daemon does (decode to check,
-   then LMDB, 32 per transaction, fsync each, eviction active at capacity) while `--readers` reader
+2. Store: one writer process appends pre-encoded samples exactly as the daemon does (copy out of the
+   payload, decode to check, CRC, then LMDB, 32 per transaction, fsync each; the store starts with 64
+   samples and reaches its capacity of 400 after 336 inserts, evicting from then on) while `--readers` reader
    processes do random `ReplayReader.get(i)` (decode included). Twice: readers flat out (three busy
    processes on two cores: the writer gets about a third of the CPU), and readers paced to the read
    budget (`--read-rate` per reader, 1,000/s each = 2,000/s) to show that both budgets hold at once.
@@ -19,6 +20,7 @@ import argparse
 import dataclasses
 import json
 import multiprocessing as mp
+import os
 import statistics
 import subprocess
 import sys
@@ -107,7 +109,7 @@ def _writer(path: str, samples: list[Sample], n: int, ready, start, out) -> None
     with ThreadPoolExecutor(1) as pool:  # as the daemon does: check batch k+1 while batch k commits
         storing = None
         for i in range(0, n, 32):
-            batch = [Encoded.parse(b) for b in blobs[i : i + 32]]
+            batch = [Encoded.parse(memoryview(b)) for b in blobs[i : i + 32]]  # copied once, as payload.to_bytes()
             if storing is not None:
                 storing.result()
             storing = pool.submit(writer.append, batch)
@@ -145,13 +147,14 @@ def bench_store(samples: list[Sample], inserts: int, readers: int, runs: int, ra
             for p in procs:
                 p.join()
             print(f"   run {run + 1}: {ins[-1]:.0f} inserts/s, {reads[-1]:.0f} reads/s (all readers); "
-                  f"per CPU second: {ins_cpu[-1]:.0f} inserts, {reads_cpu[-1]:.0f} reads (one reader)")
-    print(f"   median: {statistics.median(ins):.0f} inserts/s, {statistics.median(reads):.0f} reads/s; "
-          f"per CPU second: {statistics.median(ins_cpu):.0f} inserts, "
-          f"{statistics.median(reads_cpu):.0f} reads")
+                  f"CPU {1e3 / ins_cpu[-1]:.2f} ms per insert, {1e3 / reads_cpu[-1]:.2f} ms per read")
+    ok = statistics.median(ins) >= 300 and statistics.median(reads) >= 2000
+    print(f"   median: {statistics.median(ins):.0f} inserts/s, {statistics.median(reads):.0f} reads/s "
+          f"(budget 300 / 2,000: {'met' if ok else 'MISSED'}); CPU {1e3 / statistics.median(ins_cpu):.2f} ms per "
+          f"insert, {1e3 / statistics.median(reads_cpu):.2f} ms per read; load average {os.getloadavg()[0]:.1f}")
     return {"inserts_per_s": round(statistics.median(ins), 1), "reads_per_s": round(statistics.median(reads), 1),
-            "inserts_per_cpu_s": round(statistics.median(ins_cpu), 1),
-            "reads_per_cpu_s_one_reader": round(statistics.median(reads_cpu), 1)}
+            "cpu_ms_per_insert": round(1e3 / statistics.median(ins_cpu), 3),
+            "cpu_ms_per_read": round(1e3 / statistics.median(reads_cpu), 3)}
 
 
 def bench_end_to_end(samples: list[Sample], n: int) -> dict:
