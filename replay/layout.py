@@ -69,7 +69,7 @@ class Entry:
 
     def pack(self) -> bytes:
         """Bytes for the `entries` database."""
-        return msgpack.packb(dataclasses.astuple(self))
+        return msgpack.packb([getattr(self, name) for name in self.__slots__])  # astuple deep-copies: 14 µs, not 1
 
     @classmethod
     def unpack(cls, blob: bytes) -> Entry:

@@ -8,7 +8,7 @@
    samples and reaches its capacity of 400 after 336 inserts, evicting from then on) while `--readers` reader
    processes do random `ReplayReader.get(i)` (decode included). Twice: readers flat out (three busy
    processes on two cores: the writer gets about a third of the CPU), and readers paced to the read
-   budget (`--read-rate` per reader, 1,000/s each = 2,000/s) to show that both budgets hold at once.
+   budget (`--read-rate` per reader, 1,050/s each = 2,100/s) to show that both budgets hold at once.
    Medians over `--runs`.
 3. End to end: a `ReplayClient` sends samples to a real `dslp-replay serve` child over loopback
    zenoh; the rate at which they are acked.
@@ -205,7 +205,8 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--inserts", type=int, default=640)
     ap.add_argument("--readers", type=int, default=2)
-    ap.add_argument("--read-rate", type=float, default=1000.0, help="reads/s per paced reader")
+    ap.add_argument("--read-rate", type=float, default=1050.0,
+                    help="reads/s per paced reader (5 %% over the budget, so that meeting it is no rounding artefact)")
     ap.add_argument("--e2e", type=int, default=300, help="samples for the end-to-end run (0 = skip)")
     ap.add_argument("--trajectories", type=int, default=10, help="vehicle tracks per sample")
     ap.add_argument("--json", type=Path, help="also write the medians here")
