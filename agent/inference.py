@@ -4,8 +4,10 @@ The frame loop `offer`s a prepared crop at `[agent.inference] rate_hz` of sensor
 waits: the one-slot mailbox keeps the newest job and counts the ones it overwrote as skips. The
 thread runs the DSLP net, fits the local lane graph (METHOD.md 9), fuses the field into the
 global lane map (refit about once a second) and hands an `InferenceResult` to its sink.
-`offer_weights` (from the weights worker) only stores a verified model; the thread swaps that one
-reference at the top of its loop, so an inference always runs on one set of weights.
+`offer_weights` (from the weights worker) swaps one reference to a verified model; the thread takes
+that reference once at the start of each inference, so an inference always runs on one set of weights
+and a new version is live from the next inference on, without waiting for the one in progress to end
+(issue 7: announcement -> live <= 1 s, and one inference on a loaded machine can take longer).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from agent.lanes.graph import LaneGraph
 from agent.lanes.lane_map import LaneMap, MapLane
 from agent.lanes.raster import Grid
 from agent.model import DslpNet, network_input
-from agent.weights_check import Manifest, load_weights
+from agent.weights_check import Arrival, Manifest, live_entry, load_weights
 from agent.world_model_live import CompletedInput, PartialInput
 from replay.errors import WeightsError
 
@@ -123,13 +125,13 @@ class Inference:
         self.dslp_input = dslp_input or PartialInput()  # x, or the world model's x_hat (METHOD.md 12)
         self._cond = threading.Condition()
         self._job: Job | None = None
-        self._next: tuple[LiveModel, float] | None = None
+        self._first: tuple[dict, float] | None = None  # live entry, put time (monotonic) of a version not yet used
         self._moved: dict[int, np.ndarray] = {}  # node poses a loop closure changed, not yet applied to the map
         self._last_map_s = 0.0
         self._closing = False
         self.offered = self.skipped = self.done = 0
         self.lag_s: list[float] = []
-        self.live: list[dict] = [self._live_entry(model, 0.0)]
+        self.live: list[dict] = [live_entry(model.version, model.manifest, None)]
         self._thread = threading.Thread(target=self._run, name="inference", daemon=True)
         self._thread.start()
 
@@ -142,14 +144,18 @@ class Inference:
             self.offered += 1
             self._cond.notify()
 
-    def offer_weights(self, model: LiveModel, announced_s: float) -> None:
-        """Keep a verified model for the next swap (only the newest waits); one for another grid is refused."""
+    def offer_weights(self, model: LiveModel, arrival: Arrival) -> None:
+        """Swap in a verified model for the next inference (a running one keeps its own); another grid's is refused."""
         if (problem := grid_mismatch(model, self._cfg)) is not None:
             log.warning("weights refused, the current ones stay: %s", problem)
             return
         with self._cond:
-            self._next = (model, announced_s)
-            self._cond.notify()
+            self.model = model
+            entry = live_entry(model.version, model.manifest, arrival)
+            self.live.append(entry)
+            self._first = (entry, arrival.received_s - arrival.phases_s.get("transit", 0.0))
+        log.info("weights %s live, %.3f s after the announcement (%s s)", model.version, entry["announce_to_live_s"],
+                 entry["phases_s"])
 
     def reanchor(self, T_world_node: dict[int, np.ndarray]) -> None:
         """A loop closure moved these nodes: the lane map follows before the next inference (never during one)."""
@@ -174,36 +180,24 @@ class Inference:
         try:
             while True:
                 with self._cond:
-                    while self._job is None and self._next is None and not self._closing:
+                    while self._job is None and not self._closing:
                         self._cond.wait()
                     if self._closing:
                         return
                     job, self._job = self._job, None
-                    swap, self._next = self._next, None
+                    model, first, self._first = self.model, self._first, None  # one set of weights per inference
                     moved, self._moved = self._moved, {}
+                if first is not None:  # the key exists already: status may be serialising the entry meanwhile
+                    first[0]["first_inference_s"] = round(time.monotonic() - first[1], 3)
                 if moved:
                     self._map.reanchor(moved)
-                if swap is not None:
-                    self._swap(*swap)  # between two inferences, never during one
-                if job is not None:
-                    self._sink(self._infer(job))
+                self._sink(self._infer(job, model))
         except Exception:
             log.exception("inference thread failed; stopping the agent")
             self._stop.set()
 
-    def _swap(self, model: LiveModel, announced_s: float) -> None:
-        self.model = model
-        entry = self._live_entry(model, time.monotonic() - announced_s)
-        self.live.append(entry)
-        log.info("weights %s live, %.3f s after the announcement", model.version, entry["announce_to_live_s"])
-
-    def _live_entry(self, model: LiveModel, latency_s: float) -> dict:
-        return {"version": model.version or "untrained", "sha256": model.manifest.sha256 if model.manifest else "",
-                "live_unix_s": round(time.time(), 3), "announce_to_live_s": round(latency_s, 3)}
-
-    def _infer(self, job: Job) -> InferenceResult:
+    def _infer(self, job: Job, model: LiveModel) -> InferenceResult:
         # completion (with the world model) -> DSLP field -> local graph -> global map (DESIGN.md stage 7)
-        model = self.model
         tw = time.perf_counter()
         inp = self.dslp_input.prepare(job.bev, job.observed, job.traj)
         t0 = time.perf_counter()

@@ -85,6 +85,11 @@ class LearnerLink:
         else:
             self.child = self._start(learner_command(store, run_dir / "learner", plan.config))
 
+    @property
+    def weights_dir(self) -> Path | None:
+        """Where our learner child writes its weights versions (None without a child)."""
+        return self.log_path.parent / "weights" if self.child is not None else None
+
     def state(self) -> dict:
         """Learners up on the bus, and our child: "up", "starting", "gone" (was up, left) or "none"."""
         self._drain()

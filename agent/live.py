@@ -22,7 +22,7 @@ from agent.bev_input import live_bev
 from agent.bus import AgentBus
 from agent.config import AgentSettings
 from agent.frontend import Frontend
-from agent.inference import Inference, InferenceResult, Job, make_live_model
+from agent.inference import Inference, InferenceResult, Job, live_model, make_live_model
 from agent.lanes.fit import LaneGraphFitter
 from agent.lanes.lane_map import LaneMap
 from agent.lanes.raster import Grid
@@ -31,7 +31,7 @@ from agent.replay_link import ReplayLink
 from agent.version_maps import make_version_maps
 from agent.viz import make_viz
 from agent.weights_watch import WeightsWatcher, hmac_key_from_env
-from agent.world_model_live import make_dslp_input, trajectory_cells
+from agent.world_model_live import CompletedInput, make_dslp_input, trajectory_cells
 from replay.errors import ConfigError
 from replay.schema import Frame
 
@@ -67,10 +67,17 @@ class LiveLoop:
         self.version_maps = make_version_maps(settings.agent.lanes, grid, run_dir / "gt" / "lanes.geojson")
         self.inference = Inference(cfg, fitter, LaneMap(settings.agent.lanes.map, fitter), model, self._publish,
                                    stop, dslp_input=dslp_input)
-        local = weights if weights is not None and weights.is_dir() else None
+        # a learner's directory this process can read: the bytes need not cross the bus (issue 7)
+        local = [d for d in (weights if weights is not None and weights.is_dir() else None, learners.weights_dir)
+                 if d is not None]  # the child's directory may not exist yet
         current = model.manifest.version if model.manifest else 0
-        self.watcher = WeightsWatcher(session, self.inference.offer_weights, current=current, hmac_key=key,
-                                      timeout_s=cfg.fetch_timeout_s, local_dir=local)
+        self.watcher = WeightsWatcher(session, self._offer_dslp, current=current, hmac_key=key,
+                                      timeout_s=cfg.fetch_timeout_s, local_dirs=local)
+        # the world model's own version line, swapped like the DSLP weights (issue 8); none without it
+        self.world_watcher = (WeightsWatcher(session, dslp_input.offer, current=dslp_input.manifest.version,
+                                             hmac_key=key, timeout_s=cfg.fetch_timeout_s, local_dirs=local,
+                                             kind="world_model")
+                              if isinstance(dslp_input, CompletedInput) else None)
         self._next_infer_ns: int | None = None
         self._next_status_s = time.monotonic() + 1.0
         self._frames = 0
@@ -120,12 +127,16 @@ class LiveLoop:
             "loop_closures": len(frontend.graph.accepted), "distance_m": round(frontend.graph.odometer_m, 1),
             "model_version": inf.model.version or "untrained", "start_weights": self.start_weights,
             "versions_live": inf.live, "versions_refused": len(self.watcher.refused), "source": self._source_counts(),
+            "world_model_version": inf.dslp_input.version or None,
+            "world_model_versions_live": inf.dslp_input.versions_live,
             "learner": self._learners.state(), "replay": self._replay.state(),
         }
 
     def close(self, frontend: Frontend) -> dict:
         """Stop the watcher and the thread, write lane_map.geojson, close viz and bus; summary entries."""
         self.watcher.close()
+        if self.world_watcher is not None:
+            self.world_watcher.close()
         self.inference.close()
         self.inference.reanchor(frontend.moved)  # the closures `frontend.finish` applied (the thread has stopped)
         by_version = self.version_maps.close()
@@ -138,12 +149,19 @@ class LiveLoop:
         return {
             "start_weights": self.start_weights, "model_version": status["model_version"],
             "versions_live": self.inference.live, "versions_refused": self.watcher.refused,
+            "world_model_version": status["world_model_version"],
+            "world_model_versions_live": status["world_model_versions_live"],
+            "world_model_versions_refused": self.world_watcher.refused if self.world_watcher else [],
             "inferences": self.inference.done, "inference_offered": self.inference.offered,
             "frames_skipped_by_inference": self.inference.skipped,
             "inference_lag_s": {"median": round(float(np.median(lag)), 3),
                                 "p95": round(float(np.percentile(lag, 95)), 3)} if lag else None,
             "lane_map_by_version": by_version,
         }
+
+    def _offer_dslp(self, net, manifest, arrival) -> None:
+        # on the weights worker: a verified net goes to the inference thread
+        self.inference.offer_weights(live_model(net, manifest), arrival)
 
     def _publish(self, result: InferenceResult) -> None:
         # on the inference thread: bus, dashboard, and the version's own lane map

@@ -13,6 +13,7 @@ import hmac
 import json
 import logging
 import re
+import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -26,10 +27,12 @@ from torch import nn
 from agent.model import DslpNet, ModelArgs
 from agent.world_model import WorldModelArgs, WorldModelNet, complete_batch
 from replay.errors import WeightsError
+from replay.schema import MODEL_ANNOUNCE, MODEL_WEIGHTS, WORLD_MODEL_ANNOUNCE, WORLD_MODEL_WEIGHTS
 
 log = logging.getLogger(__name__)
 
 MANIFEST_FORMAT = 1
+SENT_ATTACHMENT = "sent_unix_s="  # an announcement's attachment: the learner's wall clock at the put (issue 7)
 
 
 def _build_dslp(args: dict[str, Any]) -> DslpNet:
@@ -59,15 +62,46 @@ class Kind:
 
     prefix: str
     label: str  # in messages
+    announce_key: str  # where new versions are announced (DESIGN.md, Contracts)
+    weights_key: str  # queryable template of the bytes, with {version}
     net: type[nn.Module]
     build: Callable[[dict[str, Any]], nn.Module]
     probe: Callable[[Any], bool]  # True when a probe inference gives finite outputs
 
 
 KINDS = {
-    "dslp": Kind("v", "DSLP net", DslpNet, _build_dslp, _probe_dslp),
-    "world_model": Kind("wm-v", "world model", WorldModelNet, _build_world_model, _probe_world_model),
+    "dslp": Kind("v", "DSLP net", MODEL_ANNOUNCE, MODEL_WEIGHTS, DslpNet, _build_dslp, _probe_dslp),
+    "world_model": Kind("wm-v", "world model", WORLD_MODEL_ANNOUNCE, WORLD_MODEL_WEIGHTS, WorldModelNet,
+                        _build_world_model, _probe_world_model),
 }
+
+
+@dataclass(frozen=True, slots=True)
+class Arrival:
+    """How a verified version reached the agent: when, from where, and the seconds of each step (issue 7)."""
+
+    received_s: float  # time.monotonic() when the announcement arrived
+    source: str  # "file" (the learner's directory is local) or "bus" (the weights queryable)
+    phases_s: dict[str, float]  # transit (learner's put -> callback, wall clocks), queued, fetch, check, load, probe
+
+
+def live_entry(version: str, manifest: Manifest | None, arrival: Arrival | None) -> dict:
+    """One `versions_live` entry of status and summary.json; `arrival` None for the start weights.
+
+    `announce_to_live_s` runs from the learner's put (when the announcement says when) to the swap,
+    the sum of `phases_s`; "swap" is what is left after the probe. `first_inference_s`, from the put
+    too, is filled in when the first inference on the version starts.
+    """
+    entry = {"version": version or "untrained", "sha256": manifest.sha256 if manifest else "",
+             "live_unix_s": round(time.time(), 3), "announce_to_live_s": 0.0, "source": "start",
+             "phases_s": {}, "first_inference_s": None}
+    if arrival is not None:
+        since_s = time.monotonic() - arrival.received_s
+        transit_s = arrival.phases_s.get("transit", 0.0)
+        swap_s = since_s - sum(v for k, v in arrival.phases_s.items() if k != "transit")
+        entry |= {"announce_to_live_s": round(transit_s + since_s, 3), "source": arrival.source,
+                  "phases_s": arrival.phases_s | {"swap": round(swap_s, 4)}}
+    return entry
 
 
 @dataclass(frozen=True, slots=True)
@@ -120,9 +154,18 @@ def verify(blob: bytes, manifest: Manifest, *, hmac_key: bytes | None = None) ->
 
     Checks, in order: size and sha256, the signature when `hmac_key` is given, that the model
     args build a network, the tensor names and shapes, a strict load, and a finite probe inference.
+    The hot-swap worker runs the three steps itself to time each (issue 7).
     """
+    check_bytes(blob, manifest, hmac_key)
+    model = load_model(blob, manifest)
+    probe(model, manifest)
+    return model
+
+
+def check_bytes(blob: bytes, manifest: Manifest, hmac_key: bytes | None) -> None:
+    """Size and sha256 of `blob`, then the signature when `hmac_key` is given; WeightsError on a mismatch."""
     v = manifest.version
-    digest = hashlib.sha256(blob).hexdigest()
+    digest = hashlib.sha256(blob).hexdigest()  # the only hash pass over the bytes
     if len(blob) != manifest.size_bytes or digest != manifest.sha256:
         raise WeightsError(
             f"weights v{v}: sha256 {digest[:12]}... ({len(blob)} bytes) does not match the manifest "
@@ -131,6 +174,11 @@ def verify(blob: bytes, manifest: Manifest, *, hmac_key: bytes | None = None) ->
         )
     if hmac_key is not None and not hmac.compare_digest(manifest.signature, sign(manifest, hmac_key)):
         raise WeightsError(f"weights v{v}: HMAC signature missing or wrong: check the key both sides use")
+
+
+def load_model(blob: bytes, manifest: Manifest) -> nn.Module:
+    """A fresh network from the manifest's model args with `blob` loaded strictly, in eval mode."""
+    v = manifest.version
     kind = KINDS[manifest.kind]
     try:
         model = kind.build(manifest.model_args)
@@ -143,12 +191,15 @@ def verify(blob: bytes, manifest: Manifest, *, hmac_key: bytes | None = None) ->
         raise WeightsError(f"weights v{v}: not a readable safetensors file: {e}") from None
     _check_shapes(v, model, state)
     model.load_state_dict(state, strict=True)
-    model.eval()
+    return model.eval()
+
+
+def probe(model: nn.Module, manifest: Manifest) -> None:
+    """One inference on the smallest input the network takes; WeightsError unless every output is finite."""
     with torch.inference_mode():
-        finite = kind.probe(model)
+        finite = KINDS[manifest.kind].probe(model)
     if not finite:
-        raise WeightsError(f"weights v{v}: probe inference gives non-finite outputs; refusing them")
-    return model
+        raise WeightsError(f"weights v{manifest.version}: probe inference gives non-finite outputs; refusing them")
 
 
 def _check_shapes(version: int, model: nn.Module, state: dict[str, torch.Tensor]) -> None:

@@ -1,11 +1,13 @@
 """Hot-swap, the fetching half: keep the newest announcement, fetch and verify it off the loop (STYLE.md).
 
-The zenoh callback on `dslp/model/announce` only stores the newest announcement (an advanced
-subscriber with history, so an agent that starts late still learns the current version). One
-worker thread parses it, reads the bytes from the learner's directory when it is local, else asks
-the queryable `dslp/model/weights/<version>`, verifies them (agent/weights_check.py) and offers
-the model to the inference thread, which swaps it between two inferences. A bad version is
-refused with a log line and the current weights stay.
+One watcher per version line (agent/weights_check.py `KINDS`): DSLP nets on `dslp/model/announce`,
+world models on `dslp/world_model/announce` (issue 8). The zenoh callback only stores the newest
+announcement (an advanced subscriber with history, so an agent that starts late still learns the
+current version). One worker thread parses it, reads the bytes from the learner's directory when
+that is local (no copy through the bus), else asks the queryable, checks hash and signature (one
+hash pass), loads a fresh network and runs a probe inference, and offers the model with its
+`Arrival` (the seconds of each step, issue 7). A bad version is refused with a log line and the
+current weights stay.
 """
 
 from __future__ import annotations
@@ -14,16 +16,16 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import zenoh
+from torch import nn
 from zenoh.ext import HistoryConfig, declare_advanced_subscriber
 
-from agent.inference import LiveModel, live_model
-from agent.weights_check import Manifest, verify
+from agent.weights_check import KINDS, SENT_ATTACHMENT, Arrival, Manifest, check_bytes, load_model, probe
 from replay.errors import WeightsError
-from replay.schema import MODEL_ANNOUNCE, MODEL_WEIGHTS, key
+from replay.schema import key
 
 log = logging.getLogger(__name__)
 
@@ -34,23 +36,35 @@ def hmac_key_from_env(name: str) -> bytes | None:
     return value.encode() if value else None
 
 
-class WeightsWatcher:
-    """Verb: `close`. Verified versions go to `offer(model, announced_monotonic_s)`."""
+def sent_unix_s(sample: zenoh.Sample) -> float | None:
+    """The learner's send time carried by an announcement, or None (an older learner sends none)."""
+    text = sample.attachment.to_string() if sample.attachment is not None else ""
+    try:
+        return float(text.removeprefix(SENT_ATTACHMENT)) if text.startswith(SENT_ATTACHMENT) else None
+    except ValueError:
+        return None
 
-    def __init__(self, session: zenoh.Session, offer: Callable[[LiveModel, float], None], *,
-                 current: int, hmac_key: bytes | None, timeout_s: float, local_dir: Path | None = None) -> None:
+
+class WeightsWatcher:
+    """Verb: `close`. Verified versions of `kind` go to `offer(model, manifest, arrival)`."""
+
+    def __init__(self, session: zenoh.Session, offer: Callable[[nn.Module, Manifest, Arrival], None], *,
+                 current: int, hmac_key: bytes | None, timeout_s: float, local_dirs: Sequence[Path] = (),
+                 kind: str = "dslp") -> None:
         self._session, self._offer, self._key, self._timeout_s = session, offer, hmac_key, timeout_s
-        self._local_dir = local_dir
+        self._kind = KINDS[kind]
+        self._kind_name = kind
+        self._local_dirs = tuple(local_dirs)
         self._current = current  # newest version offered so far; 0 = none
-        self._newest: tuple[str, float] | None = None
+        self._newest: tuple[str, float, float | None, float] | None = None
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._closed = threading.Event()
         self.refused: list[dict] = []
-        self._thread = threading.Thread(target=self._work, name="weights", daemon=True)
+        self._thread = threading.Thread(target=self._work, name=f"weights-{kind}", daemon=True)
         self._thread.start()
         self._sub = declare_advanced_subscriber(
-            session, MODEL_ANNOUNCE, self._on_announce,
+            session, self._kind.announce_key, self._on_announce,
             history=HistoryConfig(detect_late_publishers=True, max_samples=1),
         )
 
@@ -64,7 +78,7 @@ class WeightsWatcher:
     def _on_announce(self, sample: zenoh.Sample) -> None:
         # a zenoh thread: store the newest and wake the worker, nothing else
         with self._lock:
-            self._newest = (sample.payload.to_string(), time.monotonic())
+            self._newest = (sample.payload.to_string(), time.monotonic(), sent_unix_s(sample), time.time())
         self._wake.set()
 
     def _work(self) -> None:
@@ -76,29 +90,56 @@ class WeightsWatcher:
             if newest is not None and not self._closed.is_set():
                 self._consider(*newest)
 
-    def _consider(self, text: str, announced_s: float) -> None:
+    def _consider(self, text: str, received_s: float, sent_unix: float | None, received_unix: float) -> None:
+        phases = {"transit": max(received_unix - sent_unix, 0.0)} if sent_unix is not None else {}
+        phases["queued"] = time.monotonic() - received_s
         try:
             manifest = Manifest.from_json(text)
-            if manifest.kind != "dslp" or manifest.version <= self._current:
+            if manifest.kind != self._kind_name or manifest.version <= self._current:
                 log.info("announcement of %s v%d ignored: live is v%d", manifest.kind, manifest.version,
                          self._current)
                 return
-            model = verify(self._fetch(manifest.version), manifest, hmac_key=self._key)
+            blob, source = self._fetch_checked(manifest, phases)
+            t0 = time.monotonic()
+            model = load_model(blob, manifest)
+            t1 = time.monotonic()
+            probe(model, manifest)
+            phases |= {"load": t1 - t0, "probe": time.monotonic() - t1}
         except WeightsError as e:
-            log.warning("weights refused, the current ones stay: %s", e)
+            log.warning("%s weights refused, the current ones stay: %s", self._kind.label, e)
             self.refused.append({"error": str(e), "unix_s": round(time.time(), 3)})
             return
         self._current = manifest.version
-        self._offer(live_model(model, manifest), announced_s)
+        self._offer(model, manifest, Arrival(received_s, source, {k: round(v, 4) for k, v in phases.items()}))
 
-    def _fetch(self, version: int) -> bytes:
-        if self._local_dir is not None:
-            path = self._local_dir / f"v{version:06d}.safetensors"
-            if path.is_file():
-                return path.read_bytes()
-        for reply in self._session.get(key(MODEL_WEIGHTS, version=str(version)), timeout=self._timeout_s):
+    def _fetch_checked(self, manifest: Manifest, phases: dict[str, float]) -> tuple[bytes, str]:
+        """Checked bytes and where they came from: a local file if one matches the manifest, else the bus."""
+        name = f"{self._kind.prefix}{manifest.version:06d}.safetensors"
+        for path in (d / name for d in self._local_dirs):
+            t0 = time.monotonic()
+            try:
+                blob = path.read_bytes()
+            except OSError:
+                continue
+            t1 = time.monotonic()
+            try:
+                check_bytes(blob, manifest, self._key)
+            except WeightsError as e:  # another learner's file of that number: ask the bus
+                log.info("local %s does not match the announcement (%s); fetching from the bus", path, e)
+                continue
+            phases |= {"fetch": t1 - t0, "check": time.monotonic() - t1}
+            return blob, "file"
+        t0 = time.monotonic()
+        blob = self._query(manifest.version)
+        t1 = time.monotonic()
+        check_bytes(blob, manifest, self._key)
+        phases |= {"fetch": t1 - t0, "check": time.monotonic() - t1}
+        return blob, "bus"
+
+    def _query(self, version: int) -> bytes:
+        where = key(self._kind.weights_key, version=str(version))
+        for reply in self._session.get(where, timeout=self._timeout_s):
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()
             raise WeightsError(f"weights v{version}: the learner answered {reply.err.payload.to_string()!r}")
-        raise WeightsError(f"weights v{version}: no learner answered on {key(MODEL_WEIGHTS, version=str(version))} "
-                           f"within {self._timeout_s} s")
+        raise WeightsError(f"weights v{version}: no learner answered on {where} within {self._timeout_s} s")

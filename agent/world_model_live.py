@@ -3,14 +3,16 @@
 Chosen once by `[agent.world_model] enabled` (STYLE.md, null objects): `PartialInput` passes x on with
 F = {r >= 0.5} and D = {r > 0.5}; `CompletedInput` rejection-samples x_hat from the present crop, its
 observation mask and the trajectory cells observed up to now, with F = {r_hat = 1} and D = {r_hat > 0}.
-The world model has its own version line (`wm-vNNNNNN`, agent/weights_check.py); a newer verified
-version is swapped in by `offer`, between two inferences like the DSLP weights.
+The world model has its own version line (`wm-vNNNNNN`, agent/weights_check.py), announced on
+`dslp/world_model/announce` (issue 8); a newer verified version is swapped in by `offer` and used
+from the next completion on, like the DSLP weights, and listed in `versions_live`.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,7 +21,7 @@ import numpy as np
 
 from agent.lanes.raster import Grid, draw_polylines
 from agent.trajectories import WorldPath, to_sample
-from agent.weights_check import Manifest, read_verified
+from agent.weights_check import Arrival, Manifest, live_entry, read_verified
 from agent.world_model import ROAD_ONE, WorldModelNet, complete
 from agent.world_model_config import WorldModelConfig
 from replay.errors import WeightsError
@@ -41,6 +43,7 @@ class PartialInput:
     """No world model: DSLP on x (METHOD.md 12, optional; the paper's ablation row 2)."""
 
     version = ""
+    versions_live: tuple[dict, ...] = ()
 
     def prepare(self, bev: np.ndarray, observed: np.ndarray | None, traj: np.ndarray | None) -> DslpInput:
         """x as it is; F = observed road or unobserved, D = observed road (quantised r is never the 0.5 fill)."""
@@ -52,28 +55,39 @@ class CompletedInput:
 
     def __init__(self, model: WorldModelNet, manifest: Manifest, tries: int) -> None:
         self._model, self._manifest, self._tries = model.eval(), manifest, tries
-        self._next: tuple[WorldModelNet, Manifest] | None = None
         self._lock = threading.Lock()
+        self.versions_live: list[dict] = [live_entry(f"wm-v{manifest.version}" if manifest else "", manifest, None)]
+        self._first: tuple[dict, float] | None = None  # live entry, put time (monotonic) of a version not yet used
 
     @property
     def version(self) -> str:
         """The live world-model version label."""
         return f"wm-v{self._manifest.version}"
 
-    def offer(self, model: WorldModelNet, manifest: Manifest) -> None:
-        """Keep a verified newer world model for the next `prepare` (only the newest waits)."""
+    @property
+    def manifest(self) -> Manifest:
+        """The live world model's manifest."""
+        return self._manifest
+
+    def offer(self, model: WorldModelNet, manifest: Manifest, arrival: Arrival) -> None:
+        """Swap in a verified newer world model for the next `prepare` (a completion running keeps its own)."""
         with self._lock:
-            self._next = (model.eval(), manifest)
+            self._model, self._manifest = model.eval(), manifest
+            entry = live_entry(self.version, manifest, arrival)
+            self.versions_live.append(entry)
+            self._first = (entry, arrival.received_s - arrival.phases_s.get("transit", 0.0))
+        log.info("world model %s live, %.3f s after the announcement (%s s)", entry["version"],
+                 entry["announce_to_live_s"], entry["phases_s"])
 
     def prepare(self, bev: np.ndarray, observed: np.ndarray | None, traj: np.ndarray | None) -> DslpInput:
         """x_hat of the present crop bev (5, N, N), observed and traj (N, N) bool (METHOD.md 12, Inference)."""
         if observed is None or traj is None:
             raise ValueError("the world model needs the crop's observation mask and trajectory cells")
         with self._lock:
-            if self._next is not None:  # the swap: between two completions, never during one
-                (self._model, self._manifest), self._next = self._next, None
-                log.info("world model %s live", self.version)
-        done = complete(self._model, bev, observed, traj, tries=self._tries)
+            model, first, self._first = self._model, self._first, None  # one set of weights per completion
+        if first is not None:
+            first[0]["first_inference_s"] = round(time.monotonic() - first[1], 3)
+        done = complete(model, bev, observed, traj, tries=self._tries)
         road = done.bev[0]
         return DslpInput(done.bev, road >= ROAD_ONE, road > 0, done.tries)
 

@@ -77,7 +77,8 @@ class LearnerDaemon:
             if self._publisher:
                 self._publisher.announce(self.live)  # a restarted learner re-announces what is live
         # [learner.world_model] enabled: the world model trains first each round, DSLP on its x_hat (METHOD.md 12)
-        self.world_model = (WorldModelRounds(self._cfg, self._replay_path, self.weights.path, hmac_key=key)
+        self.world_model = (WorldModelRounds(self._cfg, self._replay_path, self.weights.path, hmac_key=key,
+                                             session=self._session)
                             if self._cfg.world_model.enabled else None)
         self._seen = self._reader.state().inserted if self._store_ready() else 0
         self._last_round_s = time.monotonic()
@@ -145,6 +146,8 @@ class LearnerDaemon:
 
     def close(self) -> None:
         """Release the bus, the store and the metrics file."""
+        if self.world_model is not None:
+            self.world_model.close()
         if self._publisher:
             self._publisher.close()
         if self._session:

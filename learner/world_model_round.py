@@ -3,8 +3,10 @@ line, and make the round's DSLP batches from its completions x_hat, as the paper
 
 `learner/daemon.py` holds one `WorldModelRounds` when `[learner.world_model] enabled`. Each round it
 first takes `steps` world-model steps on (x_present, x_full) pairs of the training regions
-(geometrically augmented, METHOD.md 8), saves the EMA weights as the next `wm-vNNNNNN`, and then
-feeds DSLP with batches whose present crop is a completion x_hat by those weights.
+(geometrically augmented, METHOD.md 8), saves the EMA weights as the next `wm-vNNNNNN`, announces
+it on `dslp/world_model/announce` for the agents to hot-swap (issue 8: "published and hot-swapped
+like the DSLP weights"), and then feeds DSLP with batches whose present crop is a completion x_hat
+by those weights.
 """
 
 from __future__ import annotations
@@ -15,11 +17,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import zenoh
 
 from agent.lanes.raster import Grid
 from agent.world_model import WorldModelArgs, WorldModelNet
 from learner.config import LearnerConfig
 from learner.labels import LabelMaker
+from learner.publisher import WeightsPublisher
 from learner.train import Batch
 from learner.weights import Manifest, WeightsDir
 from learner.world_model_data import Completer, PairMaker, completed_batches, pair_batches
@@ -46,10 +50,11 @@ def replay_samples(path: Path, keys: Sequence[Key], rng: np.random.Generator) ->
 
 
 class WorldModelRounds:
-    """Verbs: `train` once per round, then `dslp_batches` for that round's DSLP steps."""
+    """Verbs: `train` once per round, then `dslp_batches` for that round's DSLP steps; `close`."""
 
     def __init__(self, cfg: LearnerConfig, replay_path: Path, weights_dir: Path, *,
-                 hmac_key: bytes | None = None) -> None:
+                 hmac_key: bytes | None = None, session: zenoh.Session | None = None) -> None:
+        """`session`: announce each version there (None: offline, or a rank that does not publish)."""
         self._cfg, self._replay_path = cfg, Path(replay_path)
         self.weights = WeightsDir(weights_dir, kind="world_model", hmac_key=hmac_key)
         self._grid = Grid(cfg.labels.size_px, cfg.labels.resolution_m)
@@ -62,6 +67,9 @@ class WorldModelRounds:
             log.info("world model resumes from wm-v%d at step %d", live.version, live.step)
         self.live: Manifest | None = live
         self.learner = WorldModelLearner(cfg.world_model, iter(()), model=model, step=live.step if live else 0)
+        self._publisher = WeightsPublisher(session, self.weights, alive=False) if session is not None else None
+        if self._publisher is not None and live is not None:
+            self._publisher.announce(live)  # a restarted learner re-announces what is live
 
     def train(self, train_keys: Sequence[Key], steps: int, seed: int) -> Manifest:
         """`steps` world-model steps on pairs of `train_keys`, then save the EMA weights as the next version."""
@@ -72,7 +80,14 @@ class WorldModelRounds:
         stats = self.learner.run(steps)
         self.live = self.weights.save(self.learner.inference_model, parent=self.live.version if self.live else None,
                                       step=self.learner.global_step, metrics={"loss": stats[-1].loss})
+        if self._publisher is not None:
+            self._publisher.announce(self.live)
         return self.live
+
+    def close(self) -> None:
+        """Undeclare the publisher."""
+        if self._publisher is not None:
+            self._publisher.close()
 
     def dslp_batches(self, train_keys: Sequence[Key], seed: int) -> Iterator[Batch]:
         """DSLP batches of `[learner.optim] batch_size` on completions x_hat by the live world model."""

@@ -188,3 +188,5 @@ REPLAY_ALIVE = "dslp/alive/replay"  # liveliness token of the replay daemon
 LEARNER_ALIVE = "dslp/alive/learner/{zid}"  # liveliness token of each weights publisher (a learner), by session
 MODEL_ANNOUNCE = "dslp/model/announce"
 MODEL_WEIGHTS = "dslp/model/weights/{version}"
+WORLD_MODEL_ANNOUNCE = "dslp/world_model/announce"  # the world model's own version line (issue 8)
+WORLD_MODEL_WEIGHTS = "dslp/world_model/weights/{version}"

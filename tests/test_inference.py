@@ -11,13 +11,14 @@ import zenoh
 
 from agent.bev import BevCrop
 from agent.bev_input import live_bev
-from agent.inference import Inference, Job, LiveModel, make_live_model
+from agent.inference import Inference, Job, LiveModel, live_model, make_live_model
 from agent.inference_config import InferenceConfig
 from agent.lanes.config import LaneGraphConfig, LaneMapConfig
 from agent.lanes.fit import LaneGraphFitter
 from agent.lanes.lane_map import LaneMap
 from agent.lanes.raster import Grid
 from agent.model import DslpNet, ModelArgs
+from agent.weights_check import Arrival
 from agent.weights_watch import WeightsWatcher
 from learner.config import AugmentConfig, LabelConfig
 from learner.labels import LabelMaker
@@ -50,6 +51,11 @@ def job(seq: int) -> Job:
     rng = np.random.default_rng(seq)
     bev = rng.random((5, GRID_PX, GRID_PX)).astype(np.float32)
     return Job(seq, seq * 100_000_000, np.eye(4), bev, time.monotonic())
+
+
+def offer_to(inference: Inference):
+    """The watcher's offer, as agent/live.py wires it."""
+    return lambda net, manifest, arrival: inference.offer_weights(live_model(net, manifest), arrival)
 
 
 def wait_for(cond, timeout_s: float = 30.0) -> None:
@@ -151,7 +157,7 @@ def test_an_announced_version_goes_live_between_inferences_and_a_bad_one_is_refu
         publisher = WeightsPublisher(learner_s, weights)
         results: list = []
         inference = make_inference(LiveModel(small_net(0), "", None), results)
-        watcher = WeightsWatcher(agent_s, inference.offer_weights, current=0, hmac_key=None, timeout_s=5.0)
+        watcher = WeightsWatcher(agent_s, offer_to(inference), current=0, hmac_key=None, timeout_s=5.0)
         publisher.announce(good)
         inference.offer(job(0))
         wait_for(lambda: inference.model.version == "v1")
@@ -174,7 +180,40 @@ def test_an_announced_version_goes_live_between_inferences_and_a_bad_one_is_refu
     assert "corrupt or was changed" in watcher.refused[0]["error"]
     assert results[-1].model_version == "v1"
     assert [e["version"] for e in inference.live] == ["untrained", "v1"]
-    assert 0 <= inference.live[1]["announce_to_live_s"] < 30
+    v1 = inference.live[1]
+    assert v1["source"] == "bus" and set(v1["phases_s"]) == {"transit", "queued", "fetch", "check", "load", "probe",
+                                                             "swap"}
+    assert 0 <= v1["announce_to_live_s"] < 30 and v1["first_inference_s"] >= 0
+    assert v1["announce_to_live_s"] == pytest.approx(sum(v1["phases_s"].values()), abs=2e-3)
+
+
+@pytest.mark.timeout(120)
+def test_a_local_learner_directory_is_read_directly_and_a_foreign_file_is_fetched(tmp_path) -> None:
+    endpoint = private_bus_toml().split('"')[1]
+    bus = BusConfig(hub_endpoint=endpoint)
+    weights = WeightsDir(tmp_path / "weights")
+    v1 = weights.save(small_net(1), parent=None, step=1)
+    stale = WeightsDir(tmp_path / "stale")  # another learner's v000001 in a directory the agent also reads
+    stale.save(small_net(7), parent=None, step=1)
+    with zenoh.open(zenoh_config(bus, listen=[endpoint], connect=[])) as learner_s, \
+            zenoh.open(zenoh_config(bus, listen=[], connect=[endpoint])) as agent_s:
+        publisher = WeightsPublisher(learner_s, weights)
+        inference = make_inference(LiveModel(small_net(0), "", None), [])
+        local = WeightsWatcher(agent_s, offer_to(inference), current=0, hmac_key=None, timeout_s=5.0,
+                               local_dirs=[tmp_path / "missing", tmp_path / "weights"])
+        publisher.announce(v1)
+        wait_for(lambda: inference.model.version == "v1")
+        local.close()
+        other = make_inference(LiveModel(small_net(0), "", None), [])
+        foreign = WeightsWatcher(agent_s, offer_to(other), current=0, hmac_key=None, timeout_s=5.0,
+                                 local_dirs=[tmp_path / "stale"])
+        wait_for(lambda: other.model.version == "v1")  # the cached announcement; the stale file does not match
+        foreign.close()
+        inference.close()
+        other.close()
+        publisher.close()
+    assert inference.live[1]["source"] == "file" and other.live[1]["source"] == "bus"
+    assert other.live[1]["sha256"] == v1.sha256
 
 
 def test_weights_for_another_grid_are_refused(tmp_path) -> None:
@@ -186,7 +225,7 @@ def test_weights_for_another_grid_are_refused(tmp_path) -> None:
         make_inference(model, [])
     results: list = []
     inference = make_inference(LiveModel(small_net(0), "", None), results)
-    inference.offer_weights(model, time.monotonic())  # refused: the untrained net stays
+    inference.offer_weights(model, Arrival(time.monotonic(), "file", {}))  # refused: the untrained net stays
     inference.offer(job(0))
     wait_for(lambda: inference.done == 1)
     inference.close()

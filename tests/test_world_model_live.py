@@ -1,6 +1,8 @@
 """The live DSLP input (agent/world_model_live.py): x or x_hat with their F and D, the world model's own
 version line loaded and swapped between completions, and the live conditioning trajectories."""
 
+import time
+
 import numpy as np
 import pytest
 import torch
@@ -8,6 +10,7 @@ import torch
 from agent.lanes.raster import Grid
 from agent.model import DslpNet
 from agent.trajectories import WorldPath
+from agent.weights_check import Arrival
 from agent.world_model import ROAD_ONE, WorldModelArgs, WorldModelNet
 from agent.world_model_config import WorldModelConfig
 from agent.world_model_live import CompletedInput, PartialInput, load_world_model, make_dslp_input, trajectory_cells
@@ -56,11 +59,14 @@ def test_completed_input_loads_its_own_line_and_swaps_between_completions(tmp_pa
     assert np.array_equal(inp.feasible, inp.bev[0] >= ROAD_ONE) and np.array_equal(inp.drivable, inp.bev[0] > 0)
     assert np.all(inp.feasible[observed] == ((bev[0] > 0.5) | _dilated(traj))[observed])  # x kept where seen
     m2 = store.save(tiny(1), parent=1, step=2)
-    live.offer(*store.load(m2.version))
-    assert live.version == "wm-v1"  # offered, not live until the next completion starts
+    live.offer(*store.load(m2.version), Arrival(time.monotonic(), "file", {"fetch": 0.0}))
+    assert live.version == "wm-v2"  # live at once: the next completion runs on it, a running one keeps its own
+    assert live.versions_live[-1]["first_inference_s"] is None
     torch.manual_seed(5)
     swapped = live.prepare(bev, observed, traj)
-    assert live.version == "wm-v2" and not np.array_equal(swapped.bev, inp.bev)
+    assert not np.array_equal(swapped.bev, inp.bev)
+    assert [e["version"] for e in live.versions_live] == ["wm-v1", "wm-v2"]
+    assert live.versions_live[-1]["source"] == "file" and live.versions_live[-1]["first_inference_s"] >= 0
 
 
 def _dilated(cells: np.ndarray) -> np.ndarray:
