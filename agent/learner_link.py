@@ -23,6 +23,7 @@ from pathlib import Path
 import psutil
 import zenoh
 
+from replay.lifeline import parent_env
 from replay.schema import LEARNER_ALIVE, key
 
 log = logging.getLogger(__name__)
@@ -134,7 +135,7 @@ class LearnerLink:
 
     def _start(self, cmd: list[str]) -> subprocess.Popen:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        env = os.environ | {k: os.environ.get(k, v) for k, v in CHILD_ENV.items()}
+        env = parent_env(os.environ | {k: os.environ.get(k, v) for k, v in CHILD_ENV.items()})  # ends with us
         with self.log_path.open("ab") as out:
             child = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
                                      start_new_session=True)  # its own group: `stop_child` ends all of it

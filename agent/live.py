@@ -72,11 +72,12 @@ class LiveLoop:
                  if d is not None]  # the child's directory may not exist yet
         current = model.manifest.version if model.manifest else 0
         self.watcher = WeightsWatcher(session, self._offer_dslp, current=current, hmac_key=key,
-                                      timeout_s=cfg.fetch_timeout_s, local_dirs=local)
+                                      timeout_s=cfg.fetch_timeout_s, local_dirs=local,
+                                      model_args=model.net.args.to_dict())
         # the world model's own version line, swapped like the DSLP weights (issue 8); none without it
         self.world_watcher = (WeightsWatcher(session, dslp_input.offer, current=dslp_input.manifest.version,
                                              hmac_key=key, timeout_s=cfg.fetch_timeout_s, local_dirs=local,
-                                             kind="world_model")
+                                             kind="world_model", model_args=dslp_input.manifest.model_args)
                               if isinstance(dslp_input, CompletedInput) else None)
         self._next_infer_ns: int | None = None
         self._next_status_s = time.monotonic() + 1.0

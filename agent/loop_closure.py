@@ -30,6 +30,7 @@ from pydantic import Field
 from scipy.spatial import cKDTree
 
 from replay.config import Section
+from replay.lifeline import exit_with_parent
 
 log = logging.getLogger(__name__)
 
@@ -221,6 +222,7 @@ class _Database:
 
 def _serve(cfg_dict: dict, inbox: mp.Queue, outbox: mp.Queue) -> None:
     """Detection process: add each map to the database, verify its candidates against stored maps."""
+    exit_with_parent(mp.parent_process().pid)  # blocked on the inbox, it would outlive an agent killed outright
     cfg = LoopClosureConfig(**cfg_dict)
     db = _Database(cfg)
     while (item := inbox.get()) is not None:

@@ -67,12 +67,14 @@ class Kind:
     net: type[nn.Module]
     build: Callable[[dict[str, Any]], nn.Module]
     probe: Callable[[Any], bool]  # True when a probe inference gives finite outputs
+    live_layout: torch.memory_format  # how the agent lays the live network out (a strict load keeps a spare's)
 
 
 KINDS = {
-    "dslp": Kind("v", "DSLP net", MODEL_ANNOUNCE, MODEL_WEIGHTS, DslpNet, _build_dslp, _probe_dslp),
+    "dslp": Kind("v", "DSLP net", MODEL_ANNOUNCE, MODEL_WEIGHTS, DslpNet, _build_dslp, _probe_dslp,
+                 torch.channels_last),  # agent/inference.py `live_model` (LIBRARIES.md 7)
     "world_model": Kind("wm-v", "world model", WORLD_MODEL_ANNOUNCE, WORLD_MODEL_WEIGHTS, WorldModelNet,
-                        _build_world_model, _probe_world_model),
+                        _build_world_model, _probe_world_model, torch.contiguous_format),
 }
 
 
@@ -176,15 +178,27 @@ def check_bytes(blob: bytes, manifest: Manifest, hmac_key: bytes | None) -> None
         raise WeightsError(f"weights v{v}: HMAC signature missing or wrong: check the key both sides use")
 
 
-def load_model(blob: bytes, manifest: Manifest) -> nn.Module:
-    """A fresh network from the manifest's model args with `blob` loaded strictly, in eval mode."""
-    v = manifest.version
-    kind = KINDS[manifest.kind]
+def build(kind: str, model_args: dict[str, Any]) -> nn.Module:
+    """A fresh, randomly initialised network of `kind` (a key of KINDS); WeightsError if the args do not fit."""
     try:
-        model = kind.build(manifest.model_args)
+        return KINDS[kind].build(model_args)
     except (TypeError, ValueError, AttributeError) as e:
-        msg = f"weights v{v}: model args {manifest.model_args} do not build a {kind.label}: {e}"
-        raise WeightsError(msg) from None
+        raise WeightsError(f"model args {model_args} do not build a {KINDS[kind].label}: {e}") from None
+
+
+def load_model(blob: bytes, manifest: Manifest, spare: nn.Module | None = None) -> nn.Module:
+    """A network of the manifest's model args with `blob` loaded strictly, in eval mode.
+
+    `spare`: a network nobody uses, built beforehand (`build`); taken when its args are the manifest's,
+    which saves building one while a swap waits (issue 7).
+    """
+    v = manifest.version
+    fits = (spare is not None and isinstance(spare, KINDS[manifest.kind].net)
+            and json.loads(json.dumps(spare.args.to_dict())) == manifest.model_args)  # as the manifest has them
+    try:
+        model = spare if fits else build(manifest.kind, manifest.model_args)
+    except WeightsError as e:
+        raise WeightsError(f"weights v{v}: {e}") from None
     try:
         state = load_tensors(blob)
     except SafetensorError as e:

@@ -5,7 +5,8 @@ world models on `dslp/world_model/announce` (issue 8). The zenoh callback only s
 announcement (an advanced subscriber with history, so an agent that starts late still learns the
 current version). One worker thread parses it, reads the bytes from the learner's directory when
 that is local (no copy through the bus), else asks the queryable, checks hash and signature (one
-hash pass), loads a fresh network and runs a probe inference, and offers the model with its
+hash pass), loads the bytes into a spare network it built while idle (building one is the
+slowest step on a loaded machine), runs a probe inference, and offers the model with its
 `Arrival` (the seconds of each step, issue 7). A bad version is refused with a log line and the
 current weights stay.
 """
@@ -18,12 +19,12 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import zenoh
-from torch import nn
 from zenoh.ext import HistoryConfig, declare_advanced_subscriber
 
-from agent.weights_check import KINDS, SENT_ATTACHMENT, Arrival, Manifest, check_bytes, load_model, probe
+from agent.weights_check import KINDS, SENT_ATTACHMENT, Arrival, Manifest, build, check_bytes, load_model, probe
 from replay.errors import WeightsError
 from replay.schema import key
 
@@ -46,16 +47,22 @@ def sent_unix_s(sample: zenoh.Sample) -> float | None:
 
 
 class WeightsWatcher:
-    """Verb: `close`. Verified versions of `kind` go to `offer(model, manifest, arrival)`."""
+    """Verb: `close`. Verified versions of `kind` go to `offer(model, manifest, arrival)`.
 
-    def __init__(self, session: zenoh.Session, offer: Callable[[nn.Module, Manifest, Arrival], None], *,
+    Networks are typed `Any` here: torch stays in the model modules (STYLE.md), this one only passes them on.
+    """
+
+    def __init__(self, session: zenoh.Session, offer: Callable[[Any, Manifest, Arrival], None], *,
                  current: int, hmac_key: bytes | None, timeout_s: float, local_dirs: Sequence[Path] = (),
-                 kind: str = "dslp") -> None:
+                 kind: str = "dslp", model_args: dict | None = None) -> None:
+        """`model_args`: those of the live network, for the first spare (None: build one when a version comes)."""
         self._session, self._offer, self._key, self._timeout_s = session, offer, hmac_key, timeout_s
         self._kind = KINDS[kind]
         self._kind_name = kind
         self._local_dirs = tuple(local_dirs)
         self._current = current  # newest version offered so far; 0 = none
+        self._spare_args = model_args  # the next spare is built with these
+        self._spare: Any | None = None  # a network nobody uses, for the next version to load into
         self._newest: tuple[str, float, float | None, float] | None = None
         self._lock = threading.Lock()
         self._wake = threading.Event()
@@ -83,6 +90,8 @@ class WeightsWatcher:
 
     def _work(self) -> None:
         while not self._closed.is_set():
+            if self._spare is None and self._spare_args is not None:
+                self._spare = self._build_spare()
             self._wake.wait()
             self._wake.clear()
             with self._lock:
@@ -101,7 +110,8 @@ class WeightsWatcher:
                 return
             blob, source = self._fetch_checked(manifest, phases)
             t0 = time.monotonic()
-            model = load_model(blob, manifest)
+            spare, self._spare = self._spare, None  # used once: a refused load may leave it half-written
+            model = load_model(blob, manifest, spare)
             t1 = time.monotonic()
             probe(model, manifest)
             phases |= {"load": t1 - t0, "probe": time.monotonic() - t1}
@@ -109,8 +119,16 @@ class WeightsWatcher:
             log.warning("%s weights refused, the current ones stay: %s", self._kind.label, e)
             self.refused.append({"error": str(e), "unix_s": round(time.time(), 3)})
             return
-        self._current = manifest.version
+        self._current, self._spare_args = manifest.version, manifest.model_args
         self._offer(model, manifest, Arrival(received_s, source, {k: round(v, 4) for k, v in phases.items()}))
+
+    def _build_spare(self) -> Any | None:
+        try:
+            return build(self._kind_name, self._spare_args).to(memory_format=self._kind.live_layout)
+        except WeightsError as e:  # the next version brings its own args
+            log.info("no spare %s built: %s", self._kind.label, e)
+            self._spare_args = None
+            return None
 
     def _fetch_checked(self, manifest: Manifest, phases: dict[str, float]) -> tuple[bytes, str]:
         """Checked bytes and where they came from: a local file if one matches the manifest, else the bus."""

@@ -8,8 +8,10 @@ model against forgetting the places it learned first.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import logging
+import os
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -20,6 +22,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from learner.config import LearnerConfig
 from learner.labels import Example, LabelMaker
 from learner.train import Batch, collate
+from replay.lifeline import exit_with_parent
 from replay.store import ReplayReader
 
 log = logging.getLogger(__name__)
@@ -80,7 +83,8 @@ def training_batches(path: Path, new: Sequence[Key], old: Sequence[Key], cfg: Le
                      seed: int) -> Iterator[Batch]:
     """Batches of `cfg.optim.batch_size` from a SampleStream, loaded by `cfg.loader_workers` processes."""
     loader = DataLoader(SampleStream(path, new, old, cfg, seed), batch_size=cfg.optim.batch_size,
-                        num_workers=cfg.loader_workers, collate_fn=collate, worker_init_fn=_one_thread,
+                        num_workers=cfg.loader_workers, collate_fn=collate,
+                        worker_init_fn=functools.partial(_start_worker, os.getpid()),
                         persistent_workers=False, prefetch_factor=4 if cfg.loader_workers else None,
                         # a forked child cannot reopen an LMDB path its parent has open (LIBRARIES.md 3)
                         multiprocessing_context="forkserver" if cfg.loader_workers else None)
@@ -103,5 +107,7 @@ def validation_examples(reader: ReplayReader, keys: Sequence[Key], cfg: LearnerC
     return out
 
 
-def _one_thread(_worker_id: int) -> None:
+def _start_worker(learner_pid: int, _worker_id: int) -> None:
     torch.set_num_threads(1)  # workers share the cores with the trainer and the agent (LIBRARIES.md 7)
+    # a forkserver's child: torch's own watchdog follows the forkserver, which outlived a killed learner (issue 7)
+    exit_with_parent(learner_pid)

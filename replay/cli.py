@@ -12,6 +12,7 @@ import typer
 
 from replay.cliutil import exit_on_errors, on_stop_signals, setup_logging
 from replay.errors import ReplayError
+from replay.lifeline import exit_with_parent
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split(":")[1].strip())
 log = logging.getLogger(__name__)
@@ -31,6 +32,7 @@ def serve(path: Annotated[Path, typer.Option(help="the replay store to serve (cr
           config: ConfigOpt = None, verbose: Verbose = False) -> None:
     """Run the replay daemon: store samples from the bus, ack them, answer stats (until SIGTERM)."""
     setup_logging(verbose)
+    exit_with_parent()  # started by an agent: end with it (replay/lifeline.py)
     with exit_on_errors("dslp-replay"):
         from replay.bus import open_session
         from replay.config import ReplaySettings, dump_toml, load

@@ -13,6 +13,7 @@ import zenoh
 from replay.bus import open_session
 from replay.config import BusConfig, ReplayConfig, ReplaySettings, dump_toml
 from replay.errors import ReplayError
+from replay.lifeline import parent_env
 from replay.schema import REPLAY_ALIVE
 
 log = logging.getLogger(__name__)
@@ -46,7 +47,7 @@ def ensure_daemon(bus_cfg: BusConfig, replay_path: Path, replay_cfg: ReplayConfi
         conf = replay_path / "config.toml"
         conf.write_text(dump_toml(ReplaySettings(replay=replay_cfg or ReplayConfig(), bus=bus_cfg)))
         cmd = [sys.executable, "-m", "replay.cli", "serve", "--path", str(replay_path), "--config", str(conf)]
-        child = subprocess.Popen(cmd)
+        child = subprocess.Popen(cmd, env=parent_env())  # it ends with us, even if we are killed (lifeline.py)
         log.info("no replay daemon answered: started one (pid %d) on %s", child.pid, replay_path)
         deadline = time.monotonic() + start_timeout_s
         while not daemon_alive(session, 0.2):

@@ -216,6 +216,32 @@ def test_a_local_learner_directory_is_read_directly_and_a_foreign_file_is_fetche
     assert other.live[1]["sha256"] == v1.sha256
 
 
+@pytest.mark.timeout(120)
+def test_a_new_version_loads_into_a_spare_net_never_into_the_live_one(tmp_path) -> None:
+    endpoint = private_bus_toml().split('"')[1]
+    bus = BusConfig(hub_endpoint=endpoint)
+    weights = WeightsDir(tmp_path / "weights")
+    v1 = weights.save(small_net(1), parent=None, step=1)
+    with zenoh.open(zenoh_config(bus, listen=[endpoint], connect=[])) as learner_s, \
+            zenoh.open(zenoh_config(bus, listen=[], connect=[endpoint])) as agent_s:
+        publisher = WeightsPublisher(learner_s, weights)
+        start = LiveModel(small_net(0), "", None)
+        inference = make_inference(start, [])
+        watcher = WeightsWatcher(agent_s, offer_to(inference), current=0, hmac_key=None, timeout_s=5.0,
+                                 local_dirs=[tmp_path / "weights"], model_args=SMALL.to_dict())
+        publisher.announce(v1)
+        wait_for(lambda: inference.model.version == "v1")
+        first = inference.model
+        publisher.announce(weights.save(small_net(2), parent=1, step=2))
+        wait_for(lambda: inference.model.version == "v2")
+        watcher.close()
+        inference.close()
+        publisher.close()
+    # an inference that started on v1 may still run on it: v2 went into another net, v1's weights are untouched
+    assert inference.model.net is not first.net and first.net is not start.net
+    assert all(torch.equal(first.net.state_dict()[k], t) for k, t in small_net(1).state_dict().items())
+
+
 def test_weights_for_another_grid_are_refused(tmp_path) -> None:
     weights = WeightsDir(tmp_path / "weights")
     torch.manual_seed(3)

@@ -7,8 +7,16 @@ and reports frames dropped by the source and skipped by inference, the inference
 the stage timings and the RSS of each process at the end and at its peak. `--no-learner` gives
 the baseline that shows what the learner costs the agent.
 
+Each hot-swap is broken down by step (issue 7: announcement -> live <= 1 s): transit (the learner's
+put to the agent's callback), queued, fetch (file or bus), check (size, sha256, signature), load
+(build the net, strict load), probe, swap (probe done -> the reference swapped), and
+`first_inference_s` (put -> the first inference on the version starts). The default learner
+publishes about once in 2 minutes; `--frequent-versions` makes it publish after every 16 new
+samples (5 steps a round, no gate), so a 2-minute run gives a median over several swaps.
+
     OMP_WAIT_POLICY=PASSIVE python tools/bench_loop.py --duration 10m
     OMP_WAIT_POLICY=PASSIVE python tools/bench_loop.py --duration 10m --no-learner
+    OMP_WAIT_POLICY=PASSIVE python tools/bench_loop.py --duration 2m --frequent-versions --json swap.json
 """
 
 from __future__ import annotations
@@ -17,6 +25,7 @@ import argparse
 import json
 import os
 import socket
+import statistics
 import subprocess
 import sys
 import time
@@ -27,6 +36,13 @@ import psutil
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE_EVERY_S = 5.0
+FREQUENT_VERSIONS = """
+[learner]
+min_train_samples = 16
+retrain_every_samples = 16
+steps_per_round = 5
+gate_tolerance = 1000.0  # every round publishes: the bench measures swaps, not learning
+"""
 
 
 def free_port() -> int:
@@ -36,13 +52,38 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def bench_config(path: Path, extra: Path | None) -> Path:
+def bench_config(path: Path, extra: Path | None, frequent_versions: bool) -> Path:
     """The config of the run: the given file, plus a private [bus] hub unless it has a [bus] table."""
     text = extra.read_text() if extra is not None else ""
     if "[bus]" not in text:
         text = f'[bus]\nhub_endpoint = "tcp/127.0.0.1:{free_port()}"\n\n' + text
+    if frequent_versions:
+        if "[learner]" in text:
+            raise SystemExit("--frequent-versions sets [learner]; leave that table out of --config")
+        text += FREQUENT_VERSIONS
     path.write_text(text)
     return path
+
+
+def swap_report(versions_live: list[dict]) -> dict:
+    """Every swap after the start weights, and the median of each step over them (seconds)."""
+    swaps = versions_live[1:]  # [0]: the start weights
+    phases = sorted({k for e in swaps for k in e.get("phases_s", {})})
+
+    def median(values: list[float]) -> float | None:
+        return round(statistics.median(values), 4) if values else None
+
+    return {
+        "swaps": len(swaps),
+        "announce_to_live_s_median": median([e["announce_to_live_s"] for e in swaps]),
+        "first_inference_s_median": median([e["first_inference_s"] for e in swaps
+                                            if e.get("first_inference_s") is not None]),
+        "phase_s_median": {k: median([e["phases_s"][k] for e in swaps if k in e.get("phases_s", {})])
+                           for k in phases},
+        "sources": [e.get("source") for e in swaps],
+        "each": [{k: e.get(k) for k in ("version", "announce_to_live_s", "first_inference_s", "source", "phases_s")}
+                 for e in swaps],
+    }
 
 
 def role(proc: psutil.Process) -> str:
@@ -78,12 +119,14 @@ def main() -> int:
     parser.add_argument("--pace", default="realtime", choices=["realtime", "lockstep"])
     parser.add_argument("--config", type=Path, help="config.toml to start from (default: the code's defaults)")
     parser.add_argument("--no-learner", action="store_true", help="baseline: agent and replay daemon only")
+    parser.add_argument("--frequent-versions", action="store_true",
+                        help="the learner publishes every 16 samples, for a median over several hot-swaps")
     parser.add_argument("--out", type=Path, help="run directory (default: runs/bench-loop-<time>)")
     parser.add_argument("--json", type=Path, help="also write the report here")
     args = parser.parse_args()
     out = args.out or ROOT / "runs" / f"bench-loop-{datetime.now():%Y%m%d-%H%M%S}"
     out.parent.mkdir(parents=True, exist_ok=True)
-    config = bench_config(out.parent / f"{out.name}.toml", args.config)
+    config = bench_config(out.parent / f"{out.name}.toml", args.config, args.frequent_versions)
     cmd = [sys.executable, "-m", "agent.cli", "run", "--config", str(config), "--world", args.world, "--seed",
            str(args.seed), "--duration", args.duration, "--pace", args.pace, "--out", str(out)]
     cmd += ["--no-learner"] if args.no_learner else []
@@ -119,6 +162,8 @@ def main() -> int:
         "inference_lag_s": summary["inference_lag_s"], "samples": summary["samples"],
         "versions_live": [e["version"] for e in summary["versions_live"]],
         "announce_to_live_s": [e["announce_to_live_s"] for e in summary["versions_live"][1:]],  # [0]: the start weights
+        "hot_swap": swap_report(summary["versions_live"]),
+        "world_model_hot_swap": swap_report(summary.get("world_model_versions_live") or [{}]),
         "wall_per_sim_s": round(wall_s / max(summary["sim_time_s"], 1e-9), 2),
         "stage_ms": {k: v for k, v in summary["timings"].items() if k in ("frame", "odometry", "bev", "lidar")},
         "rss_mib_end": last, "rss_mib_peak": peak, "lane_map_by_version": summary.get("lane_map_by_version"),

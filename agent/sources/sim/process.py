@@ -28,6 +28,7 @@ from agent.sources.sim.source import SimSource, SimStats
 from agent.sources.sim.worlds import World
 from replay import errors
 from replay.codec import decode, encode
+from replay.lifeline import exit_with_parent
 from replay.schema import Frame
 
 log = logging.getLogger(__name__)
@@ -125,7 +126,7 @@ def _serve(cfg_dict: dict, cache_dir: Path, gt_dir: Path | None, duration_s: flo
            go, stop) -> None:
     """Child: build the world, wait for the agent, then send frames until the run's end or `stop`."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group; the agent stops us
-    stop = _OrphanedOr(stop)  # an agent killed outright (SIGKILL) must not leave us running
+    exit_with_parent(mp.parent_process().pid)  # an agent killed outright (SIGKILL) must not leave us running
     source = None
     try:
         cfg = SimConfig(**cfg_dict)
@@ -157,16 +158,6 @@ def _serve(cfg_dict: dict, cache_dir: Path, gt_dir: Path | None, duration_s: flo
     finally:
         if source is not None:
             source.close()
-
-
-class _OrphanedOr:
-    """`is_set()` when the agent asked us to stop or is gone."""
-
-    def __init__(self, stop) -> None:
-        self._stop, self._parent = stop, mp.parent_process()
-
-    def is_set(self) -> bool:
-        return self._stop.is_set() or (self._parent is not None and not self._parent.is_alive())
 
 
 def _put(out: mp.Queue, msg: tuple, stop) -> bool:

@@ -1,0 +1,93 @@
+"""Process hygiene (issue 7): an agent killed with `kill -9` leaves no child behind.
+
+A real `dslp-agent run` on a private bus starts its replay daemon, its learner (training, so its
+data-loader workers are up), the simulator process and the loop-closure process. The test waits
+until the learner has its workers, notes every descendant of the agent, kills the agent with
+SIGKILL, and every one of them must be gone within a few seconds (replay/lifeline.py).
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import psutil
+import pytest
+import zenoh
+
+from replay.bus import zenoh_config
+from replay.config import BusConfig
+from replay.schema import STATUS, key
+from tests.support import private_bus_toml
+
+# the learner trains as soon as 8 samples are in, in long rounds: its loader workers are up when the agent dies
+LEARNER = """
+[agent.samples]
+region_size_m = 20.0
+
+[learner]
+min_train_samples = 8
+retrain_every_samples = 8
+steps_per_round = 1000
+
+[learner.optim]
+batch_size = 2
+"""
+GONE_WITHIN_S = 10.0
+
+
+def loader_workers(learner_pid: int) -> list[psutil.Process]:
+    """The learner's grandchildren: data-loader workers, forked by its forkserver."""
+    try:
+        return [p for c in psutil.Process(learner_pid).children() for p in c.children()]
+    except psutil.NoSuchProcess:
+        return []
+
+
+def status_until(sub, agent: subprocess.Popen, pred, timeout_s: float) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        assert agent.poll() is None, "the agent exited before the test killed it"
+        smp = sub.try_recv()
+        if smp is not None and pred(status := json.loads(smp.payload.to_string())):
+            return status
+        time.sleep(0.1)
+    raise AssertionError(f"no such status within {timeout_s} s")
+
+
+@pytest.mark.timeout(600)
+def test_the_children_of_an_agent_killed_outright_end_with_it(tmp_path) -> None:
+    bus_toml = private_bus_toml()
+    endpoint = bus_toml.split('"')[1]
+    config = tmp_path / "config.toml"
+    config.write_text(bus_toml + LEARNER)
+    env = dict(os.environ, HOME=str(tmp_path / "home"), OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE")
+    cmd = [sys.executable, "-m", "agent.cli", "run", "--config", str(config), "--world", "grid", "--seed", "1",
+           "--duration", "600s", "--pace", "lockstep", "--out", str(tmp_path / "run")]
+    descendants: list[psutil.Process] = []
+    with zenoh.open(zenoh_config(BusConfig(hub_endpoint=endpoint), listen=[endpoint], connect=[])) as session, \
+            (tmp_path / "agent.log").open("wb") as log:
+        sub = session.declare_subscriber(key(STATUS, robot="r1"))
+        agent = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            s = status_until(sub, agent, lambda s: s["learner"]["state"] == "up", 300)
+            learner_pid = s["learner"]["child_pid"]
+            deadline = time.monotonic() + 300
+            while not loader_workers(learner_pid):
+                assert time.monotonic() < deadline, "the learner never started its data-loader workers"
+                time.sleep(0.5)
+            descendants = psutil.Process(agent.pid).children(recursive=True)
+            roles = {p.pid: " ".join(p.cmdline()[1:4]) for p in descendants}
+            os.kill(agent.pid, signal.SIGKILL)
+            agent.wait()
+            _, alive = psutil.wait_procs(descendants, timeout=GONE_WITHIN_S)
+        finally:
+            agent.kill()
+            for p in descendants:
+                if p.is_running():
+                    p.kill()
+    assert {s["replay"]["child_pid"], learner_pid} <= set(roles)
+    assert len(descendants) >= 6  # replay daemon, learner, its forkserver and worker, simulator, loop closure
+    assert alive == [], f"still running {GONE_WITHIN_S} s after the agent: {[roles[p.pid] for p in alive]}"
