@@ -46,6 +46,13 @@ def loader_workers(learner_pid: int) -> list[psutil.Process]:
         return []
 
 
+def _running(p: psutil.Process) -> bool:
+    try:
+        return p.status() != psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return False
+
+
 def status_until(sub, agent: subprocess.Popen, pred, timeout_s: float) -> dict:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -83,6 +90,7 @@ def test_the_children_of_an_agent_killed_outright_end_with_it(tmp_path) -> None:
             os.kill(agent.pid, signal.SIGKILL)
             agent.wait()
             _, alive = psutil.wait_procs(descendants, timeout=GONE_WITHIN_S)
+            alive = [p for p in alive if _running(p)]  # a zombie has ended; only its reaping is pending
         finally:
             agent.kill()
             for p in descendants:
