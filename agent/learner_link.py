@@ -50,8 +50,8 @@ def learner_command(store: Path, out_dir: Path, config: Path | None) -> list[str
 def stop_child(child: subprocess.Popen, grace_s: float = 10.0) -> int:
     """SIGTERM; again after `grace_s` (a learner finishing its round exits at the second); then SIGKILL.
 
-    The child leads its own process group, and whatever is left of the group goes too: the
-    learner's data-loader workers outlive a learner that was killed (they watch their forkserver).
+    The child leads its own process group, and whatever is left of the group goes too (the
+    learner's data-loader workers also end with the learner on their own: replay/lifeline.py).
     """
     for signal_child in (child.terminate, child.terminate, child.kill):
         if child.poll() is not None:

@@ -127,9 +127,11 @@ def loop_rows(j: dict) -> list[Row]:
             None, ", ".join(f"{k.split()[0]} {v:.0f}" for k, v in j["rss_mib_end"].items())),
     ]
     if swaps:
+        steps = j.get("hot_swap", {}).get("phase_s_median", {})
         rows.append(Row(f"weights announcement → live ({len(swaps)} swaps)", "≤ 1 s",
                         sorted(swaps)[len(swaps) // 2], max(swaps), "s", max(swaps) <= 1.0,
-                        f"versions live: {j['versions_live']}"))
+                        f"versions live: {j['versions_live']}; median s per step: "
+                        + ", ".join(f"{k} {v:.3f}" for k, v in steps.items())))
     return rows
 
 
