@@ -23,6 +23,7 @@ from pathlib import Path
 import psutil
 import zenoh
 
+from replay.lifeline import parent_env
 from replay.schema import LEARNER_ALIVE, key
 
 log = logging.getLogger(__name__)
@@ -49,8 +50,8 @@ def learner_command(store: Path, out_dir: Path, config: Path | None) -> list[str
 def stop_child(child: subprocess.Popen, grace_s: float = 10.0) -> int:
     """SIGTERM; again after `grace_s` (a learner finishing its round exits at the second); then SIGKILL.
 
-    The child leads its own process group, and whatever is left of the group goes too: the
-    learner's data-loader workers outlive a learner that was killed (they watch their forkserver).
+    The child leads its own process group, and whatever is left of the group goes too (the
+    learner's data-loader workers also end with the learner on their own: replay/lifeline.py).
     """
     for signal_child in (child.terminate, child.terminate, child.kill):
         if child.poll() is not None:
@@ -84,6 +85,11 @@ class LearnerLink:
                         "so the store's location is unknown; run `dslp-learner --replay PATH` where it is")
         else:
             self.child = self._start(learner_command(store, run_dir / "learner", plan.config))
+
+    @property
+    def weights_dir(self) -> Path | None:
+        """Where our learner child writes its weights versions (None without a child)."""
+        return self.log_path.parent / "weights" if self.child is not None else None
 
     def state(self) -> dict:
         """Learners up on the bus, and our child: "up", "starting", "gone" (was up, left) or "none"."""
@@ -129,7 +135,7 @@ class LearnerLink:
 
     def _start(self, cmd: list[str]) -> subprocess.Popen:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        env = os.environ | {k: os.environ.get(k, v) for k, v in CHILD_ENV.items()}
+        env = parent_env(os.environ | {k: os.environ.get(k, v) for k, v in CHILD_ENV.items()})  # ends with us
         with self.log_path.open("ab") as out:
             child = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
                                      process_group=0)  # its own group: `stop_child` ends all of it

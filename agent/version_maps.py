@@ -31,6 +31,7 @@ from agent.lanes.graph import Lanes
 from agent.lanes.lane_map import LaneMap
 from agent.lanes.map_metrics import lanes_within, map_scores
 from agent.lanes.raster import Grid
+from replay.lifeline import exit_with_parent
 
 log = logging.getLogger(__name__)
 
@@ -69,8 +70,8 @@ class VersionMaps:
         self._fitter = LaneGraphFitter(cfg.graph, grid)  # its own: the live one is in the lane worker
         self._current: _VersionMap | None = None
         self._done: list[tuple[str, int, Future]] = []
-        self._pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"), initializer=os.nice,
-                                         initargs=(_NICE,))
+        self._pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"), initializer=_scorer_init,
+                                         initargs=(os.getpid(),))
 
     def add(self, result: InferenceResult) -> None:
         """Fuse one inference into its version's map; a new version retires the previous map."""
@@ -99,6 +100,12 @@ class VersionMaps:
         self._done.append((done.version, len(done.crops), self._pool.submit(score_map, done.lane_map, area, self._gt)))
         log.info("lane map of %s retired after %d inferences: scoring it against ground truth", done.version,
                  len(done.crops))
+
+
+def _scorer_init(agent_pid: int) -> None:
+    """The scoring process: low priority, and gone with the agent even after kill -9 (replay/lifeline.py)."""
+    os.nice(_NICE)
+    exit_with_parent(agent_pid)
 
 
 class NullVersionMaps:
