@@ -6,6 +6,7 @@ import pytest
 
 from agent.sources.sim.config import NetgenConfig, SimConfig, TrafficConfig
 from agent.sources.sim.source import SimSource
+from agent.sources.sim.traffic import drag_rear
 from replay import codec
 from replay.schema import Frame
 
@@ -80,3 +81,22 @@ def test_ego_moves_on_the_ground_truth_poses(frames) -> None:
     np.testing.assert_allclose(frames[0].truth.T_world_base, np.eye(4), atol=1e-9)
     step = np.linalg.norm(np.diff(xy, axis=0), axis=1)
     assert step.max() < 2.5 and xy[-1, 0] > 1.0  # drives forward (+x is the first heading)
+
+
+def test_dragged_rear_turns_the_heading_gradually_through_a_kink() -> None:
+    # the front bumper follows a path with a 90 deg corner, 0.5 m per step, as through a joined OSM
+    # junction where SUMO's lane angle turns in one step (issue 3)
+    path = np.r_[np.c_[np.arange(0.0, 10.0, 0.5), np.zeros(20)], np.c_[np.full(20, 10.0), np.arange(0.0, 10.0, 0.5)]]
+    length = np.array([4.5])
+    rear = path[:1] - [[4.5, 0.0]]
+    yaws = []
+    for front in path:
+        rear = drag_rear(front[None], rear, length)
+        body = front - rear[0]
+        assert np.linalg.norm(body) == pytest.approx(4.5)  # rigid
+        yaws.append(np.degrees(np.arctan2(body[1], body[0])))
+    assert yaws[19] == pytest.approx(0.0)  # straight until the corner
+    turn = np.diff(yaws)
+    assert np.all(turn >= 0) and turn.max() < 7.0  # no step turns more than 7 deg (SUMO's angle: 90 at once)
+    assert yaws[-1] > 75.0  # ... and 10 m on it heads nearly along the new street
+    np.testing.assert_allclose(drag_rear(path[-1:], rear, length), rear, atol=1e-12)  # a standing car stays

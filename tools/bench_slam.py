@@ -17,6 +17,7 @@ import struct
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -48,8 +49,8 @@ class CountingSink:
         self.count += 1
 
 
-def cached_frames(settings: AgentSettings, n: int, cache_dir: Path) -> list[Frame]:
-    """The first n lockstep frames of the configured world, cast once and kept codec-encoded on disk."""
+def frames_file(settings: AgentSettings, n: int, cache_dir: Path) -> Path:
+    """The file holding the first n lockstep frames of the configured world, cast on first use."""
     sim = settings.agent.sim
     # the world's content key and the codec versions name the file: a rebuilt world or a new schema casts anew
     world_key = build_world(sim.world, sim.seed, sim.netgen, default_cache_dir(sim.cache_dir)).key
@@ -60,19 +61,28 @@ def cached_frames(settings: AgentSettings, n: int, cache_dir: Path) -> list[Fram
         t = time.perf_counter()
         tmp = path.with_suffix(".part")
         with tmp.open("wb") as f:
-            for _, frame in zip(range(n), source, strict=False):
+            for i, frame in zip(range(n), source, strict=False):
                 blob = encode(frame)
                 f.write(struct.pack("<Q", len(blob)) + blob)
+                if i % 500 == 499:
+                    print(f"cast {i + 1}/{n} frames, {time.perf_counter() - t:.0f} s", file=sys.stderr)
         source.close()
         tmp.replace(path)
         print(f"cast {n} frames in {time.perf_counter() - t:.1f} s -> {path}", file=sys.stderr)
-    frames, data = [], path.read_bytes()
-    at = 0
-    while at < len(data):
-        (size,) = struct.unpack_from("<Q", data, at)
-        frames.append(decode(data[at + 8:at + 8 + size], expect=Frame))
-        at += 8 + size
-    return frames
+    return path
+
+
+def iter_frames(path: Path) -> Iterator[Frame]:
+    """Decode the frames of a cache file one at a time (a 5-minute drive is ~4 GB decoded)."""
+    with path.open("rb") as f:
+        while head := f.read(8):
+            (size,) = struct.unpack("<Q", head)
+            yield decode(f.read(size), expect=Frame)
+
+
+def cached_frames(settings: AgentSettings, n: int, cache_dir: Path) -> list[Frame]:
+    """The first n lockstep frames of the configured world, cast once and kept codec-encoded on disk."""
+    return list(iter_frames(frames_file(settings, n, cache_dir)))
 
 
 def run_once(settings: AgentSettings, frames: list[Frame], profile: cProfile.Profile | None) -> dict:

@@ -2,7 +2,10 @@
 
 Positions are the vehicle centres in the network frame with a smooth lateral wander inside the lane
 added on top of SUMO's centreline driving (SUMO trajectories lie exactly on centrelines,
-LIBRARIES.md section 8, which would make the learning task trivial).
+LIBRARIES.md section 8, which would make the learning task trivial). Headings come from each
+vehicle's rear dragged behind its front bumper, not from SUMO's lane angle: that angle jumps where a
+joined OSM junction's lanes kink (Helsinki: 47 deg in one 0.1 s step, the centre 2.3 m sideways), a
+motion no car makes and no odometry can follow (issue 3).
 """
 
 from __future__ import annotations
@@ -62,6 +65,7 @@ class Traffic:
         self._label: dict[str, str] = {}
         self._paint: dict[str, int] = {}
         self._states: dict[str, tuple] = {}
+        self._rear: dict[str, np.ndarray] = {}  # vehicle id -> (2,) rear bumper, network frame
         shares = np.array([cfg.car_share, cfg.truck_share, cfg.bus_share, cfg.motorcycle_share])
         self._mix = shares / shares.sum() if shares.sum() > 0 else np.array([1.0, 0, 0, 0])
         self._sumo.start(["sumo", "-n", str(world.net_path), "--step-length", f"{step_s:.6f}", "--seed", str(seed),
@@ -83,6 +87,7 @@ class Traffic:
             sumo.vehicle.subscribe(vid, [sumo.constants.VAR_POSITION, sumo.constants.VAR_ANGLE,
                                          sumo.constants.VAR_LANE_ID, sumo.constants.VAR_SPEED])
         self._states = sumo.vehicle.getAllSubscriptionResults()
+        self._drag_rears()
         if EGO not in self._states:
             raise SensorError("the ego vehicle left the simulation (route ended or it was teleported out of a "
                               "jam); lower [agent.sim.traffic] vehicles or raise time_to_teleport_s")
@@ -111,12 +116,27 @@ class Traffic:
         """End the libsumo simulation (a new Traffic may start afterwards)."""
         self._sumo.close()
 
+    def _drag_rears(self) -> None:
+        """Move every rear bumper after its front bumper (`drag_rear`); new or teleported vehicles start
+        one body length behind along SUMO's angle."""
+        c = self._sumo.constants
+        ids = list(self._states)
+        front = np.array([self._states[v][c.VAR_POSITION] for v in ids], np.float64).reshape(-1, 2)
+        length = np.array([CLASSES[self._label[v]][0] for v in ids], np.float64)
+        yaw = np.radians(90.0 - np.array([self._states[v][c.VAR_ANGLE] for v in ids], np.float64))  # compass, cw
+        start = front - length[:, None] * np.c_[np.cos(yaw), np.sin(yaw)]
+        rear = np.array([self._rear.get(v, start[i]) for i, v in enumerate(ids)], np.float64).reshape(-1, 2)
+        jumped = np.linalg.norm(front - rear, axis=1) > 2 * length
+        rear[jumped] = start[jumped]
+        self._rear = dict(zip(ids, drag_rear(front, rear, length), strict=True))
+
     def _poses(self, ids: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
         """(K, 2) centres and (K,) yaws of `ids`, wander included, vectorised over vehicles."""
         c = self._sumo.constants
         states = [self._states[v] for v in ids]
         xy = np.array([s[c.VAR_POSITION] for s in states], np.float64).reshape(-1, 2)
-        yaw = np.radians(90.0 - np.array([s[c.VAR_ANGLE] for s in states], np.float64))  # SUMO: compass, clockwise
+        body = xy - np.array([self._rear[v] for v in ids], np.float64).reshape(-1, 2)
+        yaw = np.arctan2(body[:, 1], body[:, 0])
         speed = np.array([s[c.VAR_SPEED] for s in states], np.float64)
         dims = np.array([CLASSES[self._label[v]][:2] for v in ids], np.float64).reshape(-1, 2)
         lane_w = np.array([getattr(self._net.lanes.get(s[c.VAR_LANE_ID]), "width_m", np.inf) for s in states])
@@ -186,6 +206,17 @@ class Traffic:
         rate = 2 * np.pi / self._rng.uniform(2 * tau, 8 * tau, 3)
         phase = self._rng.uniform(0, 2 * np.pi, 3)
         return np.stack([amp, rate, phase])
+
+
+def drag_rear(front: np.ndarray, rear: np.ndarray, length_m: np.ndarray) -> np.ndarray:
+    """New (K, 2) rear bumpers: one body length behind the (K, 2) fronts, on the line to the old rears.
+
+    A rigid car's rear axle trails its front this way, so the heading turns gradually through a kink in
+    the path (over about one body length) instead of jumping with the lane's angle.
+    """
+    body = front - rear
+    gap = np.linalg.norm(body, axis=1, keepdims=True)
+    return front - length_m[:, None] * body / np.maximum(gap, 1e-9)
 
 
 def edge_graph(net: RoadNetwork) -> nx.DiGraph:
