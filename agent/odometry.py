@@ -23,7 +23,7 @@ class OdometryConfig(Section):
     """`[agent.odometry]`: kiss-icp settings (LIBRARIES.md section 4)."""
 
     voxel_size_m: float = Field(1.25, gt=0)
-    max_range_m: float = Field(60.0, gt=0)
+    max_range_m: float = Field(80.0, gt=0)
     min_range_m: float = Field(2.0, ge=0)
     deskew: bool = True
     max_points_per_voxel: int = Field(5, ge=1)
