@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import hashlib
 import json
 import os
 import pstats
@@ -36,6 +37,7 @@ from replay.config import load  # noqa: E402
 from replay.schema import SCHEMA_VERSION, Frame  # noqa: E402
 
 BUDGET_STAGES = ("odometry", "pose_graph", "tracker", "bev")
+SIM_SOURCE = Path(__file__).resolve().parents[1] / "agent" / "sources" / "sim"
 
 
 class CountingSink:
@@ -52,9 +54,11 @@ class CountingSink:
 def frames_file(settings: AgentSettings, n: int, cache_dir: Path) -> Path:
     """The file holding the first n lockstep frames of the configured world, cast on first use."""
     sim = settings.agent.sim
-    # the world's content key and the codec versions name the file: a rebuilt world or a new schema casts anew
+    # the world's content key, the simulator's source and the codec versions name the file: a rebuilt
+    # world, a changed simulator or a new schema casts anew
     world_key = build_world(sim.world, sim.seed, sim.netgen, default_cache_dir(sim.cache_dir)).key
-    path = cache_dir / f"frames-{world_key}-s{SCHEMA_VERSION}c{CODEC_VERSION}-{sim.seed}-{n}.bin"
+    code = hashlib.sha256(b"".join(f.read_bytes() for f in sorted(SIM_SOURCE.glob("*.py")))).hexdigest()[:8]
+    path = cache_dir / f"frames-{world_key}-{code}-s{SCHEMA_VERSION}c{CODEC_VERSION}-{sim.seed}-{n}.bin"
     if not path.is_file():
         cache_dir.mkdir(parents=True, exist_ok=True)
         source = SimSource(sim, default_cache_dir(sim.cache_dir))
