@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import hashlib
 import json
 import os
 import pstats
@@ -17,6 +18,7 @@ import struct
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -35,6 +37,7 @@ from replay.config import load  # noqa: E402
 from replay.schema import SCHEMA_VERSION, Frame  # noqa: E402
 
 BUDGET_STAGES = ("odometry", "pose_graph", "tracker", "bev")
+SIM_SOURCE = Path(__file__).resolve().parents[1] / "agent" / "sources" / "sim"
 
 
 class CountingSink:
@@ -48,31 +51,42 @@ class CountingSink:
         self.count += 1
 
 
-def cached_frames(settings: AgentSettings, n: int, cache_dir: Path) -> list[Frame]:
-    """The first n lockstep frames of the configured world, cast once and kept codec-encoded on disk."""
+def frames_file(settings: AgentSettings, n: int, cache_dir: Path) -> Path:
+    """The file holding the first n lockstep frames of the configured world, cast on first use."""
     sim = settings.agent.sim
-    # the world's content key and the codec versions name the file: a rebuilt world or a new schema casts anew
+    # the world's content key, the simulator's source and the codec versions name the file: a rebuilt
+    # world, a changed simulator or a new schema casts anew
     world_key = build_world(sim.world, sim.seed, sim.netgen, default_cache_dir(sim.cache_dir)).key
-    path = cache_dir / f"frames-{world_key}-s{SCHEMA_VERSION}c{CODEC_VERSION}-{sim.seed}-{n}.bin"
+    code = hashlib.sha256(b"".join(f.read_bytes() for f in sorted(SIM_SOURCE.glob("*.py")))).hexdigest()[:8]
+    path = cache_dir / f"frames-{world_key}-{code}-s{SCHEMA_VERSION}c{CODEC_VERSION}-{sim.seed}-{n}.bin"
     if not path.is_file():
         cache_dir.mkdir(parents=True, exist_ok=True)
         source = SimSource(sim, default_cache_dir(sim.cache_dir))
         t = time.perf_counter()
         tmp = path.with_suffix(".part")
         with tmp.open("wb") as f:
-            for _, frame in zip(range(n), source, strict=False):
+            for i, frame in zip(range(n), source, strict=False):
                 blob = encode(frame)
                 f.write(struct.pack("<Q", len(blob)) + blob)
+                if i % 500 == 499:
+                    print(f"cast {i + 1}/{n} frames, {time.perf_counter() - t:.0f} s", file=sys.stderr)
         source.close()
         tmp.replace(path)
         print(f"cast {n} frames in {time.perf_counter() - t:.1f} s -> {path}", file=sys.stderr)
-    frames, data = [], path.read_bytes()
-    at = 0
-    while at < len(data):
-        (size,) = struct.unpack_from("<Q", data, at)
-        frames.append(decode(data[at + 8:at + 8 + size], expect=Frame))
-        at += 8 + size
-    return frames
+    return path
+
+
+def iter_frames(path: Path) -> Iterator[Frame]:
+    """Decode the frames of a cache file one at a time (a 5-minute drive is ~4 GB decoded)."""
+    with path.open("rb") as f:
+        while head := f.read(8):
+            (size,) = struct.unpack("<Q", head)
+            yield decode(f.read(size), expect=Frame)
+
+
+def cached_frames(settings: AgentSettings, n: int, cache_dir: Path) -> list[Frame]:
+    """The first n lockstep frames of the configured world, cast once and kept codec-encoded on disk."""
+    return list(iter_frames(frames_file(settings, n, cache_dir)))
 
 
 def run_once(settings: AgentSettings, frames: list[Frame], profile: cProfile.Profile | None) -> dict:
