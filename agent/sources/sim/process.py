@@ -154,7 +154,9 @@ def _serve(cfg_dict: dict, cache_dir: Path, gt_dir: Path | None, duration_s: flo
             if reached(frame.stamp_ns, duration_s):
                 break
         s = source.stats
-        _put(out, ("end", replace(s, frames=s.frames - late, dropped=s.dropped + late)), None)
+        # waits for room however long the agent takes: in realtime the last frame may have been dropped, so
+        # "end" is what ends the agent's loop (a 5 s limit here ended a loaded 20-minute run with an error)
+        _put(out, ("end", replace(s, frames=s.frames - late, dropped=s.dropped + late)), stop)
     except Exception as e:  # sent to the agent, which raises it in its frame loop
         out.put(("error", type(e).__name__, str(e), traceback.format_exc()))
     finally:
@@ -163,9 +165,8 @@ def _serve(cfg_dict: dict, cache_dir: Path, gt_dir: Path | None, duration_s: flo
 
 
 def _put(out: mp.Queue, msg: tuple, stop) -> bool:
-    """Blocking put that gives up when `stop` is set (or, with stop None, after a few seconds)."""
-    deadline = _deadline(5.0)
-    while not (stop.is_set() if stop is not None else _now() > deadline):
+    """Blocking put that gives up when `stop` is set (the agent closing; a dead agent ends us by lifeline)."""
+    while not stop.is_set():
         try:
             out.put(msg, timeout=POLL_S)
             return True
