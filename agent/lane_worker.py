@@ -57,7 +57,7 @@ class Fitted:
 
 
 class LocalLanes:
-    """Verbs: `fit` a field (and fuse it into the map), `reanchor`, `final_map`, `close`; in this process."""
+    """Verbs: `fit` a field (and fuse it into the map), `reanchor`, `final_map`; in this process."""
 
     def __init__(self, cfg: LanesSection, grid: Grid, max_refits: int) -> None:
         self.grid = grid
@@ -85,12 +85,9 @@ class LocalLanes:
         self._map.update()
         return self._map.lanes()
 
-    def close(self) -> None:
-        """Nothing to release."""
-
 
 class LaneWorker:
-    """`LocalLanes` in a child process at a lower priority; same verbs, each a round trip on a pipe."""
+    """`LocalLanes` in a child process at a lower priority; the same verbs, each a round trip on a pipe, and `close`."""
 
     def __init__(self, cfg: LanesSection, grid: Grid, max_refits: int, nice: int) -> None:
         self.grid = grid
