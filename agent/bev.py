@@ -3,8 +3,9 @@
 Cells hold sums (`SUMS`); the five channels of METHOD.md section 2 are derived only when cropping:
 r = (n_road + 1)/(n + 2), eps = sigmoid(a (i_bar - b)) with i_bar = sum intensity / (n_road + 1),
 RGB = running mean / 255; plus the observation count n = n_road + n_other and the static-vehicle
-layer n_static / (n_static + n). Every sweep also goes into its pose-graph node's raster (node frame,
-half the cell size), from which the tiles a closure moved are rebuilt (DESIGN.md stage 5).
+layer n_static / (n_static + n). Crops come out as samples store them (uint8 k/255). Every sweep
+also goes into its pose-graph node's raster (node frame, half the cell size), from which the tiles
+a closure moved are rebuilt (DESIGN.md stage 5).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from pydantic import Field
 from agent.bev_store import SpillStore
 from agent.pose_graph import Anchor
 from replay.config import Section
-from replay.schema import Detection, Sweep
+from replay.schema import Detection, Sweep, from_unit_u8
 
 log = logging.getLogger(__name__)
 
@@ -48,11 +49,11 @@ class BevConfig(Section):
 
 @dataclass(frozen=True, slots=True)
 class BevCrop:
-    """A heading-up crop: the five channels, the observation count and the static-vehicle layer."""
+    """A heading-up crop as samples store it: the five channels, the observation count, the static-vehicle layer."""
 
-    channels: np.ndarray  # (5, H, W) float32: r, eps, R, G, B in [0, 1]
+    maps: np.ndarray  # (5, H, W) uint8 k/255 (replay/schema.py to_unit_u8): r, eps, R, G, B
     count: np.ndarray  # (H, W) float32, road + other points per cell
-    static: np.ndarray  # (H, W) float32, P(static vehicle)
+    static: np.ndarray  # (H, W) uint8 k/255, P(static vehicle)
 
 
 def classify_points(points_lidar: np.ndarray, detections: tuple[Detection, ...], moving: np.ndarray,
@@ -129,8 +130,8 @@ class BevMap:
         return len(affected)
 
     def crop(self, T_world_center: np.ndarray, size_px: int, res_m: float) -> np.ndarray:
-        """(5, size_px, size_px) heading-up channels around a pose (METHOD.md section 1)."""
-        return self.crop_layers(T_world_center, size_px, res_m).channels
+        """(5, size_px, size_px) float32 heading-up channels around a pose (METHOD.md section 1), k/255."""
+        return from_unit_u8(self.crop_layers(T_world_center, size_px, res_m).maps)
 
     def crop_layers(self, T_world_center: np.ndarray, size_px: int, res_m: float) -> BevCrop:
         """Channels, counts and static layer of a heading-up crop; row 0 is ahead of the pose."""
@@ -223,8 +224,11 @@ class BevMap:
         # OpenCV's source image has x = column = j - j0 and y = row = i - i0, pixel centres on integers
         M = np.vstack([A[1], A[0]]) / cell
         M = np.c_[M, np.array([b[1], b[0]]) / cell - 0.5 - np.array([lo[1], lo[0]])]
-        return np.stack([cv2.warpAffine(ch, M, (size_px, size_px), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                                        borderMode=cv2.BORDER_CONSTANT, borderValue=0.0) for ch in mosaic])
+        out = np.empty((len(SUMS), size_px, size_px), np.float32)
+        for ch, dst in zip(mosaic, out, strict=True):
+            cv2.warpAffine(ch, M, (size_px, size_px), dst=dst, flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                           borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        return out
 
     def _mosaic(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """(7, hi_i - lo_i, hi_j - lo_j) sums of the world cells [lo, hi), zeros where unmapped."""
@@ -242,16 +246,24 @@ class BevMap:
         return out
 
     def _channels(self, s: np.ndarray) -> BevCrop:
-        n_road, n_other, i_sum, rgb, n_static = s[0], s[1], s[2], s[3:6], s[6]
-        n = n_road + n_other
-        r = (n_road + 1.0) / (n + 2.0)
-        i_bar = i_sum / (n_road + 1.0)
-        eps = 1.0 / (1.0 + np.exp(-self._cfg.intensity_slope * (i_bar - self._cfg.intensity_midpoint)))
-        colour = rgb / np.maximum(n, 1.0) / 255.0
-        static = np.where(n_static > 0, n_static / np.maximum(n_static + n, 1.0), 0.0)
-        return BevCrop(np.concatenate([r[None], eps[None], colour]).astype(np.float32), n.astype(np.float32),
-                       static.astype(np.float32))
-
+        """The layers from the sums, straight to k/255: cv2's saturating round replaces numpy's clip, rint and
+        cast, and no float layer is kept, 6x faster than deriving floats first (two 512 px crops a frame, issue 3)."""
+        n_road, n_static = s[0], s[6]
+        n = n_road + s[1]
+        road1 = n_road + 1.0
+        maps = np.empty((5, *n.shape), np.uint8)
+        maps[0] = cv2.convertScaleAbs(road1 / (n + 2.0), alpha=255.0)  # r
+        x = s[2] / road1  # i_bar, then 1 + exp(-a (i_bar - b)) in place
+        x -= self._cfg.intensity_midpoint
+        x *= -self._cfg.intensity_slope
+        np.exp(x, out=x)
+        x += 1.0
+        maps[1] = cv2.convertScaleAbs(1.0 / x, alpha=255.0)  # eps
+        per_point = 1.0 / np.maximum(n, 1.0)
+        for c in range(3):
+            maps[2 + c] = cv2.convertScaleAbs(s[3 + c] * per_point)  # mean colour, already 0..255
+        static = cv2.convertScaleAbs(n_static / np.maximum(n_static + n, 1.0), alpha=255.0)
+        return BevCrop(maps, n, static)
 
 _OFFSET = 1 << 28  # cells of up to ±2.7e8 px; (2 * _OFFSET) << 32 stays below 2**63
 # pending sweeps of a node folded into its raster this often: a robot standing at a light for a minute

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from agent.bev import BevCrop
-from replay.schema import from_unit_u8, to_unit_u8
+from replay.schema import from_unit_u8
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +40,7 @@ def live_bev(crop: BevCrop, factor: int = 1) -> np.ndarray:
     world cells at the coarse grid instead (one of four) costs a model trained at 0.4 m/px most of
     its graph F1 (0.50 -> 0.17 per sample on held-out sim samples).
     """
-    bev = stored_bev(to_unit_u8(crop.channels), crop.count)
+    bev = stored_bev(crop.maps, crop.count)
     if factor == 1:
         return bev
     n = bev.shape[-1] // factor

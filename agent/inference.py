@@ -14,6 +14,7 @@ and a new version is live from the next inference on, without waiting for the on
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -177,6 +178,7 @@ class Inference:
         return self._lanes.final_map()
 
     def _run(self) -> None:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self._cfg.thread_nice)  # this thread only
         try:
             while True:
                 with self._cond:

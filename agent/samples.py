@@ -20,7 +20,7 @@ from agent.bev import BevCrop, BevMap
 from agent.growable import Growable
 from agent.trajectories import WorldPath, to_sample
 from replay.config import Section
-from replay.schema import LanePolyline, Sample, Trajectory, saturating_u8, to_unit_u8
+from replay.schema import LanePolyline, Sample, Trajectory, saturating_u8
 
 log = logging.getLogger(__name__)
 
@@ -66,13 +66,13 @@ class _Pending:
     frame_idx: int
     stamp_ns: int
     odometer_m: float
-    present_u8: np.ndarray  # (5, canvas, canvas) uint8, to_unit_u8 of the present channels
+    present_u8: np.ndarray  # (5, canvas, canvas) uint8 k/255, the present channels
     present_count: np.ndarray  # (canvas, canvas) float32, points per cell up to t_s
 
     @staticmethod
     def of(frame_idx: int, stamp_ns: int, odometer_m: float, crop: BevCrop) -> _Pending:
         """Keep what the sample and the acceptance rule need of a present crop."""
-        return _Pending(frame_idx, stamp_ns, odometer_m, to_unit_u8(crop.channels), crop.count)
+        return _Pending(frame_idx, stamp_ns, odometer_m, crop.maps, crop.count)
 
 
 class SampleBuilder:
@@ -137,9 +137,9 @@ class SampleBuilder:
             robot_id=self._robot_id, seq=self._first_seq + self.finalised, stamp_ns=p.stamp_ns,
             region=f"{int(np.floor(x / c.region_size_m))}_{int(np.floor(y / c.region_size_m))}",
             resolution_m=c.resolution_m, T_world_sample=T_world_sample,
-            present=p.present_u8, full=to_unit_u8(full.channels),
+            present=p.present_u8, full=full.maps,
             present_count=saturating_u8(p.present_count), full_count=saturating_u8(full.count),
-            static_vehicles=to_unit_u8(full.static), trajectories=tuple(trajectories),
+            static_vehicles=full.static, trajectories=tuple(trajectories),
             gt_lanes=self._lanes.crop(T_world_sample, half_m) if self._lanes is not None else (),
         )
 

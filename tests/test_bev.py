@@ -6,7 +6,7 @@ import pytest
 from agent.bev import KEEP, MOVING, STATIC, BevConfig, BevMap, classify_points
 from agent.pose_graph import Anchor
 from agent.poses import planar_pose
-from replay.schema import Detection, Sweep
+from replay.schema import Detection, Sweep, to_unit_u8
 
 N = 256
 RES = 0.2
@@ -41,14 +41,14 @@ def test_channel_values_on_a_known_cloud() -> None:
     # the cell's centre (1.1, 0.1) is 5.5 px right of and 0.5 px above the centre
     row, col = N // 2 - 1, N // 2 + 5
     assert crop.count[row, col] == 4 and crop.count.sum() == 4
-    np.testing.assert_allclose(crop.channels[0, row, col], 4 / 6, rtol=1e-6)
-    np.testing.assert_allclose(crop.channels[1, row, col], sigmoid(24.0 * (1.5 / 4 - 0.15)), rtol=1e-5)
-    np.testing.assert_allclose(crop.channels[2:, row, col], np.array([380, 280, 180]) / 4 / 255, rtol=1e-5)
+    # stored as samples keep them, k/255 (replay/schema.py)
+    expected = [4 / 6, sigmoid(24.0 * (1.5 / 4 - 0.15)), *(np.array([380, 280, 180]) / 4 / 255)]
+    np.testing.assert_array_equal(crop.maps[:, row, col], to_unit_u8(np.array(expected)))
     empty = np.ones((N, N), bool)
     empty[row, col] = False
-    assert np.all(crop.channels[0][empty] == 0.5)
-    np.testing.assert_allclose(crop.channels[1][empty], sigmoid(-24.0 * 0.15), rtol=1e-5)  # 0.027
-    assert np.all(crop.channels[2:][:, empty] == 0)
+    assert np.all(crop.maps[0][empty] == to_unit_u8(np.array(0.5)))
+    assert np.all(crop.maps[1][empty] == to_unit_u8(np.array(sigmoid(-24.0 * 0.15))))  # 0.027
+    assert np.all(crop.maps[2:][:, empty] == 0)
 
 
 def test_moving_points_are_dropped_and_static_ones_form_the_layer() -> None:
@@ -62,7 +62,7 @@ def test_moving_points_are_dropped_and_static_ones_form_the_layer() -> None:
     bev.accumulate(sweep, pts, cls, np.eye(4), Anchor(0, np.eye(4)))
     crop = bev.crop_layers(planar_pose(0.0, 0.0, np.pi / 2), N, RES)
     assert crop.count.sum() == 1
-    assert crop.static.max() == 1.0 and np.count_nonzero(crop.static) == 1
+    assert crop.static.max() == 255 and np.count_nonzero(crop.static) == 1
 
 
 @pytest.mark.parametrize("yaw", [0.0, 0.5, np.pi / 2, 2.8, -2.0])

@@ -81,7 +81,7 @@ def test_live_input_is_what_the_learner_trains_on() -> None:
     labels = LabelConfig(size_px=256, resolution_m=0.2)
     expected = LabelMaker(labels, AugmentConfig(), train=False).make(sample, rng).bev
     c = np.s_[128:384, 128:384]
-    live = live_bev(BevCrop(channels[:, c[0], c[1]], count[c], np.zeros((256, 256), np.float32)))
+    live = live_bev(BevCrop(to_unit_u8(channels[:, c[0], c[1]]), count[c], np.zeros((256, 256), np.uint8)))
     np.testing.assert_array_equal(live, expected)
 
 
@@ -91,7 +91,8 @@ def test_a_fast_profile_live_crop_is_the_learners_unaugmented_crop() -> None:
     labels = LabelConfig(size_px=128, resolution_m=0.4)
     expected = LabelMaker(labels, AugmentConfig(), train=False).make(sample, rng).bev
     c = np.s_[128:384, 128:384]  # the live crop is taken at 0.2 m/px, twice the net's side
-    live = live_bev(BevCrop(channels[:, c[0], c[1]], count[c], np.zeros((256, 256), np.float32)), factor=2)
+    live = live_bev(BevCrop(to_unit_u8(channels[:, c[0], c[1]]), count[c], np.zeros((256, 256), np.uint8)),
+                    factor=2)
     assert live.shape == (5, 128, 128)
     np.testing.assert_allclose(live, expected, atol=1e-6)
 

@@ -52,7 +52,7 @@ def test_far_tiles_spilled_to_disk_come_back_identical(tmp_path) -> None:
     assert bev.evict(np.array([600.0, 0.0]), nodes.__getitem__) > 0
     assert bev.tiles.in_memory() < len(bev.tiles.keys())  # the tiles around x = 0 went to disk
     after = bev.crop_layers(view, 64, 0.2)
-    for a, b in ((before.channels, after.channels), (before.count, after.count), (before.static, after.static)):
+    for a, b in ((before.maps, after.maps), (before.count, after.count), (before.static, after.static)):
         np.testing.assert_array_equal(a, b)
     assert before.count.sum() == 3 and before.static.max() > 0  # road, other, paint; the parked car is static
 
