@@ -19,6 +19,7 @@ from agent.evaluation import ate_rmse, false_closures, tracker_metrics
 from agent.growable import Growable
 from agent.loop_closure import LoopCloser
 from agent.odometry import Odometry
+from agent.odometry_process import Registered
 from agent.pose_graph import PoseGraph
 from agent.samples import LaneTruth, SampleBuilder, SampleSink
 from agent.tracker import Tracker
@@ -44,7 +45,8 @@ class Frontend:
         loops = cfg.pose_graph.loop_closure
         self._closer = LoopCloser(loops) if loops.enabled else None
         self._box_margin_m = cfg.bev.box_margin_m
-        self.odometry = Odometry(cfg.odometry)
+        self._odometry_cfg = cfg.odometry
+        self._odometry: Odometry | None = None  # in this process, made on first use (not with OdometryProcess)
         self.graph = PoseGraph(cfg.pose_graph, self._closer)
         self.tracker = Tracker(cfg.tracker)
         self.bev = BevMap(cfg.bev, run_dir / "bev_spill")
@@ -55,12 +57,23 @@ class Frontend:
         self.moved: dict[int, np.ndarray] = {}  # {node: new T_world_node} of the last closure (the lane map follows)
         self._truth = TruthLog(TRACK_EVAL_RANGE_M)
 
-    def step(self, frame: Frame) -> dict[str, float]:
-        """Process one frame; returns the seconds each stage took (empty if the frame was skipped)."""
+    def step(self, frame: Frame, registered: Registered | None = None) -> dict[str, float]:
+        """Process one frame; returns the seconds each stage took (empty if the frame was skipped).
+
+        `registered`: the frame's odometry from `agent/odometry_process.py` (its stage time is the child's
+        CPU time); None registers the frame here.
+        """
         t = {s: 0.0 for s in STAGES}
         t0 = time.perf_counter()
         try:
-            odom = self.odometry.register(frame)
+            if registered is None:
+                if self._odometry is None:
+                    self._odometry = Odometry(self._odometry_cfg)
+                odom = self._odometry.register(frame)
+            elif isinstance(registered.odometry, SensorError):
+                raise registered.odometry
+            else:
+                odom = registered.odometry
         except SensorError as e:
             log.warning("frame %d skipped: %s", frame.seq, e)
             self.skipped += 1
@@ -93,7 +106,8 @@ class Frontend:
         t5 = time.perf_counter()
         if frame.truth is not None:
             self._truth.add(frame.truth)
-        for name, dt in zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True):
+        odometry_s = t1 - t0 if registered is None else registered.cpu_ms / 1e3
+        for name, dt in zip(STAGES, (odometry_s, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True):
             t[name] = dt
             self.timings_s[name].append(dt)
         return t

@@ -62,30 +62,35 @@ class Odometry:
 
     def register(self, frame: Frame) -> OdometryStep:
         """Register one sweep; raises SensorError on a sweep too sparse to register."""
-        sweep = frame.sweep
-        if len(sweep.points) < self._cfg.min_points:
-            raise SensorError(f"sweep {frame.seq} has {len(sweep.points)} points, "
+        return self.register_sweep(frame.seq, frame.stamp_ns, frame.T_base_lidar, frame.sweep.points,
+                                   frame.sweep.point_time_s)
+
+    def register_sweep(self, seq: int, stamp_ns: int, T_base_lidar: np.ndarray, points: np.ndarray,
+                       point_time_s: np.ndarray) -> OdometryStep:
+        """`register` on the parts of a frame it reads: (N, 3) lidar-frame points and their (N,) times."""
+        if len(points) < self._cfg.min_points:
+            raise SensorError(f"sweep {seq} has {len(points)} points, "
                               f"fewer than [agent.odometry] min_points = {self._cfg.min_points}")
         if self._T_base_lidar is None:
-            self._T_base_lidar = np.asarray(frame.T_base_lidar, np.float64)
+            self._T_base_lidar = np.asarray(T_base_lidar, np.float64)
         # the pybind conversion needs a writeable array; decoded frames are read-only views
-        points = np.require(sweep.points, np.float64, ("C", "W"))
-        times = np.require(sweep.point_time_s, np.float64, ("C", "W")) if self._cfg.deskew else np.array([])
+        points = np.require(points, np.float64, ("C", "W"))
+        times = np.require(point_time_s, np.float64, ("C", "W")) if self._cfg.deskew else np.array([])
         # deskewing maps every point to the end-of-sweep pose with the constant-velocity delta of one
         # sweep, as kiss-icp's own preprocessing does (LIBRARIES.md section 4)
         deskewed = self._deskew.preprocess(points, times, gtsam.Pose3.Expmap(self._velocity).matrix())
         # kiss-icp predicts with the last delta between registered sweeps; after dropped frames the
         # gap spans several periods, so the prediction is scaled to it (and measured back per period)
-        periods = self._periods(frame.stamp_ns)
+        periods = self._periods(stamp_ns)
         self._icp.last_delta = gtsam.Pose3.Expmap(periods * self._velocity).matrix()
         self._icp.register_frame(deskewed, np.array([]))
         if self._last_ns is not None:
             self._velocity = gtsam.Pose3.Logmap(gtsam.Pose3(self._icp.last_delta)) / periods
-        self._last_ns = frame.stamp_ns
+        self._last_ns = stamp_ns
         T_bl = self._T_base_lidar
         T_odom_base = T_bl @ self._icp.last_pose @ np.linalg.inv(T_bl)
         points_base = deskewed @ T_bl[:3, :3].T + T_bl[:3, 3]
-        return OdometryStep(stamp_ns=frame.stamp_ns, T_odom_base=T_odom_base, points_base=points_base)
+        return OdometryStep(stamp_ns=stamp_ns, T_odom_base=T_odom_base, points_base=points_base)
 
     def _periods(self, stamp_ns: int) -> float:
         """Sensor periods since the last registered sweep (1 for consecutive sweeps)."""

@@ -21,7 +21,7 @@ from agent.growable import Growable
 from agent.gt_lanes import GroundTruthLanes
 from agent.learner_link import LearnerLink, LearnerPlan
 from agent.live import LiveLoop
-from agent.prefetch import Prefetch
+from agent.odometry_process import OdometryProcess
 from agent.replay_link import ReplayLink
 from agent.run_dir import MetricsLog, create_run_dir, write_json
 from agent.sources.kitti import KittiSource
@@ -85,8 +85,9 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
         def is_last(frame: Frame) -> bool:
             return reached(frame.stamp_ns, duration_s)
 
-        # the simulator runs in its own process; a KITTI sequence is read ahead in a thread
-        frames = source if isinstance(source, SimProcess) else Prefetch(source, is_last=is_last)
+        # each frame is registered in a child process as soon as the source has it, while the loop
+        # below is still busy with the frame before (agent/odometry_process.py, issue 3)
+        frames = OdometryProcess(settings.agent.odometry, source, is_last=is_last)
         built.callback(frames.close)
         metrics = MetricsLog(run_dir / "metrics.jsonl")
         built.callback(metrics.close)
@@ -109,10 +110,11 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
     sensor_s = 0.0
     error: str | None = None
     try:
-        for frame in frames:
+        for registered in frames:
             # stage order (DESIGN.md): odometry -> pose graph -> tracker -> BEV -> samples -> inference
+            frame = registered.frame
             t0 = time.monotonic()
-            stage_s = frontend.step(frame)
+            stage_s = frontend.step(frame, registered)
             if stage_s:
                 live.step(frame, frontend)
             if (took := time.monotonic() - t0) > _STALL_S:  # realtime frames are dropped meanwhile (issue 3)
@@ -182,7 +184,7 @@ def _source_counts(source) -> dict[str, int]:
 
 def _close(source) -> None:
     if isinstance(source, ZenohSource):
-        source.close()  # its zenoh session; the reader thread is the Prefetch's
+        source.close()  # its zenoh session; the reader thread is the OdometryProcess feeder
 
 
 def _source_summary(source, cfg) -> dict:
