@@ -70,9 +70,11 @@ class OdometryProcess:
         self._stop = threading.Event()
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._feed, args=(frames,), name="dslp-odometry-feed", daemon=True)
-        self._thread.start()
+        self._get(-1)  # the child is up (kiss-icp imported) before the first frame is asked for
 
     def __iter__(self) -> Iterator[Registered]:
+        # feeding starts with the frame loop: the simulator's realtime clock starts at its first frame
+        self._thread.start()
         while (frame := self._frames.get()) is not _END:
             yield Registered(frame, *self._result(frame.seq))
         if self._error is not None:
@@ -81,7 +83,7 @@ class OdometryProcess:
     def close(self) -> None:
         """Stop feeding, then the child (a registration in progress is finished first)."""
         self._stop.set()
-        while self._thread.is_alive():
+        while self._thread.ident is not None and self._thread.is_alive():
             try:
                 self._frames.get(timeout=0.1)  # unblock a feeder waiting for room
             except queue.Empty:
@@ -113,6 +115,11 @@ class OdometryProcess:
                 self._frames.put(_END)
 
     def _result(self, seq: int) -> tuple[OdometryStep | SensorError, float]:
+        kind, payload, cpu_ms = self._get(seq)
+        return (SensorError(payload) if kind == "skip" else payload), cpu_ms
+
+    def _get(self, seq: int) -> tuple[str, object, float]:
+        """The child's next answer, which must be for frame `seq` (-1: the start-up "ready")."""
         while True:
             try:
                 kind, got, payload, cpu_ms = self._out.get(timeout=1.0)
@@ -120,18 +127,18 @@ class OdometryProcess:
             except queue.Empty:
                 if not self._proc.is_alive():
                     raise RuntimeError(f"the odometry process exited (code {self._proc.exitcode})") from None
+        if kind == "error":
+            raise RuntimeError(f"odometry process failed on frame {got}:\n{payload}")
         if got != seq:
             raise RuntimeError(f"odometry process answered frame {got} for frame {seq}")
-        if kind == "error":
-            raise RuntimeError(f"odometry process failed on frame {seq}:\n{payload}")
-        return (SensorError(payload) if kind == "skip" else payload), cpu_ms
-
+        return kind, payload, cpu_ms
 
 def _serve(cfg_dict: dict, inbox: mp.Queue, outbox: mp.Queue) -> None:
     """Child: register each sweep in order; answer (kind, seq, step | message, cpu ms)."""
     exit_with_parent(mp.parent_process().pid)  # blocked on the inbox, it would outlive an agent killed outright
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group; the agent stops us
     odometry = Odometry(OdometryConfig(**cfg_dict))
+    outbox.put(("ready", -1, None, 0.0))
     while (s := inbox.get()) is not None:
         t0 = time.thread_time()
         try:

@@ -44,7 +44,7 @@ class ReplayClient:
                                               congestion_control=zenoh.CongestionControl.DROP)
         self._acks = session.declare_subscriber(key(REPLAY_ACK, robot=robot_id))
         self._alive = session.liveliness().declare_subscriber(REPLAY_ALIVE, history=True)
-        self._outbox: queue.SimpleQueue[tuple[int, bytes]] = queue.SimpleQueue()  # sent, not yet spooled
+        self._outbox: queue.SimpleQueue[Sample] = queue.SimpleQueue()  # sent, not yet published and spooled
         self._lock = threading.Lock()  # the spool and _sent_s are shared with the worker
         self._sent_s: dict[int, float] = {}  # seq -> monotonic time it was last published
         self.daemon_up = False
@@ -66,12 +66,10 @@ class ReplayClient:
         return self._spool.dropped
 
     def send(self, sample: Sample) -> None:
-        """Publish a finalised sample; the worker spools it until acked. Returns at once."""
+        """Hand over a finalised sample; the worker publishes it and spools it until acked. Returns at once."""
         if sample.robot_id != self.robot_id:
             raise ReplayError(f"a sample of {sample.robot_id!r} sent through the client of {self.robot_id!r}")
-        blob = codec.encode(sample)
-        self._pub.put(blob)
-        self._outbox.put((sample.seq, blob))
+        self._outbox.put(sample)  # encoded and published by the worker: a 512 px sample is ~3 MB (issue 3)
 
     def resume_seq(self, timeout_s: float = 2.0) -> int:
         """The first seq this robot may use: above everything spooled and everything the daemon has seen.
@@ -117,7 +115,10 @@ class ReplayClient:
     def _spool_outbox(self) -> None:
         batch = []
         while not self._outbox.empty():
-            batch.append(self._outbox.get())
+            sample = self._outbox.get()
+            blob = codec.encode(sample)
+            self._pub.put(blob)
+            batch.append((sample.seq, blob))
         if batch:
             with self._lock:
                 self._spool.add(batch)
