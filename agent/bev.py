@@ -11,6 +11,7 @@ a closure moved are rebuilt (DESIGN.md stage 5).
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,6 +46,8 @@ class BevConfig(Section):
     box_margin_m: float = Field(0.3, ge=0)
     keep_radius_m: float = Field(250.0, gt=0)
     spill: Literal["disk", "drop"] = "disk"
+    rebuild_budget_ms: float = Field(15.0, gt=0)  # per frame, for re-rendering tiles a closure made stale
+    rebuild_tiles: int = Field(4, ge=1)  # stale tiles re-rendered together, nearest the robot first
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,8 +86,11 @@ class BevMap:
         self.nodes = SpillStore(on_disk / "nodes" if on_disk else None, "node")
         self._pending: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
         self._node_tiles: dict[int, set[tuple[int, int]]] = {}
+        self._node_radius: dict[int, float] = {}  # m, how far a node's cells reach from its origin
         self._spill_nodes = on_disk is not None
         self._open_node: int | None = None
+        self.stale: set[tuple[int, int]] = set()  # tiles whose sums predate a closure
+        self._job: _Rebuild | None = None
 
     def accumulate(self, sweep: Sweep, points_base: np.ndarray, point_class: np.ndarray,
                    T_world_base: np.ndarray, anchor: Anchor) -> None:
@@ -96,6 +102,9 @@ class BevMap:
         self._splat(xy_world, vals, self._node_tiles.setdefault(anchor.node_id, set()))
         # node raster: half-size cells in the node frame, summed per sweep
         xy_node = p[:, :2] @ anchor.T_node_base[:2, :2].T + anchor.T_node_base[:2, 3]
+        if len(xy_node):
+            reach = float(np.sqrt((xy_node**2).sum(1).max()))
+            self._node_radius[anchor.node_id] = max(self._node_radius.get(anchor.node_id, 0.0), reach)
         keys, sums = _cell_sums(np.floor(xy_node / (self._cfg.resolution_m / 2)).astype(np.int64), vals)
         pending = self._pending.setdefault(anchor.node_id, [])
         pending.append((keys, sums))
@@ -106,28 +115,80 @@ class BevMap:
             self._close_node(previous)
 
     def reanchor(self, moved: Iterable[int], T_world_node: Callable[[int], np.ndarray]) -> int:
-        """Rebuild every tile that a moved node touched before or touches now; returns their number."""
-        moved = set(moved)
-        affected: set[tuple[int, int]] = set()
+        """Mark every tile a moved node touches now or may touch at its new pose stale; returns their number.
+
+        `rebuild` re-renders them, a frame's budget at a time: re-rendering all at once stalled the frame
+        loop 5-10 s per closure on a long drive, every node of the loop having moved (issue 3).
+        """
+        self._job = None  # a rebuild in progress used the old poses
+        cell = self._cfg.resolution_m * self._cfg.tile_px
+        before = len(self.stale)
         for n in moved:
-            affected |= self._node_tiles.get(n, set())
-            cells = self._node_cells(n)
-            if cells is not None:
-                affected |= set(self._tiles_of(self._cells_to_world(cells[0], T_world_node(n))))
-        for t in affected:
-            self.tiles.drop(t)
-        for n, footprint in list(self._node_tiles.items()):
-            if n not in moved and not footprint & affected:
-                continue
-            cells = self._node_cells(n)
-            if cells is None:
-                continue
-            xy = self._cells_to_world(cells[0], T_world_node(n))
-            new_footprint: set[tuple[int, int]] = set()
-            self._splat(xy, cells[1], new_footprint, only=affected)
-            self._node_tiles[n] = new_footprint if n in moved else footprint
-            self._close_node(n)
-        return len(affected)
+            self.stale |= self._node_tiles.get(n, set())
+            x, y = T_world_node(n)[:2, 3]
+            r = self._node_radius.get(n, 0.0) + self._cfg.resolution_m
+            ti, tj = np.meshgrid(np.arange(np.floor((x - r) / cell), np.floor((x + r) / cell) + 1),
+                                 np.arange(np.floor((y - r) / cell), np.floor((y + r) / cell) + 1), indexing="ij")
+            self.stale |= {(int(a), int(b)) for a, b in zip(ti.ravel(), tj.ravel(), strict=True)}
+        return len(self.stale) - before
+
+    def rebuild(self, xy_robot: np.ndarray, T_world_node: Callable[[int], np.ndarray],
+                budget_s: float | None = None) -> int:
+        """Re-render stale tiles from the node rasters for up to `budget_s` (default: the configured budget;
+        `math.inf`: all); returns how many tiles were replaced.
+
+        A batch of tiles nearest the robot is rendered into scratch tiles node by node and swapped in
+        whole once every node reaching it is in, so a crop never sees a half-rendered tile. The open
+        node and nodes started meanwhile are rendered at the swap, after their last sweep.
+        """
+        deadline = time.perf_counter() + (self._cfg.rebuild_budget_ms / 1e3 if budget_s is None else budget_s)
+        done = 0
+        while self.stale and time.perf_counter() < deadline:
+            if self._job is None:
+                self._job = self._start_job(xy_robot, T_world_node)
+            job = self._job
+            while job.nodes and time.perf_counter() < deadline:
+                self._render(job, job.nodes.pop(), T_world_node)
+            if job.nodes:
+                break
+            for n in sorted(set(self._node_tiles) - job.frozen):  # the open node, and any started meanwhile
+                self._render(job, n, T_world_node)
+            for key in job.tiles:
+                if key in job.scratch:
+                    self.tiles.put(key, job.scratch[key])
+                elif key in self.tiles:
+                    self.tiles.drop(key)
+            self.stale -= job.tiles
+            done += len(job.tiles)
+            self._job = None
+        return done
+
+    def _start_job(self, xy_robot: np.ndarray, T_world_node: Callable[[int], np.ndarray]) -> _Rebuild:
+        cell = self._cfg.resolution_m * self._cfg.tile_px
+        stale = sorted(self.stale)
+        centres = (np.array(stale, np.float64) + 0.5) * cell
+        nearest = np.argsort(np.hypot(*(centres - xy_robot[:2]).T), kind="stable")[:self._cfg.rebuild_tiles]
+        tiles = {stale[k] for k in nearest}
+        lo = np.min([np.array(t) * cell for t in tiles], axis=0)
+        hi = np.max([(np.array(t) + 1) * cell for t in tiles], axis=0)  # a box around the batch
+
+        def reaches(n: int) -> bool:
+            c = T_world_node(n)[:2, 3]
+            gap = np.maximum(np.maximum(lo - c, c - hi), 0.0)  # from the node's origin to the box
+            return bool(np.hypot(*gap) <= self._node_radius.get(n, 0.0) + self._cfg.resolution_m)
+
+        frozen = {n for n in self._node_tiles if n != self._open_node}
+        return _Rebuild(tiles, sorted((n for n in frozen if reaches(n)), reverse=True), {}, frozen)
+
+    def _render(self, job: _Rebuild, n: int, T_world_node: Callable[[int], np.ndarray]) -> None:
+        """Node n's raster, at its current pose, into the job's scratch tiles."""
+        cells = self._node_cells(n)
+        if cells is not None:
+            touched: set[tuple[int, int]] = set()
+            self._splat(self._cells_to_world(cells[0], T_world_node(n)), cells[1], touched, only=job.tiles,
+                        into=job.scratch)
+            self._node_tiles[n] = (self._node_tiles.get(n, set()) - job.tiles) | touched
+        self._close_node(n)
 
     def crop(self, T_world_center: np.ndarray, size_px: int, res_m: float) -> np.ndarray:
         """(5, size_px, size_px) float32 heading-up channels around a pose (METHOD.md section 1), k/255."""
@@ -166,7 +227,9 @@ class BevMap:
         cols = [road, other, sweep.intensity[keep] * road, rgb, cls == STATIC]
         return np.column_stack(cols).astype(np.float32)
 
-    def _splat(self, xy_world: np.ndarray, vals: np.ndarray, footprint: set, only: set | None = None) -> None:
+    def _splat(self, xy_world: np.ndarray, vals: np.ndarray, footprint: set, only: set | None = None,
+               into: dict | None = None) -> None:
+        """Add per-point values to the tiles (or to the scratch tiles `into`), recording the tiles touched."""
         T = self._cfg.tile_px
         keys, sums = _cell_sums(np.floor(xy_world / self._cfg.resolution_m).astype(np.int64), vals)
         i, j = keys[:, 0], keys[:, 1]
@@ -179,10 +242,13 @@ class BevMap:
                 continue
             footprint.add(key)
             sel = inv == t_idx
-            entry = self.tiles.get(key)
+            entry = self.tiles.get(key) if into is None else into.get(key)
             if entry is None:
                 entry = {"sums": np.zeros((len(SUMS), T, T), np.float32)}
-                self.tiles.put(key, entry)
+                if into is None:
+                    self.tiles.put(key, entry)
+                else:
+                    into[key] = entry
             entry["sums"][:, i[sel] - ti * T, j[sel] - tj * T] += sums[sel].T
 
     def _node_cells(self, n: int) -> tuple[np.ndarray, np.ndarray] | None:
@@ -264,6 +330,16 @@ class BevMap:
             maps[2 + c] = cv2.convertScaleAbs(s[3 + c] * per_point)  # mean colour, already 0..255
         static = cv2.convertScaleAbs(n_static / np.maximum(n_static + n, 1.0), alpha=255.0)
         return BevCrop(maps, n, static)
+
+@dataclass(slots=True)
+class _Rebuild:
+    """A batch of stale tiles being re-rendered (`BevMap.rebuild`)."""
+
+    tiles: set[tuple[int, int]]
+    nodes: list[int]  # finished nodes still to render into the scratch tiles
+    scratch: dict[tuple[int, int], dict[str, np.ndarray]]
+    frozen: set[int]  # the nodes that were finished when the batch started
+
 
 _OFFSET = 1 << 28  # cells of up to ±2.7e8 px; (2 * _OFFSET) << 32 stays below 2**63
 # pending sweeps of a node folded into its raster this often: a robot standing at a light for a minute

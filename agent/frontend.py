@@ -98,6 +98,7 @@ class Frontend:
         cls = classify_points(p_lidar, tuple(frame.detections[i] for i in tracked), step.moving[tracked],
                               self._box_margin_m)
         self.bev.accumulate(frame.sweep, odom.points_base, cls, T_world_base, anchor)
+        self.bev.rebuild(T_world_base[:2, 3], self.graph.T_world_node)  # what closures made stale, a budget a frame
         if idx % EVICT_EVERY == 0:
             self.bev.evict(T_world_base[:2, 3], self.graph.T_world_node)
         t4 = time.perf_counter()

@@ -1,5 +1,7 @@
 """BEV map: channel values on a known cloud, crop geometry, re-render after a closure, disk spill."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -95,6 +97,7 @@ def test_reanchor_moves_the_map_with_its_node(tmp_path) -> None:
     before = bev.crop_layers(view, N, RES).count
     nodes[1] = planar_pose(31.0, 0.0, 0.0)  # the closure moves node 1 by 1 m east
     assert bev.reanchor([1], nodes.__getitem__) >= 1
+    assert bev.rebuild(np.zeros(2), nodes.__getitem__, math.inf) >= 1 and not bev.stale
     after = bev.crop_layers(view, N, RES).count
     assert before.sum() == after.sum() == 8
     (r0, r1), (c0, c1) = np.nonzero(before)  # node 0's cell west of node 1's
@@ -117,6 +120,31 @@ def test_finished_node_rasters_leave_memory_and_come_back_for_a_closure(tmp_path
     assert bev.nodes.in_memory() == 0 and bev.nodes.keys() == {0, 1}  # node 2 is still open
     shifted = {0: planar_pose(0.0, 0.0, 0.0), 1: planar_pose(20.0, 2.0, 0.0), 2: planar_pose(40.0, 0.0, 0.0)}
     bev.reanchor([1], shifted.__getitem__)
+    bev.rebuild(np.array([40.0, 0.0]), shifted.__getitem__, math.inf)
     view = planar_pose(25.0, 2.0, np.pi / 2)
     assert bev.crop_layers(view, 64, 0.2).count.sum() == 1
     assert bev.nodes.in_memory() == 1  # the re-rendered finished nodes went back to disk; the open one stays
+
+
+def test_stale_tiles_keep_their_sums_until_rebuilt_and_sweeps_meanwhile_survive(tmp_path) -> None:
+    bev = BevMap(BevConfig(), tmp_path)
+    pts = np.array([[5.0, 0.0, 0.0]])
+    sweep = Sweep(0, pts, np.zeros(1), np.full(1, 0.05, np.float32), np.zeros(1, np.uint8),
+                  np.full((1, 3), 80, np.uint8), np.ones(1, np.float32))
+    poses = {n: planar_pose(20.0 * n, 0.0, 0.0) for n in (0, 1, 2)}
+    for n in (0, 1, 2):
+        bev.accumulate(sweep, pts, np.zeros(1, np.int8), poses[n], Anchor(n, np.eye(4)))
+    view = planar_pose(25.0, 0.0, np.pi / 2)
+    before = bev.crop_layers(view, 256, 0.2).count
+    poses[1] = planar_pose(20.0, 2.0, 0.0)  # a closure moves node 1 by 2 m north
+    assert bev.reanchor([1], poses.__getitem__) > 0
+    assert bev.rebuild(np.zeros(2), poses.__getitem__, budget_s=0.0) == 0  # no time this frame: old sums stay
+    np.testing.assert_array_equal(bev.crop_layers(view, 256, 0.2).count, before)
+    bev.accumulate(sweep, pts, np.zeros(1, np.int8), poses[2], Anchor(2, np.eye(4)))  # open node, meanwhile
+    assert bev.rebuild(np.zeros(2), poses.__getitem__, math.inf) > 0 and not bev.stale
+    after = bev.crop_layers(view, 256, 0.2).count
+    assert after.sum() == before.sum() + 1
+    # node 1's point moved 2 m north, 10 rows up in the heading-up crop; node 2's cell counts its new sweep
+    _, (r1, c1), (r2, c2) = sorted(zip(*np.nonzero(before), strict=True), key=lambda rc: rc[1])  # nodes 0, 1, 2
+    assert after[r1, c1] == 0 and after[r1 - 10, c1] == 1
+    assert after[r2, c2] == before[r2, c2] + 1
