@@ -90,10 +90,15 @@ class OdometryProcess:
                 pass
         if self._proc.is_alive():
             self._in.put(None)
-            self._proc.join(timeout=5.0)
+            deadline = time.monotonic() + 5.0
+            while self._proc.is_alive() and time.monotonic() < deadline:
+                try:  # unread steps: the child's queue must flush before it can exit
+                    self._out.get(timeout=0.1)
+                except queue.Empty:
+                    pass
             if self._proc.is_alive():
                 self._proc.terminate()
-                self._proc.join()
+            self._proc.join()
 
     def _feed(self, frames: Iterable[Frame]) -> None:
         try:
