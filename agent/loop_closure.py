@@ -173,6 +173,7 @@ class LoopCloser:
             if self._proc.is_alive():
                 self._proc.terminate()
                 self._proc.join()
+        self._in.cancel_join_thread()  # maps a dead child never read must not hold up the agent's exit
 
 
 class _Database:

@@ -99,6 +99,7 @@ class OdometryProcess:
             if self._proc.is_alive():
                 self._proc.terminate()
             self._proc.join()
+        self._in.cancel_join_thread()  # sweeps the child never read must not hold up the agent's exit
 
     def _feed(self, frames: Iterable[Frame]) -> None:
         try:
