@@ -1,13 +1,16 @@
 """Bounded storage for the BEV map: world tiles and per-node rasters, spilled to disk or dropped.
 
 Both are dicts of numpy arrays keyed by a small tuple; entries far from the robot leave memory
-(`evict`), and with a spill directory they come back from disk when asked for again.
+(`evict`), and with a spill directory they come back from disk when asked for again. Files are
+written by a thread: a node raster is ~25 MB, and saving it in the frame loop cost ~100 ms at
+every new node (issue 3).
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Hashable
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +26,8 @@ class SpillStore:
         self._prefix = prefix
         self._mem: dict[Hashable, dict[str, np.ndarray]] = {}
         self._on_disk: set[Hashable] = set()
+        self._writing: dict[Hashable, tuple[dict[str, np.ndarray], Future]] = {}  # spilled, file maybe not yet written
+        self._writer = ThreadPoolExecutor(1, thread_name_prefix="dslp-bev-spill") if spill_dir is not None else None
         if spill_dir is not None:
             spill_dir.mkdir(parents=True, exist_ok=True)
 
@@ -42,8 +47,11 @@ class SpillStore:
         if key in self._mem:
             return self._mem[key]
         if key in self._on_disk:
-            with np.load(self._path(key)) as z:
-                entry = {k: z[k] for k in z.files}
+            if key in self._writing:  # the newest copy is still in memory
+                entry = self._writing.pop(key)[0]
+            else:
+                with np.load(self._path(key)) as z:
+                    entry = {k: z[k] for k in z.files}
             self._on_disk.discard(key)
             self._mem[key] = entry
             return entry
@@ -57,20 +65,27 @@ class SpillStore:
     def drop(self, key: Hashable) -> None:
         """Forget an entry everywhere."""
         self._mem.pop(key, None)
+        if key in self._writing:
+            self._writing.pop(key)[1].result()  # the file must exist before it can be removed for good
         if key in self._on_disk:
             self._on_disk.discard(key)
             self._path(key).unlink(missing_ok=True)
 
     def evict(self, far: Callable[[Hashable], bool]) -> int:
         """Move (or drop, without a spill directory) every in-memory entry for which far(key) holds."""
+        self._writing = {k: w for k, w in self._writing.items() if not w[1].done()}
         gone = [k for k in self._mem if far(k)]
         for k in gone:
             entry = self._mem.pop(k)
-            if self._dir is not None:
-                np.savez(self._path(k), **entry)
+            if self._writer is not None:  # one writer thread: the last write of a key lands last
+                self._writing[k] = (entry, self._writer.submit(_save, self._path(k), entry))
                 self._on_disk.add(k)
         return len(gone)
 
     def _path(self, key: Hashable) -> Path:
         name = "_".join(str(int(p)) for p in (key if isinstance(key, tuple) else (key,)))
         return self._dir / f"{self._prefix}_{name}.npz"
+
+
+def _save(path: Path, entry: dict[str, np.ndarray]) -> None:
+    np.savez(path, **entry)

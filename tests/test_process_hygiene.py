@@ -99,3 +99,30 @@ def test_the_children_of_an_agent_killed_outright_end_with_it(tmp_path) -> None:
     assert {s["replay"]["child_pid"], learner_pid} <= set(roles)
     assert len(descendants) >= 6  # replay daemon, learner, its forkserver and worker, simulator, loop closure
     assert alive == [], f"still running {GONE_WITHIN_S} s after the agent: {[roles[p.pid] for p in alive]}"
+
+
+@pytest.mark.timeout(300)
+def test_an_agent_whose_whole_group_gets_sigterm_exits_and_leaves_nothing(tmp_path) -> None:
+    """systemd's default stop (and `kill -TERM -PGID`) signals every process of the group at once."""
+    bus_toml = private_bus_toml()
+    endpoint = bus_toml.split('"')[1]
+    config = tmp_path / "config.toml"
+    config.write_text(bus_toml)
+    env = dict(os.environ, HOME=str(tmp_path / "home"), OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE")
+    cmd = [sys.executable, "-m", "agent.cli", "run", "--config", str(config), "--world", "grid", "--seed", "1",
+           "--duration", "600s", "--pace", "lockstep", "--no-learner", "--out", str(tmp_path / "run")]
+    with zenoh.open(zenoh_config(BusConfig(hub_endpoint=endpoint), listen=[endpoint], connect=[])) as session, \
+            (tmp_path / "agent.log").open("wb") as log:
+        sub = session.declare_subscriber(key(STATUS, robot="r1"))
+        agent = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        try:
+            status_until(sub, agent, lambda s: s["frames"] >= 30, 240)
+            descendants = psutil.Process(agent.pid).children(recursive=True)
+            os.killpg(agent.pid, signal.SIGTERM)
+            agent.wait(timeout=60)
+            _, alive = psutil.wait_procs(descendants, timeout=GONE_WITHIN_S)
+        finally:
+            agent.kill()
+    assert [p for p in alive if _running(p)] == []
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["frames"] >= 30
