@@ -114,7 +114,7 @@ def test_an_agent_whose_whole_group_gets_sigterm_exits_and_leaves_nothing(tmp_pa
     with zenoh.open(zenoh_config(BusConfig(hub_endpoint=endpoint), listen=[endpoint], connect=[])) as session, \
             (tmp_path / "agent.log").open("wb") as log:
         sub = session.declare_subscriber(key(STATUS, robot="r1"))
-        agent = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        agent = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, process_group=0)
         try:
             status_until(sub, agent, lambda s: s["frames"] >= 30, 240)
             descendants = psutil.Process(agent.pid).children(recursive=True)
