@@ -15,7 +15,6 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import os
-import signal
 import time
 import traceback
 from dataclasses import dataclass
@@ -28,6 +27,7 @@ from agent.lanes.graph import LaneGraph
 from agent.lanes.lane_map import LaneMap, MapLane
 from agent.lanes.raster import Grid
 from replay import errors
+from replay.lifeline import leave_group_signals_to_parent
 
 log = logging.getLogger(__name__)
 
@@ -122,7 +122,7 @@ class LaneWorker:
             self._proc.join(timeout_s)
         if self._proc.is_alive():
             log.warning("lane worker did not stop within %.0f s; terminating it", timeout_s)
-            self._proc.terminate()
+            self._proc.kill()  # it ignores SIGTERM (replay/lifeline.py leave_group_signals_to_parent)
             self._proc.join()
         self._conn.close()
 
@@ -153,7 +153,7 @@ class LaneWorker:
 
 def _serve(cfg: dict, grid: Grid, max_refits: int, nice: int, conn) -> None:
     """Child: answer the agent's calls until it says close or goes away (EOF on the pipe)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group; the agent stops us
+    leave_group_signals_to_parent()  # the agent stops us (`close`, or EOF when it is gone)
     os.nice(nice)
     try:
         lanes = LocalLanes(LanesSection(**cfg), grid, max_refits)

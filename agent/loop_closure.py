@@ -30,7 +30,7 @@ from pydantic import Field
 from scipy.spatial import cKDTree
 
 from replay.config import Section
-from replay.lifeline import exit_with_parent
+from replay.lifeline import exit_with_parent, leave_group_signals_to_parent
 
 log = logging.getLogger(__name__)
 
@@ -171,7 +171,7 @@ class LoopCloser:
             self._in.put(None)
             self._proc.join(timeout=5.0)
             if self._proc.is_alive():
-                self._proc.terminate()
+                self._proc.kill()  # it ignores SIGTERM (replay/lifeline.py leave_group_signals_to_parent)
                 self._proc.join()
         self._in.cancel_join_thread()  # maps a dead child never read must not hold up the agent's exit
 
@@ -224,6 +224,7 @@ class _Database:
 def _serve(cfg_dict: dict, inbox: mp.Queue, outbox: mp.Queue) -> None:
     """Detection process: add each map to the database, verify its candidates against stored maps."""
     exit_with_parent(mp.parent_process().pid)  # blocked on the inbox, it would outlive an agent killed outright
+    leave_group_signals_to_parent()  # the agent stops us
     cfg = LoopClosureConfig(**cfg_dict)
     db = _Database(cfg)
     while (item := inbox.get()) is not None:

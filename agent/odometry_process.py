@@ -14,7 +14,6 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import queue
-import signal
 import threading
 import time
 import traceback
@@ -25,7 +24,7 @@ import numpy as np
 
 from agent.odometry import Odometry, OdometryConfig, OdometryStep
 from replay.errors import SensorError
-from replay.lifeline import exit_with_parent
+from replay.lifeline import exit_with_parent, leave_group_signals_to_parent
 from replay.schema import Frame
 
 log = logging.getLogger(__name__)
@@ -97,7 +96,7 @@ class OdometryProcess:
                 except queue.Empty:
                     pass
             if self._proc.is_alive():
-                self._proc.terminate()
+                self._proc.kill()  # it ignores SIGTERM (replay/lifeline.py leave_group_signals_to_parent)
             self._proc.join()
         self._in.cancel_join_thread()  # sweeps the child never read must not hold up the agent's exit
 
@@ -142,7 +141,7 @@ class OdometryProcess:
 def _serve(cfg_dict: dict, inbox: mp.Queue, outbox: mp.Queue) -> None:
     """Child: register each sweep in order; answer (kind, seq, step | message, cpu ms)."""
     exit_with_parent(mp.parent_process().pid)  # blocked on the inbox, it would outlive an agent killed outright
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group; the agent stops us
+    leave_group_signals_to_parent()  # the agent stops us
     odometry = Odometry(OdometryConfig(**cfg_dict))
     outbox.put(("ready", -1, None, 0.0))
     while (s := inbox.get()) is not None:

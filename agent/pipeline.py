@@ -183,8 +183,8 @@ def _source_counts(source) -> dict[str, int]:
 
 
 def _close(source) -> None:
-    if isinstance(source, ZenohSource):
-        source.close()  # its zenoh session; the reader thread is the OdometryProcess feeder
+    if isinstance(source, ZenohSource | SimProcess):
+        source.close()  # its zenoh session or simulator process; the reader thread is the OdometryProcess feeder
 
 
 def _source_summary(source, cfg) -> dict:

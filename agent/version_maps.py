@@ -31,7 +31,7 @@ from agent.lanes.graph import Lanes
 from agent.lanes.lane_map import LaneMap
 from agent.lanes.map_metrics import lanes_within, map_scores
 from agent.lanes.raster import Grid
-from replay.lifeline import exit_with_parent
+from replay.lifeline import exit_with_parent, leave_group_signals_to_parent
 
 log = logging.getLogger(__name__)
 
@@ -106,6 +106,7 @@ def _scorer_init(agent_pid: int) -> None:
     """The scoring process: low priority, and gone with the agent even after kill -9 (replay/lifeline.py)."""
     os.nice(_NICE)
     exit_with_parent(agent_pid)
+    leave_group_signals_to_parent()  # the agent's close waits for our scores
 
 
 class NullVersionMaps:

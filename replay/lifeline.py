@@ -75,3 +75,13 @@ def _alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+def leave_group_signals_to_parent() -> None:
+    """Ignore SIGINT and SIGTERM sent to the whole process group (Ctrl-C; `kill -TERM -PGID`; systemd's stop).
+
+    For children the parent stops in order itself: one that died of the group's signal first made the
+    parent's clean stop fail. `exit_with_parent` still ends such a child, hard, once the parent is gone.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)

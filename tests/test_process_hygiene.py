@@ -125,4 +125,5 @@ def test_an_agent_whose_whole_group_gets_sigterm_exits_and_leaves_nothing(tmp_pa
             agent.kill()
     assert [p for p in alive if _running(p)] == []
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    assert summary["frames"] >= 30
+    assert summary["frames"] >= 30 and summary["stopped_by"] == "signal" and summary["error"] is None
+    assert agent.returncode == 0

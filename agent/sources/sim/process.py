@@ -13,7 +13,6 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import queue
-import signal
 import time
 import traceback
 from collections.abc import Iterator
@@ -28,7 +27,7 @@ from agent.sources.sim.source import SimSource, SimStats
 from agent.sources.sim.worlds import World
 from replay import errors
 from replay.codec import decode, encode
-from replay.lifeline import exit_with_parent
+from replay.lifeline import exit_with_parent, leave_group_signals_to_parent
 from replay.schema import Frame
 
 log = logging.getLogger(__name__)
@@ -101,7 +100,7 @@ class SimProcess:
                 self.stats = payload[-1]
         if self._proc.is_alive():
             log.warning("simulator process did not stop within %.0f s; terminating it", timeout_s)
-            self._proc.terminate()
+            self._proc.kill()  # it ignores SIGTERM (replay/lifeline.py leave_group_signals_to_parent)
         self._proc.join()
 
     def _get(self) -> tuple:
@@ -127,7 +126,7 @@ class SimProcess:
 def _serve(cfg_dict: dict, cache_dir: Path, gt_dir: Path | None, duration_s: float | None, out: mp.Queue,
            go, stop) -> None:
     """Child: build the world, wait for the agent, then send frames until the run's end or `stop`."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group; the agent stops us
+    leave_group_signals_to_parent()  # the agent stops us
     exit_with_parent(mp.parent_process().pid)  # an agent killed outright (SIGKILL) must not leave us running
     source = None
     try:
