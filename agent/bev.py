@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
@@ -147,12 +147,17 @@ class BevMap:
             if self._job is None:
                 self._job = self._start_job(xy_robot, T_world_node)
             job = self._job
-            while job.nodes and time.perf_counter() < deadline:
-                self._render(job, job.nodes.pop(), T_world_node)
-            if job.nodes:
+            while (job.nodes or job.current) and time.perf_counter() < deadline:
+                if job.current is None:
+                    job.current = self._cells_in(job, job.nodes.pop(), T_world_node)
+                else:
+                    self._render_chunk(job)
+            if job.nodes or job.current:
                 break
             for n in sorted(set(self._node_tiles) - job.frozen):  # the open node, and any started meanwhile
-                self._render(job, n, T_world_node)
+                job.current = self._cells_in(job, n, T_world_node)
+                while job.current:
+                    self._render_chunk(job)
             for key in job.tiles:
                 if key in job.scratch:
                     self.tiles.put(key, job.scratch[key])
@@ -178,17 +183,27 @@ class BevMap:
             return bool(np.hypot(*gap) <= self._node_radius.get(n, 0.0) + self._cfg.resolution_m)
 
         frozen = {n for n in self._node_tiles if n != self._open_node}
-        return _Rebuild(tiles, sorted((n for n in frozen if reaches(n)), reverse=True), {}, frozen)
+        return _Rebuild(tiles, lo, hi, sorted((n for n in frozen if reaches(n)), reverse=True), frozen)
 
-    def _render(self, job: _Rebuild, n: int, T_world_node: Callable[[int], np.ndarray]) -> None:
-        """Node n's raster, at its current pose, into the job's scratch tiles."""
+    def _cells_in(self, job: _Rebuild, n: int, T_world_node: Callable[[int], np.ndarray]) -> _NodePart:
+        """Node n's cells at its current pose that fall in the job's tiles (its raster then leaves memory)."""
         cells = self._node_cells(n)
-        if cells is not None:
-            touched: set[tuple[int, int]] = set()
-            self._splat(self._cells_to_world(cells[0], T_world_node(n)), cells[1], touched, only=job.tiles,
-                        into=job.scratch)
-            self._node_tiles[n] = (self._node_tiles.get(n, set()) - job.tiles) | touched
         self._close_node(n)
+        if cells is None:
+            return _NodePart(n, np.zeros((0, 2)), np.zeros((0, len(SUMS)), np.float32))
+        xy = self._cells_to_world(cells[0], T_world_node(n))
+        inside = np.all((xy >= job.lo) & (xy < job.hi), axis=1)
+        return _NodePart(n, xy[inside], cells[1][inside])
+
+    def _render_chunk(self, job: _Rebuild) -> None:
+        """The next cells of the node in hand into the scratch tiles; its footprint is updated when it is done."""
+        part = job.current
+        end = part.done + _REBUILD_CHUNK
+        self._splat(part.xy[part.done:end], part.sums[part.done:end], part.touched, only=job.tiles, into=job.scratch)
+        part.done = end
+        if end >= len(part.xy):
+            self._node_tiles[part.node] = (self._node_tiles.get(part.node, set()) - job.tiles) | part.touched
+            job.current = None
 
     def crop(self, T_world_center: np.ndarray, size_px: int, res_m: float) -> np.ndarray:
         """(5, size_px, size_px) float32 heading-up channels around a pose (METHOD.md section 1), k/255."""
@@ -332,14 +347,30 @@ class BevMap:
         return BevCrop(maps, n, static)
 
 @dataclass(slots=True)
+class _NodePart:
+    """The cells of one node that fall in a rebuild's tiles, rendered a chunk at a time."""
+
+    node: int
+    xy: np.ndarray  # (K, 2) world xy of the cells
+    sums: np.ndarray  # (K, 7) their sums
+    done: int = 0  # cells rendered so far
+    touched: set = field(default_factory=set)  # tiles they landed in
+
+
+@dataclass(slots=True)
 class _Rebuild:
     """A batch of stale tiles being re-rendered (`BevMap.rebuild`)."""
 
     tiles: set[tuple[int, int]]
+    lo: np.ndarray  # (2,) m, world box of the tiles
+    hi: np.ndarray
     nodes: list[int]  # finished nodes still to render into the scratch tiles
-    scratch: dict[tuple[int, int], dict[str, np.ndarray]]
     frozen: set[int]  # the nodes that were finished when the batch started
+    scratch: dict[tuple[int, int], dict[str, np.ndarray]] = field(default_factory=dict)
+    current: _NodePart | None = None
 
+
+_REBUILD_CHUNK = 40_000  # cells per step of a rebuild: ~5 ms, so the frame budget holds
 
 _OFFSET = 1 << 28  # cells of up to ±2.7e8 px; (2 * _OFFSET) << 32 stays below 2**63
 # pending sweeps of a node folded into its raster this often: a robot standing at a light for a minute
