@@ -2,7 +2,9 @@
 
 A message is a msgpack map {"codec": CODEC_VERSION, "schema": SCHEMA_VERSION, "type": name,
 "body": fields}. Arrays are msgpack ext type 1 holding a 1-byte length, msgpack([dtype, shape]), then the raw
-little-endian bytes; decoding is zero-copy (read-only views into the message). Every array is
+little-endian bytes; decoding is zero-copy (read-only views into the message). uint8 arrays of at least
+`COMPRESS_MIN_BYTES` (the quantised BEV layers, counts, fields) are ext type 2 instead, the same header then an
+LZ4 block, wherever that saves at least a tenth of their bytes (issue 4: see tools/bench_replay.py). Every array is
 checked against its field's `Array` annotation on the way out and on the way in, and anything
 unexpected (truncation, another version, an unknown type, a wrong dtype, shape or size) raises
 `CodecError`, never a guess.
@@ -18,15 +20,20 @@ from collections.abc import Callable
 from functools import cache, lru_cache
 from typing import Any, TypeVar
 
+import lz4.block
 import msgpack
 import numpy as np
 
 from replay.errors import CodecError
 from replay.schema import RECORDS, SCHEMA_VERSION, Array
 
-CODEC_VERSION = 2  # 2: arrays carry a 1-byte header length (no streaming unpacker per array)
+CODEC_VERSION = 3  # 2: arrays carry a 1-byte header length (no streaming unpacker per array); 3: LZ4 arrays
+_DECODES = (2, 3)  # codec 2 messages are codec 3 messages without LZ4 arrays: stores written by 2 still read
 MAX_MESSAGE_BYTES = 64 << 20  # a 256² sample is ~1.5 MB; anything near this is a fault
 _EXT_ARRAY = 1
+_EXT_LZ4_ARRAY = 2
+COMPRESS_MIN_BYTES = 4096  # smaller arrays stay raw: their LZ4 call would cost more than the bytes it saves
+_COMPRESS_KEEP = 0.9  # keep the LZ4 block only if it is at most this share of the raw bytes
 _DTYPES = {"bool", "uint8", "uint16", "uint32", "uint64", "int8", "int16", "int32", "int64",
            "float16", "float32", "float64"}
 _LE_DTYPES = {name: np.dtype(name).newbyteorder("<") for name in _DTYPES}
@@ -34,15 +41,15 @@ _LE_DTYPES = {name: np.dtype(name).newbyteorder("<") for name in _DTYPES}
 T = TypeVar("T")
 
 
-def encode(record: Any) -> bytes:
-    """Serialise a record of `replay.schema` to bytes."""
+def encode(record: Any, *, compress: bool = True) -> bytes:
+    """Serialise a record of `replay.schema` to bytes; `compress=False` keeps every array raw (benchmarks)."""
     name = type(record).__name__
     if RECORDS.get(name) is not type(record):
         raise CodecError(f"{name} is not a record of replay.schema; add it to RECORDS to send it")
     body = _to_plain(record)
     blob = msgpack.packb(
         {"codec": CODEC_VERSION, "schema": SCHEMA_VERSION, "type": name, "body": body},
-        default=_pack_array, use_bin_type=True,
+        default=_pack_array if compress else _pack_raw_array, use_bin_type=True,
     )
     if len(blob) > MAX_MESSAGE_BYTES:
         raise CodecError(f"{name} encodes to {len(blob)} bytes, over the {MAX_MESSAGE_BYTES}-byte limit")
@@ -54,7 +61,7 @@ def decode(blob: bytes | bytearray | memoryview, expect: type[T] | None = None) 
     if len(blob) > MAX_MESSAGE_BYTES:
         raise CodecError(f"message of {len(blob)} bytes is over the {MAX_MESSAGE_BYTES}-byte limit")
     try:
-        msg = msgpack.unpackb(blob, ext_hook=_unpack_array, raw=False, strict_map_key=True,
+        msg = msgpack.unpackb(blob, ext_hook=_Unpacker(), raw=False, strict_map_key=True,
                               max_bin_len=MAX_MESSAGE_BYTES, max_ext_len=MAX_MESSAGE_BYTES)
     except CodecError:
         raise
@@ -62,10 +69,10 @@ def decode(blob: bytes | bytearray | memoryview, expect: type[T] | None = None) 
         raise CodecError(f"not a dslp message (truncated or corrupt): {e}") from None
     if not isinstance(msg, dict) or not {"codec", "schema", "type", "body"} <= msg.keys():
         raise CodecError("not a dslp message: the header is missing")
-    if msg["codec"] != CODEC_VERSION or msg["schema"] != SCHEMA_VERSION:
+    if msg["codec"] not in _DECODES or msg["schema"] != SCHEMA_VERSION:
         raise CodecError(
             f"message has codec {msg['codec']} / schema {msg['schema']}, this program reads codec "
-            f"{CODEC_VERSION} / schema {SCHEMA_VERSION}: run the same dslp version on both ends"
+            f"{' or '.join(map(str, _DECODES))} / schema {SCHEMA_VERSION}: run the same dslp version on both ends"
         )
     cls = RECORDS.get(msg["type"]) if isinstance(msg["type"], str) else None
     if cls is None:
@@ -79,26 +86,62 @@ def decode(blob: bytes | bytearray | memoryview, expect: type[T] | None = None) 
 
 
 def _pack_array(obj: Any) -> msgpack.ExtType:
+    arr, head = _array_bytes(obj)
+    if arr.dtype == np.uint8 and arr.nbytes >= COMPRESS_MIN_BYTES:
+        packed = lz4.block.compress(arr, store_size=False)  # the size is in the header's shape
+        if len(packed) <= _COMPRESS_KEEP * arr.nbytes:
+            return msgpack.ExtType(_EXT_LZ4_ARRAY, head + packed)
+    return msgpack.ExtType(_EXT_ARRAY, head + arr.tobytes())
+
+
+def _pack_raw_array(obj: Any) -> msgpack.ExtType:
+    arr, head = _array_bytes(obj)
+    return msgpack.ExtType(_EXT_ARRAY, head + arr.tobytes())
+
+
+def _array_bytes(obj: Any) -> tuple[np.ndarray, bytes]:
+    """The array as contiguous little-endian memory, and its header: 1 byte length L, L bytes [dtype, shape]."""
     if not isinstance(obj, np.ndarray):
         raise CodecError(f"cannot encode {type(obj).__name__}")
     if obj.dtype.name not in _DTYPES:
         raise CodecError(f"cannot encode arrays of dtype {obj.dtype}")
     arr = np.ascontiguousarray(obj, dtype=obj.dtype.newbyteorder("<"))
     head = msgpack.packb([arr.dtype.name, list(arr.shape)])
-    return msgpack.ExtType(_EXT_ARRAY, bytes([len(head)]) + head + arr.tobytes())
+    return arr, bytes([len(head)]) + head
 
 
-def _unpack_array(code: int, data: bytes) -> np.ndarray:
-    # layout: 1 byte header length L, L bytes msgpack [dtype, shape], then the raw little-endian bytes
-    if code != _EXT_ARRAY:
-        raise CodecError(f"unknown msgpack extension type {code}")
-    if not data:
-        raise CodecError("corrupt array header: no header length")
-    offset = 1 + data[0]
-    dtype, shape, nbytes = _array_header(data[1:offset])
-    if len(data) - offset != nbytes:
-        raise CodecError(f"array {dtype.name}{shape} needs {nbytes} bytes, message has {len(data) - offset}")
-    return np.ndarray(shape, dtype, data, offset)  # a read-only view of the bytes (a third of frombuffer + reshape)
+class _Unpacker:
+    """The ext hook of one `decode`: turns array extensions into arrays, and caps what LZ4 blocks may inflate to
+    (a few bytes of LZ4 can claim gigabytes) at MAX_MESSAGE_BYTES per message."""
+
+    __slots__ = ("inflate_left",)
+
+    def __init__(self) -> None:
+        self.inflate_left = MAX_MESSAGE_BYTES
+
+    def __call__(self, code: int, data: bytes) -> np.ndarray:
+        # layout: 1 byte header length L, L bytes msgpack [dtype, shape], then the raw little-endian bytes
+        # (type 1) or an LZ4 block of them (type 2)
+        if code not in (_EXT_ARRAY, _EXT_LZ4_ARRAY):
+            raise CodecError(f"unknown msgpack extension type {code}")
+        if not data:
+            raise CodecError("corrupt array header: no header length")
+        offset = 1 + data[0]
+        dtype, shape, nbytes = _array_header(data[1:offset])
+        if code == _EXT_LZ4_ARRAY:
+            data, offset = self._inflate(memoryview(data)[offset:], dtype, shape, nbytes), 0
+        if len(data) - offset != nbytes:
+            raise CodecError(f"array {dtype.name}{shape} needs {nbytes} bytes, message has {len(data) - offset}")
+        return np.ndarray(shape, dtype, data, offset)  # a read-only view (a third of frombuffer + reshape)
+
+    def _inflate(self, block: memoryview, dtype: np.dtype, shape: tuple[int, ...], nbytes: int) -> bytes:
+        self.inflate_left -= nbytes
+        if self.inflate_left < 0:
+            raise CodecError(f"LZ4 arrays inflate to over the {MAX_MESSAGE_BYTES}-byte message limit")
+        try:
+            return lz4.block.decompress(block, uncompressed_size=nbytes)
+        except lz4.block.LZ4BlockError as e:
+            raise CodecError(f"array {dtype.name}{shape}: corrupt LZ4 block ({e})") from None
 
 
 @lru_cache(maxsize=1024)

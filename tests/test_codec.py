@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import lz4.block
 import msgpack
 import numpy as np
 import pytest
@@ -137,12 +138,12 @@ def test_object_arrays_and_bad_shapes_are_refused() -> None:
         codec.encode(dataclasses.replace(make_sweep(), points=np.zeros((7, 2))))
     head = msgpack.packb(["float32", [4]])
     with pytest.raises(CodecError, match="needs 16 bytes"):
-        codec._unpack_array(1, bytes([len(head)]) + head + b"\x00" * 12)
+        codec._Unpacker()(1, bytes([len(head)]) + head + b"\x00" * 12)
     head = msgpack.packb(["object", [1]])
     with pytest.raises(CodecError, match="refused"):
-        codec._unpack_array(1, bytes([len(head)]) + head + b"\x00" * 8)
+        codec._Unpacker()(1, bytes([len(head)]) + head + b"\x00" * 8)
     with pytest.raises(CodecError, match="corrupt array header"):
-        codec._unpack_array(1, b"\x09\x00")
+        codec._Unpacker()(1, b"\x09\x00")
 
 
 def test_oversize_is_refused(monkeypatch) -> None:
@@ -164,3 +165,64 @@ def test_missing_field_is_refused() -> None:
 def test_decoded_arrays_are_zero_copy_views() -> None:
     frame = codec.decode(codec.encode(make_frame()), schema.Frame)
     assert not frame.sweep.points.flags.writeable
+
+
+def _ext_types(blob: bytes) -> dict[str, int]:
+    """Extension type of each top-level array field of a message's body."""
+    msg = msgpack.unpackb(blob, raw=False, ext_hook=lambda c, d: msgpack.ExtType(c, d))
+    return {k: v.code for k, v in msg["body"].items() if isinstance(v, msgpack.ExtType)}
+
+
+def bev_like(n: int = 64) -> schema.Sample:
+    """A sample whose layers compress as BEV crops do: zero where unseen, noisy values where seen."""
+    rng = np.random.default_rng(1)
+    seen = rng.random((n, n)) < 0.5
+    noisy = np.where(seen, rng.integers(90, 160, (5, n, n)), 0).astype(np.uint8)
+    return dataclasses.replace(make_sample(n), present=noisy, full=noisy[::-1].copy(),
+                               present_count=np.where(seen, 3, 0).astype(np.uint8),
+                               static_vehicles=rng.integers(0, 256, (n, n), dtype=np.uint8))
+
+
+def test_compressed_round_trip_is_exact() -> None:
+    s = bev_like()
+    blob = codec.encode(s)
+    assert_same(s, codec.decode(blob, schema.Sample))
+    kinds = _ext_types(blob)
+    # compressible uint8 layers travel as LZ4; uniform noise (it would not shrink) and small arrays stay raw
+    assert kinds["present"] == kinds["full"] == kinds["present_count"] == kinds["full_count"] == 2
+    assert kinds["static_vehicles"] == 1 and kinds["T_world_sample"] == 1
+    raw = codec.encode(s, compress=False)
+    assert set(_ext_types(raw).values()) == {1} and len(blob) < len(raw)
+    assert_same(s, codec.decode(raw, schema.Sample))
+    assert not codec.decode(blob, schema.Sample).present.flags.writeable
+
+
+def test_codec_2_messages_still_decode() -> None:
+    s = make_sample(64)
+    old = _rewrite(codec.encode(s, compress=False), codec=2)  # what stores written before LZ4 hold
+    assert_same(s, codec.decode(old, schema.Sample))
+
+
+def _lz4_array(blob: bytes, field: str) -> tuple[dict, bytes]:
+    msg = msgpack.unpackb(blob, raw=False, ext_hook=lambda c, d: msgpack.ExtType(c, d))
+    ext = msg["body"][field]
+    assert ext.code == 2
+    return msg, ext.data
+
+
+def test_corrupt_or_bomb_lz4_blocks_are_refused() -> None:
+    msg, data = _lz4_array(codec.encode(bev_like()), "present")
+    head = data[: 1 + data[0]]
+    for block, match in ((data[len(head):-7], "corrupt LZ4 block"), (b"\xff" * 40, "corrupt LZ4 block")):
+        msg["body"]["present"] = msgpack.ExtType(2, head + block)
+        with pytest.raises(CodecError, match=match):
+            codec.decode(msgpack.packb(msg, use_bin_type=True), schema.Sample)
+    # a block that inflates to fewer bytes than the shape needs
+    small = np.zeros((5, 64, 32), np.uint8)
+    msg["body"]["present"] = msgpack.ExtType(2, head + lz4.block.compress(small, store_size=False))
+    with pytest.raises(CodecError, match="needs 20480 bytes, message has 10240"):
+        codec.decode(msgpack.packb(msg, use_bin_type=True), schema.Sample)
+    # a few bytes that claim to inflate past the message limit are refused before any inflating
+    huge = msgpack.packb(["uint8", [codec.MAX_MESSAGE_BYTES + 1]])
+    with pytest.raises(CodecError, match="inflate to over"):
+        codec._Unpacker()(2, bytes([len(huge)]) + huge + b"\x00" * 8)

@@ -11,7 +11,7 @@ import msgpack
 import numpy as np
 import pytest
 from replay_support import ROOT, make_sample
-from test_codec import assert_same
+from test_codec import _lz4_array, assert_same, bev_like
 
 from replay.config import ReplayConfig
 from replay.errors import ReplayError
@@ -188,3 +188,30 @@ def test_verify_catches_flipped_bytes_and_a_garbage_record(tmp_path) -> None:
     problems = verify(tmp_path)
     assert len(problems) == 3
     assert "('r1', 1): bytes differ" in problems[0] and "does not decode" in problems[1]
+
+
+def test_verify_catches_a_corrupt_lz4_block(tmp_path) -> None:
+    sample = bev_like(64)  # its BEV layers are stored as LZ4 blocks
+    item = Encoded.of(sample)
+    write(tmp_path, [sample])
+    assert verify(tmp_path) == []
+    reader = ReplayReader(tmp_path)
+    assert_same(reader.load("r1", 9), sample)
+    reader.close()
+    # flip a byte inside the stored block of `present`: LZ4 may even inflate it to other values; the CRC sees it
+    msg, block = _lz4_array(item.blob, "present")
+    data = (tmp_path / "data.mdb").read_bytes()
+    at = data.index(block[-64:])
+    with open(tmp_path / "data.mdb", "r+b") as f:
+        f.seek(at + 10)
+        f.write(bytes([data[at + 10] ^ 0xFF]))
+    assert verify(tmp_path)[0] == "samples: ('r1', 9): bytes differ from those stored (CRC-32)"
+    # a block cut short, as a torn or truncated record would hold it: the codec refuses it as well
+    msg["body"]["present"] = msgpack.ExtType(2, block[:-7])
+    env = lmdb.open(str(tmp_path), max_dbs=8)
+    with env.begin(write=True) as txn:
+        txn.put(sample_key("r1", 9), msgpack.packb(msg, use_bin_type=True), db=env.open_db(b"samples", txn=txn))
+    env.close()
+    problems = verify(tmp_path)
+    assert problems[0] == "samples: ('r1', 9): bytes differ from those stored (CRC-32)"
+    assert problems[1].startswith("samples: ('r1', 9) does not decode: array uint8(5, 64, 64): corrupt LZ4 block")
