@@ -1,6 +1,6 @@
 """The on-disk layout of the replay store: its named LMDB databases, their keys and values.
 
-    samples  b"<robot>/" + seq (>Q)  -> codec bytes of the Sample, arrays raw (see tools/bench_replay.py)
+    samples  b"<robot>/" + seq (>Q)  -> codec bytes of the Sample as sent (uint8 layers LZ4, replay/codec.py)
     entries  the same key            -> `Entry`: insertion number, slot, region, size, CRC-32, stamp
     order    insertion number (>Q)   -> sample key     insertion order: newest-N, oldest and newest
     slots    slot (>Q), 0..count-1   -> sample key     dense, so index i is one lookup (random access)

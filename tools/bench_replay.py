@@ -1,17 +1,26 @@
 """Benchmark of the replay store with 256 x 256 samples (issue 4): inserts/s and random reads/s.
 
-    python tools/bench_replay.py [--runs 3] [--inserts 640] [--readers 2] [--e2e 300]
+    python tools/bench_replay.py [--runs 3] [--inserts 640] [--readers 2] [--codec both] [--from-store P] [--e2e 300]
 
-1. Compression: codec bytes of one realistic sample raw vs zlib (levels 1 and 6), and the cost.
-2. Store: one writer process appends pre-encoded samples exactly as the daemon does (copy out of the
+1. Compression: codec bytes of one sample raw, as LZ4 arrays (what the agents send, replay/codec.py) and
+   zlib (levels 1 and 6) for comparison, and what each costs to pack and unpack.
+2. Store: one writer process appends encoded samples exactly as the daemon does (copy out of the
    payload, decode to check, CRC, then LMDB, 32 per transaction, fsync each; the store starts with 64
    samples and reaches its capacity of 400 after 336 inserts, evicting from then on) while `--readers` reader
-   processes do random `ReplayReader.get(i)` (decode included). Twice: readers flat out (three busy
-   processes on two cores: the writer gets about a third of the CPU), and readers paced to the read
-   budget (`--read-rate` per reader, 1,050/s each = 2,100/s) to show that both budgets hold at once.
-   Medians over `--runs`.
+   processes do random `ReplayReader.get(i)` (decode included). Twice per codec: readers flat out (three busy
+   processes on two cores), and readers paced to the read budget (`--read-rate` per reader, 1,050/s each =
+   2,100/s) to show that both budgets hold at once. Medians over `--runs`; the insert rate is also given for
+   the first half of the inserts (the file grows) and the second (the store fills, then evicts and LMDB reuses
+   freed pages).
+   Each run waits `--settle-s` first: on this machine memory freed seconds ago (the previous run's store in the
+   page cache) is cheap to touch again and memory free for longer is not (new page-cache pages cost ~2.6 ms of
+   CPU per MiB written; issue 4), and a daemon whose store grows always writes into new pages.
 3. End to end: a `ReplayClient` sends samples to a real `dslp-replay serve` child over loopback
    zenoh; the rate at which they are acked.
+
+The synthetic samples (`bev_sample`) compress as 256 px centre crops of real sim samples do (LZ4 x1.7 against
+x1.3-2.1 over three sim runs' stores, zlib-1 x2.3 against x2.1-2.3 medians); `--from-store P` runs everything on
+such crops of the samples in the store at P instead.
 """
 
 from __future__ import annotations
@@ -40,6 +49,7 @@ from replay.schema import Sample, Trajectory, to_unit_u8  # noqa: E402
 from replay.store import Encoded, ReplayReader, ReplayWriter  # noqa: E402
 
 N_PX = 256
+CAPACITY = 400  # samples; the bench store starts with 64 and is full after 336 inserts
 
 
 def bev_sample(seq: int, rng: np.random.Generator, n_traj: int = 10) -> Sample:
@@ -72,15 +82,38 @@ def median_ms(fn, reps: int = 20) -> float:
     return 1e3 * statistics.median(times)
 
 
-def bench_compression(blob: bytes) -> None:
+def bench_compression(sample: Sample) -> None:
+    blob = codec.encode(sample, compress=False)
     print(f"\n1. compression of one sample ({len(blob) / 2**20:.2f} MiB raw codec bytes)")
-    print(f"   raw   decode {median_ms(lambda: codec.decode(blob, Sample)):.2f} ms")
+    print(f"   raw   encode {median_ms(lambda: codec.encode(sample, compress=False)):.2f} ms, "
+          f"decode {median_ms(lambda: codec.decode(blob, Sample)):.2f} ms")
+    packed = codec.encode(sample)
+    enc, dec = median_ms(lambda: codec.encode(sample)), median_ms(lambda: codec.decode(packed, Sample))
+    print(f"   LZ4   {len(packed) / 2**20:.2f} MiB (x{len(blob) / len(packed):.2f}), encode {enc:.2f} ms, "
+          f"decode {dec:.2f} ms")
     for level in (1, 6):
         packed = zlib.compress(blob, level)
         comp = median_ms(lambda level=level: zlib.compress(blob, level), 5)
         dec = median_ms(lambda packed=packed: zlib.decompress(packed), 10)
         print(f"   zlib-{level} {len(packed) / 2**20:.2f} MiB (x{len(blob) / len(packed):.2f}), "
               f"compress {comp:.1f} ms, decompress {dec:.1f} ms")
+
+
+def crops_of_store(path: Path, n: int) -> list[Sample]:
+    """256 px centre crops of up to n samples of a real store, renumbered 0.. so the bench keys stay its own."""
+    reader = ReplayReader(path)
+    picks = np.random.default_rng(0).choice(len(reader), size=min(n, len(reader)), replace=False)
+    crops = []
+    for seq, i in enumerate(picks):
+        s = reader.get(int(i))
+        a = (s.present.shape[-1] - N_PX) // 2
+        if a < 0:
+            raise SystemExit(f"{path} holds {s.present.shape[-1]} px samples; --from-store needs at least {N_PX}")
+        cut = {k: np.ascontiguousarray(getattr(s, k)[..., a : a + N_PX, a : a + N_PX])
+               for k in ("present", "full", "present_count", "full_count", "static_vehicles")}
+        crops.append(dataclasses.replace(s, robot_id="r1", seq=seq, stamp_ns=seq * 100_000_000, gt_lanes=(), **cut))
+    reader.close()
+    return crops
 
 
 def _reader(path: str, rate: float, ready, start, stop, out) -> None:
@@ -100,61 +133,72 @@ def _reader(path: str, rate: float, ready, start, stop, out) -> None:
     out.put((n / (time.perf_counter() - t), n / (time.process_time() - cpu)))
 
 
-def _writer(path: str, samples: list[Sample], n: int, ready, start, out) -> None:
-    writer = ReplayWriter(Path(path), ReplayConfig(capacity_samples=400))
-    blobs = [codec.encode(dataclasses.replace(samples[i % len(samples)], seq=1000 + i)) for i in range(n)]
+def _writer(path: str, samples: list[Sample], n: int, compress: bool, ready, start, out) -> None:
+    writer = ReplayWriter(Path(path), ReplayConfig(capacity_samples=CAPACITY))
+    blobs = [codec.encode(dataclasses.replace(samples[i % len(samples)], seq=1000 + i), compress=compress)
+             for i in range(n)]  # as they arrive from the agents, which encode them
     ready.put(True)
     start.wait()
     t, cpu = time.perf_counter(), time.process_time()
+    done = []  # when each batch was committed: the rate while the file grows and once the store is full
     with ThreadPoolExecutor(1) as pool:  # as the daemon does: check batch k+1 while batch k commits
         storing = None
-        for i in range(0, n, 32):
+        for i in range(0, len(blobs), 32):
             batch = [Encoded.parse(memoryview(b)) for b in blobs[i : i + 32]]  # copied once, as payload.to_bytes()
             if storing is not None:
                 storing.result()
+                done.append(time.perf_counter())
             storing = pool.submit(writer.append, batch)
         storing.result()
-    out.put((n / (time.perf_counter() - t), n / (time.process_time() - cpu)))
+        done.append(time.perf_counter())
+    half = len(done) // 2
+    out.put((len(blobs) / (time.perf_counter() - t), len(blobs) / (time.process_time() - cpu),
+             32 * half / (done[half - 1] - t), 32 * (len(done) - half) / (done[-1] - done[half - 1])))
     writer.close()
 
 
-def bench_store(samples: list[Sample], inserts: int, readers: int, runs: int, rate: float) -> dict:
+def bench_store(samples: list[Sample], inserts: int, readers: int, runs: int, rate: float, compress: bool,
+                settle_s: float) -> dict:
     pace = f"paced to {rate:.0f}/s each" if rate else "flat out"
-    print(f"\n2. store: 1 writer ({inserts} inserts, capacity 400, eviction on) + {readers} random readers, {pace}")
+    print(f"\n2. store, {'LZ4' if compress else 'raw'} arrays: 1 writer ({inserts} inserts, capacity {CAPACITY}, "
+          f"eviction on) + {readers} random readers, {pace}")
     ctx = mp.get_context("spawn")
-    ins, reads, ins_cpu, reads_cpu = [], [], [], []
+    runs_out = []
     for run in range(runs):
+        time.sleep(settle_s)
         with tempfile.TemporaryDirectory() as tmp:
-            writer = ReplayWriter(Path(tmp), ReplayConfig(capacity_samples=400))
-            writer.append([Encoded.of(s) for s in samples])  # something to read from the start
+            writer = ReplayWriter(Path(tmp), ReplayConfig(capacity_samples=CAPACITY))
+            writer.append([Encoded.parse(codec.encode(s, compress=compress)) for s in samples])  # to read at once
             writer.close()
             ready, start, stop, out_w, out_r = ctx.Queue(), ctx.Event(), ctx.Event(), ctx.Queue(), ctx.Queue()
             args = (tmp, rate, ready, start, stop, out_r)
             procs = [ctx.Process(target=_reader, args=args) for _ in range(readers)]
-            procs.append(ctx.Process(target=_writer, args=(tmp, samples, inserts, ready, start, out_w)))
+            procs.append(ctx.Process(target=_writer, args=(tmp, samples, inserts, compress, ready, start, out_w)))
             for p in procs:
                 p.start()
             for _ in procs:
                 ready.get()  # all imported, opened, encoded
             start.set()
-            wall, cpu = out_w.get()
-            ins.append(wall)
-            ins_cpu.append(cpu)
+            ins, ins_cpu, growing, full = out_w.get()
             stop.set()
             rates = [out_r.get() for _ in range(readers)]
-            reads.append(sum(r[0] for r in rates))
-            reads_cpu.append(statistics.mean(r[1] for r in rates))
             for p in procs:
                 p.join()
-            print(f"   run {run + 1}: {ins[-1]:.0f} inserts/s, {reads[-1]:.0f} reads/s (all readers); "
-                  f"CPU {1e3 / ins_cpu[-1]:.2f} ms per insert, {1e3 / reads_cpu[-1]:.2f} ms per read")
-    ok = statistics.median(ins) >= 300 and statistics.median(reads) >= 2000
-    print(f"   median: {statistics.median(ins):.0f} inserts/s, {statistics.median(reads):.0f} reads/s "
-          f"(budget 300 / 2,000: {'met' if ok else 'MISSED'}); CPU {1e3 / statistics.median(ins_cpu):.2f} ms per "
-          f"insert, {1e3 / statistics.median(reads_cpu):.2f} ms per read; load average {os.getloadavg()[0]:.1f}")
-    return {"inserts_per_s": round(statistics.median(ins), 1), "reads_per_s": round(statistics.median(reads), 1),
-            "cpu_ms_per_insert": round(1e3 / statistics.median(ins_cpu), 3),
-            "cpu_ms_per_read": round(1e3 / statistics.median(reads_cpu), 3)}
+            runs_out.append({"inserts_per_s": ins, "reads_per_s": sum(r[0] for r in rates),
+                             "cpu_ms_per_insert": 1e3 / ins_cpu,
+                             "cpu_ms_per_read": 1e3 / statistics.mean(r[1] for r in rates),
+                             "inserts_per_s_growing": growing, "inserts_per_s_full": full})
+            r = runs_out[-1]
+            print(f"   run {run + 1}: {r['inserts_per_s']:.0f} inserts/s (file growing {growing:.0f}, store full "
+                  f"{full:.0f}), {r['reads_per_s']:.0f} reads/s (all readers); CPU {r['cpu_ms_per_insert']:.2f} ms "
+                  f"per insert, {r['cpu_ms_per_read']:.2f} ms per read")
+    med = {k: round(statistics.median(r[k] for r in runs_out), 3) for k in runs_out[0]}
+    ok = med["inserts_per_s"] >= 300 and med["reads_per_s"] >= 2000
+    print(f"   median: {med['inserts_per_s']:.0f} inserts/s (growing {med['inserts_per_s_growing']:.0f}, full "
+          f"{med['inserts_per_s_full']:.0f}), {med['reads_per_s']:.0f} reads/s (budget 300 / 2,000: "
+          f"{'met' if ok else 'MISSED'}); CPU {med['cpu_ms_per_insert']:.2f} ms per insert, "
+          f"{med['cpu_ms_per_read']:.2f} ms per read; load average {os.getloadavg()[0]:.1f}")
+    return med
 
 
 def bench_end_to_end(samples: list[Sample], n: int) -> dict:
@@ -209,18 +253,35 @@ def main() -> None:
                     help="reads/s per paced reader (5 %% over the budget, so that meeting it is no rounding artefact)")
     ap.add_argument("--e2e", type=int, default=300, help="samples for the end-to-end run (0 = skip)")
     ap.add_argument("--trajectories", type=int, default=10, help="vehicle tracks per sample")
+    ap.add_argument("--codec", choices=("raw", "lz4", "both"), default="both",
+                    help="how the samples' arrays are encoded: raw, LZ4 (what the agents send), or both in turn")
+    ap.add_argument("--from-store", type=Path, help="bench on 256 px centre crops of this store's samples")
+    ap.add_argument("--settle-s", type=float, default=10.0,
+                    help="pause before each store run, so that it writes into memory as a growing store does")
     ap.add_argument("--json", type=Path, help="also write the medians here")
     args = ap.parse_args()
-    rng = np.random.default_rng(0)
-    samples = [bev_sample(i, rng, args.trajectories) for i in range(64)]
-    blob = codec.encode(samples[0])
-    encode_ms = median_ms(lambda: codec.encode(samples[0]))
-    print(f"encode one sample ({args.trajectories} tracks): {encode_ms:.2f} ms")
-    bench_compression(blob)
-    result = {"sample_bytes": len(blob), "readers": args.readers,
-              "flat_out": bench_store(samples, args.inserts, args.readers, args.runs, rate=0.0),
-              "paced": bench_store(samples, args.inserts, args.readers, args.runs, rate=args.read_rate)
-              | {"read_rate_per_reader": args.read_rate}}
+    if args.from_store:
+        samples = crops_of_store(args.from_store, 64)
+        print(f"{len(samples)} samples: 256 px centre crops of samples of {args.from_store}")
+    else:
+        rng = np.random.default_rng(0)
+        samples = [bev_sample(i, rng, args.trajectories) for i in range(64)]
+        print(f"{len(samples)} synthetic samples, {args.trajectories} tracks each")
+    blob = codec.encode(samples[0], compress=False)
+    bench_compression(samples[0])
+    ratios = [len(codec.encode(s, compress=False)) / len(codec.encode(s)) for s in samples]
+    print(f"   LZ4 over all {len(samples)}: x{statistics.median(ratios):.2f} median, x{min(ratios):.2f} to "
+          f"x{max(ratios):.2f}")
+    result = {"sample_bytes": len(blob), "readers": args.readers, "lz4_ratio_median": statistics.median(ratios)}
+    for name, compress in (("raw", False), ("lz4", True)):
+        if args.codec in (name, "both"):
+            result[name] = {
+                "sample_bytes": len(codec.encode(samples[0], compress=compress)),
+                "flat_out": bench_store(samples, args.inserts, args.readers, args.runs, 0.0, compress, args.settle_s),
+                "paced": bench_store(samples, args.inserts, args.readers, args.runs, args.read_rate, compress,
+                                     args.settle_s)
+                | {"read_rate_per_reader": args.read_rate},
+            }
     if args.e2e:
         result["end_to_end"] = bench_end_to_end(samples, args.e2e)
     if args.json:
