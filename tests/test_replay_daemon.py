@@ -166,10 +166,10 @@ def test_bad_messages_are_counted_and_dropped_and_the_daemon_keeps_going(tmp_pat
     proc = start_daemon(store, bus, ReplayConfig(max_message_mib=0.05))
     try:
         up(proc, session)
-        good = codec.encode(make_sample("r1", 0))
+        good = codec.encode(make_sample("r1", 0))  # the n=80 one is oversize: 2 x 31 KiB of noise LZ4 leaves raw
         bad = {
             "r1": [b"", b"\x00\x01garbage", good[: len(good) // 2], _rewrite(good, schema=99),
-                   codec.encode(Ack("r1", np.zeros(1, np.int64))), codec.encode(make_sample("r1", 1, n=64))],
+                   codec.encode(Ack("r1", np.zeros(1, np.int64))), codec.encode(make_sample("r1", 1, n=80))],
             "r2": [good],  # r1's sample on r2's key
         }
         for robot, blobs in bad.items():
