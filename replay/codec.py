@@ -1,4 +1,4 @@
-"""The one serialiser for records: msgpack, with numpy arrays as raw bytes + dtype + shape.
+"""The one serialiser for records: msgpack, with numpy arrays as raw (or LZ4) bytes + dtype + shape.
 
 A message is a msgpack map {"codec": CODEC_VERSION, "schema": SCHEMA_VERSION, "type": name,
 "body": fields}. Arrays are msgpack ext type 1 holding a 1-byte length, msgpack([dtype, shape]), then the raw

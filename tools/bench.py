@@ -89,16 +89,27 @@ def lanes_rows(j: dict) -> list[Row]:
 
 
 def replay_rows(j: dict) -> list[Row]:
-    paced, flat = j["paced"], j["flat_out"]
+    lz4 = j["lz4"]  # what the daemon stores: the agents send LZ4 arrays
+    paced, flat = lz4["paced"], lz4["flat_out"]
     ok = paced["inserts_per_s"] >= 300 and paced["reads_per_s"] >= 2000
-    return [
+    rows = [
         Row(f"replay inserts, 1 writer + {j['readers']} readers paced to {paced['read_rate_per_reader']:.0f}/s each",
-            "≥ 300 /s", paced["inserts_per_s"], None, "/s", ok, f"{j['sample_bytes'] / 2**20:.2f} MiB samples"),
+            "≥ 300 /s", paced["inserts_per_s"], None, "/s", ok,
+            f"{lz4['sample_bytes'] / 2**20:.2f} MiB LZ4 samples ({j['sample_bytes'] / 2**20:.2f} MiB raw); "
+            f"{paced['inserts_per_s_growing']:.0f}/s while the file grows"),
         Row("replay random reads (decode included), same run", "≥ 2,000 /s", paced["reads_per_s"], None, "/s", ok),
         Row("replay inserts / reads, readers flat out", "", flat["inserts_per_s"], None, "/s", None,
             f"reads {flat['reads_per_s']:.0f}/s; three busy processes on two cores"),
-    ] + ([Row("replay end to end (client → zenoh → daemon → ack)", "", j["end_to_end"]["acked_per_s"], None, "/s",
-              None)] if "end_to_end" in j else [])
+    ]
+    if "raw" in j:
+        raw = j["raw"]["paced"]
+        rows.append(Row("replay inserts, paced readers, raw arrays (for comparison)", "", raw["inserts_per_s"], None,
+                        "/s", None, f"reads {raw['reads_per_s']:.0f}/s; {raw['inserts_per_s_growing']:.0f}/s while "
+                        "the file grows"))
+    if "end_to_end" in j:
+        rows.append(Row("replay end to end (client → zenoh → daemon → ack)", "", j["end_to_end"]["acked_per_s"], None,
+                        "/s", None))
+    return rows
 
 
 def world_model_rows(j: dict) -> list[Row]:
@@ -143,8 +154,8 @@ STEPS = [
     Step("model_fast", "bench_model.py", ["--side", "128", "--threads", "1", "--runs", "30"],
          ["--side", "128", "--threads", "1", "--runs", "8"], model_rows),
     Step("lanes", "bench_lanes.py", ["--runs", "30"], ["--runs", "5"], lanes_rows),
-    Step("replay", "bench_replay.py", ["--runs", "3"], ["--runs", "1", "--inserts", "160", "--e2e", "0"],
-         replay_rows),
+    Step("replay", "bench_replay.py", ["--runs", "3"],
+         ["--runs", "1", "--inserts", "160", "--e2e", "0", "--codec", "lz4", "--settle-s", "0"], replay_rows),
     Step("world_model", "bench_world_model.py", ["--threads", "1", "2", "--runs", "20"],
          ["--threads", "2", "--runs", "5"], world_model_rows),
     Step("train", "bench_train.py", ["--steps", "3"], ["--steps", "1", "--loader-samples", "5"], train_rows),
