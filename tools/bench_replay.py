@@ -17,6 +17,9 @@
    CPU per MiB written; issue 4), and a daemon whose store grows always writes into new pages.
 3. End to end: a `ReplayClient` sends samples to a real `dslp-replay serve` child over loopback
    zenoh; the rate at which they are acked.
+4. Why a growing store is slower: CPU per MiB to write a transaction's worth of bytes (26 MiB) plus fdatasync
+   into new pages of a file in the temp dir, then again into the same, cached pages (what LMDB does once the
+   store is full and reuses freed pages).
 
 The synthetic samples (`bev_sample`) compress as 256 px centre crops of real sim samples do (LZ4 x1.7 against
 x1.3-2.1 over three sim runs' stores, zlib-1 x2.3 against x2.1-2.3 medians); `--from-store P` runs everything on
@@ -40,6 +43,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+import psutil
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -243,6 +247,31 @@ def bench_end_to_end(samples: list[Sample], n: int) -> dict:
     return {"send_ms_median": round(1e3 * statistics.median(paced), 2), "acked_per_s": round(n / total, 1)}
 
 
+def bench_page_cost(settle_s: float, chunks: int = 12) -> dict:
+    print(f"\n4. page cost: {chunks} x 26 MiB written and fdatasync'ed into a new file, then into the same pages")
+    time.sleep(settle_s)
+    chunk = np.random.default_rng(0).integers(0, 256, 26 << 20, dtype=np.uint8).tobytes()
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        fd = os.open(Path(tmp) / "pages.bin", os.O_RDWR | os.O_CREAT)
+        try:
+            for name in ("new_pages", "cached_pages"):
+                cpu = []
+                for i in range(chunks):
+                    t = time.process_time()
+                    os.pwrite(fd, chunk, i * len(chunk))
+                    os.fdatasync(fd)
+                    cpu.append(time.process_time() - t)
+                out[f"cpu_ms_per_mib_{name}"] = round(1e3 * statistics.median(cpu) / 26, 3)
+        finally:
+            os.close(fd)
+    out["free_memory_gib"] = round(psutil.virtual_memory().free / 2**30, 1)
+    print(f"   CPU per MiB: {out['cpu_ms_per_mib_new_pages']:.2f} ms into new pages, "
+          f"{out['cpu_ms_per_mib_cached_pages']:.2f} ms into cached ones; {out['free_memory_gib']:.1f} GiB memory free "
+          "(with little free, new pages are reclaimed page cache and cost no more than cached ones)")
+    return out
+
+
 def main() -> None:
     """Run the three benchmarks and print their numbers."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -267,6 +296,7 @@ def main() -> None:
         rng = np.random.default_rng(0)
         samples = [bev_sample(i, rng, args.trajectories) for i in range(64)]
         print(f"{len(samples)} synthetic samples, {args.trajectories} tracks each")
+    print(f"{psutil.virtual_memory().free / 2**30:.1f} GiB of memory free, load average {os.getloadavg()[0]:.1f}")
     blob = codec.encode(samples[0], compress=False)
     bench_compression(samples[0])
     ratios = [len(codec.encode(s, compress=False)) / len(codec.encode(s)) for s in samples]
@@ -284,6 +314,7 @@ def main() -> None:
             }
     if args.e2e:
         result["end_to_end"] = bench_end_to_end(samples, args.e2e)
+    result["page_cost"] = bench_page_cost(args.settle_s)
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
 
