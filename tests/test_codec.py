@@ -194,7 +194,9 @@ def test_compressed_round_trip_is_exact() -> None:
     raw = codec.encode(s, compress=False)
     assert set(_ext_types(raw).values()) == {1} and len(blob) < len(raw)
     assert_same(s, codec.decode(raw, schema.Sample))
-    assert not codec.decode(blob, schema.Sample).present.flags.writeable
+    back = codec.decode(blob, schema.Sample)
+    assert not back.present.flags.writeable
+    assert codec.encode(back) == blob  # read-only views re-encode (the spool, export) to the same bytes
 
 
 def test_codec_2_messages_still_decode() -> None:
