@@ -19,6 +19,10 @@ LEVELS = 255  # the mixture is discretised to 256 levels 2k/255 - 1 over [-1, 1]
 # mean coefficients of the factorised output, in chain order: eps|r, B|r, G|r, G|B, R|r, R|B, R|G
 N_COEFFS = 7
 MIN_LOG_SCALE = -7.0  # log-scales are floored here, as in PixelCNN++ and VDVAE: a point mass blows up the gradients
+# Ours (issue 8): road is binary on the model grid (its decision, agent/world_model.py), and a binary channel has a
+# flat optimum at an infinite scale (both edge bins hold 1/2 whatever the mean) where training parked the road at
+# NLL log 2 with no gradient; capped at scale 1 the road must be carried by the means, i.e. by z.
+MAX_ROAD_LOG_SCALE = 0.0
 R, EPS, RED, GREEN, BLUE = range(5)  # channel order of the BEV (METHOD.md 2)
 
 
@@ -35,7 +39,9 @@ def split_head(out: Tensor, k: int) -> Mixture:
     """The head's (B, K (1 + 5 + 5 + 7), n, n) output, parameter-major, as a Mixture."""
     b, _, n, m = out.shape
     out = out.view(b, 1 + 5 + 5 + N_COEFFS, k, n, m)  # each parameter block is contiguous
-    return Mixture(out[:, 0], out[:, 1:6], out[:, 6:11].clamp(min=MIN_LOG_SCALE), out[:, 11:])
+    log_scales = out[:, 6:11].clamp(min=MIN_LOG_SCALE)
+    log_scales = torch.cat([log_scales[:, :1].clamp(max=MAX_ROAD_LOG_SCALE), log_scales[:, 1:]], dim=1)
+    return Mixture(out[:, 0], out[:, 1:6], log_scales, out[:, 11:])
 
 
 def conditional_means(mix: Mixture, x: Tensor) -> Tensor:

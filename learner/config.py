@@ -80,6 +80,8 @@ class WorldModelTrainConfig(Section):
     weight_decay: float = Field(0.01, ge=0)
     warmup_steps: int = Field(100, ge=0)
     kl_warmup_steps: int = Field(500, ge=0)
+    free_nats_per_latent: float = Field(0.01, ge=0)
+    road_weight: float = Field(4.0, ge=0)
     grad_clip_norm: float = Field(130.0, gt=0)
     skip_grad_norm: float = Field(1000.0, gt=0)
     ema_decay: float = Field(0.999, ge=0, lt=1)

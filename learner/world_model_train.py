@@ -3,8 +3,10 @@
 It runs in the same learner rounds as the DSLP `Learner` (same `step()` / `run(num_steps)` verbs),
 with the reference recipe scaled to a CPU: decoupled weight decay, linear warm-up then a constant
 rate, global-norm clipping, an update skipped when the gradient norm is not finite or above a bound,
-and an EMA of the weights that inference uses and the weights store publishes. Ours (issue 8): the
-prior KL's weight ramps linearly from 0 to 1 over `kl_warmup_steps`, against posterior collapse.
+and an EMA of the weights that inference uses and the weights store publishes. Ours (issue 8), against
+posterior collapse: the KLs' pull on q_theta ramps linearly from 0 to 1 over `kl_warmup_steps`, is
+floored per layer (`free_nats_per_latent`), and the road channel's NLL is added with `road_weight`
+(learner/world_model_objectives.py).
 """
 
 from __future__ import annotations
@@ -32,10 +34,11 @@ class WmStepStats:
     """What one world-model optimiser step did; losses in nats per dimension, before the update."""
 
     step: int  # global step after this one (skipped steps count)
-    loss: float  # distortion + kl_prior + pm_weight * kl_match
+    loss: float  # L_WM: distortion + kl_prior + pm_weight * kl_match (training follows its objective)
     distortion: float
     kl_prior: float
     kl_match: float
+    road_nll: float  # nats per observed cell
     lr: float
     grad_norm: float  # global L2 norm before clipping
     skipped: bool  # True: the gradient was not finite or above skip_grad_norm, no update
@@ -98,10 +101,11 @@ class WorldModelLearner:
         scale = self.model.args.scale
         x_full, full_observed = full_input(batch.full, batch.full_observed, scale)
         out = self.model(x_full, condition(batch.present, batch.observed, batch.traj, scale))
-        kl_weight = warmup_lr(1.0, self.global_step, cfg.kl_warmup_steps)  # the prior KL ramps up (issue 8)
-        parts = world_model_loss(out, x_full, full_observed, pm_weight=cfg.pm_weight, kl_weight=kl_weight)
+        kl_weight = warmup_lr(1.0, self.global_step, cfg.kl_warmup_steps)  # the KLs' pull ramps up (issue 8)
+        parts = world_model_loss(out, x_full, full_observed, pm_weight=cfg.pm_weight, kl_weight=kl_weight,
+                                 free_nats=cfg.free_nats_per_latent, road_weight=cfg.road_weight)
         self.optimizer.zero_grad(set_to_none=True)
-        parts.total.backward()
+        parts.objective.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip_norm).item()
         # skip an update whose gradient is not finite or above the bound (METHOD.md 12, reference optimiser)
         skipped = not math.isfinite(grad_norm) or grad_norm > cfg.skip_grad_norm
@@ -114,7 +118,8 @@ class WorldModelLearner:
         self.global_step += 1
         return WmStepStats(
             step=self.global_step, loss=parts.total.item(), distortion=parts.distortion.item(),
-            kl_prior=parts.kl_prior.item(), kl_match=parts.kl_match.item(), lr=lr, grad_norm=grad_norm,
+            kl_prior=parts.kl_prior.item(), kl_match=parts.kl_match.item(),
+            road_nll=parts.road.item(), lr=lr, grad_norm=grad_norm,
             skipped=skipped, seconds=time.perf_counter() - t0, samples=len(batch.present),
         )
 

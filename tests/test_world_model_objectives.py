@@ -1,5 +1,5 @@
 """L_WM of METHOD.md 12 on tiny tensors: the mixture likelihood, the KL terms, posterior matching, masking,
-and the KL warm-up (issue 8)."""
+and what the training objective adds against posterior collapse (issue 8): KL warm-up, free bits, the road term."""
 
 import math
 
@@ -9,7 +9,14 @@ from torch.distributions import Normal, kl_divergence
 
 from agent.world_model import Gaussian, WorldModelArgs, WorldModelNet, condition, full_input
 from agent.world_model_mixture import Mixture
-from learner.world_model_objectives import distortion, gaussian_kl, kl_terms, log_likelihood, world_model_loss
+from learner.world_model_objectives import (
+    distortion,
+    gaussian_kl,
+    kl_terms,
+    log_likelihood,
+    road_nll,
+    world_model_loss,
+)
 
 torch.set_num_threads(1)
 LEVELS = torch.arange(256) * (2 / 255) - 1  # the 256 values of [-1, 1]
@@ -87,30 +94,70 @@ def test_elbo_plus_posterior_matching_adds_up() -> None:
     assert kl_terms(out.layers, n_dims)[0].shape == (2,)
 
 
+def head_grads(weight: float, free_nats: float = 0.0) -> dict[str, float]:
+    """Absolute KL-term gradient summed over each head kind, on a one-layer net (no later KL sees z_1)."""
+    net, out, x_full = tiny_pass(latents=(0, 1))
+    parts = world_model_loss(out, x_full, torch.ones(2, 8, 8, dtype=torch.bool), kl_weight=weight,
+                             free_nats=free_nats, road_weight=0.0)
+    (parts.objective - parts.distortion).backward()  # the KL terms alone
+    return {key: sum(p.grad.abs().sum().item() for n, p in net.named_parameters() if key in n and p.grad is not None)
+            for key in ("q_full", "q_partial", "prior")}
+
+
 def test_kl_warmup_weights_the_pull_on_q_theta_only() -> None:
     _, out, x_full = tiny_pass()
     full_obs = torch.ones(2, 8, 8, dtype=torch.bool)
-    n_dims = 8 * 8 * 5
-    kl_p, kl_m, to_phi = kl_terms(out.layers, n_dims)
-    assert torch.allclose(to_phi, kl_m)  # the same value, only the gradient differs
-    warm = world_model_loss(out, x_full, full_obs, kl_weight=0.25)
-    cold = world_model_loss(out, x_full, full_obs)
-    assert warm.kl_prior.item() == cold.kl_prior.item() and warm.kl_match.item() == cold.kl_match.item()
-    assert warm.total.item() == pytest.approx((warm.distortion + 0.25 * kl_p.mean() + kl_m.mean()).item(), rel=1e-5)
+    kl_p, kl_m = kl_terms(out.layers, 8 * 8 * 5)
+    warm = world_model_loss(out, x_full, full_obs, kl_weight=0.25, road_weight=0.0)
+    cold = world_model_loss(out, x_full, full_obs, road_weight=0.0)
+    assert warm.kl_prior.item() == cold.kl_prior.item() and warm.total.item() == cold.total.item()
+    # the objective counts each KL once per side: the pull on q_theta (x kl_weight) and the teaching of p, q_phi
+    pulled = warm.distortion + (0.25 + 1) * (kl_p.mean() + kl_m.mean())
+    assert warm.objective.item() == pytest.approx(pulled.item(), rel=1e-5)
+    at_0, at_1 = head_grads(0.0), head_grads(1.0)
+    assert at_0["q_full"] == 0 and at_1["q_full"] > 0  # at weight 0 no KL pulls on q_theta's heads
+    assert at_0["q_partial"] == pytest.approx(at_1["q_partial"], rel=1e-5)  # q_phi learns at full strength throughout
+    assert at_0["prior"] == pytest.approx(at_1["prior"], rel=1e-5) and at_0["prior"] > 0  # and so does the prior
 
-    def grads(weight: float) -> tuple[float, float]:
-        net, out, x_full = tiny_pass(latents=(0, 1))  # one layer: no later KL sees z_1 through the top-down state
-        _, _, to_phi = kl_terms(out.layers, n_dims)
-        parts = world_model_loss(out, x_full, full_obs, kl_weight=weight)
-        (parts.total - parts.distortion).backward()  # the KL terms alone
-        per = [sum(p.grad.abs().sum().item() for n, p in net.named_parameters() if key in n and p.grad is not None)
-               for key in ("q_full", "q_partial")]
-        return per[0], per[1]
 
-    full_at_0, partial_at_0 = grads(0.0)
-    full_at_1, partial_at_1 = grads(1.0)
-    assert full_at_0 == 0 and full_at_1 > 0  # at weight 0 no KL pulls on q_theta's heads
-    assert partial_at_0 == pytest.approx(partial_at_1, rel=1e-5)  # q_phi learns at full strength throughout
+def test_at_full_weight_without_free_bits_the_gradient_is_l_wm() -> None:
+    grads = []
+    for objective in (True, False):
+        net, out, x_full = tiny_pass()
+        parts = world_model_loss(out, x_full, torch.ones(2, 8, 8, dtype=torch.bool), road_weight=0.0)
+        kl_p, kl_m = kl_terms(out.layers, 8 * 8 * 5)  # both sides undetached: L_WM's own gradient
+        (parts.objective if objective else parts.distortion + (kl_p + kl_m).mean()).backward()
+        grads.append(torch.cat([p.grad.flatten() for p in net.parameters() if p.grad is not None]))
+    assert torch.allclose(grads[0], grads[1], atol=1e-6)
+
+
+def test_free_bits_stop_the_pull_below_the_floor() -> None:
+    _, out, _ = tiny_pass(latents=(0, 1))
+    layer = out.layers[0]
+    kl = torch.cat([gaussian_kl(layer.full, layer.prior), gaussian_kl(layer.full, layer.partial)])  # nats, 2 x 8 x 8 dims
+    dims = out.layers[0].full.mean[0].numel()
+    below, above = head_grads(1.0, free_nats=2 * kl.max().item() / dims), head_grads(1.0, free_nats=0.0)
+    assert above["q_full"] > 0 and below["q_full"] == 0  # under the floor the KL does not pull on q_theta
+    assert below["prior"] == pytest.approx(above["prior"], rel=1e-5)  # the prior and q_phi still learn
+    assert below["q_partial"] == pytest.approx(above["q_partial"], rel=1e-5)
+    tiny = head_grads(1.0, free_nats=0.5 * kl.min().item() / dims)  # a floor below both samples' KL changes nothing
+    assert tiny["q_full"] == pytest.approx(above["q_full"], rel=1e-5)
+
+
+def test_road_term_is_the_road_channels_marginal_nll() -> None:
+    mix = one_channel_mixture(0)  # every other channel is a point mass at -1, so log p(x) = log p(r)
+    x = torch.full((1, 5, 1, 256), -1.0)
+    x[0, 0, 0] = LEVELS
+    observed = torch.ones(1, 1, 256, dtype=torch.bool)
+    assert road_nll(mix, x, observed).item() == pytest.approx(-log_likelihood(mix, x).mean().item(), abs=1e-4)
+    observed[0, 0, 128:] = False
+    assert road_nll(mix, x, observed).item() == pytest.approx(-log_likelihood(mix, x)[0, 0, :128].mean().item(),
+                                                              abs=1e-4)
+    _, out, x_full = tiny_pass()
+    full_obs = torch.ones(2, 8, 8, dtype=torch.bool)
+    plain, weighted = (world_model_loss(out, x_full, full_obs, road_weight=w) for w in (0.0, 3.0))
+    assert weighted.total.item() == plain.total.item()  # L_WM itself does not change
+    assert weighted.objective.item() == pytest.approx((plain.objective + 3 * plain.road).item(), rel=1e-5)
 
 
 def test_distortion_is_masked_and_normalised_per_observed_dimension() -> None:
@@ -128,7 +175,7 @@ def test_distortion_is_masked_and_normalised_per_observed_dimension() -> None:
 
 def test_posterior_matching_pulls_on_both_encoders() -> None:
     net, out, x_full = tiny_pass()
-    _, kl_match, _ = kl_terms(out.layers, 8 * 8 * 5)
+    _, kl_match = kl_terms(out.layers, 8 * 8 * 5)
     kl_match.mean().backward()
     grad_full = sum(p.grad.abs().sum() for n, p in net.named_parameters() if "q_full" in n and p.grad is not None)
     grad_partial = sum(p.grad.abs().sum() for n, p in net.named_parameters() if "q_partial" in n and p.grad is not None)

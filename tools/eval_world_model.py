@@ -102,10 +102,11 @@ def train(pairs: list[Pair], cfg: WorldModelTrainConfig, args: argparse.Namespac
         done = i + 1 >= args.steps or elapsed > 60 * args.minutes
         if i % 25 == 0 or done:
             print(f"step {s.step:5d}  loss {s.loss:.4f}  distortion {s.distortion:.4f}  KL prior {s.kl_prior:.5f}  "
-                  f"KL match {s.kl_match:.5f}  |g| {s.grad_norm:6.1f}  {elapsed:6.0f} s", flush=True)
+                  f"KL match {s.kl_match:.5f}  road NLL {s.road_nll:.4f}  |g| {s.grad_norm:6.1f}  {elapsed:6.0f} s", flush=True)
             if curve:
                 curve.write(json.dumps({"step": s.step, "loss": s.loss, "distortion": s.distortion,
-                                        "kl_prior": s.kl_prior, "kl_match": s.kl_match, "s": round(elapsed, 1)}) + "\n")
+                                        "kl_prior": s.kl_prior, "kl_match": s.kl_match, "road_nll": s.road_nll,
+                                        "s": round(elapsed, 1)}) + "\n")
                 curve.flush()
         if done:
             return learner
@@ -123,6 +124,10 @@ def main() -> None:
     parser.add_argument("--beta2", type=float, default=0.9, help="AdamW beta2 ([learner.world_model] betas)")
     parser.add_argument("--kl-warmup", type=int, default=WorldModelTrainConfig().kl_warmup_steps,
                         help="steps over which the KLs' pull on q_theta ramps up")
+    parser.add_argument("--free-nats", type=float, default=WorldModelTrainConfig().free_nats_per_latent,
+                        help="free bits: per latent dimension of a layer, the KL below which it stops pulling on q_theta")
+    parser.add_argument("--road-weight", type=float, default=WorldModelTrainConfig().road_weight,
+                        help="weight of the road channel's own NLL in the objective (0 = L_WM)")
     parser.add_argument("--ema-decay", type=float, default=0.99)
     parser.add_argument("--eval-samples", type=int, default=64)
     parser.add_argument("--draws", type=int, default=8)
@@ -145,7 +150,8 @@ def main() -> None:
         model = WeightsDir(args.load.parent, kind="world_model").load(int(args.load.stem.split("v")[-1]))[0]
     else:
         cfg = WorldModelTrainConfig(batch_size=args.batch, lr=args.lr, ema_decay=args.ema_decay,
-                                    betas=(0.9, args.beta2), kl_warmup_steps=args.kl_warmup)
+                                    betas=(0.9, args.beta2), kl_warmup_steps=args.kl_warmup,
+                                    free_nats_per_latent=args.free_nats, road_weight=args.road_weight)
         learner = train(train_pairs, cfg, args)
         model = learner.inference_model
         if args.weights:
