@@ -32,7 +32,7 @@ from torch import Tensor
 from torch.nn import functional
 
 from agent.world_model import Gaussian, LayerDists, TrainOutput
-from agent.world_model_mixture import LEVELS, R, Mixture, conditional_means
+from agent.world_model_mixture import LEVELS, Mixture, R, conditional_means
 
 log = logging.getLogger(__name__)
 

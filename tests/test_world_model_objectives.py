@@ -134,7 +134,7 @@ def test_at_full_weight_without_free_bits_the_gradient_is_l_wm() -> None:
 def test_free_bits_stop_the_pull_below_the_floor() -> None:
     _, out, _ = tiny_pass(latents=(0, 1))
     layer = out.layers[0]
-    kl = torch.cat([gaussian_kl(layer.full, layer.prior), gaussian_kl(layer.full, layer.partial)])  # nats, 2 x 8 x 8 dims
+    kl = torch.cat([gaussian_kl(layer.full, layer.prior), gaussian_kl(layer.full, layer.partial)])  # nats; 2x8x8 dims
     dims = out.layers[0].full.mean[0].numel()
     below, above = head_grads(1.0, free_nats=2 * kl.max().item() / dims), head_grads(1.0, free_nats=0.0)
     assert above["q_full"] > 0 and below["q_full"] == 0  # under the floor the KL does not pull on q_theta

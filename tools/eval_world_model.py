@@ -102,7 +102,8 @@ def train(pairs: list[Pair], cfg: WorldModelTrainConfig, args: argparse.Namespac
         done = i + 1 >= args.steps or elapsed > 60 * args.minutes
         if i % 25 == 0 or done:
             print(f"step {s.step:5d}  loss {s.loss:.4f}  distortion {s.distortion:.4f}  KL prior {s.kl_prior:.5f}  "
-                  f"KL match {s.kl_match:.5f}  road NLL {s.road_nll:.4f}  |g| {s.grad_norm:6.1f}  {elapsed:6.0f} s", flush=True)
+                  f"KL match {s.kl_match:.5f}  road NLL {s.road_nll:.4f}  |g| {s.grad_norm:6.1f}  {elapsed:6.0f} s",
+                  flush=True)
             if curve:
                 curve.write(json.dumps({"step": s.step, "loss": s.loss, "distortion": s.distortion,
                                         "kl_prior": s.kl_prior, "kl_match": s.kl_match, "road_nll": s.road_nll,
@@ -125,7 +126,7 @@ def main() -> None:
     parser.add_argument("--kl-warmup", type=int, default=WorldModelTrainConfig().kl_warmup_steps,
                         help="steps over which the KLs' pull on q_theta ramps up")
     parser.add_argument("--free-nats", type=float, default=WorldModelTrainConfig().free_nats_per_latent,
-                        help="free bits: per latent dimension of a layer, the KL below which it stops pulling on q_theta")
+                        help="free bits: nats per latent dimension of a layer below which it stops pulling on q_theta")
     parser.add_argument("--road-weight", type=float, default=WorldModelTrainConfig().road_weight,
                         help="weight of the road channel's own NLL in the objective (0 = L_WM)")
     parser.add_argument("--ema-decay", type=float, default=0.99)
