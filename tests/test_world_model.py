@@ -1,5 +1,5 @@
-"""The world model of METHOD.md 12: shapes, args, the reduced grid, input conditioning, the composite and the
-rejection sampler."""
+"""The world model of METHOD.md 12: shapes, args, the reduced grid, input conditioning, the composite, the
+mixture head's scale bounds and the rejection sampler."""
 
 import numpy as np
 import pytest
@@ -18,7 +18,7 @@ from agent.world_model import (
     full_input,
     reduce,
 )
-from agent.world_model_mixture import quantise
+from agent.world_model_mixture import MAX_ROAD_LOG_SCALE, MIN_LOG_SCALE, N_COEFFS, quantise, split_head
 
 torch.set_num_threads(1)
 TINY = WorldModelArgs(scale=2, widths=(8, 8, 8), latents=(1, 1, 1), z_channels=4, mixtures=3)
@@ -176,3 +176,13 @@ def test_sampler_without_trajectories_and_numpy_entry() -> None:
     assert np.array_equal(out.bev, again.bev)  # seeded: the same draw
     with pytest.raises(ValueError, match="tries"):
         complete_batch(tiny(), bev, observed, none, tries=0)
+
+
+def test_the_road_scale_is_capped_and_the_others_only_floored() -> None:
+    k = 2
+    out = torch.zeros(1, k * (1 + 5 + 5 + N_COEFFS), 1, 3)
+    out[:, 6 * k : 11 * k, 0, 0] = 20.0  # every log-scale far above the cap
+    out[:, 6 * k : 11 * k, 0, 1] = -20.0  # and far below the floor
+    scales = split_head(out, k).log_scales  # (1, 5, K, 1, 3)
+    assert torch.all(scales[:, 0, :, 0, 0] == MAX_ROAD_LOG_SCALE) and torch.all(scales[:, 1:, :, 0, 0] == 20.0)
+    assert torch.all(scales[..., 0, 1] == MIN_LOG_SCALE) and torch.all(scales[..., 0, 2] == 0.0)

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from agent.lanes.raster import Grid
-from agent.world_model import WorldModelArgs, WorldModelNet, complete
+from agent.world_model import WorldModelArgs, WorldModelNet, complete, condition, full_input
+from agent.world_model_mixture import sample_mixture
 from learner.config import AugmentConfig, LabelConfig, WorldModelTrainConfig
 from learner.labels import LabelMaker
 from learner.weights import WeightsDir
@@ -22,7 +23,7 @@ from replay.errors import ReplayError, WeightsError
 torch.set_num_threads(1)
 TINY = WorldModelArgs(scale=2, widths=(8, 8, 8), latents=(1, 1, 1), z_channels=4, mixtures=3)
 GRID = Grid(size_px=32, resolution_m=1.6)
-CFG = WorldModelTrainConfig(lr=1e-2, warmup_steps=0, ema_decay=0.5, batch_size=2)
+CFG = WorldModelTrainConfig(lr=1e-2, warmup_steps=0, kl_warmup_steps=0, ema_decay=0.5, batch_size=2)
 
 
 def samples(seed: int, count: int) -> list:
@@ -30,9 +31,9 @@ def samples(seed: int, count: int) -> list:
     return [synthetic_sample(rng, GRID, seq=i) for i in range(count)]
 
 
-def learner(batches, seed: int = 0, cfg: WorldModelTrainConfig = CFG) -> WorldModelLearner:
+def learner(batches, seed: int = 0, cfg: WorldModelTrainConfig = CFG, args: WorldModelArgs = TINY) -> WorldModelLearner:
     torch.manual_seed(seed)
-    return WorldModelLearner(cfg, batches, model=WorldModelNet(TINY))
+    return WorldModelLearner(cfg, batches, model=WorldModelNet(args))
 
 
 def fixed_batches():
@@ -145,3 +146,29 @@ def test_completion_scores_and_their_parts() -> None:
     assert scores.pairs == 2
     assert 0 <= scores.iou_unobserved_partial <= scores.iou_observed_partial <= 1  # nothing is seen unobserved
     assert all(0 <= v <= 1 for v in (scores.diversity_unobserved, scores.coverage, scores.accepted))
+
+
+def test_the_posterior_does_not_collapse_on_a_fixed_batch() -> None:
+    """Issue 8: under L_WM alone (no road term, no free bits) the KLs go to ~0 and the road stays at chance; with
+    the objective's road term and free bits, z carries the road of x_full (q_theta's reconstruction)."""
+    args = WorldModelArgs(scale=2, widths=(16, 16, 16), latents=(1, 1, 1), z_channels=4, mixtures=3)
+    grid = Grid(64, 0.8)
+    maker = PairMaker(grid, AugmentConfig(), train=False, condition="present")
+    rng = np.random.default_rng(0)
+    batch = collate_pairs([maker.make(synthetic_sample(rng, grid, seq=i), np.random.default_rng(0)) for i in range(4)])
+    x_full, full_observed = full_input(batch.full, batch.full_observed, 2)
+    x_cond = condition(batch.present, batch.observed, batch.traj, 2)
+    truth = x_full[:, 0] > 0
+
+    def train(steps: int, **update: float) -> tuple[float, float]:
+        cfg = WorldModelTrainConfig(lr=1e-2, warmup_steps=0, ema_decay=0.5, batch_size=4, kl_warmup_steps=20, **update)
+        wm = learner(itertools.repeat(batch), cfg=cfg, args=args)
+        stats = wm.run(steps)
+        with torch.no_grad():
+            road = sample_mixture(wm.model(x_full, x_cond).mixture, torch.Generator().manual_seed(0))[:, 0] > 0.5
+        return stats[-1].kl_prior, iou(road.numpy(), truth.numpy(), full_observed.numpy())
+
+    kl, road_iou = train(100)
+    assert kl > 0.02 and road_iou > 0.8
+    kl, road_iou = train(60, road_weight=0.0, free_nats_per_latent=0.0)
+    assert kl < 0.005 and road_iou < 0.4
