@@ -8,7 +8,8 @@ and normalised by (observed cells x 5) (ours: x_full is itself partial); n_dims 
 posterior-matching KL is not detached, so it pulls on q_theta too.
 
 Ours (issue 8), against the posterior collapse that made every completion a coin flip: training back-
-propagates `objective`, which differs from L_WM in three ways, each 0 in its default-off setting.
+propagates `objective`. It differs from L_WM in two ways, and each is a no-op at its neutral setting
+(kl_weight 1, free_nats 0, road_weight 0). The road's capped scale, agent/world_model_mixture.py, also helps.
 - Each KL is split by side. Its pull on q_theta (the other side detached) is weighted by kl_weight during
   a warm-up and floored per layer at free_nats per latent dimension (free bits, as in IAF): below the
   floor it does not pull at all. The prior and q_phi always learn from the full KL to a detached
@@ -16,8 +17,7 @@ propagates `objective`, which differs from L_WM in three ways, each 0 in its def
 - road_weight adds the road channel's own NLL. The road is ~5 % of the distortion (one binary channel
   of five, next to continuous colour and intensity), and on a fixed batch of four pairs even a
   deterministic autoencoder (no KL at all) left road at chance after 600 steps, while with this term z
-  carries the road within ~150 steps.
-(The third, the road's capped scale, lives in agent/world_model_mixture.py.)
+  carries the road within ~150 steps (docs/world_model.md).
 Pure functions on batched tensors; every term is a per-sample value, the losses their batch means.
 """
 
