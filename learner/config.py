@@ -21,6 +21,8 @@ class LabelConfig(Section):
     direction_disc_m: float = Field(0.4, gt=0)
     kappa: float = Field(88.0, gt=0)
     bins: int = Field(36, gt=1)
+    input_crop: Literal["present", "full"] = "present"  # full: past + future observed, METHOD.md 11's full-obs row
+    target: Literal["trajectories", "gt_lanes"] = "trajectories"  # gt_lanes: the supervised twin of issue 9 (sim)
 
 
 class ObjectiveConfig(Section):

@@ -96,7 +96,7 @@ def validation_examples(reader: ReplayReader, keys: Sequence[Key], cfg: LearnerC
     if not keys:
         return []
     pick = np.unique(np.linspace(0, len(keys) - 1, min(len(keys), cfg.val_max_samples)).round().astype(int))
-    maker = LabelMaker(cfg.labels, cfg.augment, train=False, crop="present")
+    maker = LabelMaker(cfg.labels, cfg.augment, train=False)  # the input crop the rows train on
     rng = np.random.default_rng(0)
     out = []
     for i in pick:

@@ -44,12 +44,12 @@ class LabelMaker:
         augment: AugmentConfig,
         *,
         train: bool,
-        crop: Literal["present", "full"] = "present",
+        crop: Literal["present", "full"] | None = None,
     ) -> None:
         self._labels = labels
         self._augment = augment
         self._train = train
-        self._crop = crop
+        self._crop = crop or labels.input_crop
         self.grid = Grid(size_px=labels.size_px, resolution_m=labels.resolution_m)
         # label widths come from metres, so the fast profile keeps the method (METHOD.md 13)
         self._width_px = max(1, round(labels.direction_width_m / labels.resolution_m))
@@ -73,9 +73,9 @@ class LabelMaker:
             bev = jitter(bev, observed, rng, self._augment)
         src_grid = Grid(size_px=sample.present.shape[-1], resolution_m=sample.resolution_m)
         polylines = [
-            pixel_to_metric(t.polyline(metric_to_pixel(tr.xy_m.astype(np.float64), src_grid)), self.grid)
-            for tr in sample.trajectories
-            if len(tr.xy_m) >= 2
+            pixel_to_metric(t.polyline(metric_to_pixel(xy_m.astype(np.float64), src_grid)), self.grid)
+            for xy_m in self._label_polylines(sample)
+            if len(xy_m) >= 2
         ]
         target, mask = direction_target(
             polylines, self.grid, width_px=self._width_px, disc_px=self._disc_px,
@@ -88,3 +88,10 @@ class LabelMaker:
             dp_mask=mask,
             drivable=observed & (bev[0] > 0.5),
         )
+
+    def _label_polylines(self, sample: Sample) -> list[np.ndarray]:
+        """(K, 2) metric polylines the labels are drawn from: tracked trajectories, or GT lanes for the
+        supervised twin (issue 9; METHOD.md 3 keeps GT lanes for evaluation everywhere else)."""
+        if self._labels.target == "gt_lanes":
+            return [lane.xy_m for lane in sample.gt_lanes]
+        return [tr.xy_m for tr in sample.trajectories]

@@ -71,8 +71,10 @@ class ReplayWriter:
         keep_freed_memory()
         self._env, self._dbs = open_env(self.path, readonly=False, map_size=cfg.initial_map_mib << 20)
         self._batch = cfg.batch_samples
-        self._policy = EvictionPolicy(cfg.capacity_samples, int(cfg.capacity_gib * 2**30), cfg.recent_share,
-                                      cfg.region_floor_samples)
+        # without the reservoir the recent tier is the whole capacity: FIFO (issue 9's ablation)
+        self._policy = EvictionPolicy(cfg.capacity_samples, int(cfg.capacity_gib * 2**30),
+                                      cfg.recent_share if cfg.reservoir else 1.0,
+                                      cfg.region_floor_samples if cfg.reservoir else 0)
         self._rng = rng if rng is not None else np.random.default_rng()
         self._env.reader_check()  # clear read slots that dead readers left behind
         with self._env.begin(write=True) as txn:

@@ -111,3 +111,21 @@ def test_training_on_samples_lowers_the_loss() -> None:
                       resolution_m=LABELS.resolution_m)
     stats = Learner(cfg, batches, model=DslpNet(small)).run(8)
     assert np.mean([s.loss for s in stats[-3:]]) < 0.95 * stats[0].loss
+
+
+def test_the_supervised_twin_draws_its_labels_from_the_gt_lanes_and_full_obs_reads_the_full_crop() -> None:
+    from dataclasses import replace
+
+    from replay.schema import LanePolyline
+
+    sample = synthetic_sample()
+    gt = LanePolyline(lane_id="e0", xy_m=np.array([[-30.0, 4.1], [30.0, 4.1]], np.float32))
+    full = sample.full.copy()
+    full[0] = 255  # the future saw road everywhere
+    sample = replace(sample, gt_lanes=(gt,), full=full, full_count=np.full_like(sample.full_count, 2))
+    twin = LabelConfig(size_px=128, resolution_m=0.2, target="gt_lanes", input_crop="full")
+    ex = LabelMaker(twin, AugmentConfig(), train=False).make(sample, np.random.default_rng(0))
+    assert np.array_equal(ex.slp_label, slp_label([gt.xy_m.astype(np.float64)], GRID))
+    assert np.all(ex.bev[0] == 1.0) and ex.drivable.all()
+    plain = LabelMaker(LABELS, AugmentConfig(), train=False).make(sample, np.random.default_rng(0))
+    assert not np.array_equal(plain.slp_label, ex.slp_label) and not plain.drivable.all()

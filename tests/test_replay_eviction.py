@@ -70,3 +70,13 @@ def test_the_byte_capacity_binds_before_the_sample_capacity(tmp_path) -> None:
     assert state.evicted == 250 and state.inserted == 300 and state.bytes <= 50.5 * size
     reader.close()
     assert verify(tmp_path) == []
+
+
+def test_without_the_reservoir_the_store_is_fifo(tmp_path) -> None:
+    # issue 9's continual-learning ablation: town A, then town B; FIFO forgets A entirely
+    regions = ["a"] * 300 + ["b"] * 200
+    seqs = stream(tmp_path / "fifo", regions, capacity_samples=150, reservoir=False)
+    assert seqs == list(range(350, 500))
+    assert verify(tmp_path / "fifo") == []
+    kept = [regions[s] for s in stream(tmp_path / "reservoir", regions, capacity_samples=150)]
+    assert kept.count("a") >= 32  # the default keeps town A's region at its floor

@@ -147,7 +147,8 @@ class RunEvaluation:
     """Scores the sources of every evaluated sample and fuses their fields into offline lane maps."""
 
     def __init__(self, model: DslpNet | None, panels: int, worst: bool = False, world: WorldTruth | None = None,
-                 world_model: WorldModelNet | None = None, *, baselines: bool = True) -> None:
+                 world_model: WorldModelNet | None = None, *, baselines: bool = True,
+                 input_crop: str = "present") -> None:
         labels = LabelConfig(size_px=256, resolution_m=0.2)  # METHOD.md 10: always the 256 px, 0.2 m/px grid
         self.maker = LabelMaker(labels, AugmentConfig(), train=False)
         self.grid = self.maker.grid
@@ -156,7 +157,10 @@ class RunEvaluation:
         self.model = model
         # the model sees, and its graph is fitted on, the grid it was trained on, as in the agent (fast
         # profile: 128 px, 0.4 m/px); its edges are polylines in metres, scored on the 256 px grid (METHOD.md 10)
-        net_grid = LabelConfig(size_px=model.args.grid_px, resolution_m=model.args.resolution_m) if model else labels
+        # input_crop "full": the full-observation row of METHOD.md 11 sees past + future at test time too
+        net_grid = LabelConfig(size_px=model.args.grid_px if model else labels.size_px,
+                               resolution_m=model.args.resolution_m if model else labels.resolution_m,
+                               input_crop=input_crop)
         self.net_maker = LabelMaker(net_grid, AugmentConfig(), train=False)
         self.net_fitter = LaneGraphFitter(LaneGraphConfig(), self.net_maker.grid)
         self.net_evaluator = SampleEvaluator(self.net_fitter)
@@ -293,6 +297,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--worst", action="store_true", help="panel the samples with the lowest IoU")
     parser.add_argument("--held-out", type=float, metavar="SHARE",
                         help="only the regions a learner with [learner] val_region_share = SHARE holds out")
+    parser.add_argument("--input", choices=("present", "full"), default="present",
+                        help="the model's input crop ([learner.labels] input_crop it was trained with)")
     parser.add_argument("-v", "--verbose", action="store_true")
     args = parser.parse_args(argv)
     setup_logging(args.verbose)
@@ -306,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
         gt_path = args.run_dir / "gt" / "lanes.geojson"
         world = WorldTruth(geojson_to_lanes(gt_path.read_text()).xy_m) if gt_path.exists() else None
         world_model = load_world_model(args.world_model) if args.world_model else None
-        evaluation = RunEvaluation(model, args.panels, args.worst, world, world_model)
+        evaluation = RunEvaluation(model, args.panels, args.worst, world, world_model, input_crop=args.input)
         for sample in samples:
             evaluation.add(sample)
         if not evaluation.per_sample:
@@ -320,6 +326,7 @@ def main(argv: list[str] | None = None) -> int:
             "grid": {"size_px": evaluation.grid.size_px, "resolution_m": evaluation.grid.resolution_m},
             "spacing_m": args.spacing_m,
             "held_out_share": args.held_out,
+            "input_crop": args.input,
             "samples": {"stored": len(reader), "evaluated": len(evaluation.per_sample),
                         "without_gt": evaluation.without_gt, "misplaced": evaluation.misplaced},
             "fields": {s: summarise(v) for s, v in evaluation.scores.items()},
