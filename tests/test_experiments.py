@@ -1,0 +1,61 @@
+"""Issue 9's experiment tools: the plan covers every row the issue names, and the report aggregates records."""
+
+import json
+
+from tools.experiments.plan import ORDER, PROFILES, ROW_BY_NAME, ROWS, TABLES
+from tools.experiments.report import write_report
+
+
+def test_the_plan_has_every_row_of_issue_9() -> None:
+    overrides = {r.name: r.overrides for r in ROWS}
+    assert overrides["alpha_ib"] == {}
+    assert overrides["const"] == {"objective.alpha": "const", "objective.alpha_value": 0.1}
+    assert overrides["mean_ib"]["objective.alpha"] == "mean" and overrides["bce"] == {"objective.alpha": "bce"}
+    assert overrides["full_obs"] == {"labels.input_crop": "full"} and ROW_BY_NAME["full_obs"].input_crop == "full"
+    assert overrides["supervised"] == {"labels.target": "gt_lanes"}
+    assert overrides["world_model"] == {"world_model.enabled": True}
+    assert overrides["no_augment"] == {"augment.geometric": False, "augment.photometric": False}
+    assert [ROW_BY_NAME[r].towns for r in TABLES["data"][1]] == [1, 2, 3]
+    assert {ROW_BY_NAME[r].continual for r in TABLES["continual"][1]} == {"reservoir", "fifo"}
+    assert set(TABLES["field"][1]) == set(TABLES["graph"][1]) >= {"alpha_ib", "const", "mean_ib", "bce", "full_obs"}
+    assert sorted(ORDER) == sorted(ROW_BY_NAME)
+    for p in PROFILES.values():
+        assert len(p.seeds) >= 2 and len(p.train) >= 2
+    cpu = PROFILES["cpu"]
+    paper = PROFILES["paper"]
+    assert (cpu.size_px, cpu.resolution_m) == (128, 0.4) and (paper.size_px, paper.resolution_m) == (256, 0.2)
+    assert len(cpu.train) == 3 and {"helsinki", "finland"} <= {t.world for t in cpu.evaluate}
+    assert not {t.name for t in cpu.train} & {t.name for t in cpu.evaluate}  # never trained on
+
+
+def record(row: str, seed: int, iou: float, nll_dp: float) -> dict:
+    model = {"nll_slp": 0.5, "nll_slp_all": 0.1, "nll_dp": nll_dp, "dir_acc": 0.8, "iou": iou, "f1": 0.4,
+             "f1_paper": 0.9}
+    town = {"samples": 3, "model": model, "baselines": {"gt_field": dict(model, iou=0.9), "uninformed": dict(model)},
+            "map": {"geo_f1": 0.3, "topo_f1": None, "apls": 0.1}}
+    return {"row": row, "seed": seed, "profile": "smoke", "wall_s": 120.0, "cpu_s": 100.0,
+            "curve": [{"step": 3, "loss": 50.0, "val": {"nll_slp": 0.6, "nll_dp": 3.0, "dir_acc": 0.5}}],
+            "eval": {"random7": town, "helsinki1": dict(town, model=dict(model, iou=iou + 0.2))},
+            "steps": [{"command": f"python -m learner.cli --replay S --out {row}", "wall_s": 120.0, "cpu_s": 100.0,
+                       "log": "l"}]}
+
+
+def test_the_report_gives_mean_and_spread_over_seeds_and_lists_rows_not_run(tmp_path) -> None:
+    root = tmp_path / "runs"
+    for seed, iou, nll_dp in ((0, 0.2, 2.0), (1, 0.4, 3.0)):
+        d = root / "rows" / "alpha_ib" / f"seed{seed}"
+        d.mkdir(parents=True)
+        (d / "record.json").write_text(json.dumps(record("alpha_ib", seed, iou, nll_dp)))
+    md = write_report(root, PROFILES["smoke"], tmp_path / "docs").read_text()
+    lines = md.splitlines()
+    graph = lines.index("## Graph (METHOD.md 11, second table)")
+    # IoU per seed: town means 0.3 and 0.5 -> 0.400 ± 0.100; map TOPO F1 undefined everywhere
+    assert lines[graph + 4] == ("| DSLP α_IB | 0.400 ± 0.100 | 0.400 ± 0.000 | 0.900 ± 0.000 | 0.300 ± 0.000 | – "
+                                "| 2 | 2.0 min |")
+    field = lines.index("## Dense field (METHOD.md 11, first table)")
+    # NLL = NLL_SLP + NLL_DP: 2.5 and 3.5
+    assert lines[field + 4].startswith("| DSLP α_IB | 0.500 ± 0.000 | 0.100 ± 0.000 | 2.500 ± 0.500 | 3.000 ± 0.500 |")
+    assert "| plain BCE | not run yet: `python -m tools.experiments run --profile smoke --only bce` |" in md
+    for png in ("field.png", "graph.png", "learning_curves.png"):
+        assert (tmp_path / "docs" / "results" / png).stat().st_size > 1000
+    assert "python -m learner.cli --replay S --out alpha_ib" in md

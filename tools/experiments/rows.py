@@ -1,0 +1,133 @@
+"""Training one table row for one seed: learner rounds as subprocesses, then evaluation; one record.json.
+
+A row's learner runs `python -m learner.cli --replay STORE --out DIR --steps S --exit --no-bus --config C`
+once per round, resuming from its own weights (the learning curve has one point per round). Each round's
+config is the row's overrides resolved through the learner's own config model, so a misspelt key fails
+before anything trains. Continual rows train on town A, add town B to a store of A's size under the row's
+eviction, and train on; town A is scored on its held-out regions before and after.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from learner.config import LearnerSettings
+from replay.config import ReplayConfig, dump_toml, load
+from replay.store import ReplayReader
+from tools.experiments.collect import merge, training_store
+from tools.experiments.plan import Profile, Row
+from tools.experiments.score import evaluate_weights
+from tools.experiments.shell import Step, as_json, run_step
+
+log = logging.getLogger(__name__)
+
+HELD_OUT_SHARE = 0.2  # [learner] val_region_share: the learner validates on, and never trains on, these regions
+
+
+@dataclass(frozen=True, slots=True)
+class RowRun:
+    """Where one (row, seed) lives and what it trains with."""
+
+    row: Row
+    seed: int
+    profile: Profile
+    root: Path  # runs/experiments/<profile>
+    device: str
+
+    @property
+    def dir(self) -> Path:
+        """Its directory: config, learner output, evaluations, record.json."""
+        return self.root / "rows" / self.row.name / f"seed{self.seed}"
+
+
+def learner_config(run: RowRun, round_no: int) -> str:
+    """The resolved learner config of one round (each round draws fresh augmentation: its own seed)."""
+    p = run.profile
+    overrides = {
+        "learner.seed": run.seed + 1000 * round_no,  # round 0 also seeds the initial weights
+        "learner.gate_tolerance": 1e9,  # experiments keep every round; the gate guards a live robot
+        "learner.loader_workers": 0,  # one core per row: two rows train side by side on 2 cores
+        "learner.min_train_samples": 8,
+        "learner.val_region_share": HELD_OUT_SHARE,
+        "learner.labels.size_px": p.size_px,
+        "learner.labels.resolution_m": p.resolution_m,
+    } | {f"learner.{k}": v for k, v in run.row.overrides.items()}
+    return dump_toml(load(LearnerSettings, None, overrides))
+
+
+def train_rounds(run: RowRun, store: Path, first_round: int, rounds: int) -> list[Step]:
+    """`rounds` learner rounds on `store` into run.dir/learner, numbered from `first_round`."""
+    steps = []
+    for r in range(first_round, first_round + rounds):
+        config = run.dir / "config" / f"round{r}.toml"
+        config.parent.mkdir(parents=True, exist_ok=True)
+        config.write_text(learner_config(run, r))
+        steps.append(run_step(["-m", "learner.cli", "--replay", str(store), "--out", str(run.dir / "learner"),
+                               "--steps", str(run.profile.steps), "--exit", "--no-bus", "--config", str(config),
+                               "--device", run.device], run.dir / "logs" / f"round{r}.log"))
+    return steps
+
+
+def curve(run: RowRun) -> list[dict]:
+    """The learner's per-round validation metrics (its metrics.jsonl), with the step they were taken at."""
+    path = run.dir / "learner" / "metrics.jsonl"
+    lines = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+    return [{"step": x["step"], "loss": x["loss"], "val": x["val"]} for x in lines]
+
+
+def store_stats(path: Path) -> dict:
+    """`dslp-replay stats` of a store: counts per robot (= town) and region."""
+    reader = ReplayReader(path)
+    try:
+        return reader.stats()
+    finally:
+        reader.close()
+
+
+def train_row(run: RowRun, towns: list[Path], eval_towns: list[Path]) -> dict:
+    """Train and score one (row, seed), unless its record.json exists; returns the record."""
+    record_path = run.dir / "record.json"
+    if record_path.exists():
+        return json.loads(record_path.read_text())
+    if run.dir.exists():  # an interrupted run: start it again
+        shutil.rmtree(run.dir)
+    run.dir.mkdir(parents=True)
+    if run.row.continual:
+        record = _continual(run, towns)
+    else:
+        store = training_store(towns[: run.row.towns], run.root)
+        steps = train_rounds(run, store, 0, run.profile.rounds)
+        evals, eval_steps = evaluate_weights(run, eval_towns)
+        record = {"train_towns": [t.name for t in towns[: run.row.towns]], "store": str(store),
+                  "train_samples": store_stats(store)["count"], "eval": evals, "steps": as_json(steps + eval_steps)}
+    record = {"row": run.row.name, "seed": run.seed, "profile": run.profile.name, "device": run.device,
+              "curve": curve(run)} | record
+    record["wall_s"] = round(sum(s["wall_s"] for s in record["steps"]), 1)
+    record["cpu_s"] = round(sum(s["cpu_s"] for s in record["steps"]), 1)
+    record_path.write_text(json.dumps(record, indent=1))
+    return record
+
+
+def _continual(run: RowRun, towns: list[Path]) -> dict:
+    """Town A, score A; add B under the row's eviction (capacity = A's sample count), train on, score A and B."""
+    a, b = towns[0], towns[1]
+    store = run.dir / "store"
+    capacity = store_stats(a / "replay")["count"]
+    cfg = ReplayConfig(capacity_samples=capacity, reservoir=run.row.continual == "reservoir")
+    rng = np.random.default_rng(run.seed)
+    merge([a / "replay"], store, cfg, rng=rng)
+    rounds = run.profile.rounds
+    steps = train_rounds(run, store, 0, rounds)
+    before, s1 = evaluate_weights(run, [a, b], held_out=HELD_OUT_SHARE, tag="after_a")
+    merge([b / "replay"], store, cfg, rng=rng)
+    robots = {r: v["count"] for r, v in store_stats(store)["robots"].items()}
+    steps += train_rounds(run, store, rounds, rounds)
+    after, s2 = evaluate_weights(run, [a, b], held_out=HELD_OUT_SHARE, tag="after_b")
+    return {"train_towns": [a.name, b.name], "capacity_samples": capacity, "store_after_b": robots,
+            "eval_after_a": before, "eval": after, "steps": as_json(steps + s1 + s2)}
