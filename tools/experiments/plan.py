@@ -38,7 +38,6 @@ class Profile:
     train: tuple[Town, ...]  # training towns, in the order the data-amount rows add them
     evaluate: tuple[Town, ...]  # held-out towns and real cities, never trained on
     eval_samples: int  # samples per evaluation town, >= 10 m apart (METHOD.md 13)
-    continual_capacity: int  # replay capacity in the continual-learning rows (samples)
 
 
 TRAIN_TOWNS = (Town("grid", 1), Town("spider", 1), Town("random", 1))
@@ -47,12 +46,12 @@ EVAL_TOWNS = (Town("random", 7), Town("helsinki", 1), Town("finland", 1))
 PROFILES = {
     "smoke": Profile("smoke", drive_s=40, spacing_m=2.0, size_px=128, resolution_m=0.4, rounds=2, steps=3,
                      seeds=(0, 1), train=TRAIN_TOWNS[:2], evaluate=(Town("random", 7), Town("helsinki", 1)),
-                     eval_samples=4, continual_capacity=40),
-    "cpu": Profile("cpu", drive_s=120, spacing_m=2.0, size_px=128, resolution_m=0.4, rounds=4, steps=40,
-                   seeds=(0, 1), train=TRAIN_TOWNS, evaluate=EVAL_TOWNS, eval_samples=30, continual_capacity=200),
+                     eval_samples=4),
+    "cpu": Profile("cpu", drive_s=120, spacing_m=2.0, size_px=128, resolution_m=0.4, rounds=3, steps=50,
+                   seeds=(0, 1), train=TRAIN_TOWNS, evaluate=EVAL_TOWNS, eval_samples=30),
     "paper": Profile("paper", drive_s=180, spacing_m=1.0, size_px=256, resolution_m=0.2, rounds=10, steps=200,
                      seeds=(0, 1, 2), train=TRAIN_TOWNS, evaluate=EVAL_TOWNS + (Town("adlershof", 1),),
-                     eval_samples=100, continual_capacity=1000),
+                     eval_samples=100),
 }
 
 

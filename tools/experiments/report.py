@@ -17,6 +17,7 @@ import numpy as np
 
 from tools.experiments.plan import ORDER, ROW_BY_NAME, TABLES, Profile
 from tools.experiments.plots import write_plots
+from tools.experiments.rows import store_stats
 
 log = logging.getLogger(__name__)
 
@@ -133,10 +134,8 @@ def drives(root: Path) -> list[str]:
     lines = ["| town | samples | command | wall-clock |", "|---|---|---|---|"]
     for record in sorted((root / "towns").glob("*.json")):
         step = json.loads(record.read_text())
-        summary_path = root / "towns" / record.stem / "summary.json"
-        samples = json.loads(summary_path.read_text()).get("samples", "?") if summary_path.exists() else "?"
-        if isinstance(samples, dict):
-            samples = samples.get("accepted", samples.get("sent", "?"))
+        store = root / "towns" / record.stem / "replay"
+        samples = store_stats(store)["count"] if (store / "data.mdb").exists() else "?"
         lines.append(f"| {record.stem} | {samples} | `{step['command']}` | {step['wall_s'] / 60:.1f} min |")
     return lines
 

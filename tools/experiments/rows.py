@@ -129,5 +129,6 @@ def _continual(run: RowRun, towns: list[Path]) -> dict:
     robots = {r: v["count"] for r, v in store_stats(store)["robots"].items()}
     steps += train_rounds(run, store, rounds, rounds)
     after, s2 = evaluate_weights(run, [a, b], held_out=HELD_OUT_SHARE, tag="after_b")
+    shutil.rmtree(store)  # a copy of A and B's samples (GBs); the record keeps what it held
     return {"train_towns": [a.name, b.name], "capacity_samples": capacity, "store_after_b": robots,
             "eval_after_a": before, "eval": after, "steps": as_json(steps + s1 + s2)}
