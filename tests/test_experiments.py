@@ -46,7 +46,7 @@ def test_the_report_gives_mean_and_spread_over_seeds_and_lists_rows_not_run(tmp_
         d = root / "rows" / "alpha_ib" / f"seed{seed}"
         d.mkdir(parents=True)
         (d / "record.json").write_text(json.dumps(record("alpha_ib", seed, iou, nll_dp)))
-    md = write_report(root, PROFILES["smoke"], tmp_path / "docs").read_text()
+    md = write_report(root, PROFILES["smoke"], tmp_path / "docs", tmp_path / "drives").read_text()
     lines = md.splitlines()
     graph = lines.index("## Graph (METHOD.md 11, second table)")
     # IoU per seed: town means 0.3 and 0.5 -> 0.400 ± 0.100; map TOPO F1 undefined everywhere
@@ -59,3 +59,4 @@ def test_the_report_gives_mean_and_spread_over_seeds_and_lists_rows_not_run(tmp_
     for png in ("field.png", "graph.png", "learning_curves.png"):
         assert (tmp_path / "docs" / "results" / png).stat().st_size > 1000
     assert "python -m learner.cli --replay S --out alpha_ib" in md
+    assert "| random7 | not driven yet | | |" in md

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from replay.cliutil import setup_logging
-from tools.experiments.collect import collect
+from tools.experiments.collect import collect, drives_dir
 from tools.experiments.plan import ORDER, PROFILES, ROW_BY_NAME
 from tools.experiments.rows import RowRun, train_row
 
@@ -20,10 +20,9 @@ RUNS = Path("runs/experiments")
 def collect_towns(profile_name: str, only: set[str] | None) -> tuple[list[Path], list[Path]]:
     """(training town run dirs, evaluation town run dirs) of a profile, driving the missing ones."""
     profile = PROFILES[profile_name]
-    root = RUNS / profile.name
 
     def get(towns) -> list[Path]:
-        return [collect(t, profile, root)[0] for t in towns if only is None or t.name in only]
+        return [collect(t, profile, RUNS)[0] for t in towns if only is None or t.name in only]
 
     return get(profile.train), get(profile.evaluate)
 
@@ -67,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         from tools.experiments.report import write_report
 
-        print(f"wrote {write_report(RUNS / args.profile, PROFILES[args.profile], args.out)}")
+        profile = PROFILES[args.profile]
+        print(f"wrote {write_report(RUNS / args.profile, profile, args.out, drives_dir(profile, RUNS))}")
     return 0
 
 

@@ -40,20 +40,25 @@ def drive_config(town: Town, profile: Profile) -> str:
             f'[agent.inference]\nrate_hz = 0.1\n\n[viz]\nrerun = "off"\n\n' + private_bus_toml())
 
 
-def collect(town: Town, profile: Profile, root: Path) -> tuple[Path, Step]:
+def drives_dir(profile: Profile, runs: Path) -> Path:
+    """Where the drives of a profile live: shared by every profile with the same drive length and spacing."""
+    return runs / "drives" / f"{profile.drive_s}s_{profile.spacing_m}m"
+
+
+def collect(town: Town, profile: Profile, runs: Path) -> tuple[Path, Step]:
     """The run directory of `town`'s drive, driving it first unless it is already there."""
-    run_dir = root / "towns" / town.name
+    run_dir = drives_dir(profile, runs) / town.name
     record = run_dir.parent / f"{town.name}.json"
     if (run_dir / "summary.json").exists() and record.exists():
         return run_dir, Step(**json.loads(record.read_text()))
     if run_dir.exists():  # an unfinished drive: start it again
         shutil.rmtree(run_dir)
-    config = root / "towns" / f"{town.name}.toml"
+    config = run_dir.parent / f"{town.name}.toml"
     config.parent.mkdir(parents=True, exist_ok=True)
     config.write_text(drive_config(town, profile))
     step = run_step(["-m", "agent.cli", "run", "--world", town.world, "--seed", str(town.seed),
                      "--duration", f"{profile.drive_s}s", "--pace", "lockstep", "--no-learner",
-                     "--out", str(run_dir), "--config", str(config)], root / "logs" / f"drive_{town.name}.log")
+                     "--out", str(run_dir), "--config", str(config)], run_dir.parent / f"{town.name}.log")
     record.write_text(json.dumps(asdict(step)))
     return run_dir, step
 

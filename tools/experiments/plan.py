@@ -47,8 +47,9 @@ PROFILES = {
     "smoke": Profile("smoke", drive_s=40, spacing_m=2.0, size_px=128, resolution_m=0.4, rounds=2, steps=3,
                      seeds=(0, 1), train=TRAIN_TOWNS[:2], evaluate=(Town("random", 7), Town("helsinki", 1)),
                      eval_samples=4),
-    "cpu": Profile("cpu", drive_s=120, spacing_m=2.0, size_px=128, resolution_m=0.4, rounds=3, steps=50,
-                   seeds=(0, 1), train=TRAIN_TOWNS, evaluate=EVAL_TOWNS, eval_samples=30),
+    # the 2-core machine shared with two other developers: 40 s drives, 90 steps per row (issue 9's CPU budget)
+    "cpu": Profile("cpu", drive_s=40, spacing_m=2.0, size_px=128, resolution_m=0.4, rounds=3, steps=30,
+                   seeds=(0, 1), train=TRAIN_TOWNS, evaluate=EVAL_TOWNS, eval_samples=20),
     "paper": Profile("paper", drive_s=180, spacing_m=1.0, size_px=256, resolution_m=0.2, rounds=10, steps=200,
                      seeds=(0, 1, 2), train=TRAIN_TOWNS, evaluate=EVAL_TOWNS + (Town("adlershof", 1),),
                      eval_samples=100),

@@ -129,12 +129,16 @@ def per_town(records: dict[str, list[Record]], metric: str) -> list[str]:
     return lines
 
 
-def drives(root: Path) -> list[str]:
-    """The drives: town, samples stored, the command and its wall-clock."""
+def drives(towns: Path, profile: Profile) -> list[str]:
+    """The drives of the profile: town, samples stored, the command and its wall-clock."""
     lines = ["| town | samples | command | wall-clock |", "|---|---|---|---|"]
-    for record in sorted((root / "towns").glob("*.json")):
+    for town in (*profile.train, *profile.evaluate):
+        record = towns / f"{town.name}.json"
+        if not record.exists():
+            lines.append(f"| {town.name} | not driven yet | | |")
+            continue
         step = json.loads(record.read_text())
-        store = root / "towns" / record.stem / "replay"
+        store = towns / town.name / "replay"
         samples = store_stats(store)["count"] if (store / "data.mdb").exists() else "?"
         lines.append(f"| {record.stem} | {samples} | `{step['command']}` | {step['wall_s'] / 60:.1f} min |")
     return lines
@@ -157,7 +161,7 @@ def commands(records: dict[str, list[Record]], profile: Profile) -> list[str]:
     return lines
 
 
-def write_report(root: Path, profile: Profile, out: Path) -> Path:
+def write_report(root: Path, profile: Profile, out: Path, towns: Path) -> Path:
     """Write out/RESULTS.md and out/results/*.png from the records under `root`; returns the markdown path."""
     records = load_records(root)
     plots = write_plots(records, root, out / "results", profile)
@@ -184,7 +188,7 @@ def write_report(root: Path, profile: Profile, out: Path) -> Path:
         "",
         "## Data",
         "",
-        *drives(root),
+        *drives(towns, profile),
         "",
     ]
     for kind, (title, rows) in TABLES.items():
