@@ -45,7 +45,7 @@ EVAL_TOWNS = (Town("random", 7), Town("helsinki", 1), Town("finland", 1))
 
 PROFILES = {
     "smoke": Profile("smoke", drive_s=40, spacing_m=2.0, size_px=128, resolution_m=0.4, rounds=2, steps=3,
-                     seeds=(0, 1), train=TRAIN_TOWNS[:2], evaluate=(Town("random", 7), Town("helsinki", 1)),
+                     seeds=(0, 1), train=TRAIN_TOWNS[:2], evaluate=(Town("finland", 1),),
                      eval_samples=4),
     # the 2-core machine shared with two other developers: 40 s drives, 90 steps per row (issue 9's CPU budget)
     "cpu": Profile("cpu", drive_s=40, spacing_m=2.0, size_px=128, resolution_m=0.4, rounds=3, steps=30,
