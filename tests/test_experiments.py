@@ -59,4 +59,4 @@ def test_the_report_gives_mean_and_spread_over_seeds_and_lists_rows_not_run(tmp_
     for png in ("field.png", "graph.png", "learning_curves.png"):
         assert (tmp_path / "docs" / "results" / png).stat().st_size > 1000
     assert "python -m learner.cli --replay S --out alpha_ib" in md
-    assert "| finland1 | not driven yet | | |" in md
+    assert "| finland1 | not driven yet | | | |" in md

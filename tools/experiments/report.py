@@ -131,16 +131,17 @@ def per_town(records: dict[str, list[Record]], metric: str) -> list[str]:
 
 def drives(towns: Path, profile: Profile) -> list[str]:
     """The drives of the profile: town, samples stored, the command and its wall-clock."""
-    lines = ["| town | samples | command | wall-clock |", "|---|---|---|---|"]
+    lines = ["| town | samples | command | wall-clock | CPU |", "|---|---|---|---|---|"]
     for town in (*profile.train, *profile.evaluate):
         record = towns / f"{town.name}.json"
         if not record.exists():
-            lines.append(f"| {town.name} | not driven yet | | |")
+            lines.append(f"| {town.name} | not driven yet | | | |")
             continue
         step = json.loads(record.read_text())
         store = towns / town.name / "replay"
         samples = store_stats(store)["count"] if (store / "data.mdb").exists() else "?"
-        lines.append(f"| {record.stem} | {samples} | `{step['command']}` | {step['wall_s'] / 60:.1f} min |")
+        lines.append(f"| {record.stem} | {samples} | `{step['command']}` | {step['wall_s'] / 60:.1f} min "
+                     f"| {step['cpu_s'] / 60:.1f} min |")
     return lines
 
 
@@ -184,7 +185,8 @@ def write_report(root: Path, profile: Profile, out: Path, towns: Path) -> Path:
         "(METHOD.md 10). The paper trains 1.4 M parameters on 175,700 samples for up to 1000 epochs; this is a few "
         "minutes of CPU per row on a few hundred samples, so the numbers are noisy and small differences between "
         "rows mean nothing. Compare orderings with the spread in mind, and our NLL_DP (pmf targets) with the "
-        "paper's only in order (METHOD.md 6).",
+        "paper's only in order (METHOD.md 6). Wall-clock times come from a 2-core machine shared with other "
+        "jobs (the runs are niced): the CPU times are the better measure of cost.",
         "",
         "## Data",
         "",
