@@ -6,8 +6,10 @@ SIGINT and SIGTERM set the shutdown Event; a second signal exits at once.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import logging
+import multiprocessing as mp
 import threading
 import time
 from pathlib import Path
@@ -67,6 +69,14 @@ class Timings:
 
 
 _STALL_S = 0.5  # a frame that takes longer than this is logged with its stage times
+
+
+@atexit.register  # after multiprocessing's own exit handler, so it runs first (atexit is last in, first out)
+def _kill_children_left() -> None:
+    """Children still alive at exit (a failed start-up built some) are killed: they ignore the SIGTERM that
+    multiprocessing would send them (replay/lifeline.py leave_group_signals_to_parent), and its join would hang."""
+    for child in mp.active_children():
+        child.kill()
 
 
 def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | None,
