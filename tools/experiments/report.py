@@ -162,6 +162,21 @@ def commands(records: dict[str, list[Record]], profile: Profile) -> list[str]:
     return lines
 
 
+def other_profiles(root: Path, shown: Profile) -> list[str]:
+    """One line per other profile: its size, its command, and how many of its row records exist."""
+    from tools.experiments.plan import PROFILES
+
+    lines = []
+    for p in PROFILES.values():
+        if p.name != shown.name:
+            n = len(list((root.parent / p.name).glob("rows/*/seed*/record.json")))
+            lines.append(f"- profile `{p.name}` ({p.size_px}² px at {p.resolution_m} m/px, {p.rounds} × {p.steps} "
+                         f"steps, {p.drive_s} s drives, seeds {list(p.seeds)}): "
+                         f"`python -m tools.experiments run --profile {p.name}`; {n} row records so far"
+                         + ("" if n else ", not run yet"))
+    return [*lines, ""] if lines else []
+
+
 def write_report(root: Path, profile: Profile, out: Path, towns: Path) -> Path:
     """Write out/RESULTS.md and out/results/*.png from the records under `root`; returns the markdown path."""
     records = load_records(root)
@@ -188,6 +203,7 @@ def write_report(root: Path, profile: Profile, out: Path, towns: Path) -> Path:
         "paper's only in order (METHOD.md 6). Wall-clock times come from a 2-core machine shared with other "
         "jobs (the runs are niced): the CPU times are the better measure of cost.",
         "",
+        *other_profiles(root, p),
         "## Data",
         "",
         *drives(towns, profile),
