@@ -197,12 +197,14 @@ def write_report(root: Path, profile: Profile, out: Path, towns: Path) -> Path:
         f"each. Training towns: {', '.join(t.name for t in p.train)}, {p.drive_s} s of simulated driving each, "
         f"a sample every {p.spacing_m} m. Evaluation: {', '.join(t.name for t in p.evaluate)} (never trained on), "
         f"at most {p.eval_samples} samples ≥ 10 m apart per town, graphs scored on the 256 px / 0.2 m grid "
-        "(METHOD.md 10). The paper trains 1.4 M parameters on 175,700 samples for up to 1000 epochs; this is a few "
-        "minutes of CPU per row on a few hundred samples, so the numbers are noisy and small differences between "
+        f"(METHOD.md 10). The paper trains 1.4 M parameters on 175,700 samples for up to 1000 epochs; this is {steps} "
+        "steps per row on the samples of the drives below, so the numbers are noisy and small differences between "
         "rows mean nothing. Compare orderings with the spread in mind, and our NLL_DP (pmf targets) with the "
         "paper's only in order (METHOD.md 6). Wall-clock times come from a 2-core machine shared with other "
         "jobs (the runs are niced): the CPU times are the better measure of cost.",
         "",
+        *(["**The smoke profile only proves the pipeline end to end**: its nets are barely trained and its "
+            "numbers say nothing about the method.", ""] if p.name == "smoke" else []),
         *other_profiles(root, p),
         "## Data",
         "",
