@@ -55,7 +55,10 @@ class Watch:
 
     def __init__(self, session: zenoh.Session, proc: subprocess.Popen, log: Path) -> None:
         self._status = session.declare_subscriber(key(STATUS, robot="r1"))
-        self.graphs = session.declare_subscriber(key(LANE_GRAPH, robot="r1"), zenoh.handlers.RingChannel(8))
+        # lane graphs are copied out as they arrive, so none waits in a zenoh receive buffer until the end
+        self.graphs: list[bytes] = []
+        self._graph_sub = session.declare_subscriber(key(LANE_GRAPH, robot="r1"),
+                                                     lambda smp: self.graphs.append(smp.payload.to_bytes()))
         self._proc, self._log = proc, log
         self.last: dict = {}
 
@@ -132,9 +135,7 @@ def test_main_job_learns_survives_faults_and_records(tmp_path) -> None:
             watch.until("a version from the restarted learner", lambda s: version(s) > base.version)
             # 6. end the run: children stopped, summary printed
             assert stop(agent) == 0, agent_log.read_text()[-3000:]
-            graphs = []
-            while (smp := watch.graphs.try_recv()) is not None:
-                graphs.append(json.loads(smp.payload.to_string()))
+            received = list(watch.graphs)
         finally:  # SIGTERM, so that a failing test still has the agent stop its children
             if agent.poll() is None:
                 stop(agent)
@@ -167,6 +168,13 @@ def test_main_job_learns_survives_faults_and_records(tmp_path) -> None:
     reader.close()
     assert verify(out / "replay") == []
     # lane graphs on the bus are GeoJSON; the recording verifies and holds the dashboard
+    graphs, bad = [], []
+    for raw in received:
+        try:
+            graphs.append(json.loads(raw))
+        except ValueError:
+            bad.append(raw[:160])
+    assert not bad, f"{len(bad)} of {len(received)} lane graphs are not JSON, e.g. {bad[:2]}"
     assert graphs and all(g["type"] == "FeatureCollection" for g in graphs)
     assert all(f["geometry"]["type"] == "LineString" for g in graphs for f in g["features"])
     rrd = out / "recording.rrd"

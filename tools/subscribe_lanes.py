@@ -40,16 +40,21 @@ def main(argv: list[str] | None = None) -> int:
     with zenoh.open(conf) as session:
         sub = session.declare_subscriber(topic, zenoh.handlers.RingChannel(4))
         print(f"listening on {topic} via {args.hub}")
-        n = 0
+        n = bad = 0
         try:
             while args.count == 0 or n < args.count:
                 sample = sub.try_recv()
                 if sample is None:
                     time.sleep(0.05)
                     continue
-                text = sample.payload.to_string()
-                features = json.loads(text)["features"]
-                versions = sorted({f["properties"]["model_version"] for f in features})
+                try:
+                    text = sample.payload.to_bytes().decode()
+                    features = json.loads(text)["features"]
+                    versions = sorted({f["properties"]["model_version"] for f in features})
+                except (ValueError, KeyError, TypeError) as e:  # counted and dropped; the next one may be fine
+                    bad += 1
+                    print(f"{time.strftime('%H:%M:%S')} dropped a malformed message ({bad} so far): {e}")
+                    continue
                 print(f"{time.strftime('%H:%M:%S')} {len(features)} lanes, model {versions or '-'}")
                 if args.save:
                     (args.save / f"{n:06d}.geojson").write_text(text)
