@@ -91,6 +91,7 @@ class BevMap:
         self._open_node: int | None = None
         self.stale: set[tuple[int, int]] = set()  # tiles whose sums predate a closure
         self._job: _Rebuild | None = None
+        self._mosaic_buf = np.empty(0, np.float32)  # storage of this thread's crops (`crop_layers`)
 
     def accumulate(self, sweep: Sweep, points_base: np.ndarray, point_class: np.ndarray,
                    T_world_base: np.ndarray, anchor: Anchor) -> None:
@@ -211,7 +212,9 @@ class BevMap:
 
     def crop_layers(self, T_world_center: np.ndarray, size_px: int, res_m: float) -> BevCrop:
         """Channels, counts and static layer of a heading-up crop; row 0 is ahead of the pose."""
-        return self._channels(self._sample(T_world_center, size_px, res_m))
+        mosaic = self.mosaic(T_world_center, size_px, res_m, self._mosaic_buf)
+        self._mosaic_buf = mosaic.storage  # the same, or a larger one kept for the next crop
+        return mosaic.layers()
 
     def evict(self, xy_robot: np.ndarray, T_world_node: Callable[[int], np.ndarray]) -> int:
         """Push tiles and node rasters beyond keep_radius_m out of memory; returns how many."""
@@ -286,12 +289,16 @@ class BevMap:
         t = np.floor(xy_world / (self._cfg.resolution_m * self._cfg.tile_px)).astype(np.int64)
         return {(int(a), int(b)) for a, b in np.unique(t, axis=0)}
 
-    def _sample(self, T_world_center: np.ndarray, size_px: int, res_m: float) -> np.ndarray:
-        """(7, H, W) sums of the world cells under each crop cell (nearest), 0 where unmapped.
+    def mosaic(self, T_world_center: np.ndarray, size_px: int, res_m: float, out: np.ndarray | None = None) -> Mosaic:
+        """The map's part of a heading-up crop: the sums under it copied out of the tiles, and the map from
+        crop pixels into them. `Mosaic.layers` finishes the crop and may run on another thread.
 
         Crop pixel (col c, row r) sits at p = p_e + R(psi - pi/2) (x, y) with x = res (c + 1/2 - N/2),
-        y = res (N/2 - r - 1/2) (METHOD.md section 1); one affine map takes it to world cell indices,
-        and OpenCV resamples a mosaic of just the covered cells with it.
+        y = res (N/2 - r - 1/2) (METHOD.md section 1); one affine map takes it to world cell indices.
+
+        Args:
+            out: flat float32 storage to copy into when it is large enough (else a new array); the
+                mosaic is valid until it is reused.
         """
         cell = self._cfg.resolution_m
         R = T_world_center[:2, :2] @ np.array([[0.0, 1.0], [-1.0, 0.0]])  # heading-up -> world
@@ -301,30 +308,58 @@ class BevMap:
         corners = np.array([[0, 0], [size_px - 1, 0], [0, size_px - 1], [size_px - 1, size_px - 1]]) @ A.T + b
         lo = np.floor(corners.min(0) / cell).astype(np.int64) - 1  # world cell (i, j) of the mosaic origin
         hi = np.floor(corners.max(0) / cell).astype(np.int64) + 2
-        mosaic = self._mosaic(lo, hi)  # (7, ni, nj): rows follow world x cells, columns world y cells
         # OpenCV's source image has x = column = j - j0 and y = row = i - i0, pixel centres on integers
         M = np.vstack([A[1], A[0]]) / cell
         M = np.c_[M, np.array([b[1], b[0]]) / cell - 0.5 - np.array([lo[1], lo[0]])]
-        out = np.empty((len(SUMS), size_px, size_px), np.float32)
-        for ch, dst in zip(mosaic, out, strict=True):
-            cv2.warpAffine(ch, M, (size_px, size_px), dst=dst, flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                           borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-        return out
+        c = self._cfg
+        return Mosaic(self._copy_sums(lo, hi, out), M, size_px, c.intensity_slope, c.intensity_midpoint)
 
-    def _mosaic(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-        """(7, hi_i - lo_i, hi_j - lo_j) sums of the world cells [lo, hi), zeros where unmapped."""
+    def _copy_sums(self, lo: np.ndarray, hi: np.ndarray, out: np.ndarray | None) -> np.ndarray:
+        """(7, hi_i - lo_i, hi_j - lo_j) sums of the world cells [lo, hi), zeros where unmapped.
+
+        Written into `out` when it is large enough: a fresh 15 MB mosaic a crop, zeroed and then mostly
+        overwritten, cost as much as the warps (issue 3). Each cell is written once.
+        """
         T = self._cfg.tile_px
-        out = np.zeros((len(SUMS), hi[0] - lo[0], hi[1] - lo[1]), np.float32)
+        shape = (len(SUMS), int(hi[0] - lo[0]), int(hi[1] - lo[1]))
+        n = int(np.prod(shape))
+        sums = (out[:n] if out is not None and out.size >= n else np.empty(n, np.float32)).reshape(shape)
         for ti in range(lo[0] // T, (hi[0] - 1) // T + 1):
             for tj in range(lo[1] // T, (hi[1] - 1) // T + 1):
                 entry = self.tiles.get((ti, tj)) if (ti, tj) in self.tiles else None
-                if entry is None:
-                    continue
                 i0, i1 = max(lo[0], ti * T), min(hi[0], (ti + 1) * T)
                 j0, j1 = max(lo[1], tj * T), min(hi[1], (tj + 1) * T)
-                out[:, i0 - lo[0]:i1 - lo[0], j0 - lo[1]:j1 - lo[1]] = \
-                    entry["sums"][:, i0 - ti * T:i1 - ti * T, j0 - tj * T:j1 - tj * T]
-        return out
+                cells = sums[:, i0 - lo[0]:i1 - lo[0], j0 - lo[1]:j1 - lo[1]]
+                if entry is None:
+                    cells.fill(0.0)
+                else:
+                    cells[...] = entry["sums"][:, i0 - ti * T:i1 - ti * T, j0 - tj * T:j1 - tj * T]
+        return sums
+
+
+@dataclass(frozen=True, slots=True)
+class Mosaic:
+    """The map cells under a crop, copied out of the tiles, and what it takes to finish the crop."""
+
+    sums: np.ndarray  # (7, ni, nj) float32 `SUMS` of world cells; rows follow world x cells, columns y
+    M: np.ndarray  # (2, 3) crop pixel (col, row) -> mosaic (col, row), for cv2's WARP_INVERSE_MAP
+    size_px: int
+    intensity_slope: float
+    intensity_midpoint: float
+
+    @property
+    def storage(self) -> np.ndarray:
+        """The flat float32 array holding `sums` (the `out` given to `BevMap.mosaic`, or a new one)."""
+        return self.sums.base if self.sums.base is not None else self.sums
+
+    def layers(self) -> BevCrop:
+        """The crop: the sums resampled (nearest) and turned into the layers; reads nothing of the map."""
+        n = self.size_px
+        s = np.empty((len(SUMS), n, n), np.float32)
+        for ch, dst in zip(self.sums, s, strict=True):
+            cv2.warpAffine(ch, self.M, (n, n), dst=dst, flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                           borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        return self._channels(s)
 
     def _channels(self, s: np.ndarray) -> BevCrop:
         """The layers from the sums, straight to k/255: cv2's saturating round replaces numpy's clip, rint and
@@ -335,8 +370,8 @@ class BevMap:
         maps = np.empty((5, *n.shape), np.uint8)
         maps[0] = cv2.convertScaleAbs(road1 / (n + 2.0), alpha=255.0)  # r
         x = s[2] / road1  # i_bar, then 1 + exp(-a (i_bar - b)) in place
-        x -= self._cfg.intensity_midpoint
-        x *= -self._cfg.intensity_slope
+        x -= self.intensity_midpoint
+        x *= -self.intensity_slope
         np.exp(x, out=x)
         x += 1.0
         maps[1] = cv2.convertScaleAbs(1.0 / x, alpha=255.0)  # eps
@@ -345,6 +380,7 @@ class BevMap:
             maps[2 + c] = cv2.convertScaleAbs(s[3 + c] * per_point)  # mean colour, already 0..255
         static = cv2.convertScaleAbs(n_static / np.maximum(n_static + n, 1.0), alpha=255.0)
         return BevCrop(maps, n, static)
+
 
 @dataclass(slots=True)
 class _NodePart:

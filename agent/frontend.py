@@ -43,7 +43,7 @@ class Frontend:
                  first_seq: int = 0) -> None:
         """cfg is the `[agent]` section; each stage gets only its own sub-table; `lanes` is sim ground truth."""
         loops = cfg.pose_graph.loop_closure
-        self._closer = LoopCloser(loops) if loops.enabled else None
+        self._closer = LoopCloser(loops, cfg.pose_graph.local_map_range_m) if loops.enabled else None
         self._box_margin_m = cfg.bev.box_margin_m
         self._odometry_cfg = cfg.odometry
         self._odometry: Odometry | None = None  # in this process, made on first use (not with OdometryProcess)
@@ -138,7 +138,9 @@ class Frontend:
         return T_world_node @ np.stack([a.T_node_base for a in anchors]) if len(nodes) else T_world_node
 
     def finish(self, closure_timeout_s: float = 60.0) -> dict:
-        """Apply the last closures, write poses_odom.tum / poses.tum; return the summary entries."""
+        """Finish the samples in the making, apply the last closures, write poses_odom.tum / poses.tum;
+        return the summary entries."""
+        self.samples.close()
         moved = self.graph.finish(closure_timeout_s)
         self.moved = {n: self.graph.T_world_node(n) for n in moved}
         if moved:

@@ -91,27 +91,33 @@ class LiveLoop:
         self.bus.publish_pose(frame.stamp_ns, T_world_base)
         if frontend.moved:
             self.inference.reanchor(frontend.moved)
-        T_world_lidar = T_world_base @ frame.T_base_lidar
-        points = frame.sweep.points @ T_world_lidar[:3, :3].T + T_world_lidar[:3, 3]
         tracks = {t.track_id: t.x[:2] for t in frontend.tracker.all_tracks() if t.last_ns == frame.stamp_ns}
-        self.viz.log_frame(idx, frame.stamp_ns, T_world_base, points, tracks)
+        self.viz.log_frame(idx, frame.stamp_ns, T_world_base, frame.sweep.points, frame.T_base_lidar, tracks)
         if self._next_infer_ns is None or frame.stamp_ns >= self._next_infer_ns:
             self._next_infer_ns = frame.stamp_ns + int(1e9 / self._cfg.rate_hz)
-            # cropped at the map's resolution and resampled like the learner's crops (bev_input.py)
-            f, n = self._factor, self._cfg.grid_px
-            crop = frontend.bev.crop_layers(T_world_base, n * f, self._bev_res_m)
-            seen = crop.count.reshape(n, f, n, f).max(axis=(1, 3)) > 0  # a net cell with any seen map cell
-            paths = frontend.paths(frame.stamp_ns - self._past_ns, frame.stamp_ns)
-            traj = trajectory_cells(paths, T_world_base, frame.stamp_ns, self._past_ns, self._grid)
-            node = graph.anchors[-1].node_id
-            self.inference.offer(Job(idx, frame.stamp_ns, T_world_base, live_bev(crop, f), time.monotonic(),
-                                     seen, traj, node, graph.T_world_node(node).copy()))
+            if self.inference.busy:
+                self.inference.skip()
+            else:
+                self._offer(frame, frontend, T_world_base, idx)
         if time.monotonic() >= self._next_status_s:
             self._next_status_s = time.monotonic() + 1.0
             status = self.status(frontend)
             self.bus.publish_status(status)
             self.viz.log_metrics(frame.stamp_ns, {k: status[k] for k in ("frame_hz", "inference_lag_s",
                                                                         "frames_skipped_by_inference")})
+
+    def _offer(self, frame: Frame, frontend: Frontend, T_world_base: np.ndarray, idx: int) -> None:
+        """Crop around the pose, cropped at the map's resolution and resampled like the learner's crops
+        (bev_input.py), and hand the job to the inference thread."""
+        graph = frontend.graph
+        f, n = self._factor, self._cfg.grid_px
+        crop = frontend.bev.crop_layers(T_world_base, n * f, self._bev_res_m)
+        seen = crop.count.reshape(n, f, n, f).max(axis=(1, 3)) > 0  # a net cell with any seen map cell
+        paths = frontend.paths(frame.stamp_ns - self._past_ns, frame.stamp_ns)
+        traj = trajectory_cells(paths, T_world_base, frame.stamp_ns, self._past_ns, self._grid)
+        node = graph.anchors[-1].node_id
+        self.inference.offer(Job(idx, frame.stamp_ns, T_world_base, live_bev(crop, f), time.monotonic(),
+                                 seen, traj, node, graph.T_world_node(node).copy()))
 
     def status(self, frontend: Frontend) -> dict:
         """Rates, lag, counts and the live model version (the `dslp/<robot>/status` JSON)."""

@@ -3,7 +3,8 @@ estimate (nearby older nodes), each verified by ICP and an overlap test.
 
 kiss-icp's and map-closures' Python bindings hold the GIL for the whole call (a thread stalled the
 frame loop by ~1 s in a measurement), so detection runs in a child process, not a thread: the frame
-loop only puts finished local maps on a queue and polls for verified closures (DESIGN.md stage 3).
+loop only puts sweeps and finished-map notices on a queue and polls for verified closures (DESIGN.md
+stage 3); the local maps are built in the child too.
 On the simulated towns map-closures alone proposes too little: their density images (walls as thin
 lines, tree rings, a grid of look-alike blocks) give 3-4 ORB inliers on true revisits, as many as on
 false ones, so the nearby-node proposals carry most closures there. Memory stays bounded: only the
@@ -122,22 +123,31 @@ def constraint_ratio(ref: np.ndarray, tree: cKDTree, matched: np.ndarray, neighb
 class LoopCloser:
     """The frame loop's handle on the detection process: `submit` local maps, `poll` results."""
 
-    def __init__(self, cfg: LoopClosureConfig) -> None:
+    def __init__(self, cfg: LoopClosureConfig, local_map_range_m: float = 60.0) -> None:
+        """`local_map_range_m`: points kept in a local map built from frames (`add_frame`), around its node."""
         ctx = mp.get_context("spawn")
         self._in: mp.Queue = ctx.Queue()
         self._out: mp.Queue = ctx.Queue()
-        self._proc = ctx.Process(target=_serve, args=(cfg.model_dump(), self._in, self._out),
+        self._proc = ctx.Process(target=_serve, args=(cfg.model_dump(), local_map_range_m, self._in, self._out),
                                  name="dslp-loops", daemon=True)
         self._proc.start()
         self.pending = 0
 
-    def submit(self, map_id: int, points: np.ndarray, guesses: dict[int, np.ndarray] | None = None) -> None:
-        """Queue a finished local map (M, 3) in its own node frame; ids are consecutive from 0.
+    def add_frame(self, map_id: int, points_base: np.ndarray, T_node_base: np.ndarray) -> None:
+        """Integrate one sweep (N, 3) into local map `map_id`, built in the detection process: map-closures'
+        voxel map holds the GIL for ~10 ms a sweep, which the frame loop cannot spare on 2 cores (issue 3)."""
+        self._in.put(("frame", map_id, np.asarray(points_base, np.float32), np.asarray(T_node_base, np.float64)))
+
+    def submit(self, map_id: int, points: np.ndarray | None = None,
+               guesses: dict[int, np.ndarray] | None = None) -> None:
+        """Queue a finished local map: (M, 3) points in its own node frame, or None for the map its frames
+        built (`add_frame`); ids are consecutive from 0.
 
         Args:
             guesses: older map id -> (4, 4) T_ref_query from the pose graph, to verify as well.
         """
-        self._in.put((map_id, np.asarray(points, np.float32), dict(guesses or {})))
+        pts = None if points is None else np.asarray(points, np.float32)
+        self._in.put(("map", map_id, pts, dict(guesses or {})))
         self.pending += 1
 
     def poll(self, timeout_s: float = 0.0) -> list[LoopResult]:
@@ -221,14 +231,27 @@ class _Database:
         return self._closer.get_closures(len(self._db_ids) - 1, points)
 
 
-def _serve(cfg_dict: dict, inbox: mp.Queue, outbox: mp.Queue) -> None:
-    """Detection process: add each map to the database, verify its candidates against stored maps."""
+def _serve(cfg_dict: dict, local_map_range_m: float, inbox: mp.Queue, outbox: mp.Queue) -> None:
+    """Detection process: build local maps from frames, add each finished map to the database, verify
+    its candidates against stored maps."""
+    from map_closures.voxel_map import VoxelMap
+
     exit_with_parent(mp.parent_process().pid)  # blocked on the inbox, it would outlive an agent killed outright
     leave_group_signals_to_parent()  # the agent stops us
     cfg = LoopClosureConfig(**cfg_dict)
     db = _Database(cfg)
+    building: dict[int, VoxelMap] = {}  # map id -> the local map its frames are building
     while (item := inbox.get()) is not None:
-        map_id, points, guesses = item
+        if item[0] == "frame":
+            _, map_id, points_base, T_node_base = item
+            if map_id not in building:
+                building[map_id] = VoxelMap(cfg.density_map_resolution_m, local_map_range_m)
+            building[map_id].integrate_frame(np.asarray(points_base, np.float64), T_node_base)
+            continue
+        _, map_id, points, guesses = item
+        built = building.pop(map_id, None)
+        if points is None:
+            points = built.point_cloud() if built is not None else np.zeros((0, 3))
         points = np.asarray(points, np.float64)
         # c.pose maps ref points into the query frame, so its inverse is T_ref_query
         candidates = {ref: (T, n, "map-closures") for ref, T, n in db.add(map_id, points)}

@@ -123,14 +123,16 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
         for registered in frames:
             # stage order (DESIGN.md): odometry -> pose graph -> tracker -> BEV -> samples -> inference
             frame = registered.frame
-            t0 = time.monotonic()
+            t0, c0 = time.monotonic(), time.thread_time()
             stage_s = frontend.step(frame, registered)
             if stage_s:
                 live.step(frame, frontend)
             if (took := time.monotonic() - t0) > _STALL_S:  # realtime frames are dropped meanwhile (issue 3)
                 log.warning("frame %d took %.2f s: %s", frame.seq, took,
                             ", ".join(f"{k} {1e3 * v:.0f} ms" for k, v in stage_s.items()))
-            timings.add({**_source_timing_ms(source), **{k: v * 1e3 for k, v in stage_s.items()}})
+            # the loop's wall time against its own CPU time: the gap is time spent waiting for a core or the GIL
+            loop_ms = {"loop_ms": 1e3 * took, "loop_cpu_ms": 1e3 * (time.thread_time() - c0)}
+            timings.add({**_source_timing_ms(source), **{k: v * 1e3 for k, v in stage_s.items()}, **loop_ms})
             points.append(len(frame.sweep.points))
             sensor_s = frame.stamp_ns * 1e-9  # sensor clocks start at 0 (the sim's, KITTI's times.txt)
             if metrics.due():
@@ -145,6 +147,7 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
         # in this order, each step even when one before it failed (a full disk failed poses.tum, and the
         # threads and children that the later steps stop kept the agent from ever exiting)
         steps = (("source", frames.close), ("source", lambda: _close(source)), ("metrics", metrics.close),
+                 ("samples", frontend.samples.close),  # the samples in the making go to the replay link
                  ("front end", frontend.finish), ("live loop", lambda: live.close(frontend)),
                  ("learner", learners.close),  # before the replay daemon it reads from
                  ("replay link", link.close), ("bus", session.close), ("signals", restore))
@@ -207,6 +210,7 @@ def _source_summary(source, cfg) -> dict:
     info = source.info
     return {"source": "sim", "world": info.world.name, "world_key": info.world.key, "seed": cfg.sim.seed,
             "pace": cfg.sim.pace, "frames": source.stats.frames, "dropped_frames": source.stats.dropped,
+            "dropped_frames_at_handover": source.stats.late,
             "ego_loop_m": round(info.ego_loop_m, 1), "gt_lanes": len(info.net.lanes), "buildings": info.buildings}
 
 

@@ -16,7 +16,6 @@ from typing import Literal
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
-from map_closures.voxel_map import VoxelMap
 from pydantic import Field
 
 from agent.loop_closure import LoopCloser, LoopClosureConfig, LoopResult
@@ -69,7 +68,6 @@ class PoseGraph:
         self._T_odom_node: list[np.ndarray] = []  # (4, 4) per node, odometry frame
         self._node_odometer_m: list[float] = []
         self._T_world_node = np.zeros((0, 4, 4))  # (K, 4, 4) current estimate
-        self._local_map: VoxelMap | None = None
         self._odometer_m = 0.0
         self._last_T: np.ndarray | None = None
         self.stamps_ns: list[int] = []
@@ -97,7 +95,8 @@ class PoseGraph:
             self._start_node(step.T_odom_base)
         k = self.num_nodes - 1
         anchor = Anchor(k, np.linalg.inv(self._T_odom_node[k]) @ step.T_odom_base)
-        self._local_map.integrate_frame(step.points_base, anchor.T_node_base)
+        if self._closer is not None:
+            self._closer.add_frame(k, step.points_base, anchor.T_node_base)
         self.stamps_ns.append(step.stamp_ns)
         self.anchors.append(anchor)
         self.T_odom_base.append(step.T_odom_base)
@@ -125,9 +124,9 @@ class PoseGraph:
 
     def finish(self, timeout_s: float) -> dict[int, np.ndarray]:
         """Submit the open local map, wait for the detector, apply what it found."""
-        if self._closer is None or self._local_map is None:
+        if self._closer is None or not self.num_nodes:
             return {}
-        self._closer.submit(self.num_nodes - 1, self._local_map.point_cloud(), self._nearby(self.num_nodes - 1))
+        self._closer.submit(self.num_nodes - 1, None, self._nearby(self.num_nodes - 1))
         return self.close_loops(self._closer.drain(timeout_s))
 
     def T_world_node(self, node_id: int) -> np.ndarray:
@@ -155,7 +154,7 @@ class PoseGraph:
             values.insert(X(0), gtsam.Pose3(T_odom_node))
         else:
             if self._closer is not None:
-                self._closer.submit(k - 1, self._local_map.point_cloud(), self._nearby(k - 1))
+                self._closer.submit(k - 1, None, self._nearby(k - 1))  # the map its frames built
             T_prev_cur = np.linalg.inv(self._T_odom_node[-1]) @ T_odom_node
             noise = self._odom_noise(self._odometer_m - self._node_odometer_m[-1])
             graph.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), gtsam.Pose3(T_prev_cur), noise))
@@ -166,8 +165,6 @@ class PoseGraph:
         self._isam.update(graph, values)
         self._T_odom_node.append(T_odom_node)
         self._node_odometer_m.append(self._odometer_m)
-        self._local_map = VoxelMap(self._cfg.loop_closure.density_map_resolution_m,
-                                   self._cfg.local_map_range_m)
         self._refresh()
 
     def _level_prior(self, k: int, T_world_node: np.ndarray) -> gtsam.PriorFactorPose3:

@@ -48,9 +48,9 @@ def dp_wheel(slp: np.ndarray, dp: np.ndarray) -> np.ndarray:
 class NullViz:
     """The dashboard when it is off: every verb does nothing."""
 
-    def log_frame(self, seq: int, stamp_ns: int, T_world_base: np.ndarray, points_world: np.ndarray,
-                  tracks_xy: dict[int, np.ndarray]) -> None:
-        """Nothing."""
+    def log_frame(self, seq: int, stamp_ns: int, T_world_base: np.ndarray, points_lidar: np.ndarray,
+                  T_base_lidar: np.ndarray, tracks_xy: dict[int, np.ndarray]) -> None:
+        """Nothing (the sweep is not even moved into the world frame: 30k points a frame, issue 3)."""
 
     def log_inference(self, result: InferenceResult) -> None:
         """Nothing."""
@@ -80,10 +80,12 @@ class RerunViz(NullViz):
         self._rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self._path: list[np.ndarray] = []
 
-    def log_frame(self, seq: int, stamp_ns: int, T_world_base: np.ndarray, points_world: np.ndarray,
-                  tracks_xy: dict[int, np.ndarray]) -> None:
+    def log_frame(self, seq: int, stamp_ns: int, T_world_base: np.ndarray, points_lidar: np.ndarray,
+                  T_base_lidar: np.ndarray, tracks_xy: dict[int, np.ndarray]) -> None:
         """The current sweep, the ego pose and path, and the confirmed tracks with their ids."""
         self._time(stamp_ns, seq)
+        T_world_lidar = T_world_base @ T_base_lidar
+        points_world = points_lidar @ T_world_lidar[:3, :3].T + T_world_lidar[:3, 3]
         self._rec.log("world/ego", rr.Transform3D(translation=T_world_base[:3, 3], mat3x3=T_world_base[:3, :3]),
                       rr.TransformAxes3D(axis_length=2.0))
         self._rec.log("world/sweep", rr.Points3D(points_world.astype(np.float32), radii=0.03))

@@ -71,13 +71,21 @@ def test_wrong_closure_is_gated_and_counted() -> None:
     assert graph.rejected == 1 and graph.accepted == []
 
 
-def local_map(town, T_world_node: np.ndarray, xs: list[float], seed: int = 0) -> np.ndarray:
-    """A node-frame local map, built as the pose graph builds it, from static sweeps at (x, node y)."""
-    vmap = VoxelMap(0.5, 100.0)
+def sweeps(town, T_world_node: np.ndarray, xs: list[float], seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(points_base, T_node_base) of static sweeps at (x, node y)."""
+    out = []
     for i, x in enumerate(xs):
         T = planar_pose(x, T_world_node[1, 3], 0.0)
         sweep, _ = cast(town, lambda t, T=T: T, 0.0, seed=seed + i)
-        vmap.integrate_frame(sweep.points + [0, 0, MOUNT_HEIGHT], np.linalg.inv(T_world_node) @ T)
+        out.append((sweep.points + [0, 0, MOUNT_HEIGHT], np.linalg.inv(T_world_node) @ T))
+    return out
+
+
+def local_map(town, T_world_node: np.ndarray, xs: list[float], seed: int = 0) -> np.ndarray:
+    """A node-frame local map, built as the detection process builds it from the sweeps."""
+    vmap = VoxelMap(0.5, 100.0)
+    for points, T_node_base in sweeps(town, T_world_node, xs, seed):
+        vmap.integrate_frame(points, T_node_base)
     return vmap.point_cloud()
 
 
@@ -112,12 +120,18 @@ def test_false_candidate_along_a_corridor_is_rejected() -> None:
     assert reason.startswith("degenerate")
 
 
-def test_detector_process_finds_a_revisit(town) -> None:
-    closer = LoopCloser(LoopClosureConfig())
+@pytest.mark.parametrize("built_from", ["maps", "sweeps"])
+def test_detector_process_finds_a_revisit(town, built_from) -> None:
+    closer = LoopCloser(LoopClosureConfig(), local_map_range_m=100.0)
     try:
         for i, x in enumerate((0.0, 20.0, 40.0, 60.0, 80.0, 1.0)):  # the last map revisits the first
             xs = [x + 2.0 * k for k in range(5)]
-            closer.submit(i, local_map(town, planar_pose(x, 0.0, 0.0), xs, seed=i))
+            if built_from == "maps":
+                closer.submit(i, local_map(town, planar_pose(x, 0.0, 0.0), xs, seed=i))
+            else:  # as the pose graph does: each sweep to the process, which builds the map
+                for points, T_node_base in sweeps(town, planar_pose(x, 0.0, 0.0), xs, seed=i):
+                    closer.add_frame(i, points, T_node_base)
+                closer.submit(i)
         results = closer.drain(timeout_s=60.0)
     finally:
         closer.close()
@@ -131,7 +145,10 @@ def test_nearby_older_nodes_are_proposed_with_planar_guesses() -> None:
         def __init__(self) -> None:
             self.guesses: dict[int, dict[int, np.ndarray]] = {}
 
-        def submit(self, map_id: int, points: np.ndarray, guesses: dict) -> None:
+        def add_frame(self, map_id: int, points_base: np.ndarray, T_node_base: np.ndarray) -> None:
+            pass
+
+        def submit(self, map_id: int, points: np.ndarray | None, guesses: dict) -> None:
             self.guesses[map_id] = guesses
 
         def poll(self) -> list:

@@ -53,7 +53,9 @@ def drive(frames: int):
             k = car.stamps_ns <= stamps[i]
             return [ego, WorldPath(3, "car", car.stamps_ns[k], car.xy_m[k], car.heading_rad[k])]
         builder.advance(i, int(stamps[i]), float(i), poses[i], bev, poses.__getitem__, paths)
+        builder.flush()  # the samples this frame started are made on the builder's worker
         counts.append(len(sink.samples))
+    builder.close()
     return builder, sink, counts
 
 

@@ -41,20 +41,37 @@ def test_lockstep_frames_are_those_of_the_in_process_source_and_stop_at_the_dura
 
 @pytest.mark.timeout(300)
 def test_realtime_frames_the_agent_could_not_take_are_counted_as_dropped(worlds) -> None:
-    proc = SimProcess(CFG.model_copy(update={"pace": "realtime"}), worlds)
+    proc = SimProcess(CFG.model_copy(update={"pace": "realtime", "driver_buffer_s": 0.5}), worlds)
     seqs = []
     try:
         for frame in proc:
             seqs.append(frame.seq)
-            if len(seqs) == DEPTH + 3:
+            if len(seqs) == DEPTH + 8:
                 break
-            time.sleep(0.5)  # a consumer at 2 Hz behind a 10 Hz sensor: past the DEPTH buffered, frames are lost
+            time.sleep(0.5)  # a consumer at 2 Hz behind a 10 Hz sensor: past the queue and buffer, frames are lost
         stats = proc.stats
     finally:
         proc.close()
     gaps = sum(b - a - 1 for a, b in zip(seqs, seqs[1:], strict=False)) + seqs[0]
     assert seqs == sorted(seqs) and gaps > 0
     assert stats.dropped == gaps and stats.frames == len(seqs)  # the stats sent with the last frame taken
+    assert stats.late <= stats.dropped  # those lost at the handover; the others were never rendered
+
+
+@pytest.mark.timeout(300)
+def test_a_realtime_simulator_held_up_catches_up_within_its_driver_buffer(worlds) -> None:
+    # the 0.6 s stall stands for the simulator starved of CPU: its frames wait, as in a driver's socket buffer
+    src = SimSource(CFG.model_copy(update={"pace": "realtime", "driver_buffer_s": 1.0}), worlds)
+    try:
+        seqs = [src.next_frame().seq]
+        time.sleep(0.6)
+        seqs += [src.next_frame().seq for _ in range(8)]
+        assert seqs == list(range(9)) and src.stats.dropped == 0
+        time.sleep(2.5)  # beyond the buffer: the frames due more than 1.1 s ago are lost
+        seqs.append(src.next_frame().seq)
+        assert seqs[-1] > 9 and src.stats.dropped == seqs[-1] - 9
+    finally:
+        src.close()
 
 
 @pytest.mark.timeout(300)

@@ -43,7 +43,7 @@ def test_saved_recording_verifies_and_holds_the_entities(tmp_path) -> None:
     viz = make_viz(VizConfig(rerun="save"), tmp_path, "r1")
     assert isinstance(viz, RerunViz)
     for seq in range(3):
-        viz.log_frame(seq * 10, seq * 10**8, np.eye(4), np.random.default_rng(seq).normal(size=(50, 3)),
+        viz.log_frame(seq * 10, seq * 10**8, np.eye(4), np.random.default_rng(seq).normal(size=(50, 3)), np.eye(4),
                       {7: np.array([1.0, 2.0])})
         viz.log_inference(result(seq))
         viz.log_metrics(seq * 10**8, {"frame_hz": 10.0})

@@ -106,7 +106,11 @@ class RecordingCloser:
         """Local maps submitted and not yet processed."""
         return self._inner.pending
 
-    def submit(self, map_id: int, points: np.ndarray, guesses: dict | None = None) -> None:
+    def add_frame(self, map_id: int, points_base: np.ndarray, T_node_base: np.ndarray) -> None:
+        """Integrate a sweep into a local map."""
+        self._inner.add_frame(map_id, points_base, T_node_base)
+
+    def submit(self, map_id: int, points: np.ndarray | None = None, guesses: dict | None = None) -> None:
         """Queue a local map."""
         self._inner.submit(map_id, points, guesses)
 
@@ -130,7 +134,9 @@ class RecordingCloser:
 def replay(settings: AgentSettings, frames: Path, odom_cache: Path | None) -> dict:
     """One deterministic pass; returns the scores and every checked closure."""
     pg_cfg = settings.agent.pose_graph
-    closer = RecordingCloser(LoopCloser(pg_cfg.loop_closure)) if pg_cfg.loop_closure.enabled else None
+    closer = None
+    if pg_cfg.loop_closure.enabled:
+        closer = RecordingCloser(LoopCloser(pg_cfg.loop_closure, pg_cfg.local_map_range_m))
     graph = PoseGraph(pg_cfg, closer)
     gt: list[np.ndarray] = []
     t0 = time.perf_counter()

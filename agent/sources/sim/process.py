@@ -3,14 +3,16 @@
 In one process the GIL serialised much of the two (issue 3: two thirds of the frames dropped in
 realtime pacing on 2 cores). The child builds the `SimSource` and sends each frame codec-encoded
 through a bounded queue. Lockstep: the child waits for room, so the frames are the same as in one
-process. Realtime: the child never waits for the agent; a frame the agent could not take (the
-queue is full) is counted as dropped, as are the slots the simulator itself missed. An error in
+process. Realtime: the child waits for room only until a frame's handover deadline (its due time
+plus `driver_buffer_s`); a frame the agent could not take by then is counted as dropped, as are
+the slots the simulator skipped because it was that far behind its clock. An error in
 the child is raised in the agent with its message; `close` stops the child and waits for it.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import multiprocessing as mp
 import queue
 import time
@@ -137,25 +139,24 @@ def _serve(cfg_dict: dict, cache_dir: Path, gt_dir: Path | None, duration_s: flo
         while not go.wait(POLL_S):
             if stop.is_set():
                 return
-        late = 0  # rendered, but the agent had not taken the previous frames yet
+        late = 0  # rendered, but the agent's queue stayed full until the frame's handover deadline
         for frame in source:
             if stop.is_set():
                 break
             stats = replace(source.stats, frames=source.stats.frames - late, dropped=source.stats.dropped + late,
-                            timing_ms=dict(source.stats.timing_ms))
-            if cfg.pace == "realtime":
-                try:
-                    out.put_nowait(("frame", encode(frame), stats))
-                except queue.Full:
-                    late += 1
-            elif not _put(out, ("frame", encode(frame), stats), stop):
-                break
+                            late=late, timing_ms=dict(source.stats.timing_ms))
+            # lockstep waits for room however long; realtime until the driver buffer would overflow
+            until = source.handover_deadline if cfg.pace == "realtime" else math.inf
+            if not _put(out, ("frame", encode(frame), stats), stop, until):
+                if stop.is_set():
+                    break
+                late += 1
             if reached(frame.stamp_ns, duration_s):
                 break
         s = source.stats
         # waits for room however long the agent takes: in realtime the last frame may have been dropped, so
         # "end" is what ends the agent's loop (a 5 s limit here ended a loaded 20-minute run with an error)
-        _put(out, ("end", replace(s, frames=s.frames - late, dropped=s.dropped + late)), stop)
+        _put(out, ("end", replace(s, frames=s.frames - late, dropped=s.dropped + late, late=late)), stop)
     except Exception as e:  # sent to the agent, which raises it in its frame loop
         out.put(("error", type(e).__name__, str(e), traceback.format_exc()))
     finally:
@@ -163,11 +164,15 @@ def _serve(cfg_dict: dict, cache_dir: Path, gt_dir: Path | None, duration_s: flo
             source.close()
 
 
-def _put(out: mp.Queue, msg: tuple, stop) -> bool:
-    """Blocking put that gives up when `stop` is set (the agent closing; a dead agent ends us by lifeline)."""
+def _put(out: mp.Queue, msg: tuple, stop, until: float = math.inf) -> bool:
+    """Blocking put that gives up when `stop` is set (the agent closing; a dead agent ends us by lifeline)
+    or at monotonic time `until`."""
     while not stop.is_set():
+        wait = min(POLL_S, until - time.monotonic())
+        if wait <= 0:
+            return False
         try:
-            out.put(msg, timeout=POLL_S)
+            out.put(msg, timeout=wait)
             return True
         except queue.Full:
             continue

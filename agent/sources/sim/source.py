@@ -42,7 +42,8 @@ class SimStats:
     """Counters and the last frame's stage timings (ms)."""
 
     frames: int = 0
-    dropped: int = 0
+    dropped: int = 0  # all frames lost: `late` ones and those the simulator itself rendered too late
+    late: int = 0  # rendered, but the agent had not taken the previous ones yet (its queue was full)
     points_last: int = 0
     timing_ms: dict[str, float] = field(default_factory=dict)
 
@@ -74,6 +75,7 @@ class SimSource:
         self.stats = SimStats()
         self._seq = 0
         self._wall_t0: float | None = None
+        self.handover_deadline = math.inf  # realtime: monotonic time by which the last frame must reach the agent
 
     def __iter__(self) -> Iterator[Frame]:
         while True:
@@ -86,11 +88,14 @@ class SimSource:
             if self._wall_t0 is None:
                 self._wall_t0 = now - self._seq * self._dt
             due = self._wall_t0 + self._seq * self._dt
-            while now - due > self._dt:  # the consumer missed this frame's slot entirely
+            # held up (starved of CPU, or by an agent not taking frames), the simulator catches up within
+            # driver_buffer_s, as a lidar driver works off the sweeps it buffered; older frames are lost
+            while now - due > self._dt + self._cfg.driver_buffer_s:
                 self._advance()
                 self._seq += 1
                 self.stats.dropped += 1
                 due += self._dt
+            self.handover_deadline = due + self._dt + self._cfg.driver_buffer_s
             if due > now:
                 time.sleep(due - now)
         return self._render()
