@@ -4,6 +4,7 @@ import os
 import signal
 import time
 
+import numpy as np
 import pytest
 
 from agent.sources.sim.config import NetgenConfig, SimConfig, TrafficConfig
@@ -64,12 +65,16 @@ def test_a_realtime_simulator_held_up_catches_up_within_its_driver_buffer(worlds
     src = SimSource(CFG.model_copy(update={"pace": "realtime", "driver_buffer_s": 1.0}), worlds)
     try:
         seqs = [src.next_frame().seq]
-        time.sleep(0.6)
+        time.sleep(0.3)
         seqs += [src.next_frame().seq for _ in range(8)]
         assert seqs == list(range(9)) and src.stats.dropped == 0
+        time.sleep(0.9)  # more than half the buffer behind: every other frame is dropped, one at a time
+        more = [src.next_frame().seq for _ in range(6)]
+        steps = np.diff([seqs[-1], *more])
+        assert set(steps) == {1, 2} and src.stats.dropped == int((steps - 1).sum())
         time.sleep(2.5)  # beyond the buffer: the frames due more than 1.1 s ago are lost
-        seqs.append(src.next_frame().seq)
-        assert seqs[-1] > 9 and src.stats.dropped == seqs[-1] - 9
+        last = src.next_frame().seq
+        assert last - more[-1] > 10
     finally:
         src.close()
 

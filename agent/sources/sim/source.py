@@ -76,6 +76,7 @@ class SimSource:
         self._seq = 0
         self._wall_t0: float | None = None
         self.handover_deadline = math.inf  # realtime: monotonic time by which the last frame must reach the agent
+        self._decimated = False  # realtime: the slot before the last frame was dropped for being late
 
     def __iter__(self) -> Iterator[Frame]:
         while True:
@@ -95,6 +96,17 @@ class SimSource:
                 self._seq += 1
                 self.stats.dropped += 1
                 due += self._dt
+            # more than half the buffer behind: every other frame is dropped until it catches up, so the
+            # agent gets single gaps it can bridge, not the run of lost sweeps that made kiss-icp diverge in a
+            # turn (issue 3), and half the frames to work off
+            if now - due > self._dt + self._cfg.driver_buffer_s / 2 and not self._decimated:
+                self._advance()
+                self._seq += 1
+                self.stats.dropped += 1
+                due += self._dt
+                self._decimated = True
+            else:
+                self._decimated = False
             self.handover_deadline = due + self._dt + self._cfg.driver_buffer_s
             if due > now:
                 time.sleep(due - now)
