@@ -59,7 +59,7 @@ class LiveLoop:
         self.start_weights = str(weights) if weights is not None else "untrained (random init, seed 0)"
         grid = Grid(cfg.grid_px, cfg.resolution_m)
         self._grid, self._past_ns = grid, int(settings.agent.world_model.trajectory_past_s * 1e9)
-        dslp_input = make_dslp_input(settings.agent.world_model, weights, key)
+        dslp_input = make_dslp_input(settings.agent.world_model, weights, key, grid)
         self.bus = AgentBus(session, self._robot, cfg.resolution_m)
         self.viz = make_viz(settings.viz, run_dir, self._robot)
         self.version_maps = make_version_maps(settings.agent.lanes, grid, run_dir / "gt" / "lanes.geojson")

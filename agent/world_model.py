@@ -6,11 +6,12 @@ on the partial observation x (5 channels + mask m); one top-down path whose stoc
 have a prior head and one posterior head per encoder; a head to the discretised logistic mixture of
 agent/world_model_mixture.py. `complete_batch` is the agent's rejection sampler.
 
-Ours (METHOD.md 12, budget; issue 8): the model works at n = N / scale px (32 px, 1.6 m/px, for the
-256 px, 0.2 m/px crop). Inputs and targets are area-reduced to that grid (`reduce`), and a sample is
+Ours (METHOD.md 12, budget; issue 8): the model works on 1.6 m cells, n = N / scale px with scale =
+1.6 m / the crop's resolution (`grid_scale`: 32 px for the 256 px crop at 0.2 m and for the fast profile's
+128 px at 0.4 m). Inputs and targets are area-reduced to that grid (`reduce`), and a sample is
 upsampled back and fills only the cells x did not observe (`composite`): our roads are 6-13 m wide
-(4-8 cells), so the completion that matters (how roads continue) survives at 1.6 m, while the 0.2 m
-detail DSLP uses in observed cells (lane markings) is kept exactly. At 0.8 m (scale 4) one training
+(4-8 cells), so the completion that matters (how roads continue) survives at 1.6 m, while the fine
+detail DSLP uses in observed cells (lane markings) is kept exactly. On 0.8 m cells one training
 step costs ~3x more, too much to learn within the learner's CPU rounds. Road enters the model as its
 decision (r > 0.5 -> 1, else 0): the paper's x*_full is a completed road mask, and a Beta posterior
 (0.64-0.96 on our road cells) would never reach r_hat = 1, so neither F (METHOD.md 9) nor the
@@ -31,10 +32,13 @@ from torch import Tensor, nn
 from torch.nn import functional
 
 from agent.world_model_mixture import N_COEFFS, Mixture, R, quantise, sample_mixture, split_head
+from replay.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
 ROAD_ONE = 254.5 / 255  # r_hat counts as 1 from here: quantised values, never float equality (METHOD.md 9)
+CELL_M = 1.6  # side of the model's cells in m, whatever the crop's resolution (module docstring; issue 8)
+SCALES = (1, 2, 4, 8)  # reductions the model supports
 
 
 @dataclass(frozen=True, slots=True)
@@ -42,7 +46,7 @@ class WorldModelArgs:
     """Architecture of the world model; it travels with every weights file (like agent.model.ModelArgs)."""
 
     map_channels: int = 5  # r, eps, R, G, B (METHOD.md 2); q_phi sees one more, the mask m
-    scale: int = 8  # the model works at N / scale px (32 px at 1.6 m/px for the 256 px crop)
+    scale: int = 8  # the model works at N / scale px of CELL_M: `grid_scale` of the crop (8 at 0.2 m/px, 4 at 0.4)
     widths: tuple[int, ...] = (32, 48, 64, 64)  # channels of level l, at N / (scale 2^l) px
     latents: tuple[int, ...] = (2, 3, 4, 3)  # stochastic layers of level l (12: METHOD.md 12 asks 8-16)
     enc_blocks: int = 1  # residual blocks per level in each bottom-up encoder
@@ -53,7 +57,7 @@ class WorldModelArgs:
     def __post_init__(self) -> None:
         if len(self.widths) != len(self.latents) or not self.widths:
             raise ValueError(f"widths {self.widths} and latents {self.latents} need one entry per level")
-        if self.scale not in (1, 2, 4, 8) or sum(self.latents) < 1:
+        if self.scale not in SCALES or sum(self.latents) < 1:
             raise ValueError("scale must be 1, 2, 4 or 8, and there must be at least one latent layer")
 
     def to_dict(self) -> dict[str, Any]:
@@ -69,6 +73,26 @@ class WorldModelArgs:
     def multiple_px(self) -> int:
         """The grid side N must be a multiple of this (the reduction, then one halving per level but the last)."""
         return self.scale * 2 ** (len(self.widths) - 1)
+
+
+def grid_scale(resolution_m: float) -> int:
+    """The `scale` that reduces a crop of `resolution_m` m/px to the model's 1.6 m cells: 8 at 0.2 m, 4 at 0.4 m."""
+    scale = round(CELL_M / resolution_m)
+    if scale not in SCALES or abs(scale * resolution_m - CELL_M) > 1e-6:
+        raise ConfigError(f"the world model works on {CELL_M} m cells, so the crop's resolution_m must be "
+                          f"{CELL_M} m / 1, 2, 4 or 8 (1.6, 0.8, 0.4 or 0.2), got {resolution_m}")
+    return scale
+
+
+def grid_mismatch(args: WorldModelArgs, size_px: int, resolution_m: float) -> str | None:
+    """Why a world model of `args` cannot complete crops of `size_px` at `resolution_m`, or None."""
+    if abs(args.scale * resolution_m - CELL_M) > 1e-6:
+        return (f"the world model reduces by {args.scale}, i.e. {args.scale * resolution_m:g} m cells on a "
+                f"{resolution_m} m/px crop, not its {CELL_M} m: its weights were trained on another grid; train it "
+                f"on this one ([learner.labels] resolution_m = {resolution_m})")
+    if size_px % args.multiple_px:
+        return f"the crop's {size_px} px are not a multiple of the world model's {args.multiple_px} px"
+    return None
 
 
 class Gaussian(NamedTuple):

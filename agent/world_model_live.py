@@ -22,7 +22,7 @@ import numpy as np
 from agent.lanes.raster import Grid, draw_polylines
 from agent.trajectories import WorldPath, to_sample
 from agent.weights_check import Arrival, Manifest, live_entry, read_verified
-from agent.world_model import ROAD_ONE, WorldModelNet, complete
+from agent.world_model import ROAD_ONE, WorldModelNet, complete, grid_mismatch
 from agent.world_model_config import WorldModelConfig
 from replay.errors import WeightsError
 
@@ -53,8 +53,11 @@ class PartialInput:
 class CompletedInput:
     """DSLP on x_hat; verbs `prepare` (inference thread) and `offer` (weights worker)."""
 
-    def __init__(self, model: WorldModelNet, manifest: Manifest, tries: int) -> None:
-        self._model, self._manifest, self._tries = model.eval(), manifest, tries
+    def __init__(self, model: WorldModelNet, manifest: Manifest, tries: int, grid: Grid) -> None:
+        """`grid`: the inference crop; a world model for other cells is refused (like DSLP weights, issue 8)."""
+        if (problem := grid_mismatch(model.args, grid.size_px, grid.resolution_m)) is not None:
+            raise WeightsError(f"world-model weights refused: {problem}")
+        self._model, self._manifest, self._tries, self._grid = model.eval(), manifest, tries, grid
         self._lock = threading.Lock()
         self.versions_live: list[dict] = [live_entry(f"wm-v{manifest.version}" if manifest else "", manifest, None)]
         self._first: tuple[dict, float] | None = None  # live entry, put time (monotonic) of a version not yet used
@@ -70,7 +73,11 @@ class CompletedInput:
         return self._manifest
 
     def offer(self, model: WorldModelNet, manifest: Manifest, arrival: Arrival) -> None:
-        """Swap in a verified newer world model for the next `prepare` (a completion running keeps its own)."""
+        """Swap in a verified newer world model for the next `prepare` (a completion running keeps its own);
+        one for another grid is refused."""
+        if (problem := grid_mismatch(model.args, self._grid.size_px, self._grid.resolution_m)) is not None:
+            log.warning("world model wm-v%d refused, %s stays: %s", manifest.version, self.version, problem)
+            return
         with self._lock:
             self._model, self._manifest = model.eval(), manifest
             entry = live_entry(self.version, manifest, arrival)
@@ -103,9 +110,10 @@ def load_world_model(path: Path, hmac_key: bytes | None = None) -> tuple[WorldMo
     return read_verified(path, "world_model", f"world-model weights {path}", hmac_key)
 
 
-def make_dslp_input(cfg: WorldModelConfig, weights: Path | None,
-                    hmac_key: bytes | None) -> PartialInput | CompletedInput:
-    """The DSLP input stage of `[agent.world_model]`; with it enabled, `weights` must hold world-model weights."""
+def make_dslp_input(cfg: WorldModelConfig, weights: Path | None, hmac_key: bytes | None,
+                    grid: Grid) -> PartialInput | CompletedInput:
+    """The DSLP input stage of `[agent.world_model]` for crops on `grid`; enabled, `weights` must hold world-model
+    weights for that grid."""
     if not cfg.enabled:
         return PartialInput()
     if weights is None:
@@ -113,7 +121,7 @@ def make_dslp_input(cfg: WorldModelConfig, weights: Path | None,
                            "wm-vNNNNNN files")
     model, manifest = load_world_model(weights, hmac_key)
     log.info("world model wm-v%d completes the crops (%d tries)", manifest.version, cfg.tries)
-    return CompletedInput(model, manifest, cfg.tries)
+    return CompletedInput(model, manifest, cfg.tries, grid)
 
 
 def trajectory_cells(paths: Sequence[WorldPath], T_world_base: np.ndarray, stamp_ns: int, past_ns: int,

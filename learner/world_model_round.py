@@ -20,7 +20,7 @@ import torch
 import zenoh
 
 from agent.lanes.raster import Grid
-from agent.world_model import WorldModelArgs, WorldModelNet
+from agent.world_model import WorldModelArgs, WorldModelNet, grid_mismatch, grid_scale
 from learner.config import LearnerConfig
 from learner.labels import LabelMaker
 from learner.publisher import WeightsPublisher
@@ -28,6 +28,7 @@ from learner.train import Batch
 from learner.weights import Manifest, WeightsDir
 from learner.world_model_data import Completer, PairMaker, completed_batches, pair_batches
 from learner.world_model_train import WorldModelLearner
+from replay.errors import ConfigError, WeightsError
 from replay.schema import Sample
 from replay.store import ReplayReader
 
@@ -58,12 +59,19 @@ class WorldModelRounds:
         self._cfg, self._replay_path = cfg, Path(replay_path)
         self.weights = WeightsDir(weights_dir, kind="world_model", hmac_key=hmac_key)
         self._grid = Grid(cfg.labels.size_px, cfg.labels.resolution_m)
+        # the model's 1.6 m cells on the learner's crop: scale 4 on the fast profile's 0.4 m (issue 8)
+        args = WorldModelArgs(scale=grid_scale(cfg.labels.resolution_m))
+        if (problem := grid_mismatch(args, cfg.labels.size_px, cfg.labels.resolution_m)) is not None:
+            raise ConfigError(f"[learner.labels]: {problem}")
         live = self.weights.latest()
         if live is None:
             torch.manual_seed(cfg.seed)
-            model = WorldModelNet(WorldModelArgs())
+            model = WorldModelNet(args)
         else:
             model = self.weights.load(live.version)[0]
+            if (problem := grid_mismatch(model.args, cfg.labels.size_px, cfg.labels.resolution_m)) is not None:
+                raise WeightsError(f"{self.weights.path}: wm-v{live.version} cannot resume on this grid: {problem}; "
+                                   "move its wm-v files away to train a new line")
             log.info("world model resumes from wm-v%d at step %d", live.version, live.step)
         self.live: Manifest | None = live
         self.learner = WorldModelLearner(cfg.world_model, iter(()), model=model, step=live.step if live else 0)

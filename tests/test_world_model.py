@@ -16,9 +16,12 @@ from agent.world_model import (
     count_parameters,
     coverage,
     full_input,
+    grid_mismatch,
+    grid_scale,
     reduce,
 )
 from agent.world_model_mixture import MAX_ROAD_LOG_SCALE, MIN_LOG_SCALE, N_COEFFS, quantise, split_head
+from replay.errors import ConfigError
 
 torch.set_num_threads(1)
 TINY = WorldModelArgs(scale=2, widths=(8, 8, 8), latents=(1, 1, 1), z_channels=4, mixtures=3)
@@ -82,6 +85,18 @@ def test_default_args_and_grid_rule() -> None:
         tiny().encode(torch.zeros(1, 6, 6, 6))
     with pytest.raises(ValueError, match="one entry per level"):
         WorldModelArgs(widths=(8, 8), latents=(1,))
+
+
+def test_the_model_grid_follows_the_crop_resolution() -> None:
+    # 1.6 m cells on every profile (issue 8): the fast profile's 128 px at 0.4 m works at 32 px, like 256 px at 0.2 m
+    assert (grid_scale(0.2), grid_scale(0.4), grid_scale(0.8), grid_scale(1.6)) == (8, 4, 2, 1)
+    for bad in (0.3, 0.1, 3.2):
+        with pytest.raises(ConfigError, match="1.6 m cells"):
+            grid_scale(bad)
+    fast = WorldModelArgs(scale=grid_scale(0.4))
+    assert grid_mismatch(fast, 128, 0.4) is None and grid_mismatch(WorldModelArgs(), 256, 0.2) is None
+    assert "3.2 m cells" in grid_mismatch(WorldModelArgs(), 128, 0.4)  # scale-8 weights on the fast crop
+    assert "multiple of the world model's 32 px" in grid_mismatch(fast, 80, 0.4)
 
 
 def reduction_case():

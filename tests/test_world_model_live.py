@@ -20,6 +20,7 @@ from replay.errors import WeightsError
 torch.set_num_threads(1)
 TINY = WorldModelArgs(scale=2, widths=(8, 8, 8), latents=(1, 1, 1), z_channels=4, mixtures=3)
 N = 16
+GRID = Grid(size_px=N, resolution_m=0.8)  # TINY reduces by 2: 1.6 m cells
 
 
 def tiny(seed: int) -> WorldModelNet:
@@ -50,7 +51,7 @@ def test_completed_input_loads_its_own_line_and_swaps_between_completions(tmp_pa
     WeightsDir(tmp_path).save(DslpNet(), parent=None, step=1)
     model, manifest = load_world_model(tmp_path)  # the newest wm-v file, not the DSLP v000001
     assert manifest.kind == "world_model" and manifest.version == 1
-    live = make_dslp_input(WorldModelConfig(enabled=True, tries=3), tmp_path, None)
+    live = make_dslp_input(WorldModelConfig(enabled=True, tries=3), tmp_path, None, GRID)
     assert isinstance(live, CompletedInput) and live.version == "wm-v1"
     bev, observed, traj = crop()
     torch.manual_seed(5)
@@ -75,12 +76,24 @@ def _dilated(cells: np.ndarray) -> np.ndarray:
 
 
 def test_make_dslp_input_fails_at_the_edge() -> None:
-    assert isinstance(make_dslp_input(WorldModelConfig(), None, None), PartialInput)
+    assert isinstance(make_dslp_input(WorldModelConfig(), None, None, GRID), PartialInput)
     with pytest.raises(WeightsError, match="needs --weights"):
-        make_dslp_input(WorldModelConfig(enabled=True), None, None)
+        make_dslp_input(WorldModelConfig(enabled=True), None, None, GRID)
     bev, observed, _ = crop()
     with pytest.raises(ValueError, match="trajectory cells"):
-        CompletedInput(tiny(0), None, 2).prepare(bev, observed, None)
+        CompletedInput(tiny(0), None, 2, GRID).prepare(bev, observed, None)
+
+
+def test_a_world_model_for_another_grid_is_refused_at_start_and_at_a_swap(tmp_path) -> None:
+    store = WeightsDir(tmp_path, kind="world_model")
+    store.save(tiny(0), parent=None, step=1)
+    with pytest.raises(WeightsError, match=r"refused: the world model reduces by 2, i.e. 0.8 m cells"):
+        make_dslp_input(WorldModelConfig(enabled=True), tmp_path, None, Grid(size_px=N, resolution_m=0.4))
+    live = make_dslp_input(WorldModelConfig(enabled=True), tmp_path, None, GRID)
+    other = WorldModelNet(WorldModelArgs(scale=4, widths=(8, 8), latents=(1, 1), z_channels=4, mixtures=3))
+    m2 = store.save(other, parent=1, step=2)
+    live.offer(*store.load(m2.version), Arrival(time.monotonic(), "file", {"fetch": 0.0}))
+    assert live.version == "wm-v1" and [e["version"] for e in live.versions_live] == ["wm-v1"]  # kept its own
 
 
 def test_trajectory_cells_keep_only_the_past_in_the_heading_up_crop() -> None:

@@ -2,18 +2,21 @@
 LMDB store, saves its own wm-v line beside the DSLP one, and DSLP batches come from its completions."""
 
 import numpy as np
+import pytest
 import torch
 
 from agent.lanes.raster import Grid
+from agent.world_model import WorldModelArgs, WorldModelNet
 from learner.config import LabelConfig, LearnerConfig, OptimConfig, WorldModelTrainConfig
 from learner.weights import WeightsDir
 from learner.world_model_round import WorldModelRounds
 from learner.world_model_synthetic import synthetic_sample
 from replay.config import ReplayConfig
+from replay.errors import ConfigError, WeightsError
 from replay.store import Encoded, ReplayWriter
 
 torch.set_num_threads(1)
-GRID = Grid(size_px=128, resolution_m=0.4)  # the fast profile: the world model works at 16 px
+GRID = Grid(size_px=128, resolution_m=0.4)  # the fast profile: the world model works at 32 px of 1.6 m
 
 
 def store(tmp_path):
@@ -29,6 +32,7 @@ def test_a_round_trains_saves_and_completes(tmp_path) -> None:
     cfg = LearnerConfig(labels=LabelConfig(size_px=128, resolution_m=0.4), optim=OptimConfig(batch_size=2),
                         world_model=WorldModelTrainConfig(enabled=True, batch_size=2, tries=2, warmup_steps=0))
     rounds = WorldModelRounds(cfg, path, tmp_path / "weights")
+    assert rounds.learner.model.args.scale == 4  # 1.6 m cells on the 0.4 m crop (issue 8)
     m1 = rounds.train(keys, steps=2, seed=0)
     assert (m1.kind, m1.version, m1.step) == ("world_model", 1, 2) and rounds.learner.global_step == 2
     assert WeightsDir(tmp_path / "weights").versions() == []  # the DSLP line is untouched
@@ -38,3 +42,14 @@ def test_a_round_trains_saves_and_completes(tmp_path) -> None:
     again = WorldModelRounds(cfg, path, tmp_path / "weights")  # a restarted learner resumes the line
     assert again.live.version == 1 and again.learner.global_step == 2
     assert again.train(keys, steps=1, seed=1).parent == 1
+
+
+def test_a_line_for_another_grid_is_not_resumed(tmp_path) -> None:
+    path, _ = store(tmp_path)
+    WeightsDir(tmp_path / "weights", kind="world_model").save(WorldModelNet(WorldModelArgs()), parent=None, step=5)
+    cfg = LearnerConfig(labels=LabelConfig(size_px=128, resolution_m=0.4),
+                        world_model=WorldModelTrainConfig(enabled=True))
+    with pytest.raises(WeightsError, match="wm-v1 cannot resume on this grid: the world model reduces by 8, i.e. 3.2"):
+        WorldModelRounds(cfg, path, tmp_path / "weights")  # scale-8 weights (0.2 m crops) on the fast profile
+    with pytest.raises(ConfigError, match="1.6 m cells"):
+        WorldModelRounds(LearnerConfig(labels=LabelConfig(size_px=128, resolution_m=0.3)), path, tmp_path / "w2")

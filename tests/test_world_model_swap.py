@@ -8,6 +8,7 @@ import pytest
 import torch
 import zenoh
 
+from agent.lanes.raster import Grid
 from agent.weights_watch import WeightsWatcher
 from agent.world_model_live import CompletedInput, load_world_model
 from learner.config import LabelConfig, LearnerConfig, OptimConfig, WorldModelTrainConfig
@@ -34,7 +35,7 @@ def test_a_world_model_round_is_announced_and_hot_swapped_into_the_agent(tmp_pat
     path, keys = store(tmp_path)
     weights = tmp_path / "weights"
     WorldModelRounds(CFG, path, weights).train(keys, steps=1, seed=0)  # wm-v1, offline
-    live = CompletedInput(*load_world_model(weights), tries=2)
+    live = CompletedInput(*load_world_model(weights), tries=2, grid=Grid(size_px=128, resolution_m=0.4))
     endpoint = private_bus_toml().split('"')[1]
     bus = BusConfig(hub_endpoint=endpoint)
     dslp_offers: list = []

@@ -58,14 +58,14 @@ from agent.lanes.panel import panel_row, write_panel  # noqa: E402
 from agent.lanes.raster import T_world_grid  # noqa: E402
 from agent.lanes.scenes import KINDS, classify  # noqa: E402
 from agent.model import DslpNet, network_input  # noqa: E402
-from agent.world_model import ROAD_ONE, WorldModelNet, complete  # noqa: E402
+from agent.world_model import ROAD_ONE, WorldModelNet, complete, grid_mismatch  # noqa: E402
 from learner.config import AugmentConfig, LabelConfig  # noqa: E402
 from learner.dataset import region_score  # noqa: E402
 from learner.labels import LabelMaker  # noqa: E402
 from learner.weights import Manifest, WeightsDir  # noqa: E402
 from learner.world_model_data import PairMaker  # noqa: E402
 from replay.cliutil import setup_logging  # noqa: E402
-from replay.errors import DslpError  # noqa: E402
+from replay.errors import DslpError, WeightsError  # noqa: E402
 from replay.schema import Sample  # noqa: E402
 from replay.store import ReplayReader  # noqa: E402
 
@@ -165,6 +165,9 @@ class RunEvaluation:
         self.net_fitter = LaneGraphFitter(LaneGraphConfig(), self.net_maker.grid)
         self.net_evaluator = SampleEvaluator(self.net_fitter)
         self.world_model = world_model  # completes the model's input on the model's grid, as in the agent
+        g = self.net_maker.grid
+        if world_model is not None and (problem := grid_mismatch(world_model.args, g.size_px, g.resolution_m)):
+            raise WeightsError(f"--world-model refused: {problem}")
         self.pairs = PairMaker(self.net_maker.grid, AugmentConfig(), train=False, condition="present")
         with_wm = ["model_wm"] if model is not None and world_model is not None else []
         self.sources = ((["model"] if model is not None else []) + with_wm
