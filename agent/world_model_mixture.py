@@ -80,6 +80,13 @@ def sample_mixture(mix: Mixture, generator: torch.Generator | None = None) -> Te
     return (torch.stack([r, eps, red, green, blue], dim=1) + 1) / 2
 
 
+def road_probability(mix: Mixture) -> Tensor:
+    """(B, n, n) P(r_hat = 1) per cell: the mixture's mass above 0 in [-1, 1] space, which `quantise` rounds to
+    level 128 or higher, i.e. r > 0.5 on [0, 1]; a logistic's mass above 0 is sigmoid(mean / scale)."""
+    above = torch.sigmoid(mix.means[:, R] / mix.log_scales[:, R].exp())  # (B, K, n, n)
+    return (torch.softmax(mix.logits, dim=1) * above).sum(dim=1)
+
+
 def _gumbel_argmax(logits: Tensor, generator: torch.Generator | None) -> Tensor:
     """(B, K, n, n) logits -> (B, n, n) int64 component draws (the Gumbel-max trick)."""
     u = torch.rand(logits.shape, generator=generator).clamp(1e-5, 1 - 1e-5)

@@ -1,11 +1,12 @@
 """Train the world model on CPU on (x_present, x_full) pairs, then score its completions on held-out pairs
-(issue 8 acceptance: road IoU vs x_full road on observed / unobserved cells, diversity of the draws).
+(issue 8 acceptance: road IoU vs x_full road on observed / unobserved cells, diversity of the draws by region,
+learner/world_model_diversity.py).
 
 With --replay, pairs come from a run's replay store, split by region exactly as the learner splits
 it (learner/dataset.py, `[learner] val_region_share`): the model trains on the training regions and
 is scored on the held-out ones. Without it, from disjoint seeds of learner/world_model_synthetic.py.
-Pairs are cut once, unaugmented on the 256 px grid (slow: ~0.5 s each on a busy core; --cache keeps
-them), and each training batch turns them by a random multiple of 90 degrees. Scores come from
+Pairs are cut once, unaugmented on the --size-px grid (256 px at 0.2 m by default; slow: ~0.5 s each on a
+busy core; --cache keeps them), and each training batch turns them by a random multiple of 90 degrees. Scores come from
 learner/world_model_eval.completion_scores. The curve goes to stdout and to --curve as JSON lines:
 
     OMP_WAIT_POLICY=PASSIVE python -m tools.eval_world_model --replay RUN/replay --cache PAIRS_DIR \
@@ -26,11 +27,12 @@ import numpy as np
 import torch
 
 from agent.lanes.raster import Grid
-from agent.world_model import WorldModelArgs, WorldModelNet, complete_batch
+from agent.world_model import WorldModelArgs, WorldModelNet, complete_batch, grid_scale
 from learner.config import AugmentConfig, LearnerConfig, WorldModelTrainConfig
 from learner.dataset import split_keys
 from learner.weights import WeightsDir
 from learner.world_model_data import Pair, PairBatch, PairMaker
+from learner.world_model_diversity import diversity_scores
 from learner.world_model_eval import completion_scores, partial_road
 from learner.world_model_synthetic import synthetic_sample
 from learner.world_model_train import WorldModelLearner
@@ -89,11 +91,11 @@ def picture(model: WorldModelNet, pairs: list[Pair], path: Path, draws: int = 3)
     cv2.imwrite(str(path), (np.concatenate(rows, 0) * 255).astype(np.uint8))
 
 
-def train(pairs: list[Pair], cfg: WorldModelTrainConfig, args: argparse.Namespace) -> WorldModelLearner:
+def train(pairs: list[Pair], cfg: WorldModelTrainConfig, args: argparse.Namespace, grid: Grid) -> WorldModelLearner:
     """Train until --steps or --minutes, printing and recording the curve."""
     torch.manual_seed(0)
     learner = WorldModelLearner(cfg, turned_batches(pairs, cfg.batch_size, np.random.default_rng(1)),
-                                model=WorldModelNet(WorldModelArgs()))
+                                model=WorldModelNet(WorldModelArgs(scale=grid_scale(grid.resolution_m))))
     curve = args.curve.open("w") if args.curve else None
     t0 = time.perf_counter()
     for i in itertools.count():
@@ -113,10 +115,24 @@ def train(pairs: list[Pair], cfg: WorldModelTrainConfig, args: argparse.Namespac
             return learner
 
 
+def print_diversity(model: WorldModelNet, held_out: list[Pair], args: argparse.Namespace, grid: Grid) -> None:
+    """The region table of learner/world_model_diversity.py."""
+    div = diversity_scores(model, held_out, resolution_m=grid.resolution_m, draws=args.draws, tries=args.tries,
+                           near_m=args.near_m)
+    print(f"diversity of the completions by region ({args.draws} draws; near = within {args.near_m:g} m of the known "
+          "road):\n  region            pairs  share  disagreement x_hat  Var_z P(road|z)  E_z p(1-p)")
+    for name, r in div.items():
+        print(f"  {name:16s} {r.pairs:6d}  {r.share:5.3f}  {r.disagreement:18.4f}  {r.between_z:15.4f}  "
+              f"{r.within_z:10.4f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--replay", type=Path, help="a run's replay store (else synthetic pairs)")
     parser.add_argument("--cache", type=Path, help="directory keeping the cut pairs (train.npz, val.npz)")
+    parser.add_argument("--size-px", type=int, default=256, help="crop side of the pairs (the fast profile: 128)")
+    parser.add_argument("--resolution-m", type=float, default=0.2, help="m/px of the pairs (the fast profile: 0.4); "
+                        "the model works on 1.6 m cells")
     parser.add_argument("--train-every", type=int, default=4, help="use every k-th training sample")
     parser.add_argument("--steps", type=int, default=100_000)
     parser.add_argument("--minutes", type=float, default=15.0, help="stop training after this wall time")
@@ -133,6 +149,7 @@ def main() -> None:
     parser.add_argument("--eval-samples", type=int, default=64)
     parser.add_argument("--draws", type=int, default=8)
     parser.add_argument("--tries", type=int, default=10)
+    parser.add_argument("--near-m", type=float, default=8.0, help="diversity: 'near' is within this of the known road")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--weights", type=Path, help="save the EMA weights into this weights directory")
     parser.add_argument("--load", type=Path, help="score these world-model weights (wm-vNNNNNN.json) instead")
@@ -140,7 +157,7 @@ def main() -> None:
     parser.add_argument("--png", type=Path, help="write a picture of held-out completions here")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    grid = Grid(size_px=256, resolution_m=0.2)
+    grid = Grid(size_px=args.size_px, resolution_m=args.resolution_m)
     if args.replay:
         train_pairs, held_out = replay_pairs(args.replay, grid, args.train_every, args.cache)
     else:
@@ -153,7 +170,7 @@ def main() -> None:
         cfg = WorldModelTrainConfig(batch_size=args.batch, lr=args.lr, ema_decay=args.ema_decay,
                                     betas=(0.9, args.beta2), kl_warmup_steps=args.kl_warmup,
                                     free_nats_per_latent=args.free_nats, road_weight=args.road_weight)
-        learner = train(train_pairs, cfg, args)
+        learner = train(train_pairs, cfg, args, grid)
         model = learner.inference_model
         if args.weights:
             m = WeightsDir(args.weights, kind="world_model").save(model, parent=None, step=learner.global_step)
@@ -168,6 +185,7 @@ def main() -> None:
     print(f"diversity of the raw draws: pairwise road disagreement observed {scores.diversity_observed:.3f}, "
           f"unobserved {scores.diversity_unobserved:.3f}; per-cell road std observed {scores.std_observed:.3f}, "
           f"unobserved {scores.std_unobserved:.3f}")
+    print_diversity(model, held_out, args, grid)
     print(f"trajectory coverage {scores.coverage:.3f}, accepted within the tries {scores.accepted:.3f}")
     print(f"(partial road covers {np.mean([partial_road(p).mean() for p in held_out]):.3f} of the frame on average)")
     if args.png:
