@@ -20,6 +20,7 @@ from agent.lanes.metrics import densify
 from agent.lanes.raster import Grid, T_world_grid, draw_polylines
 from agent.model import DslpNet, ModelArgs
 from agent.poses import planar_pose
+from agent.world_model import WorldModelArgs, WorldModelNet, grid_scale
 from learner.weights import WeightsDir
 from replay.config import ReplayConfig
 from replay.schema import LanePolyline, Sample, to_unit_u8
@@ -124,6 +125,22 @@ def test_a_fast_profile_model_sees_its_own_grid_and_is_scored_on_the_256_px_grid
     assert report["fields"]["model"]["f1"]["samples"] == 4 and "offline_model" in report["map"]
     panel = cv2.imread(str(tmp_path / "evaluation.png"))
     assert panel.shape == (128, 4 * 128 + 3 * 2, 3)  # input, SLP, DP, graph on the model's 128 px grid
+
+
+def test_a_world_model_completes_on_the_models_grid_and_one_for_other_cells_is_refused(run_dir, tmp_path,
+                                                                                     capsys) -> None:
+    torch.manual_seed(0)
+    weights = WeightsDir(tmp_path / "weights")
+    weights.save(DslpNet(ModelArgs(grid_px=128, resolution_m=0.4)), parent=None, step=0)
+    world = WeightsDir(tmp_path / "weights", kind="world_model")
+    world.save(WorldModelNet(WorldModelArgs()), parent=None, step=0)  # scale 8: 3.2 m cells on the 0.4 m crop
+    world.save(WorldModelNet(WorldModelArgs(scale=grid_scale(0.4))), parent=1, step=0)
+    args = [str(run_dir), "--weights", str(tmp_path / "weights" / "v000001.json"), "--out", str(tmp_path)]
+    assert evaluate.main([*args, "--world-model", str(tmp_path / "weights" / "wm-v000001.json")]) == 1
+    assert "--world-model refused: the world model reduces by 8, i.e. 3.2 m cells" in capsys.readouterr().err
+    assert evaluate.main([*args, "--world-model", str(tmp_path / "weights" / "wm-v000002.json")]) == 0
+    report = json.loads((tmp_path / "evaluation.json").read_text())
+    assert report["fields"]["model_wm"]["f1"]["samples"] == 4
 
 
 def test_a_missing_replay_is_one_line_and_exit_code_1(tmp_path, capsys) -> None:
