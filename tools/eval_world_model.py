@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from agent.lanes.raster import Grid
-from agent.world_model import WorldModelArgs, WorldModelNet, complete_batch, grid_scale
+from agent.world_model import WorldModelArgs, WorldModelNet, complete_batch, grid_mismatch, grid_scale
 from learner.config import AugmentConfig, LearnerConfig, WorldModelTrainConfig
 from learner.dataset import split_keys
 from learner.weights import WeightsDir
@@ -166,6 +166,8 @@ def main() -> None:
     print(f"{len(train_pairs)} training pairs, {len(held_out)} held-out pairs", flush=True)
     if args.load:
         model = WeightsDir(args.load.parent, kind="world_model").load(int(args.load.stem.split("v")[-1]))[0]
+        if problem := grid_mismatch(model.args, grid.size_px, grid.resolution_m):
+            raise SystemExit(f"--load {args.load}: {problem}")
     else:
         cfg = WorldModelTrainConfig(batch_size=args.batch, lr=args.lr, ema_decay=args.ema_decay,
                                     betas=(0.9, args.beta2), kl_warmup_steps=args.kl_warmup,
