@@ -131,7 +131,8 @@ class LearnerDaemon:
         self._seen, self._last_round_s = state.inserted, time.monotonic()
         published, metrics, live_metrics = None, {}, {}
         if self._rank == 0:
-            examples = validation_examples(self._reader, val, self._cfg)
+            examples = (self.world_model.validation_examples(self._reader, val) if self.world_model is not None
+                        else validation_examples(self._reader, val, self._cfg))
             metrics = validate(self._module, examples, self._cfg)
             live_metrics = validate(self._live_model(), examples, self._cfg) if self.live else {}
             if passes_gate(metrics, live_metrics, self._cfg.gate_tolerance):

@@ -12,7 +12,7 @@ import functools
 import hashlib
 import logging
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +23,7 @@ from learner.config import LearnerConfig
 from learner.labels import Example, LabelMaker
 from learner.train import Batch, collate
 from replay.lifeline import exit_with_parent
+from replay.schema import Sample
 from replay.store import ReplayReader
 
 log = logging.getLogger(__name__)
@@ -91,8 +92,10 @@ def training_batches(path: Path, new: Sequence[Key], old: Sequence[Key], cfg: Le
     return iter(loader)
 
 
-def validation_examples(reader: ReplayReader, keys: Sequence[Key], cfg: LearnerConfig) -> list[Example]:
-    """A fixed, evenly spread subset of the held-out samples, unaugmented (METHOD.md 8: never augment evaluation)."""
+def validation_examples(reader: ReplayReader, keys: Sequence[Key], cfg: LearnerConfig,
+                        prepare: Callable[[Sample], Sample] | None = None) -> list[Example]:
+    """A fixed, evenly spread subset of the held-out samples, unaugmented (METHOD.md 8: never augment evaluation);
+    `prepare` turns each sample first (the world model's completion, learner/world_model_round.py)."""
     if not keys:
         return []
     pick = np.unique(np.linspace(0, len(keys) - 1, min(len(keys), cfg.val_max_samples)).round().astype(int))
@@ -101,7 +104,8 @@ def validation_examples(reader: ReplayReader, keys: Sequence[Key], cfg: LearnerC
     out = []
     for i in pick:
         try:
-            out.append(maker.make(reader.load(*keys[i]), rng))
+            sample = reader.load(*keys[i])
+            out.append(maker.make(prepare(sample) if prepare else sample, rng))
         except KeyError:
             continue
     return out

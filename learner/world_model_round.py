@@ -11,6 +11,7 @@ by those weights.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -22,7 +23,8 @@ import zenoh
 from agent.lanes.raster import Grid
 from agent.world_model import WorldModelArgs, WorldModelNet, grid_mismatch, grid_scale
 from learner.config import LearnerConfig
-from learner.labels import LabelMaker
+from learner.dataset import validation_examples
+from learner.labels import Example, LabelMaker
 from learner.publisher import WeightsPublisher
 from learner.train import Batch
 from learner.weights import Manifest, WeightsDir
@@ -96,6 +98,16 @@ class WorldModelRounds:
         """Undeclare the publisher."""
         if self._publisher is not None:
             self._publisher.close()
+
+    def validation_examples(self, reader: ReplayReader, keys: Sequence[Key]) -> list[Example]:
+        """The round's validation examples on completions x_hat by the live world model, D = {r_hat > 0}: DSLP is
+        gated on the input it trains on and the agent feeds it (gated on x, rounds trained on x_hat regressed and
+        were never published; issue 8). Seeded, so the new and the live net see the same completions."""
+        wm = self._cfg.world_model
+        completer = Completer(self.learner.inference_model, self._grid, condition=wm.condition, tries=wm.tries,
+                              generator=torch.Generator().manual_seed(self._cfg.seed))
+        examples = validation_examples(reader, keys, self._cfg, prepare=completer.complete)
+        return [dataclasses.replace(e, drivable=e.bev[0] > 0) for e in examples]
 
     def dslp_batches(self, train_keys: Sequence[Key], seed: int) -> Iterator[Batch]:
         """DSLP batches of `[learner.optim] batch_size` on completions x_hat by the live world model."""

@@ -8,12 +8,13 @@ import torch
 from agent.lanes.raster import Grid
 from agent.world_model import WorldModelArgs, WorldModelNet
 from learner.config import LabelConfig, LearnerConfig, OptimConfig, WorldModelTrainConfig
+from learner.dataset import validation_examples
 from learner.weights import WeightsDir
 from learner.world_model_round import WorldModelRounds
 from learner.world_model_synthetic import synthetic_sample
 from replay.config import ReplayConfig
 from replay.errors import ConfigError, WeightsError
-from replay.store import Encoded, ReplayWriter
+from replay.store import Encoded, ReplayReader, ReplayWriter
 
 torch.set_num_threads(1)
 GRID = Grid(size_px=128, resolution_m=0.4)  # the fast profile: the world model works at 32 px of 1.6 m
@@ -39,6 +40,13 @@ def test_a_round_trains_saves_and_completes(tmp_path) -> None:
     batch = next(rounds.dslp_batches(keys, seed=0))
     assert batch.bev.shape == (2, 5, 128, 128)
     assert torch.equal(batch.drivable, batch.bev[:, 0] > 0)  # D = {r_hat > 0} (METHOD.md 6)
+    reader = ReplayReader(path)
+    val = rounds.validation_examples(reader, keys)  # the gate sees x_hat, as DSLP trains on it
+    assert len(val) == 4 and all(np.array_equal(e.drivable, e.bev[0] > 0) for e in val)
+    assert all(np.array_equal(e.bev, f.bev) for e, f in zip(val, rounds.validation_examples(reader, keys), strict=True))
+    plain = validation_examples(reader, keys, cfg)
+    reader.close()
+    assert not all(np.array_equal(e.bev, f.bev) for e, f in zip(val, plain, strict=True))  # completions, not x
     again = WorldModelRounds(cfg, path, tmp_path / "weights")  # a restarted learner resumes the line
     assert again.live.version == 1 and again.learner.global_step == 2
     assert again.train(keys, steps=1, seed=1).parent == 1
