@@ -11,6 +11,7 @@ by those weights.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -20,14 +21,16 @@ import torch
 import zenoh
 
 from agent.lanes.raster import Grid
-from agent.world_model import WorldModelArgs, WorldModelNet
+from agent.world_model import WorldModelArgs, WorldModelNet, grid_mismatch, grid_scale
 from learner.config import LearnerConfig
-from learner.labels import LabelMaker
+from learner.dataset import validation_examples
+from learner.labels import Example, LabelMaker
 from learner.publisher import WeightsPublisher
 from learner.train import Batch
 from learner.weights import Manifest, WeightsDir
 from learner.world_model_data import Completer, PairMaker, completed_batches, pair_batches
 from learner.world_model_train import WorldModelLearner
+from replay.errors import ConfigError, WeightsError
 from replay.schema import Sample
 from replay.store import ReplayReader
 
@@ -58,12 +61,19 @@ class WorldModelRounds:
         self._cfg, self._replay_path = cfg, Path(replay_path)
         self.weights = WeightsDir(weights_dir, kind="world_model", hmac_key=hmac_key)
         self._grid = Grid(cfg.labels.size_px, cfg.labels.resolution_m)
+        # the model's 1.6 m cells on the learner's crop: scale 4 on the fast profile's 0.4 m (issue 8)
+        args = WorldModelArgs(scale=grid_scale(cfg.labels.resolution_m))
+        if (problem := grid_mismatch(args, cfg.labels.size_px, cfg.labels.resolution_m)) is not None:
+            raise ConfigError(f"[learner.labels]: {problem}")
         live = self.weights.latest()
         if live is None:
             torch.manual_seed(cfg.seed)
-            model = WorldModelNet(WorldModelArgs())
+            model = WorldModelNet(args)
         else:
             model = self.weights.load(live.version)[0]
+            if (problem := grid_mismatch(model.args, cfg.labels.size_px, cfg.labels.resolution_m)) is not None:
+                raise WeightsError(f"{self.weights.path}: wm-v{live.version} cannot resume on this grid: {problem}; "
+                                   "move its wm-v files away to train a new line")
             log.info("world model resumes from wm-v%d at step %d", live.version, live.step)
         self.live: Manifest | None = live
         self.learner = WorldModelLearner(cfg.world_model, iter(()), model=model, step=live.step if live else 0)
@@ -88,6 +98,16 @@ class WorldModelRounds:
         """Undeclare the publisher."""
         if self._publisher is not None:
             self._publisher.close()
+
+    def validation_examples(self, reader: ReplayReader, keys: Sequence[Key]) -> list[Example]:
+        """The round's validation examples on completions x_hat by the live world model, D = {r_hat > 0}: DSLP is
+        gated on the input it trains on and the agent feeds it (gated on x, rounds trained on x_hat regressed and
+        were never published; issue 8). Seeded, so the new and the live net see the same completions."""
+        wm = self._cfg.world_model
+        completer = Completer(self.learner.inference_model, self._grid, condition=wm.condition, tries=wm.tries,
+                              generator=torch.Generator().manual_seed(self._cfg.seed))
+        examples = validation_examples(reader, keys, self._cfg, prepare=completer.complete)
+        return [dataclasses.replace(e, drivable=e.bev[0] > 0) for e in examples]
 
     def dslp_batches(self, train_keys: Sequence[Key], seed: int) -> Iterator[Batch]:
         """DSLP batches of `[learner.optim] batch_size` on completions x_hat by the live world model."""
