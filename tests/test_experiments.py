@@ -60,3 +60,23 @@ def test_the_report_gives_mean_and_spread_over_seeds_and_lists_rows_not_run(tmp_
         assert (tmp_path / "docs" / "results" / png).stat().st_size > 1000
     assert "python -m learner.cli --replay S --out alpha_ib" in md
     assert "| finland1 | not driven yet | | | |" in md
+
+
+def test_the_report_gives_the_256_profile_main_rows_beside_the_128_sweep(tmp_path) -> None:
+    runs = tmp_path / "runs"
+    for profile, seeds in (("smoke", (0,)), ("cpu256", (0, 1))):
+        for seed in seeds:
+            d = runs / profile / "rows" / "bce" / f"seed{seed}"
+            d.mkdir(parents=True)
+            (d / "record.json").write_text(json.dumps(record("bce", seed, 0.1 * (seed + 1), 2.0)))
+    md = write_report(runs / "smoke", PROFILES["smoke"], tmp_path / "docs", tmp_path / "drives").read_text()
+    lines = md.splitlines()
+    section = lines.index("## Profile `cpu256`: 256² px at 0.2 m/px")
+    body = lines[section:lines.index("## Graph IoU per evaluation town")]
+    # IoU town means 0.2 and 0.3 -> 0.250 ± 0.050; the profile's rows that did not run are listed with their command
+    assert ("| plain BCE | 0.500 ± 0.000 | 2.000 ± 0.000 | 0.800 ± 0.000 | 0.250 ± 0.050 | 0.400 ± 0.000 "
+            "| 0.900 ± 0.000 | 2 | 2.0 min |") in body
+    assert "| DSLP α_IB | not run yet: `python -m tools.experiments run --profile cpu256 --only alpha_ib` |" \
+           " | | | | | | |" in body
+    assert PROFILES["cpu256"].rows[:2] == ("alpha_ib", "bce")
+    assert (PROFILES["cpu256"].size_px, PROFILES["cpu256"].resolution_m) == (256, 0.2)

@@ -28,12 +28,13 @@ def collect_towns(profile_name: str, only: set[str] | None) -> tuple[list[Path],
 
 
 def run(profile_name: str, device: str, only: list[str] | None, seeds: int | None) -> None:
-    """Every row of `only` (default: all, in ORDER) for the profile's seeds."""
+    """Every row of `only` (default: the profile's rows, else all in ORDER) for the profile's seeds."""
     profile = PROFILES[profile_name]
-    rows = [ROW_BY_NAME[n] for n in only or ORDER]
+    only = only or list(profile.rows or ORDER)
+    rows = [ROW_BY_NAME[n] for n in only]
     need = max(max(r.towns, 2 if r.continual else 1) for r in rows)  # drive only the towns these rows use
     towns, eval_towns = collect_towns(profile_name, {t.name for t in profile.train[:need] + profile.evaluate})
-    for name in only or ORDER:
+    for name in only:
         for seed in profile.seeds[:seeds]:
             record = train_row(RowRun(ROW_BY_NAME[name], seed, profile, RUNS / profile.name, device), towns,
                                eval_towns)

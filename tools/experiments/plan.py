@@ -38,6 +38,7 @@ class Profile:
     train: tuple[Town, ...]  # training towns, in the order the data-amount rows add them
     evaluate: tuple[Town, ...]  # held-out towns and real cities, never trained on
     eval_samples: int  # samples per evaluation town, >= 10 m apart (METHOD.md 13)
+    rows: tuple[str, ...] = ()  # the rows `run` trains without --only, in this order (empty: all, in ORDER)
 
 
 TRAIN_TOWNS = (Town("grid", 1), Town("spider", 1), Town("random", 1))
@@ -50,6 +51,11 @@ PROFILES = {
     # the 2-core machine shared with two other developers: 40 s drives, 90 steps per row (issue 9's CPU budget)
     "cpu": Profile("cpu", drive_s=40, spacing_m=2.0, size_px=128, resolution_m=0.4, rounds=3, steps=30,
                    seeds=(0, 1), train=TRAIN_TOWNS, evaluate=EVAL_TOWNS, eval_samples=20),
+    # issue 9 accepts the 128² sweep "if the main rows are also given at 256²": those rows at 256² / 0.2 m on the
+    # same drives (the stored 512 px / 0.2 m canvas holds the grid), fewer steps: a step costs ~4.5x the CPU
+    "cpu256": Profile("cpu256", drive_s=40, spacing_m=2.0, size_px=256, resolution_m=0.2, rounds=2, steps=15,
+                      seeds=(0, 1), train=TRAIN_TOWNS, evaluate=EVAL_TOWNS, eval_samples=20,
+                      rows=("alpha_ib", "bce", "const", "supervised")),
     "paper": Profile("paper", drive_s=180, spacing_m=1.0, size_px=256, resolution_m=0.2, rounds=10, steps=200,
                      seeds=(0, 1, 2), train=TRAIN_TOWNS, evaluate=EVAL_TOWNS + (Town("adlershof", 1),),
                      eval_samples=100),

@@ -177,6 +177,25 @@ def other_profiles(root: Path, shown: Profile) -> list[str]:
     return [*lines, ""] if lines else []
 
 
+def profile_sections(root: Path, shown: Profile) -> list[str]:
+    """Per other profile that has row records (cpu256: the main rows at 256², issue 9): its rows in one table."""
+    from tools.experiments.plan import PROFILES
+
+    lines = []
+    for p in PROFILES.values():
+        records = load_records(root.parent / p.name)
+        if p.name == shown.name or not records:
+            continue
+        rows = [n for n in (p.rows or ORDER) if not ROW_BY_NAME[n].continual]
+        columns = [(c, field_metric(m)) for c, m in (*SHORT, GRAPH[2])]
+        lines += [f"## Profile `{p.name}`: {p.size_px}² px at {p.resolution_m} m/px", "",
+                  f"The same drives and evaluation towns, {p.rounds} rounds × {p.steps} steps × batch 16 per row and "
+                  f"seed, seeds {list(p.seeds)}: `python -m tools.experiments run --profile {p.name}`, then "
+                  f"`python -m tools.experiments report --profile {shown.name}` (this file).", "",
+                  *table(records, rows, columns, p), ""]
+    return lines
+
+
 def write_report(root: Path, profile: Profile, out: Path, towns: Path) -> Path:
     """Write out/RESULTS.md and out/results/*.png from the records under `root`; returns the markdown path."""
     records = load_records(root)
@@ -219,6 +238,7 @@ def write_report(root: Path, profile: Profile, out: Path, towns: Path) -> Path:
             md += ["Town A is the first training town, B the second; A is scored on the regions its learner held "
                    "out. The replay holds as many samples as town A has; adding B evicts by the row's policy "
                    "(`[replay] reservoir`).", ""]
+    md += profile_sections(root, p)
     md += ["## Graph IoU per evaluation town", "", *per_town(records, "iou"), ""]
     for name in ("curves", "gallery"):
         if name in plots:
