@@ -131,11 +131,18 @@ class LoopCloser:
         self._proc = ctx.Process(target=_serve, args=(cfg.model_dump(), local_map_range_m, self._in, self._out),
                                  name="dslp-loops", daemon=True)
         self._proc.start()
+        self._dead_logged = False
         self.pending = 0
 
     def add_frame(self, map_id: int, points_base: np.ndarray, T_node_base: np.ndarray) -> None:
         """Integrate one sweep (N, 3) into local map `map_id`, built in the detection process: map-closures'
         voxel map holds the GIL for ~10 ms a sweep, which the frame loop cannot spare on 2 cores (issue 3)."""
+        if not self._proc.is_alive():  # its queue would grow by a sweep a frame with nobody reading it
+            if not self._dead_logged:
+                log.error("the loop-closure process exited (code %s): no more loop closures this run",
+                          self._proc.exitcode)
+                self._dead_logged = True
+            return
         self._in.put(("frame", map_id, np.asarray(points_base, np.float32), np.asarray(T_node_base, np.float64)))
 
     def submit(self, map_id: int, points: np.ndarray | None = None,

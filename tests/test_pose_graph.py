@@ -170,3 +170,16 @@ def test_nearby_older_nodes_are_proposed_with_planar_guesses() -> None:
     ((ref, T),) = rec.guesses[19].items()
     assert ref == 0
     np.testing.assert_allclose(T, np.linalg.inv(graph.T_world_node(0)) @ graph.T_world_node(19), atol=1e-6)
+
+
+def test_sweeps_for_a_dead_detection_process_are_not_queued(caplog) -> None:
+    closer = LoopCloser(LoopClosureConfig())
+    try:
+        closer._proc.kill()
+        closer._proc.join()
+        for _ in range(3):
+            closer.add_frame(0, np.zeros((10, 3)), np.eye(4))
+    finally:
+        closer.close()
+    errors = [r for r in caplog.records if "loop-closure process exited" in r.getMessage()]
+    assert len(errors) == 1 and closer._in.empty()
