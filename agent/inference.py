@@ -141,7 +141,7 @@ class Inference:
     @property
     def busy(self) -> bool:
         """Whether an inference is running or waiting: a job offered now would wait, so the frame loop
-        skips building it (its crop cost ~10 ms of the frame loop for nothing; issue 3)."""
+        builds none until the thread is free (a crop costs ~10 ms of the frame loop; issue 3)."""
         return self._job is not None or self._running
 
     def offer(self, job: Job) -> None:
@@ -153,11 +153,11 @@ class Inference:
             self.offered += 1
             self._cond.notify()
 
-    def skip(self) -> None:
-        """Count a due inference the frame loop did not offer because the thread was `busy`."""
+    def skip(self, slots: int) -> None:
+        """Count `slots` due inferences the frame loop did not offer because the thread was `busy`."""
         with self._cond:
-            self.offered += 1
-            self.skipped += 1
+            self.offered += slots
+            self.skipped += slots
 
     def offer_weights(self, model: LiveModel, arrival: Arrival) -> None:
         """Swap in a verified model for the next inference (a running one keeps its own); another grid's is refused."""
