@@ -131,7 +131,6 @@ class Inference:
         self._moved: dict[int, np.ndarray] = {}  # node poses a loop closure changed, not yet applied to the map
         self._last_map_s = 0.0
         self._closing = False
-        self._running = False  # an inference is in progress (set and cleared by the thread)
         self.offered = self.skipped = self.done = 0
         self.lag_s: list[float] = []
         self.live: list[dict] = [live_entry(model.version, model.manifest, None)]
@@ -139,10 +138,11 @@ class Inference:
         self._thread.start()
 
     @property
-    def busy(self) -> bool:
-        """Whether an inference is running or waiting: a job offered now would wait, so the frame loop
-        builds none until the thread is free (a crop costs ~10 ms of the frame loop; issue 3)."""
-        return self._job is not None or self._running
+    def waiting(self) -> bool:
+        """Whether an offered job has not started yet: the frame loop then builds no other to overwrite it
+        (a crop costs ~10 ms of the frame loop; 206 of 231 were thrown away so; issue 3), and the job
+        waiting runs as soon as the thread is free, the drive's last one too."""
+        return self._job is not None
 
     def offer(self, job: Job) -> None:
         """Leave `job` for the thread; a job it had not started yet is overwritten and counted as skipped."""
@@ -153,11 +153,11 @@ class Inference:
             self.offered += 1
             self._cond.notify()
 
-    def skip(self, slots: int) -> None:
-        """Count `slots` due inferences the frame loop did not offer because the thread was `busy`."""
+    def skip(self) -> None:
+        """Count a due inference the frame loop did not offer because a job was `waiting`."""
         with self._cond:
-            self.offered += slots
-            self.skipped += slots
+            self.offered += 1
+            self.skipped += 1
 
     def offer_weights(self, model: LiveModel, arrival: Arrival) -> None:
         """Swap in a verified model for the next inference (a running one keeps its own); another grid's is refused."""
@@ -200,17 +200,13 @@ class Inference:
                     if self._closing:
                         return
                     job, self._job = self._job, None
-                    self._running = True
                     model, first, self._first = self.model, self._first, None  # one set of weights per inference
                     moved, self._moved = self._moved, {}
                 if first is not None:  # the key exists already: status may be serialising the entry meanwhile
                     first[0]["first_inference_s"] = round(time.monotonic() - first[1], 3)
                 if moved:
                     self._lanes.reanchor(moved)
-                try:
-                    self._sink(self._infer(job, model))
-                finally:
-                    self._running = False
+                self._sink(self._infer(job, model))
         except Exception:
             log.exception("inference thread failed; stopping the agent")
             self._stop.set()

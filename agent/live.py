@@ -93,13 +93,12 @@ class LiveLoop:
             self.inference.reanchor(frontend.moved)
         tracks = {t.track_id: t.x[:2] for t in frontend.tracker.all_tracks() if t.last_ns == frame.stamp_ns}
         self.viz.log_frame(idx, frame.stamp_ns, T_world_base, frame.sweep.points, frame.T_base_lidar, tracks)
-        due = self._next_infer_ns is None or frame.stamp_ns >= self._next_infer_ns
-        if due and not self.inference.busy:  # busy: the job waits for the first frame after the thread is free
-            period_ns = int(1e9 / self._cfg.rate_hz)
-            if self._next_infer_ns is not None:
-                self.inference.skip((frame.stamp_ns - self._next_infer_ns) // period_ns)  # slots it was busy for
-            self._next_infer_ns = frame.stamp_ns + period_ns
-            self._offer(frame, frontend, T_world_base, idx)
+        if self._next_infer_ns is None or frame.stamp_ns >= self._next_infer_ns:
+            self._next_infer_ns = frame.stamp_ns + int(1e9 / self._cfg.rate_hz)
+            if self.inference.waiting:
+                self.inference.skip()
+            else:
+                self._offer(frame, frontend, T_world_base, idx)
         if time.monotonic() >= self._next_status_s:
             self._next_status_s = time.monotonic() + 1.0
             status = self.status(frontend)
