@@ -178,7 +178,8 @@ class Inference:
             self._moved |= T_world_node
 
     def close(self, timeout_s: float = 30.0) -> None:
-        """Stop after the inference in progress."""
+        """Stop after the inference in progress and the job waiting, if any: the drive's last field reaches
+        the lane map (in lockstep the nice-19 lane fit may get no core until the drive ends)."""
         with self._cond:
             self._closing = True
             self._cond.notify()
@@ -197,7 +198,7 @@ class Inference:
                 with self._cond:
                     while self._job is None and not self._closing:
                         self._cond.wait()
-                    if self._closing:
+                    if self._job is None:  # closing, and nothing waits
                         return
                     job, self._job = self._job, None
                     model, first, self._first = self.model, self._first, None  # one set of weights per inference
