@@ -10,6 +10,7 @@ import numpy as np
 from kiss_icp.config import KISSConfig
 from kiss_icp.kiss_icp import KissICP
 from kiss_icp.preprocess import Preprocessor
+from kiss_icp.voxelization import voxel_down_sample
 from pydantic import Field
 
 from replay.config import Section
@@ -27,6 +28,7 @@ class OdometryConfig(Section):
     min_range_m: float = Field(2.0, ge=0)
     deskew: bool = True
     max_points_per_voxel: int = Field(5, ge=1)
+    source_voxel_factor: float = Field(2.0, gt=0)
     threads: int = Field(1, ge=0)
     min_points: int = Field(500, ge=1)
 
@@ -52,7 +54,7 @@ class Odometry:
             mapping={"voxel_size": cfg.voxel_size_m, "max_points_per_voxel": cfg.max_points_per_voxel},
             registration={"max_num_threads": cfg.threads},
         )
-        self._icp = KissICP(config=kiss_cfg)
+        self._icp = _KissICP(kiss_cfg, cfg.min_range_m, cfg.max_range_m, cfg.source_voxel_factor)
         self._deskew = Preprocessor(max_range=np.inf, min_range=0.0, deskew=cfg.deskew,
                                     max_num_threads=cfg.threads)
         self._T_base_lidar: np.ndarray | None = None
@@ -99,3 +101,36 @@ class Odometry:
         gap = stamp_ns - self._last_ns
         self._period_ns = gap if self._period_ns is None else min(self._period_ns, gap)
         return max(gap / self._period_ns, 1.0)
+
+
+class _RangeFilter:
+    """kiss-icp's preprocessing step for sweeps we already deskewed: only the range limits of registration.
+
+    kiss-icp's own C++ preprocessor with deskew off costs 2.5 ms a sweep, mostly converting 30k points to
+    and from Eigen vectors, for the same result (issue 3: grid seed 2, 800 sweeps, the same ATE).
+    """
+
+    def __init__(self, min_range_m: float, max_range_m: float) -> None:
+        self._min2, self._max2 = min_range_m**2, max_range_m**2
+
+    def preprocess(self, frame: np.ndarray, timestamps: np.ndarray, relative_motion: np.ndarray) -> np.ndarray:
+        r2 = np.einsum("ij,ij->i", frame, frame)
+        return np.ascontiguousarray(frame[(r2 > self._min2) & (r2 < self._max2)])
+
+
+class _KissICP(KissICP):
+    """KissICP registering a coarser source: points on a `source_factor` x voxel grid (kiss-icp: 1.5 x).
+
+    At 2.0 x a sweep registers 22 % faster with a lower odometry ATE on the sim's 32-beam lidar (issue 3:
+    Helsinki seed 2, 1,000 sweeps: 22.9 vs 29.5 ms median, ATE 0.54 vs 0.61 m; grid seed 2, 800 sweeps:
+    25.0 vs 28.4 ms, 0.62 vs 0.73 m; at 2.5 x the Helsinki ATE doubles). The map keeps 0.5 x voxel points.
+    """
+
+    def __init__(self, config: KISSConfig, min_range_m: float, max_range_m: float, source_factor: float) -> None:
+        super().__init__(config=config)
+        self.preprocessor = _RangeFilter(min_range_m, max_range_m)
+        self._source_voxel_m = config.mapping.voxel_size * source_factor
+
+    def voxelize(self, iframe: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        frame_downsample = voxel_down_sample(iframe, self.config.mapping.voxel_size * 0.5)
+        return voxel_down_sample(frame_downsample, self._source_voxel_m), frame_downsample
