@@ -112,6 +112,9 @@ def check_config(config: ConfigOpt = None) -> None:
 def main() -> None:
     """Console-script entry point."""
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads (LIBRARIES.md 7)
+    # OpenCV's own pool (read when cv2 loads; the spawned children inherit it): on 2 cores shared by the
+    # simulator, the odometry and the frame loop its second thread only adds CPU (warps: 16 % more, issue 3)
+    os.environ.setdefault("OPENCV_FOR_THREADS_NUM", "1")
     app()
 
 
