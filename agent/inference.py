@@ -192,7 +192,9 @@ class Inference:
         return self._lanes.final_map()
 
     def _run(self) -> None:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self._cfg.thread_nice)  # this thread only
+        tid = threading.get_native_id()  # Linux nice is per thread: this one only; never raised above the
+        # process's own (an agent started under `nice` stays there, and only root may lower a nice)
+        os.setpriority(os.PRIO_PROCESS, tid, max(self._cfg.thread_nice, os.getpriority(os.PRIO_PROCESS, tid)))
         try:
             while True:
                 with self._cond:
