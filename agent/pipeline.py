@@ -131,7 +131,7 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
                 log.warning("frame %d took %.2f s: %s", frame.seq, took,
                             ", ".join(f"{k} {1e3 * v:.0f} ms" for k, v in stage_s.items()))
             # the loop's wall time against its own CPU time: the gap is time spent waiting for a core or the GIL
-            loop_ms = {"loop_ms": 1e3 * took, "loop_cpu_ms": 1e3 * (time.thread_time() - c0)}
+            loop_ms = {"loop": 1e3 * took, "loop_cpu": 1e3 * (time.thread_time() - c0)}
             timings.add({**_source_timing_ms(source), **{k: v * 1e3 for k, v in stage_s.items()}, **loop_ms})
             points.append(len(frame.sweep.points))
             sensor_s = frame.stamp_ns * 1e-9  # sensor clocks start at 0 (the sim's, KITTI's times.txt)
