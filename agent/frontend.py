@@ -126,7 +126,7 @@ class Frontend:
         poses = self._world_poses(lo)
         out = [ego_path(np.asarray(stamps[lo:]), poses)]
         for tr in tracks:
-            out.append(track_path(tr.track_id, tr.label, tr.stamps_ns, np.asarray(tr.frames) - lo, tr.p_base, poses))
+            out.append(track_path(tr.track_id, tr.label, tr.stamps_ns, np.asarray(tr.frames) - lo, tr.p_base.view(), poses))
         return out
 
     def _world_poses(self, first: int) -> np.ndarray:
@@ -178,7 +178,7 @@ class Frontend:
         # every confirmed track (a car seen only while it waits at a light is still tracked), resolved
         # through the true poses (the tracker on its own) and through the optimised ones (with SLAM error)
         metrics, slam = (
-            tracker_metrics([track_path(t.track_id, t.label, t.stamps_ns, t.frames, t.p_base, poses)
+            tracker_metrics([track_path(t.track_id, t.label, t.stamps_ns, t.frames, t.p_base.view(), poses)
                              for t in self.tracker.all_tracks()], stamps, gt[:, :2, 3], self._truth.vehicle_ids,
                             self._truth.vehicle_pose, range_m=TRACK_EVAL_RANGE_M)
             for poses in (gt, est))

@@ -16,6 +16,7 @@ import numpy as np
 from pydantic import Field
 from scipy.optimize import linear_sum_assignment
 
+from agent.growable import Growable
 from replay.config import Section
 from replay.schema import Detection
 
@@ -48,7 +49,9 @@ class Track:
     first_xy: np.ndarray = field(default_factory=lambda: np.zeros(2))
     moving: bool = False
     frames: list[int] = field(default_factory=list)  # frame index of each matched detection
-    p_base: list[np.ndarray] = field(default_factory=list)  # (3,) box centre in that frame's base frame
+    # (K, 3) box centre in each of those frames' base frame; an array, not a list of rows: turning a long
+    # track's list into one for every sample it crossed cost the frame loop 10 % of its time (issue 3)
+    p_base: Growable = field(default_factory=lambda: Growable((3,)))
     stamps_ns: list[int] = field(default_factory=list)
 
 

@@ -38,12 +38,11 @@ def ego_path(stamps_ns: np.ndarray, T_world_base: np.ndarray) -> WorldPath:
     return WorldPath(-1, "ego", np.asarray(stamps_ns, np.int64), T_world_base[:, :2, 3].copy(), yaw)
 
 
-def track_path(track_id: int, label: str, stamps_ns: list[int], frames: list[int], p_base: list[np.ndarray],
+def track_path(track_id: int, label: str, stamps_ns: list[int], frames: list[int], p_base: np.ndarray,
                T_world_base: np.ndarray) -> WorldPath:
     """A tracked vehicle's path: each observation through its frame's current pose, smoothed."""
     T = T_world_base[np.asarray(frames)]
-    p = np.asarray(p_base)
-    xy = (np.einsum("kij,kj->ki", T[:, :3, :3], p) + T[:, :3, 3])[:, :2]
+    xy = (np.einsum("kij,kj->ki", T[:, :3, :3], p_base) + T[:, :3, 3])[:, :2]
     if len(xy) >= SMOOTH_WINDOW:
         xy = savgol_filter(xy, SMOOTH_WINDOW, 2, axis=0)
     return WorldPath(track_id, label, np.asarray(stamps_ns, np.int64), xy, _headings(xy))

@@ -59,7 +59,7 @@ def test_track_path_is_smoothed_and_points_along_motion() -> None:
     tracker, _ = run(script)
     (t,) = tracker.all_tracks()
     poses = np.tile(np.eye(4), (60, 1, 1))
-    path = track_path(t.track_id, t.label, t.stamps_ns, t.frames, t.p_base, poses)
+    path = track_path(t.track_id, t.label, t.stamps_ns, t.frames, t.p_base.view(), poses)
     assert len(path.xy_m) == 60
     assert np.std(path.xy_m[:, 1] - 3.0) < 0.1
     assert np.all(np.abs(np.angle(np.exp(1j * path.heading_rad[3:-3]))) < 0.3)
