@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -48,6 +48,9 @@ class BevConfig(Section):
     spill: Literal["disk", "drop"] = "disk"
     rebuild_budget_ms: float = Field(15.0, gt=0)  # per frame, for re-rendering tiles a closure made stale
     rebuild_tiles: int = Field(4, ge=1)  # stale tiles re-rendered together, nearest the robot first
+    # only stale tiles this near are re-rendered; farther ones wait until the robot comes back (issue 3: each
+    # closure made the whole loop stale again, and the frame loop re-rendered it from disk, node by node)
+    rebuild_radius_m: float = Field(150.0, gt=0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,7 +86,7 @@ class BevMap:
         self._cfg = cfg
         on_disk = spill_dir if cfg.spill == "disk" else None
         self.tiles = SpillStore(on_disk / "tiles" if on_disk else None, "tile")
-        self.nodes = SpillStore(on_disk / "nodes" if on_disk else None, "node")
+        self.nodes = SpillStore(on_disk / "nodes" if on_disk else None, "node", replaced_only=True)
         self._pending: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
         self._node_tiles: dict[int, set[tuple[int, int]]] = {}
         self._node_radius: dict[int, float] = {}  # m, how far a node's cells reach from its origin
@@ -135,8 +138,9 @@ class BevMap:
 
     def rebuild(self, xy_robot: np.ndarray, T_world_node: Callable[[int], np.ndarray],
                 budget_s: float | None = None) -> int:
-        """Re-render stale tiles from the node rasters for up to `budget_s` (default: the configured budget;
-        `math.inf`: all); returns how many tiles were replaced.
+        """Re-render the stale tiles within `rebuild_radius_m` of the robot from the node rasters for up to
+        `budget_s` (default: the configured budget; `math.inf`: all of them); returns how many were replaced.
+        Farther stale tiles keep their sums until the robot comes near them again.
 
         A batch of tiles nearest the robot is rendered into scratch tiles node by node and swapped in
         whole once every node reaching it is in, so a crop never sees a half-rendered tile. The open
@@ -147,6 +151,8 @@ class BevMap:
         while self.stale and time.perf_counter() < deadline:
             if self._job is None:
                 self._job = self._start_job(xy_robot, T_world_node)
+                if self._job is None:  # none near the robot
+                    break
             job = self._job
             while (job.nodes or job.current) and time.perf_counter() < deadline:
                 if job.current is None:
@@ -169,12 +175,14 @@ class BevMap:
             self._job = None
         return done
 
-    def _start_job(self, xy_robot: np.ndarray, T_world_node: Callable[[int], np.ndarray]) -> _Rebuild:
+    def _start_job(self, xy_robot: np.ndarray, T_world_node: Callable[[int], np.ndarray]) -> _Rebuild | None:
         cell = self._cfg.resolution_m * self._cfg.tile_px
         stale = sorted(self.stale)
-        centres = (np.array(stale, np.float64) + 0.5) * cell
-        nearest = np.argsort(np.hypot(*(centres - xy_robot[:2]).T), kind="stable")[:self._cfg.rebuild_tiles]
-        tiles = {stale[k] for k in nearest}
+        distance = np.hypot(*((np.array(stale, np.float64) + 0.5) * cell - xy_robot[:2]).T)
+        nearest = np.argsort(distance, kind="stable")[:self._cfg.rebuild_tiles]
+        tiles = {stale[k] for k in nearest if distance[k] <= self._cfg.rebuild_radius_m}
+        if not tiles:
+            return None
         lo = np.min([np.array(t) * cell for t in tiles], axis=0)
         hi = np.max([(np.array(t) + 1) * cell for t in tiles], axis=0)  # a box around the batch
 
@@ -273,10 +281,11 @@ class BevMap:
         """(keys (K, 2), sums (K, 7)) of node n in its own frame, folding in pending sweeps."""
         entry = self.nodes.get(n)
         parts = self._pending.pop(n, [])
+        if not parts:  # folded already: its keys are unique (re-folding a finished node for every rebuild that
+            # reads it, twice, cost 30 ms of frame loop CPU a frame after each closure, issue 3)
+            return None if entry is None else (entry["keys"], entry["sums"])
         if entry is not None:
             parts.insert(0, (entry["keys"], entry["sums"]))
-        if not parts:
-            return None
         keys, sums = _cell_sums(np.vstack([k for k, _ in parts]), np.vstack([s for _, s in parts]))
         self.nodes.put(n, {"keys": keys, "sums": sums})
         return keys, sums
@@ -300,19 +309,31 @@ class BevMap:
             out: flat float32 storage to copy into when it is large enough (else a new array); the
                 mosaic is valid until it is reused.
         """
+        return self.mosaics([T_world_center], size_px, res_m, out)[0]
+
+    def mosaics(self, centres: Sequence[np.ndarray], size_px: int, res_m: float,
+                out: np.ndarray | None = None) -> list[Mosaic]:
+        """`mosaic` for several crops at once, from one copy of the cells under all of them (their `storage`
+        is shared). A frame's sample crops (one opening, one finishing 10 m back) overlap mostly: copied
+        apart, the copies were a fifth of the realtime frame loop (issue 3)."""
         cell = self._cfg.resolution_m
-        R = T_world_center[:2, :2] @ np.array([[0.0, 1.0], [-1.0, 0.0]])  # heading-up -> world
-        # world xy of a crop pixel: A @ (c, r) + b
-        A = R @ np.diag([res_m, -res_m])
-        b = R @ (res_m * np.array([0.5 - size_px / 2, size_px / 2 - 0.5])) + T_world_center[:2, 3]
-        corners = np.array([[0, 0], [size_px - 1, 0], [0, size_px - 1], [size_px - 1, size_px - 1]]) @ A.T + b
-        lo = np.floor(corners.min(0) / cell).astype(np.int64) - 1  # world cell (i, j) of the mosaic origin
-        hi = np.floor(corners.max(0) / cell).astype(np.int64) + 2
-        # OpenCV's source image has x = column = j - j0 and y = row = i - i0, pixel centres on integers
-        M = np.vstack([A[1], A[0]]) / cell
-        M = np.c_[M, np.array([b[1], b[0]]) / cell - 0.5 - np.array([lo[1], lo[0]])]
+        maps = []  # per crop: (2, 3) crop pixel -> world cell (i, j) as (j, i), before the mosaic's offset
+        corners = []
+        for T in centres:
+            R = T[:2, :2] @ np.array([[0.0, 1.0], [-1.0, 0.0]])  # heading-up -> world
+            # world xy of a crop pixel: A @ (c, r) + b
+            A = R @ np.diag([res_m, -res_m])
+            b = R @ (res_m * np.array([0.5 - size_px / 2, size_px / 2 - 0.5])) + T[:2, 3]
+            corners.append(np.array([[0, 0], [size_px - 1, 0], [0, size_px - 1], [size_px - 1, size_px - 1]]) @ A.T + b)
+            # OpenCV's source image has x = column = j - j0 and y = row = i - i0, pixel centres on integers
+            maps.append(np.c_[np.vstack([A[1], A[0]]) / cell, np.array([b[1], b[0]]) / cell - 0.5])
+        every = np.vstack(corners)
+        lo = np.floor(every.min(0) / cell).astype(np.int64) - 1  # world cell (i, j) of the mosaic origin
+        hi = np.floor(every.max(0) / cell).astype(np.int64) + 2
+        sums = self._copy_sums(lo, hi, out)
         c = self._cfg
-        return Mosaic(self._copy_sums(lo, hi, out), M, size_px, c.intensity_slope, c.intensity_midpoint)
+        shift = np.array([0.0, 0.0, -lo[1], 0.0, 0.0, -lo[0]]).reshape(2, 3)
+        return [Mosaic(sums, M + shift, size_px, c.intensity_slope, c.intensity_midpoint) for M in maps]
 
     def _copy_sums(self, lo: np.ndarray, hi: np.ndarray, out: np.ndarray | None) -> np.ndarray:
         """(7, hi_i - lo_i, hi_j - lo_j) sums of the world cells [lo, hi), zeros where unmapped.

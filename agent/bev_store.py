@@ -21,11 +21,15 @@ log = logging.getLogger(__name__)
 class SpillStore:
     """A dict of arrays with disk spill; `get` reloads a spilled entry, `evict` pushes entries out."""
 
-    def __init__(self, spill_dir: Path | None, prefix: str) -> None:
+    def __init__(self, spill_dir: Path | None, prefix: str, replaced_only: bool = False) -> None:
+        """`replaced_only`: entries are never changed in place, only replaced by `put`, so one read back and
+        evicted unchanged still has its file and is not written again (node rasters: a rebuild reads tens)."""
         self._dir = spill_dir
         self._prefix = prefix
         self._mem: dict[Hashable, dict[str, np.ndarray]] = {}
         self._on_disk: set[Hashable] = set()
+        self._clean: set[Hashable] = set()  # replaced_only: in memory, and the same as its file
+        self._replaced_only = replaced_only
         self._writing: dict[Hashable, tuple[dict[str, np.ndarray], Future]] = {}  # spilled, file maybe not yet written
         self._writer = ThreadPoolExecutor(1, thread_name_prefix="dslp-bev-spill") if spill_dir is not None else None
         if spill_dir is not None:
@@ -48,10 +52,14 @@ class SpillStore:
             return self._mem[key]
         if key in self._on_disk:
             if key in self._writing:  # the newest copy is still in memory
-                entry = self._writing.pop(key)[0]
+                entry, write = self._writing.pop(key)
+                saved = write.done() and write.exception() is None
             else:
                 with np.load(self._path(key)) as z:
                     entry = {k: z[k] for k in z.files}
+                saved = True
+            if saved and self._replaced_only:
+                self._clean.add(key)
             self._on_disk.discard(key)
             self._mem[key] = entry
             return entry
@@ -61,10 +69,12 @@ class SpillStore:
         """Store or replace an entry in memory."""
         self._mem[key] = entry
         self._on_disk.discard(key)
+        self._clean.discard(key)
 
     def drop(self, key: Hashable) -> None:
         """Forget an entry everywhere."""
         self._mem.pop(key, None)
+        self._clean.discard(key)
         if key in self._writing:
             self._writing.pop(key)[1].result()  # the file must exist before it can be removed for good
         if key in self._on_disk:
@@ -77,7 +87,10 @@ class SpillStore:
         gone = [k for k in self._mem if far(k)]
         for k in gone:
             entry = self._mem.pop(k)
-            if self._writer is not None:  # one writer thread: the last write of a key lands last
+            if k in self._clean:  # its file is current
+                self._clean.discard(k)
+                self._on_disk.add(k)
+            elif self._writer is not None:  # one writer thread: the last write of a key lands last
                 self._writing[k] = (entry, self._writer.submit(_save, self._path(k), entry))
                 self._on_disk.add(k)
         return len(gone)

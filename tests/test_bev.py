@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from agent.bev import KEEP, MOVING, STATIC, BevConfig, BevMap, classify_points
+from agent.bev_store import SpillStore
 from agent.pose_graph import Anchor
 from agent.poses import planar_pose
 from replay.schema import Detection, Sweep, to_unit_u8
@@ -148,3 +149,56 @@ def test_stale_tiles_keep_their_sums_until_rebuilt_and_sweeps_meanwhile_survive(
     _, (r1, c1), (r2, c2) = sorted(zip(*np.nonzero(before), strict=True), key=lambda rc: rc[1])  # nodes 0, 1, 2
     assert after[r1, c1] == 0 and after[r1 - 10, c1] == 1
     assert after[r2, c2] == before[r2, c2] + 1
+
+
+def test_crops_from_one_shared_mosaic_equal_crops_made_apart() -> None:
+    rng = np.random.default_rng(3)
+    pts = np.c_[rng.uniform(-60, 60, (20_000, 2)), rng.uniform(0, 2, 20_000)]
+    sweep = sweep_of(pts, rng.uniform(0, 1, len(pts)), rng.uniform(0, 1, len(pts)), rng.integers(0, 255, (len(pts), 3)))
+    bev = BevMap(BevConfig(), spill_dir=None)
+    bev.accumulate(sweep, pts, np.full(len(pts), KEEP, np.int8), np.eye(4), Anchor(0, np.eye(4)))
+    poses = [planar_pose(0.0, 0.0, 0.3), planar_pose(-9.0, 4.0, 2.0), planar_pose(7.0, -1.0, -1.2)]
+    shared = bev.mosaics(poses, N, RES)
+    assert all(m.storage is shared[0].storage for m in shared)
+    for T, mosaic in zip(poses, shared, strict=True):
+        apart = bev.crop_layers(T, N, RES)
+        together = mosaic.layers()
+        assert apart.count.sum() > 1000
+        np.testing.assert_array_equal(together.count, apart.count)
+        np.testing.assert_array_equal(together.maps, apart.maps)
+        np.testing.assert_array_equal(together.static, apart.static)
+
+
+def test_far_stale_tiles_wait_until_the_robot_comes_back(tmp_path) -> None:
+    bev = BevMap(BevConfig(), tmp_path)
+    pts = np.array([[5.0, 0.0, 0.0]])
+    sweep = Sweep(0, pts, np.zeros(1), np.full(1, 0.05, np.float32), np.zeros(1, np.uint8),
+                  np.full((1, 3), 80, np.uint8), np.ones(1, np.float32))
+    poses = {0: planar_pose(0.0, 0.0, 0.0), 1: planar_pose(400.0, 0.0, 0.0)}
+    for n in (0, 1):
+        bev.accumulate(sweep, pts, np.zeros(1, np.int8), poses[n], Anchor(n, np.eye(4)))
+    poses[0] = planar_pose(0.0, 2.0, 0.0)  # a closure moves node 0, 400 m behind the robot
+    assert bev.reanchor([0], poses.__getitem__) > 0
+    far = set(bev.stale)
+    assert bev.rebuild(np.array([400.0, 0.0]), poses.__getitem__, math.inf) == 0 and bev.stale == far
+    assert bev.rebuild(np.array([20.0, 0.0]), poses.__getitem__, math.inf) > 0 and not bev.stale  # back near it
+    assert bev.crop_layers(planar_pose(5.0, 2.0, np.pi / 2), 64, 0.2).count.sum() == 1
+
+
+def test_a_node_raster_read_back_unchanged_is_not_written_again(tmp_path) -> None:
+    store = SpillStore(tmp_path, "node", replaced_only=True)
+    store.put(7, {"keys": np.arange(4)})
+    store.evict(lambda k: True)
+    store.get(7)  # the write may still be in flight: then this copy counts as unsaved and is written again
+    store.evict(lambda k: True)
+    store._writer.submit(lambda: None).result()  # the writer is idle
+    path = tmp_path / "node_7.npz"
+    written = path.stat().st_mtime_ns
+    np.testing.assert_array_equal(store.get(7)["keys"], np.arange(4))  # read from its file
+    store.evict(lambda k: True)
+    store._writer.submit(lambda: None).result()
+    assert path.stat().st_mtime_ns == written and 7 in store
+    store.put(7, {"keys": np.arange(5)})  # replaced: written again
+    store.evict(lambda k: True)
+    store._writer.submit(lambda: None).result()
+    np.testing.assert_array_equal(store.get(7)["keys"], np.arange(5))
