@@ -100,6 +100,7 @@ class SampleBuilder:
         self._worker = ThreadPoolExecutor(1, thread_name_prefix="dslp-samples")  # one: samples stay in order
         self._jobs: deque[Future] = deque()  # finalisations submitted, oldest first
         self._storage: list[np.ndarray] = []  # mosaic buffers the worker is done with
+        self._users: dict[int, int] = {}  # id(mosaic buffer) -> crops of it not finished yet
         self._storage_lock = threading.Lock()
         self.finalised = 0  # counted on the worker
         self.rejected = 0
@@ -117,15 +118,16 @@ class SampleBuilder:
         c = self._cfg
         self._odometer.append(odometer_m)
         self._stamps.append(stamp_ns)
-        if odometer_m - self._last_open_m >= c.spacing_m and odometer_m >= c.past_horizon_m:
-            self._last_open_m = odometer_m
-            mosaic = self._mosaic(bev, T_world_base)
-            self._pending.append(_Pending(frame_idx, stamp_ns, odometer_m, self._worker.submit(self._layers, mosaic)))
+        opening = odometer_m - self._last_open_m >= c.spacing_m and odometer_m >= c.past_horizon_m
         done = [p for p in self._pending if odometer_m - p.odometer_m >= c.future_horizon_m]
         self._pending = self._pending[len(done):]  # opened in odometer order, so the done ones lead
-        for p in done:
-            T_world_sample = pose_of(p.frame_idx)
-            mosaic = self._mosaic(bev, T_world_sample)
+        samples_at = [pose_of(p.frame_idx) for p in done]
+        mosaics = iter(self._mosaics(bev, ([T_world_base] if opening else []) + samples_at))  # one copy for all
+        if opening:
+            self._last_open_m = odometer_m
+            self._pending.append(_Pending(frame_idx, stamp_ns, odometer_m,
+                                          self._worker.submit(self._layers, next(mosaics))))
+        for p, T_world_sample, mosaic in zip(done, samples_at, mosaics, strict=True):
             first = int(np.searchsorted(self._odometer.view(), p.odometer_m - c.past_horizon_m))
             t0_ns = int(self._stamps.view()[first])
             window = paths(t0_ns, stamp_ns)
@@ -145,16 +147,25 @@ class SampleBuilder:
         finally:
             self._worker.shutdown(wait=True, cancel_futures=True)
 
-    def _mosaic(self, bev: BevMap, T_world_center: np.ndarray) -> Mosaic:
+    def _mosaics(self, bev: BevMap, centres: list[np.ndarray]) -> list[Mosaic]:
+        if not centres:
+            return []
         with self._storage_lock:
             out = self._storage.pop() if self._storage else None
-        return bev.mosaic(T_world_center, self._cfg.canvas_px, self._cfg.resolution_m, out)
+        mosaics = bev.mosaics(centres, self._cfg.canvas_px, self._cfg.resolution_m, out)
+        with self._storage_lock:
+            self._users[id(mosaics[0].storage)] = len(mosaics)
+        return mosaics
 
     def _layers(self, mosaic: Mosaic) -> BevCrop:
-        """Worker: finish a crop and give its buffer back."""
+        """Worker: finish a crop; the last crop of a shared mosaic gives its buffer back."""
         crop = mosaic.layers()
         with self._storage_lock:
-            self._storage.append(mosaic.storage)
+            key = id(mosaic.storage)
+            self._users[key] -= 1
+            if not self._users[key]:
+                del self._users[key]
+                self._storage.append(mosaic.storage)
         return crop
 
     def _finalise(self, p: _Pending, mosaic: Mosaic, T_world_sample: np.ndarray, t0_ns: int, now_ns: int,
