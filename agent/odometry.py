@@ -23,7 +23,7 @@ log = logging.getLogger(__name__)
 class OdometryConfig(Section):
     """`[agent.odometry]`: kiss-icp settings (LIBRARIES.md section 4)."""
 
-    voxel_size_m: float = Field(1.25, gt=0)
+    voxel_size_m: float = Field(1.5, gt=0)
     max_range_m: float = Field(80.0, gt=0)
     min_range_m: float = Field(2.0, ge=0)
     deskew: bool = True
@@ -121,7 +121,7 @@ class _RangeFilter:
 class _KissICP(KissICP):
     """KissICP registering a coarser source: points on a `source_factor` x voxel grid (kiss-icp: 1.5 x).
 
-    At 2.0 x a sweep registers 22 % faster with a lower odometry ATE on the sim's 32-beam lidar (issue 3:
+    At 2.0 x a sweep registers 22 % faster with a lower odometry ATE on the sim's 32-beam lidar (issue 3, voxel 1.25 m:
     Helsinki seed 2, 1,000 sweeps: 22.9 vs 29.5 ms median, ATE 0.54 vs 0.61 m; grid seed 2, 800 sweeps:
     25.0 vs 28.4 ms, 0.62 vs 0.73 m; at 2.5 x the Helsinki ATE doubles). The map keeps 0.5 x voxel points.
     """
