@@ -126,7 +126,8 @@ class Frontend:
         poses = self._world_poses(lo)
         out = [ego_path(np.asarray(stamps[lo:]), poses)]
         for tr in tracks:
-            out.append(track_path(tr.track_id, tr.label, tr.stamps_ns, np.asarray(tr.frames) - lo, tr.p_base.view(), poses))
+            out.append(track_path(tr.track_id, tr.label, tr.stamps_ns, np.asarray(tr.frames) - lo, tr.p_base.view(),
+                                  poses))
         return out
 
     def _world_poses(self, first: int) -> np.ndarray:
