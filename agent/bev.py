@@ -284,9 +284,9 @@ class BevMap:
         if not parts:  # folded already: its keys are unique (re-folding a finished node for every rebuild that
             # reads it, twice, cost 30 ms of frame loop CPU a frame after each closure, issue 3)
             return None if entry is None else (entry["keys"], entry["sums"])
-        if entry is not None:
-            parts.insert(0, (entry["keys"], entry["sums"]))
         keys, sums = _cell_sums(np.vstack([k for k, _ in parts]), np.vstack([s for _, s in parts]))
+        if entry is not None:
+            keys, sums = _merge_cells(entry["keys"], entry["sums"], keys, sums)
         self.nodes.put(n, {"keys": keys, "sums": sums})
         return keys, sums
 
@@ -439,8 +439,34 @@ def _cell_sums(cells: np.ndarray, vals: np.ndarray) -> tuple[np.ndarray, np.ndar
     """Sum (N, C) values per unique (N, 2) integer cell; returns ((K, 2) cells, (K, C) sums)."""
     if not len(cells):
         return np.zeros((0, 2), np.int64), np.zeros((0, vals.shape[1]), np.float32)
-    flat = (cells[:, 0] + _OFFSET) << 32 | (cells[:, 1] + _OFFSET)  # one int64 key: a 1-D unique is fast
-    keys, inv = np.unique(flat, return_inverse=True)
+    keys, inv = np.unique(_flat(cells), return_inverse=True)
     sums = np.stack([np.bincount(inv, weights=v, minlength=len(keys)) for v in vals.T], 1)
     cells_out = np.stack([(keys >> 32) - _OFFSET, (keys & 0xFFFFFFFF) - _OFFSET], 1)
     return cells_out, sums.astype(np.float32)
+
+
+def _flat(cells: np.ndarray) -> np.ndarray:
+    """One int64 key per (N, 2) cell, ordered as the cells: a 1-D unique is several times faster."""
+    return (cells[:, 0] + _OFFSET) << 32 | (cells[:, 1] + _OFFSET)
+
+
+def _merge_cells(a_keys: np.ndarray, a_sums: np.ndarray, b_keys: np.ndarray,
+                 b_sums: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`_cell_sums` of two cell sets it returned, without sorting them again: b's cells found in a are
+    added, the rest inserted in order. Folding 10 sweeps into a node raster of ~500k cells re-sorted it
+    whole, 2.7x the time of this merge (issue 3)."""
+    fa, fb = _flat(a_keys), _flat(b_keys)
+    pos = np.searchsorted(fa, fb)
+    hit = pos < len(fa)
+    hit[hit] = fa[pos[hit]] == fb[hit]
+    new = np.flatnonzero(~hit)
+    at = pos[new] + np.arange(len(new))  # where b's new cells land among the merged ones
+    from_a = np.ones(len(fa) + len(new), bool)
+    from_a[at] = False
+    a_at = np.flatnonzero(from_a)
+    keys = np.empty((len(from_a), 2), np.int64)
+    sums = np.empty((len(from_a), a_sums.shape[1]), np.float32)
+    keys[a_at], keys[at] = a_keys, b_keys[new]
+    sums[a_at], sums[at] = a_sums, b_sums[new]
+    sums[a_at[pos[hit]]] += b_sums[hit]
+    return keys, sums

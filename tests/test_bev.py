@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from agent.bev import KEEP, MOVING, STATIC, BevConfig, BevMap, classify_points
+from agent.bev import KEEP, MOVING, STATIC, BevConfig, BevMap, _cell_sums, _merge_cells, classify_points
 from agent.bev_store import SpillStore
 from agent.pose_graph import Anchor
 from agent.poses import planar_pose
@@ -202,3 +202,16 @@ def test_a_node_raster_read_back_unchanged_is_not_written_again(tmp_path) -> Non
     store.evict(lambda k: True)
     store._writer.submit(lambda: None).result()
     np.testing.assert_array_equal(store.get(7)["keys"], np.arange(5))
+
+
+def test_merging_cell_sets_equals_summing_their_union() -> None:
+    rng = np.random.default_rng(3)
+    a = _cell_sums(rng.integers(-50, 50, (4000, 2)), rng.random((4000, 7)).astype(np.float32))
+    b = _cell_sums(rng.integers(-20, 90, (900, 2)), rng.random((900, 7)).astype(np.float32))
+    union = _cell_sums(np.vstack([a[0], b[0]]), np.vstack([a[1], b[1]]))
+    keys, sums = _merge_cells(*a, *b)
+    np.testing.assert_array_equal(keys, union[0])
+    np.testing.assert_allclose(sums, union[1], rtol=1e-6)
+    empty = _cell_sums(np.zeros((0, 2), np.int64), np.zeros((0, 7), np.float32))
+    np.testing.assert_array_equal(_merge_cells(*a, *empty)[0], a[0])
+    np.testing.assert_array_equal(_merge_cells(*empty, *b)[0], b[0])

@@ -2,11 +2,13 @@
 
 import json
 
+import gtsam
 import numpy as np
+from kiss_icp.preprocess import Preprocessor
 
 from agent.config import AgentSection
 from agent.frontend import Frontend
-from agent.odometry import Odometry, OdometryConfig
+from agent.odometry import Odometry, OdometryConfig, deskew
 from agent.poses import pose_distance
 from agent.tum import read_tum
 from replay.schema import Detection, Frame, SimTruth
@@ -72,3 +74,13 @@ def test_odometry_keeps_track_across_dropped_frames() -> None:
     steps = [odom.register(f) for f in kept]
     err_m, err_rad = pose_distance(steps[-1].T_odom_base, kept[-1].truth.T_world_base)
     assert err_m < 0.06 * 31.0 and err_rad < 0.02
+
+
+def test_deskew_equals_kiss_icp_preprocessing() -> None:
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-60.0, 60.0, (5000, 3))
+    times = rng.uniform(0.0, 0.1, 5000)
+    kiss = Preprocessor(max_range=np.inf, min_range=0.0, deskew=True, max_num_threads=1)
+    for xi in (np.array([0.01, -0.02, 0.08, 1.4, 0.1, 0.02]), np.array([0.0, 0.0, 0.0, 1.5, 0.0, 0.0])):
+        expected = kiss.preprocess(points, times, gtsam.Pose3.Expmap(xi).matrix())
+        np.testing.assert_allclose(deskew(points, times, xi), expected, rtol=0, atol=1e-9)
