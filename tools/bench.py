@@ -163,12 +163,11 @@ STEPS = [
 ]
 
 
-def run_step(step: Step, quick: bool, extra: list[str]) -> tuple[list[Row], str, float, float]:
+def run_step(step: Step, step_args: list[str]) -> tuple[list[Row], str, float, float]:
     """Run one tool in its own process; its rows, the command, the load average before it, and its wall time."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "result.json"
-        cmd = [sys.executable, f"tools/{step.script}", *(step.quick_args if quick else step.args), *extra,
-               "--json", str(out)]
+        cmd = [sys.executable, f"tools/{step.script}", *step_args, "--json", str(out)]
         env = os.environ | {"OMP_WAIT_POLICY": "PASSIVE", "PYTHONPATH": str(ROOT)}
         load = os.getloadavg()[0]
         t = time.monotonic()
@@ -219,9 +218,11 @@ def main() -> None:
                          f"{', '.join(s.name for s in STEPS)}")
     results = []
     for step in (s for s in STEPS if s.name in wanted):
-        extra = ["--duration", args.loop] if step.name == "loop" and args.loop else []
+        step_args = step.quick_args if args.quick else step.args
+        if step.name == "loop" and args.loop:
+            step_args = ["--duration", args.loop]
         print(f"bench: {step.name} ...", flush=True)
-        rows, cmd, load, wall = run_step(step, args.quick, extra)
+        rows, cmd, load, wall = run_step(step, step_args)
         results.append((step, rows, cmd, load, wall))
         for r in rows:
             p95 = "" if r.p95 is None else f" (p95 {r.p95:.3g})"
