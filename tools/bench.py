@@ -6,8 +6,9 @@ Runs the per-stage benchmarks of tools/ one after another (never two at once), e
 process with `--json`, and tabulates median and p95 against the budget, beside the reference-style
 implementation choices (eager float32 NCHW forward; per-pair Python loop graph search) as ratios.
 The load average before each step is recorded: on a shared machine every number is pessimistic.
-The sustained loop (agent at 10 Hz with inference, replay daemon and learner training at once)
-gives frames skipped, inference lag, hot-swap latency and memory.
+The hot-swap step drives a real agent and announces a new version every 5 s (tools/bench_swap.py);
+the sustained loop (agent at 10 Hz with inference, replay daemon and learner training at once)
+gives frames skipped, inference lag, its own learner's swaps and memory.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import argparse
 import json
 import os
 import platform
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -146,6 +148,17 @@ def loop_rows(j: dict) -> list[Row]:
     return rows
 
 
+def swap_rows(j: dict) -> list[Row]:
+    each = [e["announce_to_live_s"] for e in j["hot_swap"]["each"]]
+    if not each:
+        raise SystemExit(f"bench: no version went live in bench_swap's drive ({len(j['announced'])} announced)")
+    steps = j["hot_swap"]["phase_s_median"]
+    return [Row(f"weights announcement → live, a version every {j['every_s']:.0f} s into a {j['pace']} drive",
+                "≤ 1 s", statistics.median(each), sorted(each)[int(0.95 * (len(each) - 1))], "s", max(each) <= 1.0,
+                f"{len(each)} of {len(j['announced'])} announced went live, slowest {max(each):.2f} s; median s per "
+                "step: " + ", ".join(f"{k} {v:.3f}" for k, v in steps.items()))]
+
+
 STEPS = [
     Step("sim", "bench_sim.py", ["--frames", "300"], ["--frames", "60"], sim_rows),
     Step("slam", "bench_slam.py", ["--frames", "200", "--repeats", "3"], ["--frames", "60", "--repeats", "1"],
@@ -159,6 +172,8 @@ STEPS = [
     Step("world_model", "bench_world_model.py", ["--threads", "1", "2", "--runs", "20"],
          ["--threads", "2", "--runs", "5"], world_model_rows),
     Step("train", "bench_train.py", ["--steps", "3"], ["--steps", "1", "--loader-samples", "5"], train_rows),
+    Step("swap", "bench_swap.py", ["--duration", "40s", "--every", "5"], ["--duration", "20s", "--every", "5"],
+         swap_rows),
     Step("loop", "bench_loop.py", ["--duration", "10m"], ["--duration", "2m"], loop_rows),
 ]
 
