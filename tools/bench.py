@@ -178,13 +178,31 @@ STEPS = [
 ]
 
 
-def run_step(step: Step, step_args: list[str]) -> tuple[list[Row], str, float, float]:
-    """Run one tool in its own process; its rows, the command, the load average before it, and its wall time."""
+def speed_probe_ms() -> float:
+    """Median ms of a fixed one-core workload (sorting 2,000 rows of 2,000 floats): how fast the machine is now.
+
+    This machine's speed changes by 2x and more within minutes whatever its own load (a shared host),
+    so each step's numbers are printed beside the probe taken just before it.
+    """
+    import numpy as np  # only here: the steps run in their own processes
+
+    a = np.random.default_rng(0).random((2000, 2000))
+    times = []
+    for _ in range(5):
+        t = time.perf_counter()
+        np.sort(a, axis=1)
+        times.append(1e3 * (time.perf_counter() - t))
+    return statistics.median(times)
+
+
+def run_step(step: Step, step_args: list[str]) -> tuple[list[Row], str, float, float, float]:
+    """Run one tool in its own process; its rows, the command, the load average and the speed probe before
+    it, and its wall time."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "result.json"
         cmd = [sys.executable, f"tools/{step.script}", *step_args, "--json", str(out)]
         env = os.environ | {"OMP_WAIT_POLICY": "PASSIVE", "PYTHONPATH": str(ROOT)}
-        load = os.getloadavg()[0]
+        load, probe = os.getloadavg()[0], speed_probe_ms()
         t = time.monotonic()
         done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
         wall = time.monotonic() - t
@@ -192,10 +210,10 @@ def run_step(step: Step, step_args: list[str]) -> tuple[list[Row], str, float, f
             tail = "\n".join((done.stdout + done.stderr).strip().splitlines()[-15:])
             raise SystemExit(f"bench: {' '.join(cmd[1:])} failed (exit {done.returncode}):\n{tail}")
         rows = step.rows(json.loads(out.read_text()))
-    return rows, "python " + " ".join(c for c in cmd[1:-2]), load, wall
+    return rows, "python " + " ".join(c for c in cmd[1:-2]), load, probe, wall
 
 
-def markdown(results: list[tuple[Step, list[Row], str, float, float]], argv: list[str]) -> str:
+def markdown(results: list[tuple[Step, list[Row], str, float, float, float]], argv: list[str]) -> str:
     """docs/PERFORMANCE.md: the machine, the table, and the command of every row."""
     mark = {True: "met", False: "**missed**", None: ""}
     lines = [
@@ -208,13 +226,20 @@ def markdown(results: list[tuple[Step, list[Row], str, float, float]], argv: lis
         "| what | budget | median | p95 | unit | | notes |",
         "| --- | --- | ---: | ---: | --- | --- | --- |",
     ]
-    for _, rows, _, _, _ in results:
+    for _, rows, *_ in results:
         for r in rows:
             p95 = "" if r.p95 is None else f"{r.p95:.3g}"
             lines.append(f"| {r.what} | {r.budget} | {r.median:.3g} | {p95} | {r.unit} | {mark[r.met]} | {r.note} |")
-    lines += ["", "## Commands, load and wall time", "", "| step | command | load average before | wall s |",
-              "| --- | --- | ---: | ---: |"]
-    lines += [f"| {s.name} | `{cmd}` | {load:.1f} | {wall:.0f} |" for s, _, cmd, load, wall in results]
+    probes = [probe for *_, probe, _ in results]
+    lines += ["", "## Commands, load and wall time", "",
+              f"The speed probe is a fixed one-core workload timed just before each step (`speed_probe_ms` in "
+              f"tools/bench.py; lower is faster): it ranged {min(probes):.0f}–{max(probes):.0f} ms in this run. "
+              "This machine's speed changes by 2x and more within minutes whatever its own load, so read each "
+              "step beside its probe.", "",
+              "| step | command | load average before | speed probe ms | wall s |",
+              "| --- | --- | ---: | ---: | ---: |"]
+    lines += [f"| {s.name} | `{cmd}` | {load:.1f} | {probe:.0f} | {wall:.0f} |"
+              for s, _, cmd, load, probe, wall in results]
     return "\n".join(lines) + "\n"
 
 
@@ -237,8 +262,8 @@ def main() -> None:
         if step.name == "loop" and args.loop:
             step_args = ["--duration", args.loop]
         print(f"bench: {step.name} ...", flush=True)
-        rows, cmd, load, wall = run_step(step, step_args)
-        results.append((step, rows, cmd, load, wall))
+        rows, cmd, load, probe, wall = run_step(step, step_args)
+        results.append((step, rows, cmd, load, probe, wall))
         for r in rows:
             p95 = "" if r.p95 is None else f" (p95 {r.p95:.3g})"
             verdict = {True: "met", False: "MISSED", None: ""}[r.met]
