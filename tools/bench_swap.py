@@ -77,9 +77,14 @@ def main() -> int:
         try:
             while agent.poll() is None and status.try_recv() is None:
                 time.sleep(0.1)  # the agent is up and driving
-            next_s = time.monotonic() + args.every
+            next_s = last_status_s = time.monotonic()
+            next_s += args.every
             while agent.poll() is None:
-                if time.monotonic() >= next_s:
+                if status.try_recv() is not None:
+                    last_status_s = time.monotonic()
+                # the 1 Hz status stops with the drive: a version announced while the agent shuts down
+                # would never go live and is no swap to measure
+                if time.monotonic() >= next_s and time.monotonic() - last_status_s < 2.5:
                     manifest = save_version(weights, len(announced) + 2)
                     publisher.announce(manifest)
                     announced.append(manifest.version)
