@@ -61,18 +61,21 @@ def test_realtime_frames_the_agent_could_not_take_are_counted_as_dropped(worlds)
 
 @pytest.mark.timeout(300)
 def test_a_realtime_simulator_held_up_catches_up_within_its_driver_buffer(worlds) -> None:
-    # the 0.6 s stall stands for the simulator starved of CPU: its frames wait, as in a driver's socket buffer
-    src = SimSource(CFG.model_copy(update={"pace": "realtime", "driver_buffer_s": 1.0}), worlds)
+    # the sleeps stand for the simulator starved of CPU: its frames wait, as in a driver's socket buffer.
+    # A 3 s buffer leaves each stall ~1 s from the next threshold, so a render slowed by a busy machine
+    # (CI beside other jobs: 0.1-0.15 s a frame) cannot push it over: a 1 s buffer with a 0.9 s stall
+    # failed there with a run of 5 frames lost
+    src = SimSource(CFG.model_copy(update={"pace": "realtime", "driver_buffer_s": 3.0}), worlds)
     try:
         seqs = [src.next_frame().seq]
         time.sleep(0.3)
         seqs += [src.next_frame().seq for _ in range(8)]
         assert seqs == list(range(9)) and src.stats.dropped == 0
-        time.sleep(0.9)  # more than half the buffer behind: every other frame is dropped, one at a time
+        time.sleep(2.0)  # more than half the buffer behind: every other frame is dropped, one at a time
         more = [src.next_frame().seq for _ in range(6)]
         steps = np.diff([seqs[-1], *more])
         assert set(steps) == {1, 2} and src.stats.dropped == int((steps - 1).sum())
-        time.sleep(2.5)  # beyond the buffer: the frames due more than 1.1 s ago are lost
+        time.sleep(5.0)  # beyond the buffer: the frames due more than 3.1 s ago are lost
         last = src.next_frame().seq
         assert last - more[-1] > 10
     finally:
