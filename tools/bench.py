@@ -26,6 +26,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -184,8 +186,6 @@ def speed_probe_ms() -> float:
     This machine's speed changes by 2x and more within minutes whatever its own load (a shared host),
     so each step's numbers are printed beside the probe taken just before it.
     """
-    import numpy as np  # only here: the steps run in their own processes
-
     a = np.random.default_rng(0).random((2000, 2000))
     times = []
     for _ in range(5):
