@@ -77,8 +77,8 @@ def main() -> int:
         try:
             while agent.poll() is None and status.try_recv() is None:
                 time.sleep(0.1)  # the agent is up and driving
-            next_s = last_status_s = time.monotonic()
-            next_s += args.every
+            last_status_s = time.monotonic()
+            next_s = last_status_s + args.every
             while agent.poll() is None:
                 if status.try_recv() is not None:
                     last_status_s = time.monotonic()
