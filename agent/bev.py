@@ -30,13 +30,16 @@ log = logging.getLogger(__name__)
 
 SUMS = ("n_road", "n_other", "intensity_road", "red", "green", "blue", "n_static")
 KEEP, STATIC, MOVING = 0, 1, 2
+_LOCAL_BITS = 20  # a cell within a tile of up to 1024 px, tile indices of up to ±2**19 (27,000 km at 0.2 m x 256)
+_LOCAL_MASK = (1 << _LOCAL_BITS) - 1
+_TILE_OFFSET = 1 << (_LOCAL_BITS - 1)
 
 
 class BevConfig(Section):
     """`[agent.bev]`."""
 
     resolution_m: float = Field(0.2, gt=0)
-    tile_px: int = Field(256, ge=16)
+    tile_px: int = Field(256, ge=16, le=1 << (_LOCAL_BITS // 2))
     max_height_m: float = 3.0
     road_threshold: float = Field(0.5, gt=0, lt=1)
     # recalibrated for the simulated lidar: asphalt returns ~0.02-0.07, paint ~0.3-0.8; slope x
@@ -109,9 +112,10 @@ class BevMap:
         if len(xy_node):
             reach = float(np.sqrt((xy_node**2).sum(1).max()))
             self._node_radius[anchor.node_id] = max(self._node_radius.get(anchor.node_id, 0.0), reach)
-        keys, sums = _cell_sums(np.floor(xy_node / (self._cfg.resolution_m / 2)).astype(np.int64), vals)
+        # kept per point until the fold: at half the cell size a sweep's points hardly share cells, so
+        # summing each sweep first cost ~3 ms a frame for nothing (issue 3)
         pending = self._pending.setdefault(anchor.node_id, [])
-        pending.append((keys, sums))
+        pending.append((np.floor(xy_node / (self._cfg.resolution_m / 2)).astype(np.int64), vals))
         if len(pending) >= _FOLD_SWEEPS:
             self._node_cells(anchor.node_id)  # folded as we go: closing a node never folds hundreds at once
         if anchor.node_id != self._open_node:
@@ -247,27 +251,33 @@ class BevMap:
         self.nodes.evict(lambda k: k == n)
 
     def _point_sums(self, sweep: Sweep, keep: np.ndarray, cls: np.ndarray) -> np.ndarray:
-        road = (sweep.road_prob[keep] >= self._cfg.road_threshold) & (cls == KEEP)
-        other = ~road & (cls == KEEP)
-        rgb = sweep.rgb[keep].astype(np.float32) * (cls == KEEP)[:, None]
-        cols = [road, other, sweep.intensity[keep] * road, rgb, cls == STATIC]
-        return np.column_stack(cols).astype(np.float32)
+        """(N, 7) float32 per kept point, in `SUMS` order."""
+        kept = cls == KEEP
+        road = (sweep.road_prob[keep] >= self._cfg.road_threshold) & kept
+        out = np.empty((len(cls), len(SUMS)), np.float32)
+        out[:, 0], out[:, 1] = road, ~road & kept
+        out[:, 2] = sweep.intensity[keep] * road
+        out[:, 3:6] = sweep.rgb[keep]
+        out[~kept, 3:6] = 0.0
+        out[:, 6] = cls == STATIC
+        return out
 
     def _splat(self, xy_world: np.ndarray, vals: np.ndarray, footprint: set, only: set | None = None,
                into: dict | None = None) -> None:
         """Add per-point values to the tiles (or to the scratch tiles `into`), recording the tiles touched."""
+        if not len(xy_world):
+            return
         T = self._cfg.tile_px
-        keys, sums = _cell_sums(np.floor(xy_world / self._cfg.resolution_m).astype(np.int64), vals)
-        i, j = keys[:, 0], keys[:, 1]
-        # one int64 key per tile: a 1-D unique is several times faster than unique(axis=0)
-        utiles, inv = np.unique((i // T + _OFFSET) << 32 | (j // T + _OFFSET), return_inverse=True)
-        for t_idx, flat in enumerate(utiles.tolist()):
-            ti, tj = (flat >> 32) - _OFFSET, (flat & 0xFFFFFFFF) - _OFFSET
-            key = (ti, tj)
+        keys, sums = _tile_cell_sums(np.floor(xy_world / self._cfg.resolution_m).astype(np.int64), T, vals)
+        # keys are sorted tile first, so each tile's cells are one slice
+        tile = keys >> _LOCAL_BITS
+        starts = np.flatnonzero(np.r_[True, tile[1:] != tile[:-1]])
+        for a, b in zip(starts.tolist(), [*starts[1:].tolist(), len(keys)], strict=True):
+            t = int(tile[a])
+            key = ((t >> _LOCAL_BITS) - _TILE_OFFSET, (t & _LOCAL_MASK) - _TILE_OFFSET)
             if only is not None and key not in only:
                 continue
             footprint.add(key)
-            sel = inv == t_idx
             entry = self.tiles.get(key) if into is None else into.get(key)
             if entry is None:
                 entry = {"sums": np.zeros((len(SUMS), T, T), np.float32)}
@@ -275,7 +285,7 @@ class BevMap:
                     self.tiles.put(key, entry)
                 else:
                     into[key] = entry
-            entry["sums"][:, i[sel] - ti * T, j[sel] - tj * T] += sums[sel].T
+            entry["sums"].reshape(len(SUMS), T * T)[:, keys[a:b] & _LOCAL_MASK] += sums[:, a:b]
 
     def _node_cells(self, n: int) -> tuple[np.ndarray, np.ndarray] | None:
         """(keys (K, 2), sums (K, 7)) of node n in its own frame, folding in pending sweeps."""
@@ -443,6 +453,20 @@ def _cell_sums(cells: np.ndarray, vals: np.ndarray) -> tuple[np.ndarray, np.ndar
     sums = np.stack([np.bincount(inv, weights=v, minlength=len(keys)) for v in vals.T], 1)
     cells_out = np.stack([(keys >> 32) - _OFFSET, (keys & 0xFFFFFFFF) - _OFFSET], 1)
     return cells_out, sums.astype(np.float32)
+
+
+def _tile_cell_sums(cells: np.ndarray, tile_px: int, vals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sum (N, C) values per unique (N, 2) integer cell; returns ((K,) keys sorted tile first, (C, K) sums).
+
+    A key is (tile i, tile j, cell within the tile) in 20 bits each, so a tile's cells are one slice of the
+    sorted keys: finding each tile's cells by a second unique and a mask per tile cost ~3 ms a sweep (issue 3).
+    """
+    ti, li = np.divmod(cells[:, 0], tile_px)
+    tj, lj = np.divmod(cells[:, 1], tile_px)
+    flat = ((ti + _TILE_OFFSET) << _LOCAL_BITS | (tj + _TILE_OFFSET)) << _LOCAL_BITS | (li * tile_px + lj)
+    keys, inv = np.unique(flat, return_inverse=True)
+    sums = np.stack([np.bincount(inv, weights=v, minlength=len(keys)) for v in vals.T]).astype(np.float32)
+    return keys, sums
 
 
 def _flat(cells: np.ndarray) -> np.ndarray:

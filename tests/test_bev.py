@@ -5,7 +5,20 @@ import math
 import numpy as np
 import pytest
 
-from agent.bev import KEEP, MOVING, STATIC, BevConfig, BevMap, _cell_sums, _merge_cells, classify_points
+from agent.bev import (
+    _LOCAL_BITS,
+    _LOCAL_MASK,
+    _TILE_OFFSET,
+    KEEP,
+    MOVING,
+    STATIC,
+    BevConfig,
+    BevMap,
+    _cell_sums,
+    _merge_cells,
+    _tile_cell_sums,
+    classify_points,
+)
 from agent.bev_store import SpillStore
 from agent.pose_graph import Anchor
 from agent.poses import planar_pose
@@ -215,3 +228,19 @@ def test_merging_cell_sets_equals_summing_their_union() -> None:
     empty = _cell_sums(np.zeros((0, 2), np.int64), np.zeros((0, 7), np.float32))
     np.testing.assert_array_equal(_merge_cells(*a, *empty)[0], a[0])
     np.testing.assert_array_equal(_merge_cells(*empty, *b)[0], b[0])
+
+
+def test_tile_cell_keys_group_each_tile_and_sum_like_cell_sums() -> None:
+    rng = np.random.default_rng(4)
+    cells = rng.integers(-600, 600, (5000, 2))  # cells of 25 tiles of 256 px, negative ones included
+    vals = rng.random((5000, 7)).astype(np.float32)
+    keys, sums = _tile_cell_sums(cells, 256, vals)
+    tile = keys >> _LOCAL_BITS
+    assert np.all(np.diff(tile) >= 0)  # sorted tile first: a tile's cells are one slice
+    ti, tj = (tile >> _LOCAL_BITS) - _TILE_OFFSET, (tile & _LOCAL_MASK) - _TILE_OFFSET
+    local = keys & _LOCAL_MASK
+    decoded = np.stack([ti * 256 + local // 256, tj * 256 + local % 256], 1)
+    expect_cells, expect_sums = _cell_sums(cells, vals)
+    order = np.lexsort((decoded[:, 1], decoded[:, 0]))
+    np.testing.assert_array_equal(decoded[order], expect_cells)
+    np.testing.assert_allclose(sums.T[order], expect_sums, rtol=1e-6)
