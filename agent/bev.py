@@ -104,13 +104,14 @@ class BevMap:
         """Add one deskewed sweep (base frame) to the tiles and to its node's raster."""
         keep = np.isfinite(sweep.road_prob) & (points_base[:, 2] <= self._cfg.max_height_m)
         keep &= point_class != MOVING  # moving vehicles never enter the map (METHOD.md section 2)
-        p, vals = points_base[keep], self._point_sums(sweep, keep, point_class[keep])
+        kept = np.flatnonzero(keep)  # once, for the six arrays indexed by it
+        p, vals = points_base[kept], self._point_sums(sweep, kept, point_class[kept])
         xy_world = p[:, :2] @ T_world_base[:2, :2].T + T_world_base[:2, 3]
         self._splat(xy_world, vals, self._node_tiles.setdefault(anchor.node_id, set()))
         # node raster: half-size cells in the node frame, summed per sweep
         xy_node = p[:, :2] @ anchor.T_node_base[:2, :2].T + anchor.T_node_base[:2, 3]
         if len(xy_node):
-            reach = float(np.sqrt((xy_node**2).sum(1).max()))
+            reach = float(np.sqrt(np.einsum("ij,ij->i", xy_node, xy_node).max()))
             self._node_radius[anchor.node_id] = max(self._node_radius.get(anchor.node_id, 0.0), reach)
         # kept per point until the fold: at half the cell size a sweep's points hardly share cells, so
         # summing each sweep first cost ~3 ms a frame for nothing (issue 3)
@@ -250,14 +251,14 @@ class BevMap:
         self._node_cells(n)  # fold its pending sweeps in
         self.nodes.evict(lambda k: k == n)
 
-    def _point_sums(self, sweep: Sweep, keep: np.ndarray, cls: np.ndarray) -> np.ndarray:
-        """(N, 7) float32 per kept point, in `SUMS` order."""
+    def _point_sums(self, sweep: Sweep, index: np.ndarray, cls: np.ndarray) -> np.ndarray:
+        """(N, 7) float32 per point of `index`, in `SUMS` order."""
         kept = cls == KEEP
-        road = (sweep.road_prob[keep] >= self._cfg.road_threshold) & kept
+        road = (sweep.road_prob[index] >= self._cfg.road_threshold) & kept
         out = np.empty((len(cls), len(SUMS)), np.float32)
         out[:, 0], out[:, 1] = road, ~road & kept
-        out[:, 2] = sweep.intensity[keep] * road
-        out[:, 3:6] = sweep.rgb[keep]
+        out[:, 2] = sweep.intensity[index] * road
+        out[:, 3:6] = sweep.rgb[index]
         out[~kept, 3:6] = 0.0
         out[:, 6] = cls == STATIC
         return out
