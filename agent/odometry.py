@@ -28,6 +28,7 @@ class OdometryConfig(Section):
     deskew: bool = True
     max_points_per_voxel: int = Field(5, ge=1)
     source_voxel_factor: float = Field(2.0, gt=0)
+    convergence_criterion: float = Field(1e-2, gt=0)  # ICP stops once an update is below this (kiss-icp: 1e-4)
     threads: int = Field(1, ge=0)
     min_points: int = Field(500, ge=1)
 
@@ -51,7 +52,7 @@ class Odometry:
         kiss_cfg = KISSConfig(
             data={"max_range": cfg.max_range_m, "min_range": cfg.min_range_m, "deskew": False},
             mapping={"voxel_size": cfg.voxel_size_m, "max_points_per_voxel": cfg.max_points_per_voxel},
-            registration={"max_num_threads": cfg.threads},
+            registration={"max_num_threads": cfg.threads, "convergence_criterion": cfg.convergence_criterion},
         )
         self._icp = _KissICP(kiss_cfg, cfg.min_range_m, cfg.max_range_m, cfg.source_voxel_factor)
         self._T_base_lidar: np.ndarray | None = None
