@@ -5,7 +5,8 @@ The DESIGN.md budget: agent memory after 1 h of driving <= 2 GiB RSS (issue 3 as
 lockstep by default; every `--every` seconds the RSS of its process tree (loop-closure detector,
 replay daemon and source process included) is sampled. Prints JSON: the samples, the slope after
 `--warmup` seconds (least squares, MiB per minute of wall time) and the final RSS.
-Usage: python tools/bench_memory.py [--world grid] [--duration 600s] [--pace lockstep] [--out DIR]
+Usage: python tools/bench_memory.py [--world grid] [--seed N] [--duration 600s] [--pace lockstep] [--no-learner]
+       [--out DIR]
 """
 
 from __future__ import annotations
@@ -92,6 +93,8 @@ def main() -> None:
     ap.add_argument("--world", default="grid")
     ap.add_argument("--duration", default="600s")
     ap.add_argument("--pace", default="lockstep")
+    ap.add_argument("--seed", type=int, default=None, help="the world's seed (default: the agent's)")
+    ap.add_argument("--no-learner", action="store_true", help="the agent alone (its own processes only)")
     ap.add_argument("--every", type=float, default=10.0, help="seconds between samples")
     ap.add_argument("--warmup", type=float, default=120.0, help="seconds of wall time left out of the slope")
     ap.add_argument("--out", type=Path, default=None, help="run directory (default: a temporary one)")
@@ -103,6 +106,8 @@ def main() -> None:
     cmd = [sys.executable, "-c", "from agent.cli import main; main()", "run",
            "--config", str(private_bus_config(scratch)), "--world", args.world, "--duration", args.duration,
            "--pace", args.pace, "--out", str(out)]
+    cmd += ["--seed", str(args.seed)] if args.seed is not None else []
+    cmd += ["--no-learner"] if args.no_learner else []
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     ps = psutil.Process(proc.pid)
     t0 = time.monotonic()
