@@ -4,7 +4,7 @@ The DESIGN.md budget: agent memory after 1 h of driving <= 2 GiB RSS (issue 3 as
 30 minutes and a flat slope after warm-up). The agent runs for real (`dslp-agent run` of this checkout),
 lockstep by default; every `--every` seconds the RSS of its process tree (loop-closure detector,
 replay daemon and source process included) is sampled. Prints JSON: the samples, the slope after
-`--warmup` seconds (least squares, MiB per minute of wall time) and the final RSS.
+`--warmup` seconds of driving (least squares, MiB per simulated minute) and the final RSS.
 Usage: python tools/bench_memory.py [--world grid] [--seed N] [--duration 600s] [--pace lockstep] [--no-learner]
        [--out DIR]
 """
@@ -80,7 +80,7 @@ def _sim_s(run_dir: Path) -> float | None:
 
 
 def slope_mib_per_min(t_s: np.ndarray, rss: np.ndarray, warmup_s: float) -> float | None:
-    """Least-squares slope of RSS after the warm-up, MiB per minute."""
+    """Least-squares slope of RSS after the warm-up, MiB per minute of `t_s`."""
     keep = t_s >= warmup_s
     if keep.sum() < 3:
         return None
@@ -96,7 +96,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=None, help="the world's seed (default: the agent's)")
     ap.add_argument("--no-learner", action="store_true", help="the agent alone (its own processes only)")
     ap.add_argument("--every", type=float, default=10.0, help="seconds between samples")
-    ap.add_argument("--warmup", type=float, default=120.0, help="seconds of wall time left out of the slope")
+    ap.add_argument("--warmup", type=float, default=120.0, help="seconds of driving left out of the slope")
     ap.add_argument("--out", type=Path, default=None, help="run directory (default: a temporary one)")
     args = ap.parse_args()
     scratch = Path(tempfile.mkdtemp(prefix="bench_memory_"))
@@ -108,7 +108,11 @@ def main() -> None:
            "--pace", args.pace, "--out", str(out)]
     cmd += ["--seed", str(args.seed)] if args.seed is not None else []
     cmd += ["--no-learner"] if args.no_learner else []
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    # the agent's log goes to a file: a pipe read only at the end fills (64 KiB) and blocks the agent's
+    # logging, which stalled a 30-minute drive at 25.7 minutes
+    log_path = scratch / "agent.log"
+    with log_path.open("w") as log_file:
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=log_file)
     ps = psutil.Process(proc.pid)
     t0 = time.monotonic()
     samples = []
@@ -127,9 +131,10 @@ def main() -> None:
     finally:
         if proc.poll() is None:
             proc.terminate()
-        _, err = proc.communicate(timeout=120)
+        proc.wait(timeout=120)
     summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").is_file() else {}
-    t = np.array([s["wall_s"] for s in samples])
+    samples = [s for s in samples if s["sim_s"] is not None]  # before the first frame: start-up only
+    t = np.array([s["sim_s"] for s in samples])  # driving time: lockstep wall time depends on the machine's load
     report = {
         "world": args.world, "duration": args.duration, "pace": args.pace, "run_dir": str(out), "rc": proc.returncode,
         "sim_time_s": summary.get("sim_time_s"), "frames": summary.get("frames"),
@@ -143,7 +148,7 @@ def main() -> None:
         "samples": samples,
     }
     if proc.returncode:
-        report["stderr_tail"] = err[-2000:]
+        report["stderr_tail"] = log_path.read_text(errors="replace")[-2000:]
     print(json.dumps(report, indent=1))
 
 
