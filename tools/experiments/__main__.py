@@ -32,7 +32,7 @@ def run(profile_name: str, device: str, only: list[str] | None, seeds: int | Non
     profile = PROFILES[profile_name]
     only = only or list(profile.rows or ORDER)
     rows = [ROW_BY_NAME[n] for n in only]
-    need = max(max(r.towns, 2 if r.continual else 1) for r in rows)  # drive only the towns these rows use
+    need = max(r.towns for r in rows)  # drive only the towns these rows use
     towns, eval_towns = collect_towns(profile_name, {t.name for t in profile.train[:need] + profile.evaluate})
     for name in only:
         for seed in profile.seeds[:seeds]:

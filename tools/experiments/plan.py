@@ -70,7 +70,7 @@ class Row:
     label: str  # as printed in the tables
     overrides: dict[str, Any] = field(default_factory=dict)
     towns: int = 1  # the first `towns` training towns of the profile
-    continual: str = ""  # "reservoir" | "fifo": train on town A, then on town B with this eviction
+    continual: str = ""  # "reservoir" | "fifo": train on town A (the first), then B (the last) with this eviction
     input_crop: str = "present"  # evaluation input; must match labels.input_crop
 
 
@@ -85,8 +85,10 @@ ROWS = (
     Row("no_augment", "α_IB, no augmentation", {"augment.geometric": False, "augment.photometric": False}),
     Row("towns_2", "α_IB, 2 training towns", towns=2),
     Row("towns_3", "α_IB, 3 training towns", towns=3),
-    Row("cl_reservoir", "A then B, reservoir replay", continual="reservoir"),
-    Row("cl_fifo", "A then B, FIFO replay (no reservoir)", continual="fifo"),
+    # B = random1, more samples than the store holds, so FIFO evicts all of A; with spider1 (24 samples) as B every
+    # eviction fell on A's held-out regions and B's regions were all held out: the two rows trained identically
+    Row("cl_reservoir", "A then B, reservoir replay", towns=3, continual="reservoir"),
+    Row("cl_fifo", "A then B, FIFO replay (no reservoir)", towns=3, continual="fifo"),
 )
 
 # each table: its title and its rows (a row may appear in several; it is trained once)

@@ -235,9 +235,9 @@ def write_report(root: Path, profile: Profile, out: Path, towns: Path) -> Path:
         if kind in plots:
             md += [f"![{kind}](results/{plots[kind].name})", ""]
         if kind == "continual":
-            md += ["Town A is the first training town, B the second; A is scored on the regions its learner held "
-                   "out. The replay holds as many samples as town A has; adding B evicts by the row's policy "
-                   "(`[replay] reservoir`).", ""]
+            md += ["Town A is the first training town, B the third (it has more samples than the store holds); A "
+                   "is scored on the regions its learner held out. The replay holds as many samples as town A has; "
+                   "adding B evicts by the row's policy (`[replay] reservoir`): FIFO keeps none of A.", ""]
     md += profile_sections(root, p)
     md += ["## Graph IoU per evaluation town", "", *per_town(records, "iou"), ""]
     for name in ("curves", "gallery"):

@@ -5,6 +5,7 @@ once per round, resuming from its own weights (the learning curve has one point 
 config is the row's overrides resolved through the learner's own config model, so a misspelt key fails
 before anything trains. Continual rows train on town A, add town B to a store of A's size under the row's
 eviction, and train on; town A is scored on its held-out regions before and after.
+(A is the first training town, B the row's last.)
 """
 
 from __future__ import annotations
@@ -116,7 +117,7 @@ def train_row(run: RowRun, towns: list[Path], eval_towns: list[Path]) -> dict:
 
 def _continual(run: RowRun, towns: list[Path]) -> dict:
     """Town A, score A; add B under the row's eviction (capacity = A's sample count), train on, score A and B."""
-    a, b = towns[0], towns[1]
+    a, b = towns[0], towns[: run.row.towns][-1]
     store = run.dir / "store"
     capacity = store_stats(a / "replay")["count"]
     cfg = ReplayConfig(capacity_samples=capacity, reservoir=run.row.continual == "reservoir")
