@@ -234,6 +234,12 @@ def write_report(root: Path, profile: Profile, out: Path, towns: Path) -> Path:
         md += [f"## {title}", "", *table(records, rows, columns_for(kind), profile), ""]
         if kind in plots:
             md += [f"![{kind}](results/{plots[kind].name})", ""]
+        if kind == "data":
+            md += ["The learner trains only on regions it does not hold out (`[learner] val_region_share`), and region "
+                   "keys are world cells shared by all towns: a town whose cells all fall in the held-out share adds "
+                   "validation data only. On the 40 s drives spider1 does, so the 2-town row trains on the 1-town "
+                   "row's samples and repeats its numbers exactly (a known flaw, to be fixed by region keys per town).",
+                   ""]
         if kind == "continual":
             md += ["Town A is the first training town, B the third (it has more samples than the store holds); A "
                    "is scored on the regions its learner held out. The replay holds as many samples as town A has; "
