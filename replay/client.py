@@ -45,7 +45,10 @@ class ReplayClient:
         self._acks = session.declare_subscriber(key(REPLAY_ACK, robot=robot_id))
         self._alive = session.liveliness().declare_subscriber(REPLAY_ALIVE, history=True)
         self._outbox: queue.SimpleQueue[Sample] = queue.SimpleQueue()  # sent, not yet published and spooled
-        self._lock = threading.Lock()  # the spool and _sent_s are shared with the worker
+        self._lock = threading.Lock()  # the spool, _sent_s and _unspooled are shared with the worker
+        # sent and not yet in the spool: counted apart from the outbox, since a sample the worker has
+        # taken out and is still encoding is in neither (`pending` read 0 there before any ack)
+        self._unspooled = 0
         self._sent_s: dict[int, float] = {}  # seq -> monotonic time it was last published
         self.daemon_up = False
         self.acked = 0  # samples acked by the daemon
@@ -58,7 +61,7 @@ class ReplayClient:
     def pending(self) -> int:
         """Samples sent and not yet acked."""
         with self._lock:
-            return len(self._spool) + self._outbox.qsize()
+            return len(self._spool) + self._unspooled
 
     @property
     def dropped(self) -> int:
@@ -69,6 +72,8 @@ class ReplayClient:
         """Hand over a finalised sample; the worker publishes it and spools it until acked. Returns at once."""
         if sample.robot_id != self.robot_id:
             raise ReplayError(f"a sample of {sample.robot_id!r} sent through the client of {self.robot_id!r}")
+        with self._lock:
+            self._unspooled += 1
         self._outbox.put(sample)  # encoded and published by the worker: a 512 px sample is ~3 MB (issue 3)
 
     def resume_seq(self, timeout_s: float = 2.0) -> int:
@@ -122,6 +127,7 @@ class ReplayClient:
         if batch:
             with self._lock:
                 self._spool.add(batch)
+                self._unspooled -= len(batch)
                 now = time.monotonic()
                 self._sent_s.update((seq, now) for seq, _ in batch)
 

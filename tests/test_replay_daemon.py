@@ -81,6 +81,30 @@ def test_client_daemon_store_reader_end_to_end(tmp_path, bus, session) -> None:
     assert verify(store) == []
 
 
+def test_a_sample_being_encoded_still_counts_as_pending(tmp_path, session, monkeypatch) -> None:
+    """The worker holds a sample outside both the outbox and the spool while it encodes it (CI, stop 15)."""
+    entered, release = threading.Event(), threading.Event()
+    encode = codec.encode
+
+    def held_encode(sample):
+        entered.set()
+        release.wait(10.0)
+        return encode(sample)
+
+    monkeypatch.setattr(codec, "encode", held_encode)
+    client = ReplayClient(session, "r1", tmp_path / "spool.lmdb", FAST)
+    try:
+        client.send(make_sample("r1", 0, n=64))
+        assert entered.wait(10.0)
+        assert client.pending == 1
+        release.set()
+        wait_for(lambda: len(client._spool) == 1, what="the spool")
+        assert client.pending == 1 and client.acked == 0  # no daemon: spooled, not acked
+    finally:
+        release.set()
+        client.close()
+
+
 def test_a_daemon_restart_mid_stream_loses_nothing_and_duplicates_nothing(tmp_path, bus, session) -> None:
     store = tmp_path / "store"
     proc = start_daemon(store, bus, FAST)
