@@ -1,7 +1,7 @@
 """Training and validation data from the replay store: a spatial split by region, and a sample stream.
 
-The split is by region key (METHOD.md 13: evaluation regions stay disjoint from training), decided
-by a hash of the key so it never changes as the store grows. Batches mix samples that are new
+The split is by place, one robot's region key (METHOD.md 13: evaluation regions stay disjoint from
+training), decided by a hash of the place so it never changes as the store grows. Batches mix samples that are new
 since the last round with samples drawn uniformly from all history: the replay is what guards the
 model against forgetting the places it learned first.
 """
@@ -31,25 +31,33 @@ log = logging.getLogger(__name__)
 Key = tuple[str, int]  # (robot_id, seq)
 
 
-def region_score(region: str) -> float:
-    """A stable pseudo-random number in [0, 1) per region key (the split never moves as the store grows)."""
-    return int.from_bytes(hashlib.sha256(region.encode()).digest()[:8], "big") / 2**64
+def region_score(place: str) -> float:
+    """A stable pseudo-random number in [0, 1) per place key (the split never moves as the store grows)."""
+    return int.from_bytes(hashlib.sha256(place.encode()).digest()[:8], "big") / 2**64
 
 
 def split_keys(reader: ReplayReader, share: float) -> tuple[list[Key], list[Key]]:
-    """(train keys, validation keys) of every stored sample, split by region (METHOD.md 13).
+    """(train keys, validation keys) of every stored sample, split by place (METHOD.md 13).
 
-    Regions scoring below `share` are held out, except that training always keeps at least one
-    region (the highest-scoring), so a robot that has seen one region can still learn.
+    A place is one robot's region: a run's world frame is its robot's first pose (DESIGN.md), so
+    cell "0_0" of two robots is two places, and keying the split by the cell name alone tied the
+    towns of the data-amount rows together (issue 9). A robot's places scoring below `share` are
+    held out, within two bounds: it trains on one place at least, so a robot that has seen one
+    region can learn, and it validates on one once it has two, so a short drive of a few 100 m
+    cells is not all training.
     """
-    regions = sorted(reader.state().regions, key=region_score)
-    held = [r for r in regions if region_score(r) < share]
-    if len(held) == len(regions):
-        held = held[:-1]
+    by_robot: dict[str, dict[str, list[Key]]] = {}
+    for region in reader.state().regions:
+        for robot_id, seq in reader.region_keys(region):
+            by_robot.setdefault(robot_id, {}).setdefault(region, []).append((robot_id, seq))
     train: list[Key] = []
     val: list[Key] = []
-    for region in regions:
-        (val if region in held else train).extend(reader.region_keys(region))
+    for robot_id, places in sorted(by_robot.items()):
+        scores = {region: region_score(f"{robot_id}/{region}") for region in places}
+        ranked = sorted(places, key=scores.get)
+        n_held = min(max(sum(v < share for v in scores.values()), 1), len(ranked) - 1)
+        for i, region in enumerate(ranked):
+            (val if i < n_held else train).extend(places[region])
     return train, val
 
 

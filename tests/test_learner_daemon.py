@@ -106,7 +106,7 @@ def test_the_gate_refuses_a_regression_beyond_tolerance() -> None:
 
 
 def test_a_store_with_too_few_training_samples_waits_instead_of_ending_the_daemon(tmp_path) -> None:
-    # region 5_0 is held out for validation and 0_0 trains (learner/dataset.py split_keys): 9 new samples,
+    # robot r1's region 1_2 is held out for validation and 0_0 trains (learner/dataset.py split_keys): 9 new samples,
     # but 1 to train on, under min_train_samples = 4 (the agent's learner child used to exit on this)
     ReplayWriter(tmp_path / "replay", ReplayConfig()).close()  # an empty store, as a fresh replay daemon has it
     cfg = LearnerConfig(min_train_samples=4, retrain_every_samples=1, poll_s=0.05)
@@ -115,7 +115,7 @@ def test_a_store_with_too_few_training_samples_waits_instead_of_ending_the_daemo
     write = ("from replay.store import Encoded, ReplayWriter; from replay.config import ReplayConfig; "
              "from tests.replay_support import make_sample; import sys; "
              "w = ReplayWriter(sys.argv[1], ReplayConfig()); "
-             "w.append([Encoded.of(make_sample(seq=i, region='5_0' if i else '0_0')) for i in range(9)]); w.close()")
+             "w.append([Encoded.of(make_sample(seq=i, region='1_2' if i else '0_0')) for i in range(9)]); w.close()")
     subprocess.run([sys.executable, "-c", write, str(tmp_path / "replay")], cwd=ROOT, check=True)  # another process
     stop = threading.Event()
     threading.Timer(1.0, stop.set).start()

@@ -60,7 +60,7 @@ from agent.lanes.scenes import KINDS, classify  # noqa: E402
 from agent.model import DslpNet, network_input  # noqa: E402
 from agent.world_model import ROAD_ONE, WorldModelNet, complete, grid_mismatch  # noqa: E402
 from learner.config import AugmentConfig, LabelConfig  # noqa: E402
-from learner.dataset import region_score  # noqa: E402
+from learner.dataset import split_keys  # noqa: E402
 from learner.labels import LabelMaker  # noqa: E402
 from learner.weights import Manifest, WeightsDir  # noqa: E402
 from learner.world_model_data import PairMaker  # noqa: E402
@@ -104,12 +104,11 @@ def spaced_samples(reader: ReplayReader, spacing_m: float, limit: int, held_out_
     """Stored samples in insertion order, each at least `spacing_m` from every one taken before.
 
     With `held_out_share`, only samples of the regions the learner holds out for validation
-    (learner/dataset.py: the same stable region hash), so nothing it trained on is scored.
+    (learner/dataset.py split_keys), so nothing it trained on is scored.
     """
     keys = list(reversed(reader.newest_keys(len(reader))))
     if held_out_share is not None:
-        regions = [r for r in reader.state().regions if region_score(r) < held_out_share]
-        held = {k for r in regions for k in reader.region_keys(r)}
+        held = set(split_keys(reader, held_out_share)[1])
         keys = [k for k in keys if k in held]
     taken: list[Sample] = []
     for robot_id, seq in keys:

@@ -85,8 +85,7 @@ ROWS = (
     Row("no_augment", "α_IB, no augmentation", {"augment.geometric": False, "augment.photometric": False}),
     Row("towns_2", "α_IB, 2 training towns", towns=2),
     Row("towns_3", "α_IB, 3 training towns", towns=3),
-    # B = random1, more samples than the store holds, so FIFO evicts all of A; with spider1 (24 samples) as B every
-    # eviction fell on A's held-out regions and B's regions were all held out: the two rows trained identically
+    # B = random1: it has more samples than the store holds, so FIFO evicts all of A and the reservoir keeps a share
     Row("cl_reservoir", "A then B, reservoir replay", towns=3, continual="reservoir"),
     Row("cl_fifo", "A then B, FIFO replay (no reservoir)", towns=3, continual="fifo"),
 )

@@ -196,6 +196,25 @@ def profile_sections(root: Path, shown: Profile) -> list[str]:
     return lines
 
 
+def split_note(records: dict[str, list[Record]], rows: tuple[str, ...]) -> list[str]:
+    """What the learner trained on per data row: its spatial split of the training towns."""
+    counts = [f"{name} {r['split']['train']} / {r['split']['held_out']}" for name in rows
+              if (r := next(iter(records.get(name, [])), None)) and "split" in r]
+    return ["The learner holds out, per town, the 100 m regions whose hash falls under `[learner] val_region_share` "
+            "(at least one region of a town that has two, never all of them: learner/dataset.py `split_keys`). "
+            f"Samples trained on / held out: {', '.join(counts)}."] if counts else []
+
+
+def continual_note(records: dict[str, list[Record]], rows: tuple[str, ...]) -> list[str]:
+    """Which towns the continual rows used and how their store evicts."""
+    towns = next((r["train_towns"] for name in rows for r in records.get(name, [])), None)
+    if not towns:
+        return []
+    return [f"Town A is {towns[0]}, town B {towns[1]}; A is scored on the regions its learner held out. The replay "
+            "holds as many samples as town A has; adding B evicts by the row's policy (`[replay] reservoir`), and "
+            "when B has more samples than the store holds FIFO keeps none of A."]
+
+
 def write_report(root: Path, profile: Profile, out: Path, towns: Path) -> Path:
     """Write out/RESULTS.md and out/results/*.png from the records under `root`; returns the markdown path."""
     records = load_records(root)
@@ -235,15 +254,9 @@ def write_report(root: Path, profile: Profile, out: Path, towns: Path) -> Path:
         if kind in plots:
             md += [f"![{kind}](results/{plots[kind].name})", ""]
         if kind == "data":
-            md += ["The learner trains only on regions it does not hold out (`[learner] val_region_share`), and region "
-                   "keys are world cells shared by all towns: a town whose cells all fall in the held-out share adds "
-                   "validation data only. On the 40 s drives spider1 does, so the 2-town row trains on the 1-town "
-                   "row's samples and repeats its numbers exactly (a known flaw, to be fixed by region keys per town).",
-                   ""]
+            md += [*split_note(records, rows), ""]
         if kind == "continual":
-            md += ["Town A is the first training town, B the third (it has more samples than the store holds); A "
-                   "is scored on the regions its learner held out. The replay holds as many samples as town A has; "
-                   "adding B evicts by the row's policy (`[replay] reservoir`): FIFO keeps none of A.", ""]
+            md += [*continual_note(records, rows), ""]
     md += profile_sections(root, p)
     md += ["## Graph IoU per evaluation town", "", *per_town(records, "iou"), ""]
     for name in ("curves", "gallery"):

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from learner.config import LearnerSettings
+from learner.dataset import split_keys
 from replay.config import ReplayConfig, dump_toml, load
 from replay.store import ReplayReader
 from tools.experiments.collect import merge, training_store
@@ -91,6 +92,16 @@ def store_stats(path: Path) -> dict:
         reader.close()
 
 
+def split_counts(path: Path) -> dict:
+    """How many of a store's samples the learner trains on and holds out (learner/dataset.py split_keys)."""
+    reader = ReplayReader(path)
+    try:
+        train, val = split_keys(reader, HELD_OUT_SHARE)
+        return {"train": len(train), "held_out": len(val)}
+    finally:
+        reader.close()
+
+
 def train_row(run: RowRun, towns: list[Path], eval_towns: list[Path]) -> dict:
     """Train and score one (row, seed), unless its record.json exists; returns the record."""
     record_path = run.dir / "record.json"
@@ -106,7 +117,8 @@ def train_row(run: RowRun, towns: list[Path], eval_towns: list[Path]) -> dict:
         steps = train_rounds(run, store, 0, run.profile.rounds)
         evals, eval_steps = evaluate_weights(run, eval_towns)
         record = {"train_towns": [t.name for t in towns[: run.row.towns]], "store": str(store),
-                  "train_samples": store_stats(store)["count"], "eval": evals, "steps": as_json(steps + eval_steps)}
+                  "train_samples": store_stats(store)["count"], "split": split_counts(store), "eval": evals,
+                  "steps": as_json(steps + eval_steps)}
     record = {"row": run.row.name, "seed": run.seed, "profile": run.profile.name, "device": run.device,
               "curve": curve(run)} | record
     record["wall_s"] = round(sum(s["wall_s"] for s in record["steps"]), 1)
@@ -127,9 +139,27 @@ def _continual(run: RowRun, towns: list[Path]) -> dict:
     steps = train_rounds(run, store, 0, rounds)
     before, s1 = evaluate_weights(run, [a, b], held_out=HELD_OUT_SHARE, tag="after_a")
     merge([b / "replay"], store, cfg, rng=rng)
+    _refuse_a_leak(a, store)
     robots = {r: v["count"] for r, v in store_stats(store)["robots"].items()}
     steps += train_rounds(run, store, rounds, rounds)
     after, s2 = evaluate_weights(run, [a, b], held_out=HELD_OUT_SHARE, tag="after_b")
     shutil.rmtree(store)  # a copy of A and B's samples (GBs); the record keeps what it held
     return {"train_towns": [a.name, b.name], "capacity_samples": capacity, "store_after_b": robots,
             "eval_after_a": before, "eval": after, "steps": as_json(steps + s1 + s2)}
+
+
+def _refuse_a_leak(a: Path, store: Path) -> None:
+    """Stop if the learner would now train on samples town A is scored on.
+
+    Eviction can leave A with only its held-out place in the store, which split_keys then trains on
+    (a robot trains on one place at least): the after-B score of A would be on training data.
+    """
+    reader, own = ReplayReader(store), ReplayReader(a / "replay")
+    try:
+        leak = set(split_keys(reader, HELD_OUT_SHARE)[0]) & set(split_keys(own, HELD_OUT_SHARE)[1])
+    finally:
+        reader.close()
+        own.close()
+    if leak:
+        raise RuntimeError(f"{len(leak)} of town {a.name}'s held-out samples would train after eviction; "
+                           "this seed's continual score would be on training data: try another seed")
