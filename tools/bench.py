@@ -95,13 +95,13 @@ def lanes_rows(j: dict) -> list[Row]:
 def replay_rows(j: dict) -> list[Row]:
     lz4 = j["lz4"]  # what the daemon stores: the agents send LZ4 arrays
     paced, flat = lz4["paced"], lz4["flat_out"]
-    ok = paced["inserts_per_s"] >= 300 and paced["reads_per_s"] >= 2000
     rows = [
         Row(f"replay inserts, 1 writer + {j['readers']} readers paced to {paced['read_rate_per_reader']:.0f}/s each",
-            "≥ 300 /s", paced["inserts_per_s"], None, "/s", ok,
+            "≥ 300 /s", paced["inserts_per_s"], None, "/s", paced["inserts_per_s"] >= 300,
             f"{lz4['sample_bytes'] / 2**20:.2f} MiB LZ4 samples ({j['sample_bytes'] / 2**20:.2f} MiB raw); "
             f"{paced['inserts_per_s_growing']:.0f}/s while the file grows"),
-        Row("replay random reads (decode included), same run", "≥ 2,000 /s", paced["reads_per_s"], None, "/s", ok),
+        Row("replay random reads (decode included), same run", "≥ 2,000 /s", paced["reads_per_s"], None, "/s",
+            paced["reads_per_s"] >= 2000),
         Row("replay inserts / reads, readers flat out", "", flat["inserts_per_s"], None, "/s", None,
             f"reads {flat['reads_per_s']:.0f}/s; three busy processes on two cores"),
     ]
