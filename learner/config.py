@@ -103,6 +103,7 @@ class LearnerConfig(Section):
     retrain_every_samples: int = Field(100, gt=0)
     retrain_every_s: float = Field(600.0, gt=0)
     steps_per_round: int = Field(50, gt=0)
+    first_round_steps: int = Field(10, gt=0)
     min_train_samples: int = Field(32, gt=0)
     new_share: float = Field(0.5, ge=0, le=1)
     val_region_share: float = Field(0.2, gt=0, lt=1)

@@ -99,7 +99,8 @@ class LearnerDaemon:
 
     def round(self, steps: int | None = None) -> RoundResult:
         """Train one round from the live weights, validate, publish if it passes the gate."""
-        steps = steps or self._cfg.steps_per_round
+        # a fresh learner's first round is short, so a new robot runs trained weights soon after its first samples
+        steps = steps or (self._cfg.first_round_steps if self.live is None else self._cfg.steps_per_round)
         state = self._reader.state()
         train, val = split_keys(self._reader, self._cfg.val_region_share)
         if len(train) < self._cfg.min_train_samples:

@@ -122,3 +122,16 @@ def test_a_store_with_too_few_training_samples_waits_instead_of_ending_the_daemo
     daemon.serve(stop)  # returns at the stop, having trained nothing
     daemon.close()
     assert daemon.weights.versions() == []
+
+
+def test_a_fresh_learner_takes_a_short_first_round_then_full_ones(sim_run, tmp_path) -> None:
+    cfg = LearnerConfig(min_train_samples=4, first_round_steps=1, steps_per_round=2, val_max_samples=2,
+                        loader_workers=0, gate_tolerance=1e9, optim={"batch_size": 2})  # the gate passes both
+    daemon = LearnerDaemon(LearnerSettings(learner=cfg), sim_run / "replay", tmp_path, announce=False)
+    try:
+        first, second = daemon.round(), daemon.round()
+    finally:
+        daemon.close()
+    assert (first.steps, second.steps) == (1, 2)
+    assert first.published.version == 1 and first.published.step == 1
+    assert (second.published.version, second.published.step) == (2, 3)

@@ -42,6 +42,7 @@ region_size_m = 20.0  # a short drive spans several regions, so the learner has 
 min_train_samples = 8
 retrain_every_samples = 8
 steps_per_round = 2
+first_round_steps = 2
 val_max_samples = 4
 gate_tolerance = 1000.0  # 2 steps on a handful of samples need not improve validation: publish anyway
 

@@ -31,6 +31,7 @@ region_size_m = 20.0
 min_train_samples = 8
 retrain_every_samples = 8
 steps_per_round = 1000
+first_round_steps = 1000
 
 [learner.optim]
 batch_size = 2
