@@ -39,7 +39,8 @@ def run(
     duration: Annotated[str | None, typer.Option(
         help="simulated time to drive, e.g. 30s, 10m (default: until Ctrl-C)")] = None,
     out: Annotated[Path | None, typer.Option(help="run directory (default: runs/<timestamp>)")] = None,
-    pace: Annotated[str | None, typer.Option(help="realtime | lockstep (default: [agent.sim] pace)")] = None,
+    pace: Annotated[str | None, typer.Option(help="realtime | lockstep | capped (lockstep, never ahead of real "
+                                                  "time); default: [agent.sim] pace")] = None,
     weights: Annotated[Path | None, typer.Option(help="vNNNNNN.safetensors or a learner's weights dir (its newest); "
                                                       "default: an untrained net")] = None,
     learner: Annotated[bool, typer.Option("--learner/--no-learner", help="start a learner child (DIR/learner/) "

@@ -83,6 +83,29 @@ def test_a_realtime_simulator_held_up_catches_up_within_its_driver_buffer(worlds
 
 
 @pytest.mark.timeout(300)
+def test_capped_pacing_gives_the_lockstep_frames_never_ahead_of_the_wall_clock(worlds) -> None:
+    src = SimSource(CFG, worlds)
+    try:
+        expected = [codec.encode(src.next_frame()) for _ in range(6)]
+    finally:
+        src.close()
+    src = SimSource(CFG.model_copy(update={"pace": "capped"}), worlds)
+    try:
+        t0 = time.monotonic()  # frame 0 anchors the schedule at its call
+        got = [codec.encode(src.next_frame()) for _ in range(6)]
+        took = time.monotonic() - t0
+        time.sleep(0.5)  # a consumer late by 5 frames: nothing is dropped and no burst follows
+        t1 = time.monotonic()
+        more = [src.next_frame().seq for _ in range(3)]
+        after = time.monotonic() - t1
+    finally:
+        src.close()
+    assert got == expected and src.stats.dropped == 0
+    assert took >= 5 * 0.1 - 1e-3  # frame 5 waits for its sensor time, 0.5 s after frame 0: 10 Hz
+    assert more == [6, 7, 8] and after >= 2 * 0.1 - 1e-3  # re-anchored at the late frame 6, then 10 Hz again
+
+
+@pytest.mark.timeout(300)
 def test_close_mid_run_stops_the_child(worlds) -> None:
     proc = SimProcess(CFG, worlds)
     frames = iter(proc)

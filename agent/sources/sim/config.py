@@ -108,7 +108,7 @@ class SimConfig(Section):
 
     world: str = "grid"
     seed: int = 1
-    pace: Literal["realtime", "lockstep"] = "realtime"
+    pace: Literal["realtime", "lockstep", "capped"] = "realtime"
     driver_buffer_s: float = Field(2.0, ge=0)
     cache_dir: str = ""
     lidar: LidarConfig = LidarConfig()

@@ -2,8 +2,10 @@
 
 Pacing: "lockstep" produces the next frame whenever asked; "realtime" delivers frames on the
 lidar's wall-clock schedule and, when the consumer is late, simulates the missed frames' traffic
-without rendering them and counts them as dropped. Every random draw comes from a generator
-seeded by (seed, frame number), so the same seed gives the same frames.
+without rendering them and counts them as dropped; "capped" is lockstep never ahead of the wall clock
+(nothing is dropped, and an agent faster than real time leaves the CPU to its learner: in lockstep a
+fast machine drove 3 minutes in 96 s, and the learner's first 10 steps took 72 s beside it). Every
+random draw comes from a generator seeded by (seed, frame number), so the same seed gives the same frames.
 """
 
 from __future__ import annotations
@@ -84,7 +86,9 @@ class SimSource:
 
     def next_frame(self) -> Frame:
         """The next frame (after sleeping, or after dropping late frames, in realtime pacing)."""
-        if self._cfg.pace == "realtime":
+        if self._cfg.pace == "capped":
+            self._wait_for_wall_clock()
+        elif self._cfg.pace == "realtime":
             now = time.monotonic()
             if self._wall_t0 is None:
                 self._wall_t0 = now - self._seq * self._dt
@@ -111,6 +115,13 @@ class SimSource:
             if due > now:
                 time.sleep(due - now)
         return self._render()
+
+    def _wait_for_wall_clock(self) -> None:
+        """Capped pacing: sleep until this frame's time; behind it, restart the schedule from now (no bursts)."""
+        now = time.monotonic()
+        if self._wall_t0 is None or self._wall_t0 + self._seq * self._dt < now:
+            self._wall_t0 = now - self._seq * self._dt
+        time.sleep(max(0.0, self._wall_t0 + self._seq * self._dt - now))
 
     def close(self) -> None:
         """End the simulation and close the ground-truth files."""
