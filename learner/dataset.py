@@ -1,7 +1,8 @@
 """Training and validation data from the replay store: a spatial split by region, and a sample stream.
 
 The split is by place, one robot's region key (METHOD.md 13: evaluation regions stay disjoint from
-training), decided by a hash of the place so it never changes as the store grows. Batches mix samples that are new
+training), decided by a stable hash of the place, so it moves only while a robot has its first few
+places (the bounds of `split_keys`). Batches mix samples that are new
 since the last round with samples drawn uniformly from all history: the replay is what guards the
 model against forgetting the places it learned first.
 """
@@ -32,7 +33,7 @@ Key = tuple[str, int]  # (robot_id, seq)
 
 
 def region_score(place: str) -> float:
-    """A stable pseudo-random number in [0, 1) per place key (the split never moves as the store grows)."""
+    """A stable pseudo-random number in [0, 1) per place key (a place's side does not depend on the rest)."""
     return int.from_bytes(hashlib.sha256(place.encode()).digest()[:8], "big") / 2**64
 
 
