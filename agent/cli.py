@@ -10,9 +10,9 @@ from typing import Annotated
 
 import typer
 
-from replay.cliutil import exit_on_errors, setup_logging
-from replay.config import default_config
-from replay.errors import ConfigError
+from core.cli_support import exit_on_errors, setup_logging
+from core.config import default_config
+from core.errors import ConfigError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split(".")[0])
 
@@ -85,7 +85,7 @@ def print_summary(summary: dict, run_dir: Path) -> None:
     console = Console()
     console.print(run)
     by_version = summary.get("lane_map_by_version") or []
-    if by_version:  # the first and the last version's own maps against ground truth (agent/version_maps.py)
+    if by_version:  # the first and the last version's own maps against ground truth (agent/eval/version_maps.py)
         picked = [("first", by_version[0])] + ([("last", by_version[-1])] if len(by_version) > 1 else [])
         lanes = Table("lane map vs GT", *(f"{label}: {e['version']}" for label, e in picked))
         lanes.add_row("inferences", *(str(e["inferences"]) for _, e in picked))
@@ -105,7 +105,7 @@ def check_config(config: ConfigOpt = None) -> None:
     """Print the resolved configuration (defaults merged with the file) and exit."""
     with exit_on_errors("dslp-agent"):
         from agent.config import load_agent_settings
-        from replay.config import dump_toml
+        from core.config import dump_toml
 
         typer.echo(dump_toml(load_agent_settings(default_config(config))), nl=False)
 

@@ -10,18 +10,18 @@ from typing import Any, Literal
 
 from pydantic import Field
 
-from agent.bev import BevConfig
-from agent.inference_config import InferenceConfig
 from agent.lanes.config import LanesSection
-from agent.odometry import OdometryConfig
-from agent.pose_graph import PoseGraphConfig
-from agent.samples import SamplesConfig
+from agent.live.config import InferenceConfig, WorldModelConfig
+from agent.perception.bev.map import BevConfig
+from agent.perception.tracker import TrackerConfig
+from agent.samples.builder import SamplesConfig
+from agent.slam.odometry import OdometryConfig
+from agent.slam.pose_graph import PoseGraphConfig
 from agent.sources.kitti import KittiConfig
 from agent.sources.sim.config import SimConfig
-from agent.sources.zenoh_source import ZenohSourceConfig
-from agent.tracker import TrackerConfig
-from agent.world_model_config import WorldModelConfig
-from replay.config import BusConfig, ReplayConfig, Section, load
+from agent.sources.zenoh import ZenohSourceConfig
+from core.config import BusConfig, Section, load
+from replay.config import ReplayConfig
 
 
 class VizConfig(Section):

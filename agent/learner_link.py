@@ -23,7 +23,7 @@ from pathlib import Path
 import psutil
 import zenoh
 
-from replay.lifeline import parent_env
+from core.lifeline import parent_env
 from replay.schema import LEARNER_ALIVE, key
 
 log = logging.getLogger(__name__)
@@ -51,7 +51,7 @@ def stop_child(child: subprocess.Popen, grace_s: float = 10.0) -> int:
     """SIGTERM; again after `grace_s` (a learner finishing its round exits at the second); then SIGKILL.
 
     The child leads its own process group, and whatever is left of the group goes too (the
-    learner's data-loader workers also end with the learner on their own: replay/lifeline.py).
+    learner's data-loader workers also end with the learner on their own: core/lifeline.py).
     """
     for signal_child in (child.terminate, child.terminate, child.kill):
         if child.poll() is not None:

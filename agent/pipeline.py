@@ -18,21 +18,21 @@ import numpy as np
 import psutil
 
 from agent.config import AgentSettings
-from agent.frontend import Frontend
-from agent.growable import Growable
-from agent.gt_lanes import GroundTruthLanes
+from agent.eval.gt_lanes import GroundTruthLanes
 from agent.learner_link import LearnerLink, LearnerPlan
-from agent.live import LiveLoop
-from agent.odometry_process import OdometryProcess
+from agent.live.loop import LiveLoop
+from agent.mapping import Frontend
 from agent.replay_link import ReplayLink
 from agent.run_dir import MetricsLog, create_run_dir, write_json
+from agent.slam.odometry_worker import OdometryProcess
 from agent.sources.kitti import KittiSource
 from agent.sources.sim.process import SimProcess, reached
-from agent.sources.zenoh_source import ZenohSource
-from replay.bus import open_session
-from replay.cliutil import on_stop_signals
-from replay.config import BusConfig
-from replay.errors import DslpError
+from agent.sources.zenoh import ZenohSource
+from core.bus import open_session
+from core.cli_support import on_stop_signals
+from core.config import BusConfig
+from core.errors import DslpError
+from core.growable import Growable
 from replay.schema import Frame
 
 log = logging.getLogger(__name__)
@@ -74,7 +74,7 @@ _STALL_S = 0.5  # a frame that takes longer than this is logged with its stage t
 @atexit.register  # after multiprocessing's own exit handler, so it runs first (atexit is last in, first out)
 def _kill_children_left() -> None:
     """Children still alive at exit (a failed start-up built some) are killed: they ignore the SIGTERM that
-    multiprocessing would send them (replay/lifeline.py leave_group_signals_to_parent), and its join would hang."""
+    multiprocessing would send them (core/lifeline.py leave_group_signals_to_parent), and its join would hang."""
     for child in mp.active_children():
         child.kill()
 
@@ -96,7 +96,7 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
             return reached(frame.stamp_ns, duration_s)
 
         # each frame is registered in a child process as soon as the source has it, while the loop
-        # below is still busy with the frame before (agent/odometry_process.py, issue 3)
+        # below is still busy with the frame before (agent/slam/odometry_worker.py, issue 3)
         frames = OdometryProcess(settings.agent.odometry, source, is_last=is_last)
         built.callback(frames.close)
         metrics = MetricsLog(run_dir / "metrics.jsonl")

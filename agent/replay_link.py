@@ -13,8 +13,9 @@ from pathlib import Path
 
 import zenoh
 
+from core.config import BusConfig
 from replay.client import ReplayClient
-from replay.config import BusConfig, ReplayConfig
+from replay.config import ReplayConfig
 from replay.launcher import ensure_daemon, stop_daemon
 
 log = logging.getLogger(__name__)

@@ -10,8 +10,8 @@ from typing import Any, TextIO
 
 from pydantic import BaseModel
 
-from replay.config import dump_toml
-from replay.errors import ConfigError
+from core.config import dump_toml
+from core.errors import ConfigError
 
 
 def create_run_dir(out: Path | None, settings: BaseModel) -> Path:

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import shapely
 
-from agent.bev_input import UNOBSERVED
+from agent.perception.bev.input import UNOBSERVED
 from learner.config import AugmentConfig
 
 log = logging.getLogger(__name__)

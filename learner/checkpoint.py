@@ -12,7 +12,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from replay.errors import WeightsError
+from core.errors import WeightsError
 
 
 def save_optimizer(path: Path, optimizer: torch.optim.Optimizer, model: torch.nn.Module) -> None:

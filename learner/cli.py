@@ -8,8 +8,8 @@ from typing import Annotated
 
 import typer
 
-from replay.cliutil import exit_on_errors, setup_logging
-from replay.lifeline import exit_with_parent
+from core.cli_support import exit_on_errors, setup_logging
+from core.lifeline import exit_with_parent
 
 app = typer.Typer(add_completion=False, help=__doc__.split(":")[1].strip())
 
@@ -27,7 +27,7 @@ def learn(
 ) -> None:
     """Train whenever enough new samples arrived; publish versions that pass validation."""
     setup_logging(verbose)
-    exit_with_parent()  # started by an agent: end with it (replay/lifeline.py)
+    exit_with_parent()  # started by an agent: end with it (core/lifeline.py)
     with exit_on_errors("dslp-learner"):
         from learner.runner import run_learner
 

@@ -9,7 +9,8 @@ from typing import Any, Literal
 
 from pydantic import Field, model_validator
 
-from replay.config import BusConfig, ReplayConfig, Section, load
+from core.config import BusConfig, Section, load
+from replay.config import ReplayConfig
 
 
 class LabelConfig(Section):

@@ -22,17 +22,17 @@ import torch.distributed as dist
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from torch.nn.parallel import DistributedDataParallel
 
-from agent.model import DslpNet
+from agent.models.dslp import DslpNet
+from core.bus import open_session
+from core.errors import ReplayError
 from learner.checkpoint import load_optimizer, save_optimizer
 from learner.config import LearnerSettings
 from learner.dataset import split_keys, training_batches, validation_examples
+from learner.gate import passes_gate, validate
 from learner.publisher import WeightsPublisher
 from learner.train import Learner, fresh_model
-from learner.validate import passes_gate, validate
 from learner.weights import Manifest, WeightsDir
-from learner.world_model_round import WorldModelRounds
-from replay.bus import open_session
-from replay.errors import ReplayError
+from learner.world_model.round import WorldModelRounds
 from replay.store import ReplayReader
 
 log = logging.getLogger(__name__)

@@ -20,10 +20,10 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from core.lifeline import exit_with_parent
 from learner.config import LearnerConfig
 from learner.labels import Example, LabelMaker
 from learner.train import Batch, collate
-from replay.lifeline import exit_with_parent
 from replay.schema import Sample
 from replay.store import ReplayReader
 
@@ -104,7 +104,7 @@ def training_batches(path: Path, new: Sequence[Key], old: Sequence[Key], cfg: Le
 def validation_examples(reader: ReplayReader, keys: Sequence[Key], cfg: LearnerConfig,
                         prepare: Callable[[Sample], Sample] | None = None) -> list[Example]:
     """A fixed, evenly spread subset of the held-out samples, unaugmented (METHOD.md 8: never augment evaluation);
-    `prepare` turns each sample first (the world model's completion, learner/world_model_round.py)."""
+    `prepare` turns each sample first (the world model's completion, learner/world_model/round.py)."""
     if not keys:
         return []
     pick = np.unique(np.linspace(0, len(keys) - 1, min(len(keys), cfg.val_max_samples)).round().astype(int))

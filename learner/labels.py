@@ -13,8 +13,8 @@ from typing import Literal
 
 import numpy as np
 
-from agent.bev_input import UNOBSERVED, stored_bev
 from agent.lanes.raster import Grid, direction_target, metric_to_pixel, pixel_to_metric, slp_label
+from agent.perception.bev.input import UNOBSERVED, stored_bev
 from learner.augment import Transform, draw_transform, identity, jitter
 from learner.config import AugmentConfig, LabelConfig
 from replay.schema import Sample

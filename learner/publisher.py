@@ -1,6 +1,6 @@
 """Publishing weights versions on the bus: an announcement, and the bytes on request (DESIGN.md, Contracts).
 
-One publisher per version line (agent/weights_check.py `KINDS`): DSLP nets on `dslp/model/announce`
+One publisher per version line (agent/weights/check.py `KINDS`): DSLP nets on `dslp/model/announce`
 and `dslp/model/weights/<version>`, world models on `dslp/world_model/announce` and
 `dslp/world_model/weights/<version>` (issue 8). The announcement carries the manifest as JSON
 through an advanced publisher that caches the newest one, so an agent that starts later still
@@ -19,9 +19,9 @@ import time
 import zenoh
 from zenoh.ext import CacheConfig, declare_advanced_publisher
 
-from agent.weights_check import SENT_ATTACHMENT
+from agent.weights.check import SENT_ATTACHMENT
+from core.errors import WeightsError
 from learner.weights import KINDS, Manifest, WeightsDir
-from replay.errors import WeightsError
 from replay.schema import LEARNER_ALIVE, key
 
 log = logging.getLogger(__name__)

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import torch.distributed as dist
 
+from core.cli_support import on_stop_signals
+from core.config import default_config, dump_toml
 from learner.config import load_learner_settings
 from learner.daemon import LearnerDaemon
-from replay.cliutil import on_stop_signals
-from replay.config import default_config, dump_toml
 
 log = logging.getLogger(__name__)
 

@@ -18,10 +18,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from agent.model import DslpNet, ModelArgs, network_input
+from agent.models.dslp import DslpNet, ModelArgs, network_input
+from core.errors import ConfigError, ReplayError
 from learner.config import LearnerConfig
 from learner.objectives import total_loss
-from replay.errors import ConfigError, ReplayError
 
 if TYPE_CHECKING:  # the trainer needs only their shape, not the rasteriser behind them
     from learner.labels import Example, LabelMaker

@@ -5,7 +5,7 @@ models (METHOD.md 12) as `wm-vNNNNNN`, and the manifest names its `kind`.
 `DIR/vNNNNNN.safetensors` holds the state dict (never pickle); `DIR/vNNNNNN.json` the manifest:
 version, parent, sha256 and size of the bytes, model args, step, data range and validation
 metrics, and an optional HMAC-SHA256 signature of everything else. `Manifest` and `verify` live in
-`agent/weights_check.py`, so the agent checks a version exactly as this module does.
+`agent/weights/check.py`, so the agent checks a version exactly as this module does.
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ from pathlib import Path
 from safetensors.torch import save as save_tensors
 from torch import nn
 
-from agent.weights_check import KINDS, Manifest, sign, verify
-from replay.errors import WeightsError
+from agent.weights.check import KINDS, Manifest, sign, verify
+from core.errors import WeightsError
 
 __all__ = ["KINDS", "Manifest", "WeightsDir", "sign", "verify", "weights_bytes", "write_atomic"]
 

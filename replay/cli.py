@@ -10,9 +10,9 @@ from typing import Annotated
 
 import typer
 
-from replay.cliutil import exit_on_errors, on_stop_signals, setup_logging
-from replay.errors import ReplayError
-from replay.lifeline import exit_with_parent
+from core.cli_support import exit_on_errors, on_stop_signals, setup_logging
+from core.errors import ReplayError
+from core.lifeline import exit_with_parent
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split(":")[1].strip())
 log = logging.getLogger(__name__)
@@ -32,10 +32,11 @@ def serve(path: Annotated[Path, typer.Option(help="the replay store to serve (cr
           config: ConfigOpt = None, verbose: Verbose = False) -> None:
     """Run the replay daemon: store samples from the bus, ack them, answer stats (until SIGTERM)."""
     setup_logging(verbose)
-    exit_with_parent()  # started by an agent: end with it (replay/lifeline.py)
+    exit_with_parent()  # started by an agent: end with it (core/lifeline.py)
     with exit_on_errors("dslp-replay"):
-        from replay.bus import open_session
-        from replay.config import ReplaySettings, dump_toml, load
+        from core.bus import open_session
+        from core.config import dump_toml, load
+        from replay.config import ReplaySettings
         from replay.daemon import ReplayDaemon
 
         settings = load(ReplaySettings, config)
@@ -88,7 +89,8 @@ def import_(path: StorePath, src: Annotated[Path, typer.Argument(help="directory
             config: ConfigOpt = None) -> None:
     """Append the .npz samples in SRC to the store at PATH (created if missing); stop its daemon first."""
     with exit_on_errors("dslp-replay"):
-        from replay.config import ReplaySettings, load
+        from core.config import load
+        from replay.config import ReplaySettings
         from replay.npz import import_dir
         from replay.store import ReplayWriter
 

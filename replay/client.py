@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from core.errors import CodecError, ReplayError
 from replay import codec
 from replay.config import ReplayConfig
-from replay.errors import CodecError, ReplayError
 from replay.schema import REPLAY_ACK, REPLAY_ALIVE, REPLAY_SAMPLES, REPLAY_STATS, Ack, Sample, key
 from replay.spool import Spool
 

@@ -24,7 +24,7 @@ import lz4.block
 import msgpack
 import numpy as np
 
-from replay.errors import CodecError
+from core.errors import CodecError
 from replay.schema import RECORDS, SCHEMA_VERSION, Array
 
 CODEC_VERSION = 3  # 2: arrays carry a 1-byte header length (no streaming unpacker per array); 3: LZ4 arrays

@@ -10,10 +10,11 @@ from pathlib import Path
 
 import zenoh
 
-from replay.bus import open_session
-from replay.config import BusConfig, ReplayConfig, ReplaySettings, dump_toml
-from replay.errors import ReplayError
-from replay.lifeline import parent_env
+from core.bus import open_session
+from core.config import BusConfig, dump_toml
+from core.errors import ReplayError
+from core.lifeline import parent_env
+from replay.config import ReplayConfig, ReplaySettings
 from replay.schema import REPLAY_ALIVE
 
 log = logging.getLogger(__name__)

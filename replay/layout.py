@@ -21,7 +21,7 @@ from pathlib import Path
 import lmdb
 import msgpack
 
-from replay.errors import ReplayError
+from core.errors import ReplayError
 from replay.schema import SCHEMA_VERSION
 
 DB_NAMES = (b"samples", b"entries", b"order", b"slots", b"regions", b"meta")

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from replay.errors import ReplayError
+from core.errors import ReplayError
 from replay.schema import SCHEMA_VERSION, Sample, Trajectory
 from replay.store import Encoded, ReplayReader, ReplayWriter
 

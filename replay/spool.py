@@ -13,7 +13,7 @@ from pathlib import Path
 
 import lmdb
 
-from replay.errors import ReplayError
+from core.errors import ReplayError
 from replay.layout import from_u64, u64
 
 log = logging.getLogger(__name__)

@@ -19,12 +19,12 @@ from typing import Any, TypeVar
 import lmdb
 import numpy as np
 
+from core.errors import ReplayError
+from core.malloc import keep_freed_memory
 from replay import codec
 from replay.config import ReplayConfig
-from replay.errors import ReplayError
 from replay.eviction import EvictionPolicy, Member
 from replay.layout import STATE_KEY, Entry, State, from_u64, open_env, region_key, sample_key, split_key, u64
-from replay.malloc import keep_freed_memory
 from replay.schema import Sample
 
 log = logging.getLogger(__name__)

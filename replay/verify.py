@@ -9,8 +9,8 @@ from pathlib import Path
 
 import lmdb
 
+from core.errors import CodecError, ReplayError
 from replay import codec
-from replay.errors import CodecError, ReplayError
 from replay.layout import STATE_KEY, Entry, State, from_u64, open_env, region_key, split_key
 from replay.schema import Sample
 

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from replay.config import BusConfig, ReplayConfig, ReplaySettings, dump_toml
+from core.config import BusConfig, dump_toml
+from replay.config import ReplayConfig, ReplaySettings
 from replay.schema import Sample, Trajectory
 from tests.support import free_port
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from agent.config import AgentSettings
-from agent.tum import read_tum
-from replay.config import load
+from agent.slam.tum import read_tum
+from core.config import load
 from replay.store import ReplayReader
 from replay.verify import verify
 from tests.support import private_bus_toml

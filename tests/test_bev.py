@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from agent.bev import (
+from agent.perception.bev.map import (
     _LOCAL_BITS,
     _LOCAL_MASK,
     _TILE_OFFSET,
@@ -19,9 +19,9 @@ from agent.bev import (
     _tile_cell_sums,
     classify_points,
 )
-from agent.bev_store import SpillStore
-from agent.pose_graph import Anchor
-from agent.poses import planar_pose
+from agent.perception.bev.store import SpillStore
+from agent.slam.pose_graph import Anchor
+from agent.slam.poses import planar_pose
 from replay.schema import Detection, Sweep, to_unit_u8
 
 N = 256

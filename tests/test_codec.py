@@ -7,8 +7,8 @@ import msgpack
 import numpy as np
 import pytest
 
+from core.errors import CodecError
 from replay import codec, schema
-from replay.errors import CodecError
 
 
 def make_sweep(n: int = 7) -> schema.Sweep:

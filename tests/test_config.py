@@ -5,8 +5,8 @@ from pathlib import Path
 import pytest
 
 from agent.config import AgentSettings, load_agent_settings
-from replay.config import dump_toml, load
-from replay.errors import ConfigError
+from core.config import dump_toml, load
+from core.errors import ConfigError
 
 REPO_CONFIG = Path(__file__).resolve().parents[1] / "config.toml"
 

@@ -7,20 +7,20 @@ import numpy as np
 import pytest
 import torch
 
-from agent.lanes import synthetic
-from agent.lanes.baselines import gt_field
+from agent.eval import synthetic
+from agent.eval.baselines import gt_field
+from agent.eval.field_metrics import densify
+from agent.eval.map_metrics import crop_lanes, lanes_within
+from agent.eval.per_sample import SampleEvaluator, sample_truth
 from agent.lanes.config import LaneGraphConfig
-from agent.lanes.evaluation import SampleEvaluator, sample_truth
 from agent.lanes.fit import LaneGraphFitter
 from agent.lanes.geojson import lanes_to_geojson
 from agent.lanes.graph import Lanes
 from agent.lanes.lane_map import MapLane
-from agent.lanes.map_metrics import crop_lanes, lanes_within
-from agent.lanes.metrics import densify
 from agent.lanes.raster import Grid, T_world_grid, draw_polylines
-from agent.model import DslpNet, ModelArgs
-from agent.poses import planar_pose
-from agent.world_model import WorldModelArgs, WorldModelNet, grid_scale
+from agent.models.dslp import DslpNet, ModelArgs
+from agent.models.world_model.net import WorldModelArgs, WorldModelNet, grid_scale
+from agent.slam.poses import planar_pose
 from learner.weights import WeightsDir
 from replay.config import ReplayConfig
 from replay.schema import LanePolyline, Sample, to_unit_u8

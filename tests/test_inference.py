@@ -9,23 +9,23 @@ import pytest
 import torch
 import zenoh
 
-from agent.bev import BevCrop
-from agent.bev_input import live_bev
-from agent.inference import Inference, Job, LiveModel, live_model, make_live_model
-from agent.inference_config import InferenceConfig
-from agent.lane_worker import LocalLanes
 from agent.lanes.config import LaneGraphConfig, LaneMapConfig, LanesSection
 from agent.lanes.raster import Grid
-from agent.model import DslpNet, ModelArgs
-from agent.weights_check import Arrival
-from agent.weights_watch import WeightsWatcher
+from agent.live.config import InferenceConfig
+from agent.live.inference import Inference, Job, LiveModel, live_model, make_live_model
+from agent.live.lane_worker import LocalLanes
+from agent.models.dslp import DslpNet, ModelArgs
+from agent.perception.bev.input import live_bev
+from agent.perception.bev.map import BevCrop
+from agent.weights.check import Arrival
+from agent.weights.watch import WeightsWatcher
+from core.bus import zenoh_config
+from core.config import BusConfig
+from core.errors import WeightsError
 from learner.config import AugmentConfig, LabelConfig
 from learner.labels import LabelMaker
 from learner.publisher import WeightsPublisher
 from learner.weights import WeightsDir
-from replay.bus import zenoh_config
-from replay.config import BusConfig
-from replay.errors import WeightsError
 from replay.schema import Sample, saturating_u8, to_unit_u8
 from tests.support import private_bus_toml
 
@@ -53,7 +53,7 @@ def job(seq: int) -> Job:
 
 
 def offer_to(inference: Inference):
-    """The watcher's offer, as agent/live.py wires it."""
+    """The watcher's offer, as agent/live/loop.py wires it."""
     return lambda net, manifest, arrival: inference.offer_weights(live_model(net, manifest), arrival)
 
 

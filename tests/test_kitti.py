@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from agent.odometry import Odometry, OdometryConfig
-from agent.poses import pose_distance
+from agent.slam.odometry import Odometry, OdometryConfig
+from agent.slam.poses import pose_distance
 from agent.sources.kitti import KittiConfig, KittiSource
 from tests.synthetic_town import MOUNT_HEIGHT, cast, make_town, straight
 

@@ -7,7 +7,7 @@ import numpy as np
 import torch
 
 from agent.lanes.raster import Grid, bin_centres, direction_target, slp_label
-from agent.model import DslpNet, ModelArgs
+from agent.models.dslp import DslpNet, ModelArgs
 from learner.augment import UNOBSERVED
 from learner.config import AugmentConfig, LabelConfig, LearnerConfig, OptimConfig
 from learner.labels import LabelMaker

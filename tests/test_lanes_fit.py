@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 import shapely
 
-from agent.lanes import synthetic
-from agent.lanes.baselines import gt_field
+from agent.eval import synthetic
+from agent.eval.baselines import gt_field
+from agent.eval.field_metrics import graph_scores
 from agent.lanes.config import LaneGraphConfig, PixelParams
 from agent.lanes.entries import find_border_points
 from agent.lanes.fit import LaneGraphFitter
 from agent.lanes.graph import Lanes
-from agent.lanes.metrics import graph_scores
 from agent.lanes.paths import cubic
 from agent.lanes.raster import Grid, metric_to_pixel, pixel_to_metric
 from agent.lanes.ridge import snap_to_ridge

@@ -6,21 +6,21 @@ import numpy as np
 import pytest
 import shapely
 
-from agent.gt_lanes import GroundTruthLanes
-from agent.lanes import synthetic
-from agent.lanes.apls import apls
-from agent.lanes.baselines import gt_field
+from agent.eval import synthetic
+from agent.eval.apls import apls
+from agent.eval.baselines import gt_field
+from agent.eval.gt_lanes import GroundTruthLanes
+from agent.eval.map_metrics import lanes_within, map_scores
 from agent.lanes.config import LaneGraphConfig, LaneMapConfig
 from agent.lanes.fit import LaneGraphFitter
 from agent.lanes.geojson import geojson_to_lanes, graph_lanes, lanes_to_geojson
 from agent.lanes.graph import Lanes
 from agent.lanes.lane_map import LaneMap
-from agent.lanes.map_metrics import lanes_within, map_scores
 from agent.lanes.raster import Grid, T_world_grid
 from agent.lanes.world_field import rotate_bins
-from agent.poses import planar_pose
+from agent.slam.poses import planar_pose
 from agent.sources.sim.network import Lane, RoadNetwork
-from replay.errors import ConfigError
+from core.errors import ConfigError
 
 GRID = Grid()
 FITTER = LaneGraphFitter(LaneGraphConfig(), GRID)

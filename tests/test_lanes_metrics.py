@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from agent.lanes.apls import apls
+from agent.eval.apls import apls
+from agent.eval.field_metrics import directional_accuracy, graph_scores, nll_dp, nll_slp, raster_scores
+from agent.eval.map_metrics import map_scores
 from agent.lanes.graph import Lanes
-from agent.lanes.map_metrics import map_scores
-from agent.lanes.metrics import directional_accuracy, graph_scores, nll_dp, nll_slp, raster_scores
 from agent.lanes.raster import Grid
 
 GRID = Grid()

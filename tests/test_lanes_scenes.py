@@ -1,10 +1,10 @@
-"""Scene types of GT lanes for per-type evaluation (agent/lanes/scenes.py, issue 6)."""
+"""Scene types of GT lanes for per-type evaluation (agent/eval/scenes.py, issue 6)."""
 
 import numpy as np
 import pytest
 
-from agent.lanes import synthetic
-from agent.lanes.scenes import Scene, classify
+from agent.eval import synthetic
+from agent.eval.scenes import Scene, classify
 
 EXTENT_M = 51.2
 

@@ -1,15 +1,20 @@
-"""Imports point one way: replay <- agent <- learner; torch only in the model modules (STYLE.md)."""
+"""Imports point one way: core <- replay <- agent <- learner; torch only where the networks run
+(docs/architecture.md, "Layout")."""
 
 import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-FORBIDDEN = {"replay": {"agent", "learner"}, "agent": {"learner"}, "learner": set()}
-TORCH_OK = {"agent/model.py", "agent/world_model.py", "agent/world_model_mixture.py", "agent/inference.py",
-            "agent/weights_check.py"}
+PACKAGES = ("core", "replay", "agent", "learner")
+FORBIDDEN = {"core": {"replay", "agent", "learner"}, "replay": {"agent", "learner"}, "agent": {"learner"},
+             "learner": set()}
+# the networks, the inference that runs them, and the strict load + probe of a weights version
+TORCH_DIRS = ("agent/models/", "agent/live/")
+TORCH_FILES = {"agent/weights/check.py"}
 
 
 def imports(path: Path) -> set[str]:
+    """Top-level names of every absolute import in `path`, lazy ones inside functions included."""
     names = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
@@ -31,9 +36,22 @@ def test_imports_point_one_way() -> None:
 
 def test_torch_only_in_model_modules() -> None:
     bad = []
-    for package in ("agent", "replay"):
+    for package in ("core", "replay", "agent"):
         for path in (ROOT / package).rglob("*.py"):
             rel = str(path.relative_to(ROOT))
-            if "torch" in imports(path) and rel not in TORCH_OK:
+            allowed = rel.startswith(TORCH_DIRS) or rel in TORCH_FILES
+            if "torch" in imports(path) and not allowed:
                 bad.append(rel)
     assert not bad, bad
+
+
+def test_every_package_is_listed() -> None:
+    """A new top-level package must be placed in the import order above."""
+    found = {p.parent.name for p in ROOT.glob("*/__init__.py")}
+    assert found == set(PACKAGES), found
+
+
+def test_agent_has_few_top_level_modules() -> None:
+    """The agent is grouped by stage: its top level holds the entry point and the glue only."""
+    top = sorted(p.name for p in (ROOT / "agent").glob("*.py"))
+    assert len(top) <= 10, top

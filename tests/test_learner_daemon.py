@@ -12,13 +12,14 @@ import numpy as np
 import pytest
 import zenoh
 
+from core.bus import zenoh_config
+from core.config import BusConfig
+from core.errors import WeightsError
 from learner.config import LearnerConfig, LearnerSettings
 from learner.daemon import LearnerDaemon
-from learner.validate import passes_gate
+from learner.gate import passes_gate
 from learner.weights import WeightsDir
-from replay.bus import zenoh_config
-from replay.config import BusConfig, ReplayConfig
-from replay.errors import WeightsError
+from replay.config import ReplayConfig
 from replay.schema import MODEL_ANNOUNCE
 from replay.store import ReplayWriter
 from tests.replay_support import ROOT

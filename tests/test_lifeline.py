@@ -1,4 +1,4 @@
-"""replay/lifeline.py: a child started with `parent_env` ends when its parent is killed outright, cleanly by
+"""core/lifeline.py: a child started with `parent_env` ends when its parent is killed outright, cleanly by
 SIGTERM when it can, else by a hard exit after the grace period; without the variable nothing is watched."""
 
 import os
@@ -10,19 +10,19 @@ import time
 import psutil
 import pytest
 
-from replay.lifeline import PARENT_ENV, exit_with_parent
+from core.lifeline import PARENT_ENV, exit_with_parent
 
 # the parent starts the child and prints its pid; the child reports how it ended in a file
 PARENT = """
 import subprocess, sys, time
-from replay.lifeline import parent_env
+from core.lifeline import parent_env
 child = subprocess.Popen([sys.executable, "-c", sys.argv[1], sys.argv[2]], env=parent_env())
 print(child.pid, flush=True)
 time.sleep(600)
 """
 CHILD = """
 import os, signal, sys, time
-from replay.lifeline import exit_with_parent
+from core.lifeline import exit_with_parent
 out = open(sys.argv[1], "w")
 ignore = {ignore}
 signal.signal(signal.SIGTERM, (lambda *_: None) if ignore else (lambda *_: (out.write("; sigterm"), sys.exit(0))))

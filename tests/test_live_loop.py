@@ -15,12 +15,12 @@ import pytest
 import torch
 import zenoh
 
-from agent.inference_config import InferenceConfig
-from agent.model import DslpNet, ModelArgs
+from agent.live.config import InferenceConfig
+from agent.models.dslp import DslpNet, ModelArgs
+from core.bus import zenoh_config
+from core.config import BusConfig
 from learner.publisher import WeightsPublisher
 from learner.weights import WeightsDir
-from replay.bus import zenoh_config
-from replay.config import BusConfig
 from replay.schema import LANE_GRAPH, STATUS, key
 from tests.support import private_bus_toml
 

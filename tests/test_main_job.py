@@ -21,9 +21,9 @@ import pytest
 import zenoh
 from rerun.chunk import RrdReader
 
+from core.bus import zenoh_config
+from core.config import BusConfig
 from learner.weights import WeightsDir
-from replay.bus import zenoh_config
-from replay.config import BusConfig
 from replay.schema import LANE_GRAPH, STATUS, key
 from replay.store import ReplayReader
 from replay.verify import verify

@@ -2,11 +2,11 @@
 
 import numpy as np
 
-from agent.bev import BevConfig, BevMap
-from agent.growable import Growable
-from agent.pose_graph import Anchor
-from agent.poses import planar_pose
-from agent.truth_log import TruthLog
+from agent.eval.truth_log import TruthLog
+from agent.perception.bev.map import BevConfig, BevMap
+from agent.slam.pose_graph import Anchor
+from agent.slam.poses import planar_pose
+from core.growable import Growable
 from replay.schema import SimTruth, Sweep
 
 

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from agent.model import DslpNet, ModelArgs, count_parameters, network_input, parse_blocks
+from agent.models.dslp import DslpNet, ModelArgs, count_parameters, network_input, parse_blocks
 
 torch.set_num_threads(1)
 

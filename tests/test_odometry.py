@@ -7,10 +7,10 @@ import numpy as np
 from kiss_icp.preprocess import Preprocessor
 
 from agent.config import AgentSection
-from agent.frontend import Frontend
-from agent.odometry import Odometry, OdometryConfig, deskew
-from agent.poses import pose_distance
-from agent.tum import read_tum
+from agent.mapping import Frontend
+from agent.slam.odometry import Odometry, OdometryConfig, deskew
+from agent.slam.poses import pose_distance
+from agent.slam.tum import read_tum
 from replay.schema import Detection, Frame, SimTruth
 from tests.synthetic_town import frames_along, make_town, straight
 

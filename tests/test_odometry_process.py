@@ -5,9 +5,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from agent.odometry import Odometry, OdometryConfig
-from agent.odometry_process import OdometryProcess
-from replay.errors import SensorError
+from agent.slam.odometry import Odometry, OdometryConfig
+from agent.slam.odometry_worker import OdometryProcess
+from core.errors import SensorError
 from tests.synthetic_town import frames_along, make_town, straight
 
 

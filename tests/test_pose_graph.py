@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from map_closures.voxel_map import VoxelMap
 
-from agent.loop_closure import LoopCloser, LoopClosureConfig, LoopResult, verify
-from agent.odometry import OdometryStep
-from agent.pose_graph import PoseGraph, PoseGraphConfig
-from agent.poses import planar_pose
+from agent.slam.loop_closure import LoopCloser, LoopClosureConfig, LoopResult, verify
+from agent.slam.odometry import OdometryStep
+from agent.slam.pose_graph import PoseGraph, PoseGraphConfig
+from agent.slam.poses import planar_pose
 from tests.synthetic_town import MOUNT_HEIGHT, Town, cast, make_town
 
 SQUARE_M = 100.0

@@ -3,7 +3,7 @@
 A real `dslp-agent run` on a private bus starts its replay daemon, its learner (training, so its
 data-loader workers are up), the simulator process and the loop-closure process. The test waits
 until the learner has its workers, notes every descendant of the agent, kills the agent with
-SIGKILL, and every one of them must be gone within a few seconds (replay/lifeline.py).
+SIGKILL, and every one of them must be gone within a few seconds (core/lifeline.py).
 """
 
 import json
@@ -17,8 +17,8 @@ import psutil
 import pytest
 import zenoh
 
-from replay.bus import zenoh_config
-from replay.config import BusConfig
+from core.bus import zenoh_config
+from core.config import BusConfig
 from replay.schema import STATUS, key
 from tests.support import private_bus_toml
 

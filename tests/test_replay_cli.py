@@ -10,7 +10,7 @@ from replay_support import bus_config, make_sample, wait_for
 from test_codec import assert_same
 from typer.testing import CliRunner
 
-from replay.bus import open_session
+from core.bus import open_session
 from replay.cli import app
 from replay.client import ReplayClient
 from replay.config import ReplayConfig
@@ -97,6 +97,7 @@ def test_ensure_daemon_starts_a_child_only_when_none_answers(tmp_path) -> None:
 def test_the_repo_config_loads_through_the_daemon_model() -> None:
     from pathlib import Path
 
-    from replay.config import ReplaySettings, load
+    from core.config import load
+    from replay.config import ReplaySettings
 
     assert load(ReplaySettings, Path(__file__).resolve().parents[1] / "config.toml") == ReplaySettings()

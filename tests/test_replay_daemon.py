@@ -11,8 +11,8 @@ import zenoh
 from replay_support import bus_config, make_sample, start_daemon, stop, wait_for
 from test_codec import assert_same
 
+from core.bus import open_session
 from replay import codec
-from replay.bus import open_session
 from replay.client import ReplayClient
 from replay.config import ReplayConfig
 from replay.launcher import daemon_alive

@@ -13,8 +13,8 @@ import pytest
 from replay_support import ROOT, make_sample
 from test_codec import _lz4_array, assert_same, bev_like
 
+from core.errors import ReplayError
 from replay.config import ReplayConfig
-from replay.errors import ReplayError
 from replay.layout import STATE_KEY, sample_key
 from replay.store import Encoded, ReplayReader, ReplayWriter
 from replay.verify import verify

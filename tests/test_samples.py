@@ -2,11 +2,11 @@
 
 import numpy as np
 
-from agent.bev import BevConfig, BevMap
-from agent.pose_graph import Anchor
-from agent.poses import planar_pose
-from agent.samples import SampleBuilder, SamplesConfig
-from agent.trajectories import WorldPath
+from agent.perception.bev.map import BevConfig, BevMap
+from agent.perception.trajectories import WorldPath
+from agent.samples.builder import SampleBuilder, SamplesConfig
+from agent.slam.pose_graph import Anchor
+from agent.slam.poses import planar_pose
 from replay.codec import decode, encode
 from replay.schema import Sample, Sweep, from_unit_u8
 
@@ -93,7 +93,7 @@ def test_polylines_lie_on_the_road_raster() -> None:
 
 
 def test_ground_truth_lanes_are_cut_to_the_canvas_in_the_sample_frame() -> None:
-    from agent.gt_lanes import GroundTruthLanes
+    from agent.eval.gt_lanes import GroundTruthLanes
     from agent.sources.sim.network import Lane, RoadNetwork
 
     # one lane along network +x at y = 3; the world frame is the network turned by +90 degrees

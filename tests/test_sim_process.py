@@ -10,8 +10,8 @@ import pytest
 from agent.sources.sim.config import NetgenConfig, SimConfig, TrafficConfig
 from agent.sources.sim.process import DEPTH, SimProcess
 from agent.sources.sim.source import SimSource
+from core.errors import SensorError
 from replay import codec
-from replay.errors import SensorError
 
 CFG = SimConfig(world="grid", seed=5, pace="lockstep", netgen=NetgenConfig(grid_junctions=5),
                 traffic=TrafficConfig(vehicles=40))

@@ -16,7 +16,7 @@ from agent.sources.sim.groundtruth import lanes_geojson
 from agent.sources.sim.network import RoadNetwork
 from agent.sources.sim.scene import _osm_furniture, build_scene
 from agent.sources.sim.worlds import build_world, named_worlds
-from replay.errors import SensorError
+from core.errors import SensorError
 
 SMALL = NetgenConfig(grid_junctions=4, spider_circles=3, spider_arms=5, random_iterations=40)
 

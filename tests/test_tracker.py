@@ -2,9 +2,9 @@
 
 import numpy as np
 
-from agent.evaluation import tracker_metrics
-from agent.tracker import Tracker, TrackerConfig
-from agent.trajectories import WorldPath, track_path
+from agent.eval.slam import tracker_metrics
+from agent.perception.tracker import Tracker, TrackerConfig
+from agent.perception.trajectories import WorldPath, track_path
 from replay.schema import Detection
 
 DT_NS = 100_000_000

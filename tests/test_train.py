@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from agent.model import DslpNet, ModelArgs
+from agent.models.dslp import DslpNet, ModelArgs
+from core.errors import ConfigError, ReplayError
 from learner.config import LabelConfig, LearnerConfig, LearnerSettings, load_learner_settings
 from learner.train import Learner, collate, fresh_model, round_lr
-from replay.errors import ConfigError, ReplayError
 
 torch.set_num_threads(1)
 REPO_CONFIG = Path(__file__).resolve().parents[1] / "config.toml"

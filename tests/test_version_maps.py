@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import shapely
 
-from agent.inference import InferenceResult, Job
+from agent.eval.version_maps import NullVersionMaps, crop_square, make_version_maps
 from agent.lanes.config import LanesSection
 from agent.lanes.graph import LaneGraph
-from agent.version_maps import NullVersionMaps, crop_square, make_version_maps
+from agent.live.inference import InferenceResult, Job
 from tests.test_lanes_map import GRID, ROAD, field_at, pose
 
 N = GRID.size_px

@@ -8,11 +8,11 @@ import numpy as np
 from rerun.chunk import RrdReader
 
 from agent.config import VizConfig
-from agent.inference import InferenceResult, Job
 from agent.lanes.graph import LaneGraph
 from agent.lanes.lane_map import MapLane
 from agent.lanes.raster import Grid
-from agent.viz import NullViz, RerunViz, dp_wheel, make_viz
+from agent.live.inference import InferenceResult, Job
+from agent.live.viz import NullViz, RerunViz, dp_wheel, make_viz
 
 RERUN = Path(sys.executable).with_name("rerun")
 

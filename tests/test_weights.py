@@ -7,9 +7,9 @@ from dataclasses import replace
 import pytest
 import torch
 
-from agent.model import DslpNet, ModelArgs
+from agent.models.dslp import DslpNet, ModelArgs
+from core.errors import WeightsError
 from learner.weights import Manifest, WeightsDir, sign, verify, weights_bytes
-from replay.errors import WeightsError
 
 torch.set_num_threads(1)
 SMALL = ModelArgs(encoder="1x8,1x8,1x16", decoder="1x8,1x8,1x8", features=8)

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from agent.world_model import (
+from agent.models.world_model.mixture import MAX_ROAD_LOG_SCALE, MIN_LOG_SCALE, N_COEFFS, quantise, split_head
+from agent.models.world_model.net import (
     ROAD_ONE,
     WorldModelArgs,
     WorldModelNet,
@@ -20,8 +21,7 @@ from agent.world_model import (
     grid_scale,
     reduce,
 )
-from agent.world_model_mixture import MAX_ROAD_LOG_SCALE, MIN_LOG_SCALE, N_COEFFS, quantise, split_head
-from replay.errors import ConfigError
+from core.errors import ConfigError
 
 torch.set_num_threads(1)
 TINY = WorldModelArgs(scale=2, widths=(8, 8, 8), latents=(1, 1, 1), z_channels=4, mixtures=3)

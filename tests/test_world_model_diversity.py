@@ -1,4 +1,4 @@
-"""Diversity of the world model's completions by region (learner/world_model_diversity.py, issue 8): the
+"""Diversity of the world model's completions by region (learner/world_model/diversity.py, issue 8): the
 mixture's road probability, the regions, and the law of total variance."""
 
 import numpy as np
@@ -6,13 +6,13 @@ import pytest
 import torch
 
 from agent.lanes.raster import Grid
-from agent.world_model import WorldModelArgs, WorldModelNet
-from agent.world_model_mixture import N_COEFFS, road_probability, sample_mixture, split_head
+from agent.models.world_model.mixture import N_COEFFS, road_probability, sample_mixture, split_head
+from agent.models.world_model.net import WorldModelArgs, WorldModelNet
 from learner.config import AugmentConfig
-from learner.world_model_data import PairMaker
-from learner.world_model_diversity import REGIONS, diversity_scores, regions
-from learner.world_model_eval import partial_road
-from learner.world_model_synthetic import synthetic_sample
+from learner.world_model.data import PairMaker
+from learner.world_model.diversity import REGIONS, diversity_scores, regions
+from learner.world_model.evaluation import partial_road
+from learner.world_model.synthetic import synthetic_sample
 
 torch.set_num_threads(1)
 TINY = WorldModelArgs(scale=2, widths=(8, 8, 8), latents=(1, 1, 1), z_channels=4, mixtures=3)

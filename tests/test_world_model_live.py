@@ -1,4 +1,4 @@
-"""The live DSLP input (agent/world_model_live.py): x or x_hat with their F and D, the world model's own
+"""The live DSLP input (agent/live/completion.py): x or x_hat with their F and D, the world model's own
 version line loaded and swapped between completions, and the live conditioning trajectories."""
 
 import time
@@ -8,14 +8,14 @@ import pytest
 import torch
 
 from agent.lanes.raster import Grid
-from agent.model import DslpNet
-from agent.trajectories import WorldPath
-from agent.weights_check import Arrival
-from agent.world_model import ROAD_ONE, WorldModelArgs, WorldModelNet
-from agent.world_model_config import WorldModelConfig
-from agent.world_model_live import CompletedInput, PartialInput, load_world_model, make_dslp_input, trajectory_cells
+from agent.live.completion import CompletedInput, PartialInput, load_world_model, make_dslp_input, trajectory_cells
+from agent.live.config import WorldModelConfig
+from agent.models.dslp import DslpNet
+from agent.models.world_model.net import ROAD_ONE, WorldModelArgs, WorldModelNet
+from agent.perception.trajectories import WorldPath
+from agent.weights.check import Arrival
+from core.errors import WeightsError
 from learner.weights import WeightsDir
-from replay.errors import WeightsError
 
 torch.set_num_threads(1)
 TINY = WorldModelArgs(scale=2, widths=(8, 8, 8), latents=(1, 1, 1), z_channels=4, mixtures=3)

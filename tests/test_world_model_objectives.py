@@ -7,9 +7,9 @@ import pytest
 import torch
 from torch.distributions import Normal, kl_divergence
 
-from agent.world_model import Gaussian, WorldModelArgs, WorldModelNet, condition, full_input
-from agent.world_model_mixture import Mixture
-from learner.world_model_objectives import (
+from agent.models.world_model.mixture import Mixture
+from agent.models.world_model.net import Gaussian, WorldModelArgs, WorldModelNet, condition, full_input
+from learner.world_model.objectives import (
     distortion,
     gaussian_kl,
     kl_terms,

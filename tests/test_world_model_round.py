@@ -1,4 +1,4 @@
-"""The world model in the learner's rounds (learner/world_model_round.py): it trains on pairs from a real
+"""The world model in the learner's rounds (learner/world_model/round.py): it trains on pairs from a real
 LMDB store, saves its own wm-v line beside the DSLP one, and DSLP batches come from its completions."""
 
 import numpy as np
@@ -6,14 +6,14 @@ import pytest
 import torch
 
 from agent.lanes.raster import Grid
-from agent.world_model import WorldModelArgs, WorldModelNet
+from agent.models.world_model.net import WorldModelArgs, WorldModelNet
+from core.errors import ConfigError, WeightsError
 from learner.config import LabelConfig, LearnerConfig, OptimConfig, WorldModelTrainConfig
 from learner.dataset import validation_examples
 from learner.weights import WeightsDir
-from learner.world_model_round import WorldModelRounds
-from learner.world_model_synthetic import synthetic_sample
+from learner.world_model.round import WorldModelRounds
+from learner.world_model.synthetic import synthetic_sample
 from replay.config import ReplayConfig
-from replay.errors import ConfigError, WeightsError
 from replay.store import Encoded, ReplayReader, ReplayWriter
 
 torch.set_num_threads(1)

@@ -9,12 +9,12 @@ import torch
 import zenoh
 
 from agent.lanes.raster import Grid
-from agent.weights_watch import WeightsWatcher
-from agent.world_model_live import CompletedInput, load_world_model
+from agent.live.completion import CompletedInput, load_world_model
+from agent.weights.watch import WeightsWatcher
+from core.bus import zenoh_config
+from core.config import BusConfig
 from learner.config import LabelConfig, LearnerConfig, OptimConfig, WorldModelTrainConfig
-from learner.world_model_round import WorldModelRounds
-from replay.bus import zenoh_config
-from replay.config import BusConfig
+from learner.world_model.round import WorldModelRounds
 from tests.support import private_bus_toml
 from tests.test_world_model_round import store
 

@@ -9,16 +9,16 @@ import pytest
 import torch
 
 from agent.lanes.raster import Grid
-from agent.world_model import WorldModelArgs, WorldModelNet, complete, condition, full_input
-from agent.world_model_mixture import sample_mixture
+from agent.models.world_model.mixture import sample_mixture
+from agent.models.world_model.net import WorldModelArgs, WorldModelNet, complete, condition, full_input
+from core.errors import ReplayError, WeightsError
 from learner.config import AugmentConfig, LabelConfig, WorldModelTrainConfig
 from learner.labels import LabelMaker
 from learner.weights import WeightsDir
-from learner.world_model_data import Completer, PairMaker, collate_pairs, completed_batches, pair_batches
-from learner.world_model_eval import completion_scores, disagreement, iou
-from learner.world_model_synthetic import synthetic_sample
-from learner.world_model_train import WorldModelLearner, warmup_lr
-from replay.errors import ReplayError, WeightsError
+from learner.world_model.data import Completer, PairMaker, collate_pairs, completed_batches, pair_batches
+from learner.world_model.evaluation import completion_scores, disagreement, iou
+from learner.world_model.synthetic import synthetic_sample
+from learner.world_model.train import WorldModelLearner, warmup_lr
 
 torch.set_num_threads(1)
 TINY = WorldModelArgs(scale=2, widths=(8, 8, 8), latents=(1, 1, 1), z_channels=4, mixtures=3)

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 import zenoh
 
-from agent.tum import read_tum
-from replay.bus import open_session
+from agent.slam.tum import read_tum
+from core.bus import open_session
+from core.config import BusConfig
 from replay.codec import encode
-from replay.config import BusConfig
 from replay.schema import SENSORS_DETECTIONS, SENSORS_LIDAR, SENSORS_TAKEN, Pose, key
 from replay.store import ReplayReader
 from tests.support import free_port, private_bus_toml

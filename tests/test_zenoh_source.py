@@ -11,11 +11,11 @@ import zenoh
 
 from agent.sources.inbox import DETECTIONS, DETECTIONS_PER_SWEEP, LIDAR, Inbox
 from agent.sources.pairing import StampPairer
-from agent.sources.zenoh_source import ZenohSource, ZenohSourceConfig
-from replay.bus import open_session
+from agent.sources.zenoh import ZenohSource, ZenohSourceConfig
+from core.bus import open_session
+from core.config import BusConfig
+from core.errors import SensorError
 from replay.codec import encode
-from replay.config import BusConfig
-from replay.errors import SensorError
 from replay.schema import (
     SENSORS_ALIVE,
     SENSORS_DETECTIONS,

@@ -20,8 +20,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from agent.lanes import synthetic  # noqa: E402
-from agent.lanes.baselines import LaneField, gt_field  # noqa: E402
+from agent.eval import synthetic  # noqa: E402
+from agent.eval.baselines import LaneField, gt_field  # noqa: E402
 from agent.lanes.config import (  # noqa: E402
     LaneGraphConfig,
     LaneMapConfig,  # noqa: E402
@@ -33,7 +33,7 @@ from agent.lanes.graph import Lanes  # noqa: E402
 from agent.lanes.lane_map import LaneMap  # noqa: E402
 from agent.lanes.paths import EPS, PathSearch  # noqa: E402
 from agent.lanes.raster import Grid, T_world_grid, heading_to_bin  # noqa: E402
-from agent.poses import planar_pose  # noqa: E402
+from agent.slam.poses import planar_pose  # noqa: E402
 
 
 def fields(grid: Grid) -> dict[str, LaneField]:

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agent.model import DslpNet, ModelArgs
+from agent.models.dslp import DslpNet, ModelArgs
 
 
 def time_forward(net: DslpNet, x: torch.Tensor, runs: int, warmup: int, inference: bool) -> np.ndarray:
@@ -58,7 +58,7 @@ def main() -> None:
     print(f"DSLP forward 1x5x{args.side}x{args.side}, {args.threads} thread(s), {args.runs} runs")
     print(f"max |NCHW - channels_last| over both heads: {diff:.2e}")
     report = {"side": args.side, "threads": args.threads, "variants": {},
-              "agent_variant": "inference_mode, channels_last",  # what agent/inference.py `predict` runs
+              "agent_variant": "inference_mode, channels_last",  # what agent/live/inference.py `predict` runs
               "reference_variant": "eager fp32 NCHW, autograd on"}
     for name, (model, inp, inference) in variants.items():
         ms = time_forward(model, inp, args.runs, args.warmup, inference)

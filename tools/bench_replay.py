@@ -47,8 +47,9 @@ import psutil
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from core.config import BusConfig, dump_toml  # noqa: E402
 from replay import codec  # noqa: E402
-from replay.config import BusConfig, ReplayConfig, ReplaySettings, dump_toml  # noqa: E402
+from replay.config import ReplayConfig, ReplaySettings
 from replay.schema import Sample, Trajectory, to_unit_u8  # noqa: E402
 from replay.store import Encoded, ReplayReader, ReplayWriter  # noqa: E402
 
@@ -208,7 +209,7 @@ def bench_store(samples: list[Sample], inserts: int, readers: int, runs: int, ra
 def bench_end_to_end(samples: list[Sample], n: int) -> dict:
     import socket
 
-    from replay.bus import open_session
+    from core.bus import open_session
     from replay.client import ReplayClient
 
     print(f"\n3. end to end: ReplayClient -> zenoh loopback -> dslp-replay serve, {n} samples")

@@ -28,12 +28,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from agent.config import AgentSettings  # noqa: E402
-from agent.frontend import STAGES, Frontend  # noqa: E402
+from agent.mapping import STAGES, Frontend  # noqa: E402
 from agent.pipeline import default_cache_dir  # noqa: E402
 from agent.sources.sim.source import SimSource  # noqa: E402
 from agent.sources.sim.worlds import build_world  # noqa: E402
+from core.config import load  # noqa: E402
 from replay.codec import CODEC_VERSION, decode, encode  # noqa: E402
-from replay.config import load  # noqa: E402
 from replay.schema import SCHEMA_VERSION, Frame  # noqa: E402
 
 BUDGET_STAGES = ("odometry", "pose_graph", "tracker", "bev")

@@ -22,8 +22,15 @@ import numpy as np
 import torch
 from torch import nn
 
-from agent.world_model import WorldModelArgs, WorldModelNet, complete_batch, composite, condition, count_parameters
-from agent.world_model_live import load_world_model
+from agent.live.completion import load_world_model
+from agent.models.world_model.net import (
+    WorldModelArgs,
+    WorldModelNet,
+    complete_batch,
+    composite,
+    condition,
+    count_parameters,
+)
 
 
 def conv_macs(model: nn.Module, run: Callable[[], object]) -> int:

@@ -19,10 +19,10 @@ import time
 
 import numpy as np
 
-from agent.sources.zenoh_source import ZenohSource, ZenohSourceConfig
-from replay.bus import open_session
+from agent.sources.zenoh import ZenohSource, ZenohSourceConfig
+from core.bus import open_session
+from core.config import BusConfig
 from replay.codec import encode
-from replay.config import BusConfig
 from replay.schema import SENSORS_ALIVE, SENSORS_DETECTIONS, SENSORS_LIDAR, Detection, Detections, Sweep, key
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from agent.tum import read_tum
+from agent.slam.tum import read_tum
 from replay.store import ReplayReader
 
 LAYERS = ("present", "full", "present_count", "full_count", "static_vehicles")

@@ -1,10 +1,10 @@
 """Train the world model on CPU on (x_present, x_full) pairs, then score its completions on held-out pairs
 (issue 8 acceptance: road IoU vs x_full road on observed / unobserved cells, diversity of the draws by region,
-learner/world_model_diversity.py).
+learner/world_model/diversity.py).
 
 With --replay, pairs come from a run's replay store, split by region exactly as the learner splits
 it (learner/dataset.py, `[learner] val_region_share`): the model trains on the training regions and
-is scored on the held-out ones. Without it, from disjoint seeds of learner/world_model_synthetic.py.
+is scored on the held-out ones. Without it, from disjoint seeds of learner/world_model/synthetic.py.
 Pairs are cut once, unaugmented on the --size-px grid (256 px at 0.2 m by default; slow: ~0.5 s each on a
 busy core; --cache keeps them), and each training batch turns them by a random multiple of 90 degrees. Scores come from
 learner/world_model_eval.completion_scores. The curve goes to stdout and to --curve as JSON lines:
@@ -27,15 +27,15 @@ import numpy as np
 import torch
 
 from agent.lanes.raster import Grid
-from agent.world_model import WorldModelArgs, WorldModelNet, complete_batch, grid_mismatch, grid_scale
+from agent.models.world_model.net import WorldModelArgs, WorldModelNet, complete_batch, grid_mismatch, grid_scale
 from learner.config import AugmentConfig, LearnerConfig, WorldModelTrainConfig
 from learner.dataset import split_keys
 from learner.weights import WeightsDir
-from learner.world_model_data import Pair, PairBatch, PairMaker
-from learner.world_model_diversity import diversity_scores
-from learner.world_model_eval import completion_scores, partial_road
-from learner.world_model_synthetic import synthetic_sample
-from learner.world_model_train import WorldModelLearner
+from learner.world_model.data import Pair, PairBatch, PairMaker
+from learner.world_model.diversity import diversity_scores
+from learner.world_model.evaluation import completion_scores, partial_road
+from learner.world_model.synthetic import synthetic_sample
+from learner.world_model.train import WorldModelLearner
 from replay.store import ReplayReader
 
 HELD_OUT_SEED = 10_000
@@ -116,7 +116,7 @@ def train(pairs: list[Pair], cfg: WorldModelTrainConfig, args: argparse.Namespac
 
 
 def print_diversity(model: WorldModelNet, held_out: list[Pair], args: argparse.Namespace, grid: Grid) -> None:
-    """The region table of learner/world_model_diversity.py."""
+    """The region table of learner/world_model/diversity.py."""
     div = diversity_scores(model, held_out, resolution_m=grid.resolution_m, draws=args.draws, tries=args.tries,
                            near_m=args.near_m)
     print(f"diversity of the completions by region ({args.draws} draws; near = within {args.near_m:g} m of the known "

@@ -10,8 +10,8 @@ directional accuracy, IoU, F1 and paper-protocol F1 of the graph fitted to
               crop, with F = {r_hat = 1} (METHOD.md 9 and 12; the ablation of METHOD.md 11, row 2),
 the model and the uninformed field with the sample's feasible set F = {r >= 0.5} (METHOD.md 9, no world model),
 and the protocol's own ceiling (the GT lanes drawn as the prediction). The same per scene type of the
-sample's GT lanes (agent/lanes/scenes.py: straight, curve, t_junction, four_way, other; multi_lane on top).
-Map level (agent/lanes/map_metrics.py GEO/TOPO, agent/lanes/apls.py APLS): the run's lane_map.geojson, and lane maps
+sample's GT lanes (agent/eval/scenes.py: straight, curve, t_junction, four_way, other; multi_lane on top).
+Map level (agent/eval/map_metrics.py GEO/TOPO, agent/eval/apls.py APLS): the run's lane_map.geojson, and lane maps
 fused here from the evaluated samples' fields, against gt/lanes.geojson inside the area the
 evaluated samples' frames cover.
 
@@ -38,34 +38,34 @@ import numpy as np  # noqa: E402
 import shapely  # noqa: E402
 import torch  # noqa: E402
 
-from agent.lanes.apls import apls  # noqa: E402
-from agent.lanes.baselines import LaneField, gt_field  # noqa: E402
-from agent.lanes.config import LaneGraphConfig, LaneMapConfig  # noqa: E402
-from agent.lanes.evaluation import (  # noqa: E402
+from agent.eval.apls import apls  # noqa: E402
+from agent.eval.baselines import LaneField, gt_field  # noqa: E402
+from agent.eval.field_metrics import graph_scores  # noqa: E402
+from agent.eval.map_metrics import lanes_within, map_scores  # noqa: E402
+from agent.eval.panel import panel_row, write_panel  # noqa: E402
+from agent.eval.per_sample import (  # noqa: E402
     SampleEvaluator,
     WorldTruth,
     sample_truth,
     summarise,
     summarise_by,
 )
+from agent.eval.scenes import KINDS, classify  # noqa: E402
+from agent.lanes.config import LaneGraphConfig, LaneMapConfig  # noqa: E402
 from agent.lanes.fit import LaneGraphFitter  # noqa: E402
 from agent.lanes.geojson import geojson_to_lanes  # noqa: E402
 from agent.lanes.graph import Lanes  # noqa: E402
 from agent.lanes.lane_map import LaneMap  # noqa: E402
-from agent.lanes.map_metrics import lanes_within, map_scores  # noqa: E402
-from agent.lanes.metrics import graph_scores  # noqa: E402
-from agent.lanes.panel import panel_row, write_panel  # noqa: E402
 from agent.lanes.raster import T_world_grid  # noqa: E402
-from agent.lanes.scenes import KINDS, classify  # noqa: E402
-from agent.model import DslpNet, network_input  # noqa: E402
-from agent.world_model import ROAD_ONE, WorldModelNet, complete, grid_mismatch  # noqa: E402
+from agent.models.dslp import DslpNet, network_input  # noqa: E402
+from agent.models.world_model.net import ROAD_ONE, WorldModelNet, complete, grid_mismatch  # noqa: E402
+from core.cli_support import setup_logging  # noqa: E402
+from core.errors import DslpError, WeightsError  # noqa: E402
 from learner.config import AugmentConfig, LabelConfig  # noqa: E402
 from learner.dataset import split_keys  # noqa: E402
 from learner.labels import LabelMaker  # noqa: E402
 from learner.weights import Manifest, WeightsDir  # noqa: E402
-from learner.world_model_data import PairMaker  # noqa: E402
-from replay.cliutil import setup_logging  # noqa: E402
-from replay.errors import DslpError, WeightsError  # noqa: E402
+from learner.world_model.data import PairMaker  # noqa: E402
 from replay.schema import Sample  # noqa: E402
 from replay.store import ReplayReader  # noqa: E402
 

@@ -15,12 +15,12 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from agent.lanes import synthetic  # noqa: E402
-from agent.lanes.baselines import gt_field, uninformed_field  # noqa: E402
+from agent.eval import synthetic  # noqa: E402
+from agent.eval.baselines import gt_field, uninformed_field  # noqa: E402
+from agent.eval.field_metrics import graph_scores  # noqa: E402
+from agent.eval.map_metrics import crop_lanes, map_scores  # noqa: E402
 from agent.lanes.config import LaneGraphConfig  # noqa: E402
 from agent.lanes.fit import LaneGraphFitter  # noqa: E402
-from agent.lanes.map_metrics import crop_lanes, map_scores  # noqa: E402
-from agent.lanes.metrics import graph_scores  # noqa: E402
 from agent.lanes.raster import Grid  # noqa: E402
 
 

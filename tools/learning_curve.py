@@ -5,7 +5,7 @@ Issue 7's learning acceptance, offline, as a run would see it: the learner daemo
 process with one torch thread, timed in wall and CPU seconds; then every published version, and
 the untrained net as version 0, through tools/evaluate.py's scoring on the held-out regions:
 NLL_DP, directional accuracy, per-sample graph IoU/F1 (METHOD.md 6, 10) and the GEO/TOPO F1 of
-the lane map fused from the evaluated fields (agent/lanes/map_metrics.py).
+the lane map fused from the evaluated fields (agent/eval/map_metrics.py).
 
     OMP_WAIT_POLICY=PASSIVE OMP_NUM_THREADS=1 python -m tools.learning_curve RUN_DIR --out DIR \\
         --rounds 8 --steps 40
@@ -30,12 +30,12 @@ import numpy as np  # noqa: E402
 import shapely  # noqa: E402
 import torch  # noqa: E402
 
+from core.cli_support import setup_logging  # noqa: E402
+from core.config import default_config  # noqa: E402
 from learner.config import load_learner_settings  # noqa: E402
 from learner.daemon import LearnerDaemon  # noqa: E402
 from learner.train import fresh_model  # noqa: E402
 from learner.weights import WeightsDir  # noqa: E402
-from replay.cliutil import setup_logging  # noqa: E402
-from replay.config import default_config  # noqa: E402
 from replay.store import ReplayReader  # noqa: E402
 from tools.evaluate import RunEvaluation, clean, frame_polygon, map_section, spaced_samples  # noqa: E402
 

@@ -33,12 +33,12 @@ from agent.config import AgentSettings, load_agent_settings
 from agent.pipeline import default_cache_dir
 from agent.sources.sim.groundtruth import lanes_geojson
 from agent.sources.sim.source import SimSource
-from agent.sources.zenoh_source import lidar_mount
-from replay.bus import open_session
-from replay.cliutil import on_stop_signals, setup_logging
+from agent.sources.zenoh import lidar_mount
+from core.bus import open_session
+from core.cli_support import on_stop_signals, setup_logging
+from core.config import default_config
+from core.errors import DslpError
 from replay.codec import encode
-from replay.config import default_config
-from replay.errors import DslpError
 from replay.schema import SENSORS_ALIVE, SENSORS_DETECTIONS, SENSORS_LIDAR, SENSORS_TAKEN, SIM_LANES, Detections, key
 
 log = logging.getLogger("publish_sim")

@@ -29,13 +29,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from agent.config import AgentSettings  # noqa: E402
-from agent.evaluation import FALSE_CLOSURE_M, ate_rmse  # noqa: E402
-from agent.loop_closure import LoopCloser, LoopResult  # noqa: E402
-from agent.odometry import Odometry, OdometryStep  # noqa: E402
-from agent.pose_graph import PoseGraph  # noqa: E402
-from agent.poses import pose_distance  # noqa: E402
-from replay.config import load  # noqa: E402
-from replay.errors import SensorError  # noqa: E402
+from agent.eval.slam import FALSE_CLOSURE_M, ate_rmse  # noqa: E402
+from agent.slam.loop_closure import LoopCloser, LoopResult  # noqa: E402
+from agent.slam.odometry import Odometry, OdometryStep  # noqa: E402
+from agent.slam.pose_graph import PoseGraph  # noqa: E402
+from agent.slam.poses import pose_distance  # noqa: E402
+from core.config import load  # noqa: E402
+from core.errors import SensorError  # noqa: E402
 from tools.bench_slam import frames_file, iter_frames  # noqa: E402
 
 

@@ -19,8 +19,8 @@ import zenoh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from replay.bus import zenoh_config  # noqa: E402
-from replay.config import BusConfig  # noqa: E402
+from core.bus import zenoh_config  # noqa: E402
+from core.config import BusConfig  # noqa: E402
 from replay.schema import LANE_GRAPH, LANE_MAP, key  # noqa: E402
 
 

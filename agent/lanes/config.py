@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 
 from pydantic import Field, model_validator
 
-from replay.config import Section
+from core.config import Section
 
 if TYPE_CHECKING:  # the config stays importable without opencv and shapely
     from agent.lanes.raster import Grid

@@ -16,7 +16,7 @@ import numpy as np
 from agent.lanes.graph import LaneGraph, Lanes
 from agent.lanes.lane_map import MapLane
 from agent.lanes.raster import T_world_grid
-from replay.errors import CodecError
+from core.errors import CodecError
 
 log = logging.getLogger(__name__)
 

@@ -21,7 +21,7 @@ from agent.lanes.config import LaneMapConfig
 from agent.lanes.fit import LaneGraphFitter
 from agent.lanes.graph import Lanes
 from agent.lanes.world_field import Tile, WorldField
-from replay.errors import ConfigError
+from core.errors import ConfigError
 
 log = logging.getLogger(__name__)
 

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 from pydantic import Field
 
-from replay.config import Section
-from replay.errors import SensorError
+from core.config import Section
+from core.errors import SensorError
 from replay.schema import Frame, SimTruth, Sweep
 
 log = logging.getLogger(__name__)

@@ -7,7 +7,7 @@ import logging
 import sys
 from pathlib import Path
 
-from replay.cliutil import setup_logging
+from core.cli_support import setup_logging
 from tools.experiments.collect import collect, drives_dir
 from tools.experiments.plan import ORDER, PROFILES, ROW_BY_NAME
 from tools.experiments.rows import RowRun, train_row

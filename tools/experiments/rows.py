@@ -18,9 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
+from core.config import dump_toml, load
 from learner.config import LearnerSettings
 from learner.dataset import split_keys
-from replay.config import ReplayConfig, dump_toml, load
+from replay.config import ReplayConfig
 from replay.store import ReplayReader
 from tools.experiments.collect import merge, training_store
 from tools.experiments.plan import Profile, Row

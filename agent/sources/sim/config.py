@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from replay.config import Section
+from core.config import Section
 
 
 class LidarConfig(Section):

@@ -27,9 +27,9 @@ from agent.sources.sim.config import SimConfig
 from agent.sources.sim.network import RoadNetwork
 from agent.sources.sim.source import SimSource, SimStats
 from agent.sources.sim.worlds import World
-from replay import errors
+from core import errors
+from core.lifeline import exit_with_parent, leave_group_signals_to_parent
 from replay.codec import decode, encode
-from replay.lifeline import exit_with_parent, leave_group_signals_to_parent
 from replay.schema import Frame
 
 log = logging.getLogger(__name__)
@@ -102,7 +102,7 @@ class SimProcess:
                 self.stats = payload[-1]
         if self._proc.is_alive():
             log.warning("simulator process did not stop within %.0f s; terminating it", timeout_s)
-            self._proc.kill()  # it ignores SIGTERM (replay/lifeline.py leave_group_signals_to_parent)
+            self._proc.kill()  # it ignores SIGTERM (core/lifeline.py leave_group_signals_to_parent)
         self._proc.join()
 
     def _get(self) -> tuple:

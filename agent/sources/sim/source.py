@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.poses import planar_pose
+from agent.slam.poses import planar_pose
+from agent.slam.tum import TumWriter
 from agent.sources.sim import materials as mat
 from agent.sources.sim.camera import CameraModel
 from agent.sources.sim.config import SimConfig
@@ -31,7 +32,6 @@ from agent.sources.sim.raycast import Lidar, WallIndex, Walls, box_walls
 from agent.sources.sim.scene import PARKED_SIZE_M, build_scene
 from agent.sources.sim.traffic import Traffic, Vehicles
 from agent.sources.sim.worlds import World, build_world
-from agent.tum import TumWriter
 from replay.schema import Frame, SimTruth, Sweep
 
 log = logging.getLogger(__name__)

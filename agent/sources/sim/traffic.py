@@ -23,7 +23,7 @@ from agent.sources.sim.config import TrafficConfig
 from agent.sources.sim.materials import VEHICLES
 from agent.sources.sim.network import RoadNetwork
 from agent.sources.sim.worlds import World
-from replay.errors import SensorError
+from core.errors import SensorError
 
 log = logging.getLogger(__name__)
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from agent.sources.sim.config import NetgenConfig
-from replay.errors import SensorError
+from core.errors import SensorError
 
 log = logging.getLogger(__name__)
 

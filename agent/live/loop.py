@@ -1,0 +1,176 @@
+"""The live half of the agent: inference, hot-swap, publishing and the dashboard, built once from the settings.
+
+`agent/pipeline.py` calls `step` after the front end on every frame and `close` at the end. Per
+frame it publishes the optimised pose and logs the sweep; at `[agent.inference] rate_hz` of sensor
+time it crops the present BEV heading-up around the pose and offers it to the inference thread;
+once a second of wall time it publishes status (DESIGN.md stages 7 and 8), with the state of the
+learner and the replay daemon, so that a user sees when either is gone (issue 7, Faults).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from agent.config import AgentSettings
+from agent.eval.version_maps import make_version_maps
+from agent.lanes.raster import Grid
+from agent.learner_link import LearnerLink
+from agent.live.completion import CompletedInput, make_dslp_input, trajectory_cells
+from agent.live.inference import Inference, InferenceResult, Job, live_model, make_live_model
+from agent.live.lane_worker import LaneWorker
+from agent.live.publishers import AgentBus
+from agent.live.viz import make_viz
+from agent.mapping import Frontend
+from agent.perception.bev.input import live_bev
+from agent.replay_link import ReplayLink
+from agent.weights.watch import WeightsWatcher, hmac_key_from_env
+from core.errors import ConfigError
+from replay.schema import Frame
+
+log = logging.getLogger(__name__)
+
+
+class LiveLoop:
+    """Verbs: `step` once per frame, `close` at the end (returns the summary entries)."""
+
+    def __init__(self, settings: AgentSettings, session: zenoh.Session, run_dir: Path, weights: Path | None,
+                 stop: threading.Event, *, learners: LearnerLink, replay: ReplayLink,
+                 source_counts: Callable[[], dict] = dict) -> None:
+        """`source_counts`: the source's counters (frames, dropped, malformed...) for the status JSON."""
+        cfg = settings.agent.inference
+        self._source_counts = source_counts
+        self._cfg, self._run_dir = cfg, run_dir
+        self._learners, self._replay = learners, replay
+        self._robot = settings.agent.robot_id
+        self._bev_res_m = settings.agent.bev.resolution_m
+        self._factor = round(cfg.resolution_m / self._bev_res_m)
+        if self._factor < 1 or abs(self._factor * self._bev_res_m - cfg.resolution_m) > 1e-9:
+            raise ConfigError(f"[agent.inference] resolution_m = {cfg.resolution_m} must be a whole multiple of "
+                              f"[agent.bev] resolution_m = {self._bev_res_m}")
+        key = hmac_key_from_env(cfg.hmac_key_env)
+        model = make_live_model(weights, key)
+        self.start_weights = str(weights) if weights is not None else "untrained (random init, seed 0)"
+        grid = Grid(cfg.grid_px, cfg.resolution_m)
+        self._grid, self._past_ns = grid, int(settings.agent.world_model.trajectory_past_s * 1e9)
+        dslp_input = make_dslp_input(settings.agent.world_model, weights, key, grid)
+        self.bus = AgentBus(session, self._robot, cfg.resolution_m)
+        self.viz = make_viz(settings.viz, run_dir, self._robot)
+        self.version_maps = make_version_maps(settings.agent.lanes, grid, run_dir / "gt" / "lanes.geojson")
+        self._lanes = LaneWorker(settings.agent.lanes, grid, cfg.lane_map_max_refits, cfg.lanes_nice)
+        self.inference = Inference(cfg, self._lanes, model, self._publish, stop, dslp_input=dslp_input)
+        # a learner's directory this process can read: the bytes need not cross the bus (issue 7)
+        local = [d for d in (weights if weights is not None and weights.is_dir() else None, learners.weights_dir)
+                 if d is not None]  # the child's directory may not exist yet
+        current = model.manifest.version if model.manifest else 0
+        self.watcher = WeightsWatcher(session, self._offer_dslp, current=current, hmac_key=key,
+                                      timeout_s=cfg.fetch_timeout_s, local_dirs=local,
+                                      model_args=model.net.args.to_dict())
+        # the world model's own version line, swapped like the DSLP weights (issue 8); none without it
+        self.world_watcher = (WeightsWatcher(session, dslp_input.offer, current=dslp_input.manifest.version,
+                                             hmac_key=key, timeout_s=cfg.fetch_timeout_s, local_dirs=local,
+                                             kind="world_model", model_args=dslp_input.manifest.model_args)
+                              if isinstance(dslp_input, CompletedInput) else None)
+        self._next_infer_ns: int | None = None
+        self._next_status_s = time.monotonic() + 1.0
+        self._frames = 0
+        self._start_s = time.monotonic()
+
+    def step(self, frame: Frame, frontend: Frontend) -> None:
+        """Publish the pose, log the frame, offer inference when due, status once a second."""
+        graph = frontend.graph
+        T_world_base = graph.world_pose(graph.anchors[-1])
+        idx = len(graph.anchors) - 1
+        self._frames += 1
+        self.bus.publish_pose(frame.stamp_ns, T_world_base)
+        if frontend.moved:
+            self.inference.reanchor(frontend.moved)
+        tracks = {t.track_id: t.x[:2] for t in frontend.tracker.all_tracks() if t.last_ns == frame.stamp_ns}
+        self.viz.log_frame(idx, frame.stamp_ns, T_world_base, frame.sweep.points, frame.T_base_lidar, tracks)
+        if self._next_infer_ns is None or frame.stamp_ns >= self._next_infer_ns:
+            self._next_infer_ns = frame.stamp_ns + int(1e9 / self._cfg.rate_hz)
+            if self.inference.waiting:
+                self.inference.skip()
+            else:
+                self._offer(frame, frontend, T_world_base, idx)
+        if time.monotonic() >= self._next_status_s:
+            self._next_status_s = time.monotonic() + 1.0
+            status = self.status(frontend)
+            self.bus.publish_status(status)
+            self.viz.log_metrics(frame.stamp_ns, {k: status[k] for k in ("frame_hz", "inference_lag_s",
+                                                                        "frames_skipped_by_inference")})
+
+    def _offer(self, frame: Frame, frontend: Frontend, T_world_base: np.ndarray, idx: int) -> None:
+        """Crop around the pose, cropped at the map's resolution and resampled like the learner's crops
+        (bev_input.py), and hand the job to the inference thread."""
+        graph = frontend.graph
+        f, n = self._factor, self._cfg.grid_px
+        crop = frontend.bev.crop_layers(T_world_base, n * f, self._bev_res_m)
+        seen = crop.count.reshape(n, f, n, f).max(axis=(1, 3)) > 0  # a net cell with any seen map cell
+        paths = frontend.paths(frame.stamp_ns - self._past_ns, frame.stamp_ns)
+        traj = trajectory_cells(paths, T_world_base, frame.stamp_ns, self._past_ns, self._grid)
+        node = graph.anchors[-1].node_id
+        self.inference.offer(Job(idx, frame.stamp_ns, T_world_base, live_bev(crop, f), time.monotonic(),
+                                 seen, traj, node, graph.T_world_node(node).copy()))
+
+    def status(self, frontend: Frontend) -> dict:
+        """Rates, lag, counts and the live model version (the `dslp/<robot>/status` JSON)."""
+        inf = self.inference
+        wall_s = max(time.monotonic() - self._start_s, 1e-9)
+        return {
+            "robot_id": self._robot, "wall_s": round(wall_s, 3), "frames": self._frames,
+            "frame_hz": round(self._frames / wall_s, 3), "inferences": inf.done,
+            "inference_hz": round(inf.done / wall_s, 3),
+            "inference_lag_s": round(float(np.median(inf.lag_s[-10:])), 3) if inf.lag_s else None,
+            "frames_skipped_by_inference": inf.skipped, "samples": frontend.samples.finalised,
+            "loop_closures": len(frontend.graph.accepted), "distance_m": round(frontend.graph.odometer_m, 1),
+            "model_version": inf.model.version or "untrained", "start_weights": self.start_weights,
+            "versions_live": inf.live, "versions_refused": len(self.watcher.refused), "source": self._source_counts(),
+            "world_model_version": inf.dslp_input.version or None,
+            "world_model_versions_live": inf.dslp_input.versions_live,
+            "learner": self._learners.state(), "replay": self._replay.state(),
+        }
+
+    def close(self, frontend: Frontend) -> dict:
+        """Stop the watcher and the thread, write lane_map.geojson, close viz and bus; summary entries."""
+        self.watcher.close()
+        if self.world_watcher is not None:
+            self.world_watcher.close()
+        self.inference.close()
+        self.inference.reanchor(frontend.moved)  # the closures `frontend.finish` applied (the thread has stopped)
+        by_version = self.version_maps.close()
+        geojson = self.bus.publish_lane_map(self.inference.final_map())
+        self._lanes.close()
+        (self._run_dir / "lane_map.geojson").write_text(geojson)
+        self.viz.close()
+        status = self.status(frontend)
+        self.bus.close()
+        lag = self.inference.lag_s
+        return {
+            "start_weights": self.start_weights, "model_version": status["model_version"],
+            "versions_live": self.inference.live, "versions_refused": self.watcher.refused,
+            "world_model_version": status["world_model_version"],
+            "world_model_versions_live": status["world_model_versions_live"],
+            "world_model_versions_refused": self.world_watcher.refused if self.world_watcher else [],
+            "inferences": self.inference.done, "inference_offered": self.inference.offered,
+            "frames_skipped_by_inference": self.inference.skipped,
+            "inference_lag_s": {"median": round(float(np.median(lag)), 3),
+                                "p95": round(float(np.percentile(lag, 95)), 3)} if lag else None,
+            "lane_map_by_version": by_version,
+        }
+
+    def _offer_dslp(self, net, manifest, arrival) -> None:
+        # on the weights worker: a verified net goes to the inference thread
+        self.inference.offer_weights(live_model(net, manifest), arrival)
+
+    def _publish(self, result: InferenceResult) -> None:
+        # on the inference thread: bus, dashboard, and the version's own lane map
+        self.bus.publish_inference(result)
+        self.viz.log_inference(result)
+        self.version_maps.add(result)

@@ -1,0 +1,1 @@
+"""The learner's side of the world model: training pairs, objective, trainer, its round, and evaluation."""
