@@ -2,17 +2,19 @@
 
 from __future__ import annotations
 
-import json
 import os
 import re
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from core.cli_support import exit_on_errors, setup_logging
 from core.config import default_config
 from core.errors import ConfigError
+
+if TYPE_CHECKING:
+    from agent.records import RunSummary
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split(".")[0])
 
@@ -60,31 +62,21 @@ def run(
         settings = load_agent_settings(path, overrides)
         duration_s = parse_duration_s(duration) if duration is not None else None
         plan = LearnerPlan(path) if learner else None
-        run_dir = run_agent(settings, out=out, duration_s=duration_s, weights=weights, learner=plan)
-        print_summary(json.loads((run_dir / "summary.json").read_text()), run_dir)
+        run_dir, summary = run_agent(settings, out=out, duration_s=duration_s, weights=weights, learner=plan)
+        print_summary(summary, run_dir)
 
 
-def print_summary(summary: dict, run_dir: Path) -> None:
-    """The end-of-run tables: driving, data, closures, model versions; lane-map quality per version (issue 7)."""
+def print_summary(summary: RunSummary, run_dir: Path) -> None:
+    """The end-of-run tables: driving, data, closures, model versions; lane-map quality per version."""
     from rich.console import Console
     from rich.table import Table
 
     run = Table(title=f"dslp-agent run -> {run_dir}", show_header=False)
-    versions = [e["version"] for e in summary.get("versions_live", [])]
-    rows = {
-        "simulated / wall time": f"{summary.get('sim_time_s', 0):.1f} s / {summary.get('wall_time_s', 0):.1f} s",
-        "frames (dropped)": f"{summary.get('frames', 0)} ({summary.get('dropped_frames', 0)})",
-        "distance driven": f"{summary.get('distance_m', 0):.1f} m",
-        "samples (unacked)": f"{summary.get('samples', 0)} ({summary.get('samples_unacked', 0)})",
-        "loop closures": str(summary.get("loop_closures_accepted", 0)),
-        "model versions live": " -> ".join(versions) or "-",
-        "learner": summary.get("learner", {}).get("state", "-"),
-    }
-    for name, value in rows.items():
+    for name, value in _run_rows(summary).items():
         run.add_row(name, value)
     console = Console()
     console.print(run)
-    by_version = summary.get("lane_map_by_version") or []
+    by_version = summary.live.lane_map_by_version if summary.live is not None else ()
     if by_version:  # the first and the last version's own maps against ground truth (agent/eval/version_maps.py)
         picked = [("first", by_version[0])] + ([("last", by_version[-1])] if len(by_version) > 1 else [])
         lanes = Table("lane map vs GT", *(f"{label}: {e['version']}" for label, e in picked))
@@ -93,6 +85,22 @@ def print_summary(summary: dict, run_dir: Path) -> None:
         lanes.add_row("GEO P/R/F1", *(_prf(e, "geo") for _, e in picked))
         lanes.add_row("TOPO P/R/F1", *(_prf(e, "topo") for _, e in picked))
         console.print(lanes)
+
+
+def _run_rows(summary: RunSummary) -> dict[str, str]:
+    """The run table; "-" for a stage whose close failed (the summary's `error` says why)."""
+    mapping, live, replay, learner = summary.mapping, summary.live, summary.replay, summary.learner
+    versions = [e["version"] for e in live.versions_live] if live is not None else []
+    return {
+        "simulated / wall time": f"{summary.sim_time_s:.1f} s / {summary.wall_time_s:.1f} s",
+        "frames (dropped)": f"{summary.frames} ({summary.source.dropped_frames})",
+        "distance driven": f"{mapping.distance_m:.1f} m" if mapping is not None else "-",
+        "samples (unacked)": (f"{mapping.samples if mapping is not None else '-'} "
+                              f"({replay.samples_unacked if replay is not None else '-'})"),
+        "loop closures": str(mapping.loop_closures_accepted) if mapping is not None else "-",
+        "model versions live": " -> ".join(str(v) for v in versions) or "-",
+        "learner": learner.state.state if learner is not None else "-",
+    }
 
 
 def _prf(entry: dict, kind: str) -> str:

@@ -23,6 +23,7 @@ from pathlib import Path
 import psutil
 import zenoh
 
+from agent.records import LearnerOutcome, LearnerState
 from core.lifeline import parent_env
 from replay.schema import LEARNER_ALIVE, key
 
@@ -91,7 +92,7 @@ class LearnerLink:
         """Where our learner child writes its weights versions (None without a child)."""
         return self.log_path.parent / "weights" if self.child is not None else None
 
-    def state(self) -> dict:
+    def state(self) -> LearnerState:
         """Learners up on the bus, and our child: "up", "starting", "gone" (was up, left) or "none"."""
         self._drain()
         child_running = self.child is not None and self.child.poll() is None
@@ -101,19 +102,18 @@ class LearnerLink:
             state = "gone"
         else:
             state = "starting" if child_running else "none"
-        return {"state": state, "learners": len(self._tokens),
-                "child_pid": self.child.pid if self.child is not None else None,
-                "child_exit_code": None if self.child is None else self.child.poll()}
+        return LearnerState(state, len(self._tokens), self.child.pid if self.child is not None else None,
+                            None if self.child is None else self.child.poll())
 
-    def close(self) -> dict:
-        """Stop our child if it still runs; the summary entries."""
+    def close(self) -> LearnerOutcome:
+        """Stop our child if it still runs; the summary's part."""
         state = self.state()
         if self.child is not None:
             verb = "stopped" if self.child.poll() is None else "had exited"
             code = stop_child(self.child)
             log.info("learner child %d %s (exit code %d); its log: %s", self.child.pid, verb, code, self.log_path)
         self._alive.undeclare()
-        return {"learner": state | {"log": str(self.log_path) if self.child is not None else None}}
+        return LearnerOutcome(state, str(self.log_path) if self.child is not None else None)
 
     def _wait(self, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s

@@ -1,7 +1,8 @@
-"""The SLAM front end: source frame -> odometry -> pose graph -> tracker -> BEV map -> samples.
+"""The mapping stages between the source and the live loop: odometry -> pose graph -> tracker -> BEV map -> samples.
 
-`agent/pipeline.py` owns the frame loop and calls `step` once per frame and `finish` at the end;
-this class only chains the stages (DESIGN.md stages 2-6) and keeps their timings and outputs.
+`agent/pipeline.py` owns the frame loop and calls `step` once per frame and `finish` at the end; `Mapping`
+only chains the stages (docs/architecture.md, "The agent, stage by stage", stages 2-6) and keeps their timings
+and outputs.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from agent.eval.truth_log import TruthLog
 from agent.perception.bev.map import BevMap, classify_points
 from agent.perception.tracker import Tracker
 from agent.perception.trajectories import WorldPath, ego_path, track_path
+from agent.records import MappingSummary, TruthScores
 from agent.samples.builder import LaneTruth, SampleBuilder, SampleSink
 from agent.slam.loop_closure import LoopCloser
 from agent.slam.odometry import Odometry
@@ -36,12 +38,12 @@ EVICT_EVERY = 10  # frames between BEV memory checks
 TRACK_EVAL_RANGE_M = 40.0  # ground-truth vehicles this close to the ego count in the tracker metrics
 
 
-class Frontend:
+class Mapping:
     """Verbs: `step` one frame, `finish` the run (closures drained, poses and summary written)."""
 
     def __init__(self, cfg, robot_id: str, sink: SampleSink, run_dir: Path, lanes: LaneTruth | None = None,
                  first_seq: int = 0) -> None:
-        """cfg is the `[agent]` section; each stage gets only its own sub-table; `lanes` is sim ground truth."""
+        """cfg is the `[agent]` section; each stage gets only its own sub-table; `lanes`: the source's ground truth."""
         loops = cfg.pose_graph.loop_closure
         self._closer = LoopCloser(loops, cfg.pose_graph.local_map_range_m) if loops.enabled else None
         self._box_margin_m = cfg.bev.box_margin_m
@@ -138,9 +140,9 @@ class Frontend:
         T_world_node = np.stack([T_node[int(n)] for n in nodes]) if len(nodes) else np.zeros((0, 4, 4))
         return T_world_node @ np.stack([a.T_node_base for a in anchors]) if len(nodes) else T_world_node
 
-    def finish(self, closure_timeout_s: float = 60.0) -> dict:
-        """Finish the samples in the making, apply the last closures, write poses_odom.tum / poses.tum;
-        return the summary entries."""
+    def finish(self, closure_timeout_s: float = 60.0) -> MappingSummary:
+        """Finish the samples in the making, apply the last closures, write poses_odom.tum / poses.tum and
+        slam_summary.json; return the summary's part."""
         self.samples.close()
         moved = self.graph.finish(closure_timeout_s)
         self.moved = {n: self.graph.T_world_node(n) for n in moved}
@@ -157,21 +159,19 @@ class Frontend:
             for s, T in zip(stamps.tolist(), poses, strict=True):
                 tum.write(s, T)
             tum.close()
-        summary = {
-            "frames": len(stamps), "frames_skipped": self.skipped,
-            "distance_m": round(self.graph.odometer_m, 1),
-            "pose_graph_nodes": self.graph.num_nodes, "loop_closures_accepted": len(self.graph.accepted),
-            "loop_closures_rejected": self.graph.rejected, "samples": self.samples.finalised,
-            "samples_rejected": self.samples.rejected, "tracks": len(self.tracker.all_tracks()),
-            "stage_median_ms": {s: round(1e3 * float(np.median(v.view())), 2)
-                                for s, v in self.timings_s.items() if len(v)},
-        }
-        if len(self._truth) == len(stamps) and len(stamps) > 1:
-            summary |= self._against_truth(stamps, est, odom)
-        (self._run_dir / "slam_summary.json").write_text(json.dumps(summary, indent=2))
+        truth = self._against_truth(stamps, est, odom) if len(self._truth) == len(stamps) and len(stamps) > 1 else None
+        summary = MappingSummary(
+            frames=len(stamps), frames_skipped=self.skipped, distance_m=round(self.graph.odometer_m, 1),
+            pose_graph_nodes=self.graph.num_nodes, loop_closures_accepted=len(self.graph.accepted),
+            loop_closures_rejected=self.graph.rejected, samples=self.samples.finalised,
+            samples_rejected=self.samples.rejected, tracks=len(self.tracker.all_tracks()),
+            stage_median_ms={s: round(1e3 * float(np.median(v.view())), 2)
+                             for s, v in self.timings_s.items() if len(v)},
+            truth=truth)
+        (self._run_dir / "slam_summary.json").write_text(json.dumps(summary.to_json(), indent=2))
         return summary
 
-    def _against_truth(self, stamps: np.ndarray, est: np.ndarray, odom: np.ndarray) -> dict:
+    def _against_truth(self, stamps: np.ndarray, est: np.ndarray, odom: np.ndarray) -> TruthScores:
         gt = self._truth.poses()
         first = {}
         for i, a in enumerate(self.graph.anchors):
@@ -183,10 +183,14 @@ class Frontend:
                              for t in self.tracker.all_tracks()], stamps, gt[:, :2, 3], self._truth.vehicle_ids,
                             self._truth.vehicle_pose, range_m=TRACK_EVAL_RANGE_M)
             for poses in (gt, est))
-        return {"ate_alignment": "SE(3) Umeyama, no scale", "ate_rmse_m": round(ate_rmse(est, gt), 3),
-                "ate_rmse_odom_m": round(ate_rmse(odom, gt), 3),
-                "loop_closures_false": false_closures(self.graph.accepted, first), **metrics,
-                **{f"{k}_slam_poses": v for k, v in slam.items() if k != "gt_path_positions"}}
+        return TruthScores(
+            ate_alignment="SE(3) Umeyama, no scale", ate_rmse_m=round(ate_rmse(est, gt), 3),
+            ate_rmse_odom_m=round(ate_rmse(odom, gt), 3),
+            loop_closures_false=false_closures(self.graph.accepted, first),
+            tracked_path_coverage=metrics["tracked_path_coverage"], identity_switches=metrics["identity_switches"],
+            gt_path_positions=metrics["gt_path_positions"],
+            tracked_path_coverage_slam_poses=slam["tracked_path_coverage"],
+            identity_switches_slam_poses=slam["identity_switches"])
 
     def _frame_pose(self, idx: int) -> np.ndarray:
         return self.graph.world_pose(self.graph.anchors[idx])

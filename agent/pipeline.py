@@ -1,6 +1,7 @@
 """The agent's frame loop: build the stages from their config sections, call them in order, shut down cleanly.
 
-Stages slot in between the source and the bookkeeping (DESIGN.md "The agent, stage by stage").
+Stages slot in between the source and the bookkeeping (docs/architecture.md, "The agent, stage by stage"). The
+loop only calls the `Source` protocol (agent/sources/base.py): it never asks which source it has.
 SIGINT and SIGTERM set the shutdown Event; a second signal exits at once.
 """
 
@@ -12,35 +13,33 @@ import logging
 import multiprocessing as mp
 import threading
 import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 import psutil
+import zenoh
 
 from agent.config import AgentSettings
-from agent.eval.gt_lanes import GroundTruthLanes
 from agent.learner_link import LearnerLink, LearnerPlan
 from agent.live.loop import LiveLoop
-from agent.mapping import Frontend
+from agent.mapping import Mapping
+from agent.records import MetricsLine, RunSummary, StageTiming
 from agent.replay_link import ReplayLink
 from agent.run_dir import MetricsLog, create_run_dir, write_json
 from agent.slam.odometry_worker import OdometryProcess
-from agent.sources.kitti import KittiSource
-from agent.sources.sim.process import SimProcess, reached
-from agent.sources.zenoh import ZenohSource
+from agent.sources.base import Source, reached
+from agent.sources.factory import make_source
 from core.bus import open_session
 from core.cli_support import on_stop_signals
-from core.config import BusConfig
 from core.errors import DslpError
 from core.growable import Growable
-from replay.schema import Frame
 
 log = logging.getLogger(__name__)
 
-
-def default_cache_dir(configured: str) -> Path:
-    """Where built worlds are cached."""
-    return Path(configured).expanduser() if configured else Path.home() / ".cache" / "dslp" / "worlds"
+T = TypeVar("T")
 
 
 class Timings:
@@ -48,7 +47,7 @@ class Timings:
 
     def __init__(self) -> None:
         self.window: dict[str, list[float]] = {}
-        self.total: dict[str, Growable] = {}  # float32 arrays: a list of floats per frame grew RSS (issue 3)
+        self.total: dict[str, Growable] = {}  # float32 arrays: a list of floats per frame grew RSS
 
     def add(self, timing_ms: dict[str, float]) -> None:
         """Record one frame's stage timings."""
@@ -57,15 +56,15 @@ class Timings:
             self.total.setdefault(k, Growable((), np.float32)).append(v)
 
     def flush(self) -> dict[str, float]:
-        """Medians of the window, then start a new window."""
-        out = {f"{k}_ms": round(float(np.median(v)), 3) for k, v in self.window.items() if v}
+        """Median ms per stage over the window, then start a new window."""
+        out = {k: round(float(np.median(v)), 3) for k, v in self.window.items() if v}
         self.window = {}
         return out
 
-    def summary(self) -> dict[str, dict[str, float]]:
+    def summary(self) -> dict[str, StageTiming]:
         """Median and p95 per stage over the run."""
-        return {k: {"median_ms": round(float(np.median(v.view())), 3),
-                    "p95_ms": round(float(np.percentile(v.view(), 95)), 3)} for k, v in self.total.items() if len(v)}
+        return {k: StageTiming(round(float(np.median(v.view())), 3), round(float(np.percentile(v.view(), 95)), 3))
+                for k, v in self.total.items() if len(v)}
 
 
 _STALL_S = 0.5  # a frame that takes longer than this is logged with its stage times
@@ -79,139 +78,144 @@ def _kill_children_left() -> None:
         child.kill()
 
 
+@dataclass(frozen=True, slots=True)
+class _Stages:
+    """What `run_agent` built, in the order it was built."""
+
+    source: Source
+    frames: OdometryProcess  # the source's frames, registered in a child process
+    metrics: MetricsLog
+    session: zenoh.Session
+    link: ReplayLink
+    mapping: Mapping
+    learners: LearnerLink
+    live: LiveLoop
+    restore: Callable[[], None]  # the signal handlers from before
+
+
+@dataclass
+class _Progress:
+    """What the frame loop has seen so far: stage timings, points per sweep, the sensor time reached."""
+
+    timings: Timings = field(default_factory=Timings)
+    points: Growable = field(default_factory=lambda: Growable((), np.int32))
+    wall_start: float = field(default_factory=time.monotonic)
+    sensor_s: float = 0.0
+
+
 def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | None,
-              weights: Path | None = None, learner: LearnerPlan | None = None) -> Path:
-    """Drive until `duration_s` of sensor time (or a signal, or the source's end); returns the run directory."""
+              weights: Path | None = None, learner: LearnerPlan | None = None) -> tuple[Path, RunSummary]:
+    """Drive until `duration_s` of sensor time (or a signal, or the source's end); returns the run directory
+    and the summary written to its summary.json."""
     run_dir = create_run_dir(out, settings)
     stop = threading.Event()
-    # Until everything is built, a failure closes what was built so far (the replay daemon and learner children
-    # with it, which would otherwise outlive the agent); after that the `finally` below closes all, in order.
-    restore = on_stop_signals(stop, "frame")
-    with contextlib.ExitStack() as built:
-        built.callback(restore)
-        source = _make_source(settings.agent, run_dir, settings.bus, stop, duration_s)
-        built.callback(_close, source)
-
-        def is_last(frame: Frame) -> bool:
-            return reached(frame.stamp_ns, duration_s)
-
-        # each frame is registered in a child process as soon as the source has it, while the loop
-        # below is still busy with the frame before (agent/slam/odometry_worker.py, issue 3)
-        frames = OdometryProcess(settings.agent.odometry, source, is_last=is_last)
-        built.callback(frames.close)
-        metrics = MetricsLog(run_dir / "metrics.jsonl")
-        built.callback(metrics.close)
-        lanes = (GroundTruthLanes(source.info.net, source.info.T_world_net) if isinstance(source, SimProcess)
-                 else source.lanes if isinstance(source, ZenohSource) else None)
-        session = open_session(settings.bus)
-        built.callback(session.close)
-        link = ReplayLink(session, settings.bus, settings.replay, settings.agent.robot_id, run_dir)
-        built.callback(link.close)
-        frontend = Frontend(settings.agent, settings.agent.robot_id, link, run_dir, lanes, first_seq=link.first_seq)
-        learners = LearnerLink(session, learner, link.store_path, run_dir)
-        built.callback(learners.close)
-        live = LiveLoop(settings, session, run_dir, weights, stop, learners=learners, replay=link,
-                        source_counts=lambda: _source_counts(source))
-        built.pop_all()  # built: the `finally` below takes over
-    slam: dict = {}
-    timings = Timings()
-    points = Growable((), np.int32)
-    wall_start = time.monotonic()
-    sensor_s = 0.0
+    stages = _build(settings, run_dir, stop, duration_s, weights, learner)
+    progress = _Progress()
     error: str | None = None
     try:
-        for registered in frames:
-            # stage order (DESIGN.md): odometry -> pose graph -> tracker -> BEV -> samples -> inference
-            frame = registered.frame
-            t0, c0 = time.monotonic(), time.thread_time()
-            stage_s = frontend.step(frame, registered)
-            if stage_s:
-                live.step(frame, frontend)
-            if (took := time.monotonic() - t0) > _STALL_S:  # realtime frames are dropped meanwhile (issue 3)
-                log.warning("frame %d took %.2f s: %s", frame.seq, took,
-                            ", ".join(f"{k} {1e3 * v:.0f} ms" for k, v in stage_s.items()))
-            # the loop's wall time against its own CPU time: the gap is time spent waiting for a core or the GIL
-            loop_ms = {"loop": 1e3 * took, "loop_cpu": 1e3 * (time.thread_time() - c0)}
-            timings.add({**_source_timing_ms(source), **{k: v * 1e3 for k, v in stage_s.items()}, **loop_ms})
-            points.append(len(frame.sweep.points))
-            sensor_s = frame.stamp_ns * 1e-9  # sensor clocks start at 0 (the sim's, KITTI's times.txt)
-            if metrics.due():
-                metrics.write({"wall_s": round(time.monotonic() - wall_start, 3), "sim_s": round(sensor_s, 3),
-                               **_source_counts(source), "rss_mib": _rss_mib(), **timings.flush()})
-            if stop.is_set() or is_last(frame):
-                break
+        _drive(stages, progress, stop, duration_s)
     except Exception as e:  # recorded in the summary, then handled by the CLI
         error = str(e) if isinstance(e, DslpError) else f"{type(e).__name__}: {e}"
         raise
     finally:
-        # in this order, each step even when one before it failed (a full disk failed poses.tum, and the
-        # threads and children that the later steps stop kept the agent from ever exiting)
-        steps = (("source", frames.close), ("source", lambda: _close(source)), ("metrics", metrics.close),
-                 ("samples", frontend.samples.close),  # the samples in the making go to the replay link
-                 ("front end", frontend.finish), ("live loop", lambda: live.close(frontend)),
-                 ("learner", learners.close),  # before the replay daemon it reads from
-                 ("replay link", link.close), ("bus", session.close), ("signals", restore))
-        for name, close in steps:
-            try:
-                slam |= close() or {}
-            except Exception as e:
-                log.exception("closing the %s failed; closing the rest", name)
-                error = error or f"closing the {name} failed: {type(e).__name__}: {e}"
-        write_json(run_dir / "summary.json", {
-            **_source_summary(source, settings.agent), "sim_time_s": round(sensor_s, 3),
-            "wall_time_s": round(time.monotonic() - wall_start, 3), "rss_mib": _rss_mib(),
-            "points_per_sweep_median": int(np.median(points.view())) if len(points) else 0,
-            "timings": timings.summary(),
-            "stopped_by": "error" if error else ("signal" if stop.is_set() else "duration"), "error": error,
-            **slam,
-        })
-    log.info("done: %s, %.1f s of sensor time -> %s", _source_counts(source), sensor_s, run_dir)
-    return run_dir
+        summary = _finish(stages, progress, stop, error)
+        write_json(run_dir / "summary.json", summary.to_json())
+    log.info("done: %s, %.1f s of sensor time -> %s", stages.source.counts().to_json(), progress.sensor_s, run_dir)
+    return run_dir, summary
 
 
-def _make_source(cfg, run_dir: Path, bus: BusConfig, stop: threading.Event,
-                 duration_s: float | None) -> SimProcess | KittiSource | ZenohSource:
-    """`[agent] source`: the simulated world (default), a KITTI-layout sequence or a robot on zenoh."""
-    if cfg.source == "kitti":
-        log.info("run directory %s; KITTI sequence %s", run_dir, cfg.kitti.sequence_dir)
-        return KittiSource(cfg.kitti)
-    if cfg.source == "zenoh":
-        log.info("run directory %s; robot %s on zenoh", run_dir, cfg.robot_id)
-        return ZenohSource(cfg.zenoh_source, cfg.robot_id, bus, stop, gt_dir=run_dir / "gt")
-    sim = cfg.sim
-    log.info("run directory %s; world %s, seed %d, %s pacing", run_dir, sim.world, sim.seed, sim.pace)
-    return SimProcess(sim, default_cache_dir(sim.cache_dir), gt_dir=run_dir / "gt", duration_s=duration_s)
+def _build(settings: AgentSettings, run_dir: Path, stop: threading.Event, duration_s: float | None,
+           weights: Path | None, learner: LearnerPlan | None) -> _Stages:
+    """Every stage from its own section. Until all are built, a failure closes what was built so far (the
+    replay daemon and learner children with it, which would otherwise outlive the agent)."""
+    restore = on_stop_signals(stop, "frame")
+    with contextlib.ExitStack() as built:
+        built.callback(restore)
+        source = make_source(settings.agent, run_dir, settings.bus, stop, duration_s)
+        built.callback(source.close)
+        # each frame is registered in a child process as soon as the source has it, while the loop
+        # is still busy with the frame before (agent/slam/odometry_worker.py)
+        frames = OdometryProcess(settings.agent.odometry, source,
+                                 is_last=lambda frame: reached(frame.stamp_ns, duration_s))
+        built.callback(frames.close)
+        metrics = MetricsLog(run_dir / "metrics.jsonl")
+        built.callback(metrics.close)
+        session = open_session(settings.bus)
+        built.callback(session.close)
+        link = ReplayLink(session, settings.bus, settings.replay, settings.agent.robot_id, run_dir)
+        built.callback(link.close)
+        mapping = Mapping(settings.agent, settings.agent.robot_id, link, run_dir, source.gt_lanes(),
+                          first_seq=link.first_seq)
+        learners = LearnerLink(session, learner, link.store_path, run_dir)
+        built.callback(learners.close)
+        live = LiveLoop(settings, session, run_dir, weights, stop, learners=learners, replay=link,
+                        source_counts=source.counts)
+        built.pop_all()  # built: `_finish` takes over
+    return _Stages(source, frames, metrics, session, link, mapping, learners, live, restore)
 
 
-def _source_timing_ms(source) -> dict[str, float]:
-    return dict(source.stats.timing_ms) if isinstance(source, SimProcess) else {}
+def _drive(stages: _Stages, progress: _Progress, stop: threading.Event, duration_s: float | None) -> None:
+    """The frame loop, until the source ends, the duration is reached or `stop` is set."""
+    for registered in stages.frames:
+        # stage order (docs/architecture.md): odometry -> pose graph -> tracker -> BEV -> samples -> inference
+        frame = registered.frame
+        t0, c0 = time.monotonic(), time.thread_time()
+        stage_s = stages.mapping.step(frame, registered)
+        if stage_s:
+            stages.live.step(frame, stages.mapping)
+        if (took := time.monotonic() - t0) > _STALL_S:  # realtime frames are dropped meanwhile
+            log.warning("frame %d took %.2f s: %s", frame.seq, took,
+                        ", ".join(f"{k} {1e3 * v:.0f} ms" for k, v in stage_s.items()))
+        # the loop's wall time against its own CPU time: the gap is time spent waiting for a core or the GIL
+        loop_ms = {"loop": 1e3 * took, "loop_cpu": 1e3 * (time.thread_time() - c0)}
+        progress.timings.add({**stages.source.timing_ms(), **{k: v * 1e3 for k, v in stage_s.items()}, **loop_ms})
+        progress.points.append(len(frame.sweep.points))
+        progress.sensor_s = frame.stamp_ns * 1e-9  # sensor clocks start at 0 (the sim's, KITTI's times.txt)
+        if stages.metrics.due():
+            stages.metrics.write(MetricsLine(round(time.monotonic() - progress.wall_start, 3),
+                                             round(progress.sensor_s, 3), stages.source.counts(), _rss_mib(),
+                                             progress.timings.flush()).to_json())
+        if stop.is_set() or reached(frame.stamp_ns, duration_s):
+            break
 
 
-def _source_counts(source) -> dict[str, int]:
-    if isinstance(source, ZenohSource):
-        return source.counts()
-    if isinstance(source, SimProcess):
-        return {"frames": source.stats.frames, "dropped": source.stats.dropped, "points": source.stats.points_last}
-    return {}
+class _Closing:
+    """Runs close steps in order, each even when one before it failed; keeps the first error."""
+
+    def __init__(self, error: str | None) -> None:
+        self.error = error
+
+    def run(self, name: str, close: Callable[[], T]) -> T | None:
+        """`close()`'s result, or None when it raised (logged, and kept as the error unless one came first)."""
+        try:
+            return close()
+        except Exception as e:
+            log.exception("closing the %s failed; closing the rest", name)
+            self.error = self.error or f"closing the {name} failed: {type(e).__name__}: {e}"
+            return None
 
 
-def _close(source) -> None:
-    if isinstance(source, ZenohSource | SimProcess):
-        source.close()  # its zenoh session or simulator process; the reader thread is the OdometryProcess feeder
-
-
-def _source_summary(source, cfg) -> dict:
-    """The summary entries that describe the source."""
-    if isinstance(source, ZenohSource):
-        return source.summary()
-    if not isinstance(source, SimProcess):
-        return {"source": "kitti", "sequence_dir": cfg.kitti.sequence_dir, "frames": len(source),
-                "dropped_frames": 0}
-    info = source.info
-    return {"source": "sim", "world": info.world.name, "world_key": info.world.key, "seed": cfg.sim.seed,
-            "pace": cfg.sim.pace, "frames": source.stats.frames, "dropped_frames": source.stats.dropped,
-            "dropped_frames_at_handover": source.stats.late,
-            "ego_loop_m": round(info.ego_loop_m, 1), "gt_lanes": len(info.net.lanes), "buildings": info.buildings}
+def _finish(stages: _Stages, progress: _Progress, stop: threading.Event, error: str | None) -> RunSummary:
+    """Close every stage, then the summary. Each step runs even when one before it failed (a full disk failed
+    poses.tum, and the threads and children that the later steps stop kept the agent from ever exiting)."""
+    closing = _Closing(error)
+    closing.run("source", stages.frames.close)
+    closing.run("source", stages.source.close)  # its zenoh session or simulator process
+    closing.run("metrics", stages.metrics.close)
+    closing.run("samples", stages.mapping.samples.close)  # the samples in the making go to the replay link
+    mapping = closing.run("mapping stages", stages.mapping.finish)
+    live = closing.run("live loop", lambda: stages.live.close(stages.mapping))
+    learner = closing.run("learner", stages.learners.close)  # before the replay daemon it reads from
+    replay = closing.run("replay link", stages.link.close)
+    closing.run("bus", stages.session.close)
+    closing.run("signals", stages.restore)
+    points = progress.points.view()
+    return RunSummary(
+        source=stages.source.summary(), sim_time_s=round(progress.sensor_s, 3),
+        wall_time_s=round(time.monotonic() - progress.wall_start, 3), rss_mib=_rss_mib(),
+        points_per_sweep_median=int(np.median(points)) if len(points) else 0, timings=progress.timings.summary(),
+        stopped_by="error" if closing.error else ("signal" if stop.is_set() else "duration"), error=closing.error,
+        mapping=mapping, live=live, learner=learner, replay=replay)
 
 
 def _rss_mib() -> float:

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import zenoh
 
+from agent.records import ReplayOutcome, ReplayState
 from core.config import BusConfig
 from replay.client import ReplayClient
 from replay.config import ReplayConfig
@@ -38,17 +39,17 @@ class ReplayLink:
         """The sample builder's sink: publish, spool until acked (returns at once)."""
         self.client.send(sample)
 
-    def state(self) -> dict:
+    def state(self) -> ReplayState:
         """The daemon as the client sees it, and the samples waiting for an ack (for the status)."""
-        return {"daemon_up": self.client.daemon_up, "pending": self.client.pending, "acked": self.client.acked,
-                "resent": self.client.resent, "child_pid": self.child.pid if self.child is not None else None}
+        return ReplayState(self.client.daemon_up, self.client.pending, self.client.acked, self.client.resent,
+                           self.child.pid if self.child is not None else None)
 
-    def close(self, drain_s: float = 10.0) -> dict:
+    def close(self, drain_s: float = 10.0) -> ReplayOutcome:
         """Wait up to `drain_s` for pending acks, close the client, stop our daemon; returns counters."""
         deadline = time.monotonic() + drain_s
         while self.client.pending and time.monotonic() < deadline:
             time.sleep(0.05)
-        stats = {"samples_unacked": self.client.pending, "samples_dropped": self.client.dropped}
+        stats = ReplayOutcome(self.client.pending, self.client.dropped)
         self.client.close()
         if self.child is not None:
             stop_daemon(self.child)

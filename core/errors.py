@@ -23,3 +23,7 @@ class WeightsError(DslpError):
 
 class SensorError(DslpError):
     """A sensor source cannot produce frames."""
+
+
+class WorkerError(DslpError):
+    """A child process failed (the message holds its traceback) or exited without answering."""

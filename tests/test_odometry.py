@@ -7,7 +7,7 @@ import numpy as np
 from kiss_icp.preprocess import Preprocessor
 
 from agent.config import AgentSection
-from agent.mapping import Frontend
+from agent.mapping import Mapping
 from agent.slam.odometry import Odometry, OdometryConfig, deskew
 from agent.slam.poses import pose_distance
 from agent.slam.tum import read_tum
@@ -49,19 +49,19 @@ def test_front_end_writes_poses_and_summary(tmp_path) -> None:
     frames = relative_to_first(frames_along(make_town(seed=4), straight(8.0), 40, detections=car))
     cfg = AgentSection.model_validate({"pose_graph": {"loop_closure": {"enabled": False}}})
     sink = ListSink()
-    fe = Frontend(cfg, "r1", sink, tmp_path)
+    fe = Mapping(cfg, "r1", sink, tmp_path)
     for f in frames:
         assert set(fe.step(f)) == {"odometry", "pose_graph", "tracker", "bev", "samples"}
     summary = fe.finish()
     stamps, poses = read_tum(tmp_path / "poses.tum")
     assert len(stamps) == 40 and abs(stamps[0] - frames[0].stamp_ns * 1e-9) < 1e-6
-    assert summary["frames"] == 40 and summary["pose_graph_nodes"] == 2
-    assert summary["ate_rmse_m"] < 0.5 and summary["loop_closures_accepted"] == 0
-    assert summary["tracks"] == 1
+    assert summary.frames == 40 and summary.pose_graph_nodes == 2
+    assert summary.truth.ate_rmse_m < 0.5 and summary.loop_closures_accepted == 0
+    assert summary.tracks == 1
     (track,) = fe.tracker.all_tracks()
     assert track.moving and len(track.frames) == 40
     # 32 m driven: samples opened from 10 m on and finalised 10 m later, each with the ego and the car
-    assert len(sink.samples) >= 5 and summary["samples"] == len(sink.samples)
+    assert len(sink.samples) >= 5 and summary.samples == len(sink.samples)
     assert all({t.track_id for t in s.trajectories} == {-1, track.track_id} for s in sink.samples)
     assert json.loads((tmp_path / "slam_summary.json").read_text())["frames"] == 40
 

@@ -1,5 +1,9 @@
 """Pose graph and loop closure: a drifting loop is corrected; false candidates are rejected."""
 
+import os
+import signal
+import time
+
 import numpy as np
 import pytest
 from map_closures.voxel_map import VoxelMap
@@ -172,14 +176,17 @@ def test_nearby_older_nodes_are_proposed_with_planar_guesses() -> None:
     np.testing.assert_allclose(T, np.linalg.inv(graph.T_world_node(0)) @ graph.T_world_node(19), atol=1e-6)
 
 
-def test_sweeps_for_a_dead_detection_process_are_not_queued(caplog) -> None:
+def test_sweeps_for_a_dead_detection_process_are_not_queued(caplog, monkeypatch) -> None:
     closer = LoopCloser(LoopClosureConfig())
+    sent: list = []
     try:
-        closer._proc.kill()
-        closer._proc.join()
+        os.kill(closer._worker.pid, signal.SIGKILL)
+        while closer._worker.is_alive():
+            time.sleep(0.01)
+        monkeypatch.setattr(closer._worker, "send", sent.append)
         for _ in range(3):
             closer.add_frame(0, np.zeros((10, 3)), np.eye(4))
     finally:
         closer.close()
     errors = [r for r in caplog.records if "loop-closure process exited" in r.getMessage()]
-    assert len(errors) == 1 and closer._in.empty()
+    assert len(errors) == 1 and sent == []

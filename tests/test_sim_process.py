@@ -111,7 +111,7 @@ def test_close_mid_run_stops_the_child(worlds) -> None:
     frames = iter(proc)
     assert [next(frames).seq for _ in range(3)] == [0, 1, 2]
     proc.close()
-    assert proc._proc.exitcode == 0
+    assert proc._worker.exitcode == 0
 
 
 @pytest.mark.timeout(300)
@@ -125,7 +125,7 @@ def test_a_child_that_dies_silently_ends_the_iteration_with_an_error(worlds) -> 
     proc = SimProcess(CFG, worlds)
     frames = iter(proc)
     next(frames)
-    os.kill(proc._proc.pid, signal.SIGKILL)
+    os.kill(proc._worker.pid, signal.SIGKILL)
     try:
         with pytest.raises(SensorError, match=r"exited \(code -9\)"):
             for _ in range(10):  # at most the frames already queued, then the error

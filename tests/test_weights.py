@@ -8,8 +8,10 @@ import pytest
 import torch
 
 from agent.models.dslp import DslpNet, ModelArgs
+from agent.weights.check import NETS, verify
+from agent.weights.manifest import KINDS, Manifest, sign
 from core.errors import WeightsError
-from learner.weights import Manifest, WeightsDir, sign, verify, weights_bytes
+from learner.weights import WeightsDir, weights_bytes
 
 torch.set_num_threads(1)
 SMALL = ModelArgs(encoder="1x8,1x8,1x16", decoder="1x8,1x8,1x8", features=8)
@@ -121,3 +123,7 @@ def test_malformed_manifest_and_empty_dir(tmp_path) -> None:
     with pytest.raises(WeightsError, match="manifest is not valid"):
         store.latest()
     assert Manifest.from_json(json.dumps(data)).version == 1
+
+
+def test_every_version_line_has_a_network() -> None:
+    assert set(NETS) == set(KINDS)

@@ -134,7 +134,9 @@ def test_malformed_messages_are_counted_and_dropped_and_the_stream_ends_when_the
     np.testing.assert_array_equal(frames[1].sweep.points, sweep(200).points)
     assert frames[1].truth is not None and frames[1].truth.vehicle_ids == ("v1",)
     summary = source.summary()
-    assert summary["malformed_by_key"] == {"dslp/t1/sensors/lidar": 4, "dslp/t1/sensors/detections": 1}
-    assert summary["malformed_messages"] == 5 and summary["end_of_stream"] == "publisher left"
-    assert summary["dropped_frames"] == summary["unpaired_sweeps"] == summary["late_messages"] == 0
+    assert summary.malformed_by_key == {"dslp/t1/sensors/lidar": 4, "dslp/t1/sensors/detections": 1}
+    assert summary.malformed_messages == 5 and summary.end_of_stream == "publisher left"
+    assert summary.dropped_frames == summary.unpaired_sweeps == summary.late_messages == 0
+    assert source.counts().to_json() == {"frames": 2, "dropped": 0, "points": 50, "malformed": 5, "unpaired": 0,
+                                         "late": 0}
     assert len((tmp_path / "gt" / "poses.tum").read_text().splitlines()) == 2

@@ -17,8 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.pipeline import default_cache_dir
-from agent.sources.sim.config import SimConfig, TrafficConfig
+from agent.sources.sim.config import SimConfig, TrafficConfig, default_cache_dir
 from agent.sources.sim.source import SimSource
 
 

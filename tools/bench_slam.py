@@ -28,8 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from agent.config import AgentSettings  # noqa: E402
-from agent.mapping import STAGES, Frontend  # noqa: E402
-from agent.pipeline import default_cache_dir  # noqa: E402
+from agent.mapping import STAGES, Mapping  # noqa: E402
+from agent.sources.sim.config import default_cache_dir  # noqa: E402
 from agent.sources.sim.source import SimSource  # noqa: E402
 from agent.sources.sim.worlds import build_world  # noqa: E402
 from core.config import load  # noqa: E402
@@ -92,7 +92,7 @@ def cached_frames(settings: AgentSettings, n: int, cache_dir: Path) -> list[Fram
 def run_once(settings: AgentSettings, frames: list[Frame], profile: cProfile.Profile | None) -> dict:
     """One pass of the front end over the frames; per-stage and budget timings in ms."""
     out = Path(tempfile.mkdtemp(prefix="bench_slam_"))
-    fe = Frontend(settings.agent, "bench", CountingSink(), out)
+    fe = Mapping(settings.agent, "bench", CountingSink(), out)
     per_stage: dict[str, list[float]] = {s: [] for s in STAGES}
     budget, cpu = [], []
     for f in frames:
@@ -115,8 +115,8 @@ def run_once(settings: AgentSettings, frames: list[Frame], profile: cProfile.Pro
     # counts the waits for a core, CPU time does not
     stats["step_cpu"] = {"median_ms": round(float(np.median(cpu)), 2),
                          "p95_ms": round(float(np.percentile(cpu, 95)), 2)}
-    stats["ate_rmse_m"] = summary.get("ate_rmse_m")
-    stats["samples_finalised"] = summary["samples"]
+    stats["ate_rmse_m"] = summary.truth.ate_rmse_m if summary.truth is not None else None
+    stats["samples_finalised"] = summary.samples
     return stats
 
 

@@ -27,12 +27,13 @@ import zenoh
 from bench_loop import ROOT, bench_config, swap_report
 
 sys.path.insert(0, str(ROOT))
+from agent.weights.manifest import Manifest  # noqa: E402
 from core.bus import zenoh_config  # noqa: E402
 from core.config import BusConfig  # noqa: E402
 from learner.config import LearnerConfig  # noqa: E402
 from learner.publisher import WeightsPublisher  # noqa: E402
 from learner.train import fresh_model  # noqa: E402
-from learner.weights import Manifest, WeightsDir  # noqa: E402
+from learner.weights import WeightsDir  # noqa: E402
 from replay.schema import STATUS, key  # noqa: E402
 
 

@@ -27,7 +27,14 @@ import numpy as np
 import torch
 
 from agent.lanes.raster import Grid
-from agent.models.world_model.net import WorldModelArgs, WorldModelNet, complete_batch, grid_mismatch, grid_scale
+from agent.models.world_model.net import (
+    MAX_TRIES,
+    WorldModelArgs,
+    WorldModelNet,
+    complete_batch,
+    grid_mismatch,
+    grid_scale,
+)
 from learner.config import AugmentConfig, LearnerConfig, WorldModelTrainConfig
 from learner.dataset import split_keys
 from learner.weights import WeightsDir
@@ -81,7 +88,7 @@ def picture(model: WorldModelNet, pairs: list[Pair], path: Path, draws: int = 3)
     rows = []
     for i, pair in enumerate(pairs):
         rep = [torch.from_numpy(np.repeat(a[None], draws, axis=0)) for a in (pair.present, pair.observed, pair.traj)]
-        x_hat, _, _ = complete_batch(model, *rep, tries=10, generator=torch.Generator().manual_seed(i))
+        x_hat, _, _ = complete_batch(model, *rep, tries=MAX_TRIES, generator=torch.Generator().manual_seed(i))
         known = np.where(pair.observed, pair.present[0] > 0.5, 0.5).astype(np.float32)
         full = np.where(pair.full_observed, pair.full[0] > 0.5, 0.5).astype(np.float32)
         tiles = [np.repeat(known[..., None], 3, axis=2), np.repeat(full[..., None], 3, axis=2)]
@@ -148,7 +155,7 @@ def main() -> None:
     parser.add_argument("--ema-decay", type=float, default=0.99)
     parser.add_argument("--eval-samples", type=int, default=64)
     parser.add_argument("--draws", type=int, default=8)
-    parser.add_argument("--tries", type=int, default=10)
+    parser.add_argument("--tries", type=int, default=MAX_TRIES)
     parser.add_argument("--near-m", type=float, default=8.0, help="diversity: 'near' is within this of the known road")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--weights", type=Path, help="save the EMA weights into this weights directory")

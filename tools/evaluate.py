@@ -59,12 +59,13 @@ from agent.lanes.lane_map import LaneMap  # noqa: E402
 from agent.lanes.raster import T_world_grid  # noqa: E402
 from agent.models.dslp import DslpNet, network_input  # noqa: E402
 from agent.models.world_model.net import ROAD_ONE, WorldModelNet, complete, grid_mismatch  # noqa: E402
+from agent.weights.manifest import Manifest  # noqa: E402
 from core.cli_support import setup_logging  # noqa: E402
 from core.errors import DslpError, WeightsError  # noqa: E402
 from learner.config import AugmentConfig, LabelConfig  # noqa: E402
 from learner.dataset import split_keys  # noqa: E402
 from learner.labels import LabelMaker  # noqa: E402
-from learner.weights import Manifest, WeightsDir  # noqa: E402
+from learner.weights import WeightsDir  # noqa: E402
 from learner.world_model.data import PairMaker  # noqa: E402
 from replay.schema import Sample  # noqa: E402
 from replay.store import ReplayReader  # noqa: E402

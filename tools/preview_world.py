@@ -21,9 +21,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
 
-from agent.pipeline import default_cache_dir  # noqa: E402
 from agent.sources.sim import materials as mat  # noqa: E402
-from agent.sources.sim.config import SimConfig  # noqa: E402
+from agent.sources.sim.config import SimConfig, default_cache_dir  # noqa: E402
 from agent.sources.sim.source import SimSource  # noqa: E402
 
 

@@ -30,7 +30,7 @@ import zenoh
 
 from agent.cli import parse_duration_s
 from agent.config import AgentSettings, load_agent_settings
-from agent.pipeline import default_cache_dir
+from agent.sources.sim.config import default_cache_dir
 from agent.sources.sim.groundtruth import lanes_geojson
 from agent.sources.sim.source import SimSource
 from agent.sources.zenoh import lidar_mount

@@ -23,7 +23,14 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
-from agent.eval.map_metrics import PointGraph, point_graph
+from agent.eval.map_metrics import (
+    MATCH_HEADING_DEG,
+    MATCH_RADIUS_M,
+    POINT_STEP_M,
+    TOPO_REACH_M,
+    PointGraph,
+    point_graph,
+)
 from agent.lanes.graph import Lanes
 
 log = logging.getLogger(__name__)
@@ -46,11 +53,11 @@ def apls(
     pred: Lanes,
     gt: Lanes,
     *,
-    step_m: float = 0.4,
+    step_m: float = POINT_STEP_M,
     control_every: int = 10,
-    radius_m: float = 1.6,
-    reach_m: float = 80.0,
-    max_heading_deg: float = 45.0,
+    radius_m: float = MATCH_RADIUS_M,
+    reach_m: float = TOPO_REACH_M,
+    max_heading_deg: float = MATCH_HEADING_DEG,
 ) -> AplsScores:
     """APLS of `pred` against `gt`, both in one metric frame (see the module docstring)."""
     p, g = point_graph(pred, step_m), point_graph(gt, step_m)

@@ -13,7 +13,7 @@ import numpy as np
 from scipy.ndimage import distance_transform_edt
 
 from agent.lanes.graph import Lanes
-from agent.lanes.raster import Grid, direction_target, draw_polylines
+from agent.lanes.raster import DIRECTION_BINS, Grid, direction_target, draw_polylines
 
 SLP_FLOOR = 1e-6  # far from every lane, so the NLL stays finite
 
@@ -34,7 +34,7 @@ def gt_field(
     drivable: np.ndarray | None = None,
     sigma_m: float = 0.5,
     road_width_m: float = 3.2,
-    bins: int = 36,
+    bins: int = DIRECTION_BINS,
 ) -> LaneField:
     """The field an ideal model would predict for `lanes` (sample frame).
 
@@ -58,7 +58,7 @@ def gt_field(
     return LaneField(slp=slp, dp=dp, feasible=np.asarray(drivable, dtype=bool))
 
 
-def uninformed_field(grid: Grid, *, bins: int = 36) -> LaneField:
+def uninformed_field(grid: Grid, *, bins: int = DIRECTION_BINS) -> LaneField:
     """SLP 0.5 and uniform DP everywhere, all cells feasible: what the fit does with no information."""
     n = grid.size_px
     return LaneField(

@@ -15,6 +15,8 @@ import numpy as np
 
 from agent.lanes.raster import (
     ANGLE_STEPS,
+    DIRECTION_DISC_PX,
+    DIRECTION_WIDTH_PX,
     TWO_PI,
     Grid,
     crop_polylines,
@@ -29,7 +31,8 @@ log = logging.getLogger(__name__)
 
 PRED_WIDTH_M = 1.4  # predicted edges are drawn 7 px wide (METHOD.md 10, IoU)
 GT_EXTRA_DILATIONS = 3  # the GT raster is dilated 3 more times, ~9 px
-DP_EPS = 1e-12  # METHOD.md 6, NLL_DP
+DP_EPS = 1e-12  # inside log(w_hat + eps) of NLL_DP; the reference has none and can give inf (docs/method.md §6)
+WINDOW_HALF_BINS = 4  # W(theta) = b(theta) +- 4 bins, 9 bins ~ +-45 deg (docs/method.md §6)
 SLP_CLIP = 1e-12  # keeps -log finite for SLP probabilities of exactly 0 or 1 (ours)
 
 
@@ -84,14 +87,14 @@ def directional_accuracy(
     gt_polylines_m: Sequence[np.ndarray],
     grid: Grid,
     *,
-    width_px: int = 2,
-    disc_px: int = 2,
+    width_px: int = DIRECTION_WIDTH_PX,
+    disc_px: int = DIRECTION_DISC_PX,
 ) -> float:
     """Share of GT-labelled cells where each GT angle gets > |W|/M of the mass in b +- 4 (METHOD.md 6)."""
     bins = dp_pred.shape[0]
     n = grid.size_px
     flat_dp = dp_pred.reshape(bins, -1)
-    window = np.arange(-4, 5)
+    window = np.arange(-WINDOW_HALF_BINS, WINDOW_HALF_BINS + 1)
     ok = np.ones(n * n, dtype=bool)
     labelled = np.zeros(n * n, dtype=bool)
     img = np.empty((n, n), dtype=np.int32)

@@ -46,3 +46,15 @@ class GroundTruthLanes:
                 xy = np.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]], 1)
                 out.append(LanePolyline(lane.id, xy.astype(np.float32), tuple(lane.successors)))
         return tuple(out)
+
+
+class LateLanes:
+    """Ground-truth lanes that come with a simulated robot's first frame (a real robot has none)."""
+
+    def __init__(self) -> None:
+        self.lanes: GroundTruthLanes | None = None
+        self.count = 0
+
+    def crop(self, T_world_sample: np.ndarray, half_extent_m: float) -> tuple[LanePolyline, ...]:
+        """Lane pieces inside the canvas, sample frame; () without ground truth."""
+        return self.lanes.crop(T_world_sample, half_extent_m) if self.lanes is not None else ()

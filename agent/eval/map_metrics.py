@@ -25,6 +25,12 @@ from agent.lanes.graph import Lanes, resample
 
 log = logging.getLogger(__name__)
 
+# the UrbanLaneGraph numbers on the 0.2 m/px evaluation grid, shared with APLS (module docstring)
+POINT_STEP_M = 0.4  # point-graph interpolation, ~2 px
+MATCH_RADIUS_M = 1.6  # one-to-one match radius, 8 px
+TOPO_REACH_M = 80.0  # TOPO reach from a seed, 400 px of travel
+MATCH_HEADING_DEG = 45.0  # ours: a match also needs headings this close
+
 
 @dataclass(frozen=True, slots=True)
 class MapScores:
@@ -97,10 +103,10 @@ def map_scores(
     pred: Lanes,
     gt: Lanes,
     *,
-    step_m: float = 0.4,
-    radius_m: float = 1.6,
-    reach_m: float = 80.0,
-    max_heading_deg: float = 45.0,
+    step_m: float = POINT_STEP_M,
+    radius_m: float = MATCH_RADIUS_M,
+    reach_m: float = TOPO_REACH_M,
+    max_heading_deg: float = MATCH_HEADING_DEG,
     seed_every: int = 10,
 ) -> MapScores:
     """GEO and TOPO scores of `pred` against `gt`, both in one metric frame (see the module docstring)."""

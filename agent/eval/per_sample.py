@@ -22,7 +22,7 @@ from agent.eval.baselines import LaneField
 from agent.eval.field_metrics import densify, directional_accuracy, graph_scores, gt_raster, nll_dp, nll_slp
 from agent.lanes.fit import LaneGraphFitter
 from agent.lanes.graph import LaneGraph
-from agent.lanes.raster import Grid, T_world_grid, direction_target
+from agent.lanes.raster import DIRECTION_BINS, Grid, T_world_grid, direction_target
 
 log = logging.getLogger(__name__)
 
@@ -38,7 +38,9 @@ class SampleTruth:
     drivable: np.ndarray  # (N, N) bool D (METHOD.md 6)
 
 
-def sample_truth(gt_polylines_m: Sequence[np.ndarray], drivable: np.ndarray, grid: Grid, bins: int = 36) -> SampleTruth:
+def sample_truth(
+    gt_polylines_m: Sequence[np.ndarray], drivable: np.ndarray, grid: Grid, bins: int = DIRECTION_BINS
+) -> SampleTruth:
     """The truth of one sample from its GT centrelines (sample frame) and its drivable set D."""
     xy = tuple(np.asarray(p, np.float64) for p in gt_polylines_m if len(p) >= 2)
     w, mask = direction_target([densify(p) for p in xy], grid, bins=bins)

@@ -12,6 +12,7 @@ import numpy as np
 from agent.lanes.graph import Lanes
 
 REACH_M = 40.0
+LANE_WIDTH_M = 3.2
 STEP_M = 1.0  # GT centrelines are discretised at 1 m (METHOD.md 3, GT lanes)
 
 
@@ -36,7 +37,7 @@ def _right(d: np.ndarray) -> np.ndarray:
     return np.array([d[1], -d[0]])
 
 
-def straight(*, lanes_per_dir: int = 1, lane_width_m: float = 3.2, angle_deg: float = 0.0) -> Lanes:
+def straight(*, lanes_per_dir: int = 1, lane_width_m: float = LANE_WIDTH_M, angle_deg: float = 0.0) -> Lanes:
     """A straight two-way road through the ego, at `angle_deg` CCW from +x."""
     d = np.array([np.cos(np.radians(angle_deg)), np.sin(np.radians(angle_deg))])
     lines = []
@@ -47,7 +48,7 @@ def straight(*, lanes_per_dir: int = 1, lane_width_m: float = 3.2, angle_deg: fl
     return Lanes(tuple(lines), tuple(() for _ in lines))
 
 
-def curve(*, radius_m: float = 30.0, lanes_per_dir: int = 1, lane_width_m: float = 3.2) -> Lanes:
+def curve(*, radius_m: float = 30.0, lanes_per_dir: int = 1, lane_width_m: float = LANE_WIDTH_M) -> Lanes:
     """A two-way road bending left through the ego: an arc of `radius_m` centred on (-radius_m, 0)."""
     centre = np.array([-radius_m, 0.0])
     span = REACH_M / radius_m
@@ -60,7 +61,7 @@ def curve(*, radius_m: float = 30.0, lanes_per_dir: int = 1, lane_width_m: float
     return Lanes(tuple(lines), tuple(() for _ in lines))
 
 
-def junction(arms_deg: tuple[float, ...], *, lanes_per_dir: int = 1, lane_width_m: float = 3.2) -> Lanes:
+def junction(arms_deg: tuple[float, ...], *, lanes_per_dir: int = 1, lane_width_m: float = LANE_WIDTH_M) -> Lanes:
     """Roads from the ego outwards at `arms_deg`, joined by straight, left- and right-turn connections."""
     half = lanes_per_dir * lane_width_m + 2.0  # junction box half-size
     units = [np.array([np.cos(np.radians(a)), np.sin(np.radians(a))]) for a in arms_deg]

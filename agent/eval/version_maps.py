@@ -3,8 +3,8 @@
 Issue 7 asks for the lane map's precision/recall at the first and the last model version. The
 global lane map fuses the fields of every version with a recency weight, so its score at a swap
 mixes versions. Instead each version gets a map of its own, fed only with the fields it inferred;
-when the next version goes live (in a child process at low priority: fitting a whole map holds the
-GIL for seconds, which would stall the frame loop, issue 3) or the run ends, that map is fitted and
+when the next version goes live (in a child process at low priority, core/worker.py: fitting a whole
+map holds the GIL for seconds, which would stall the frame loop, issue 3) or the run ends, that map is fitted and
 scored (GEO/TOPO P/R/F1, agent/eval/map_metrics.py) against the ground-truth lanes inside the
 area its crops covered, the way tools/evaluate.py scores a run's map, and dropped. So at most one
 extra map is held. Simulation only: without gt/lanes.geojson there is nothing to score against.
@@ -14,9 +14,6 @@ from __future__ import annotations
 
 import logging
 import math
-import multiprocessing as mp
-import os
-from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -31,7 +28,7 @@ from agent.lanes.graph import Lanes
 from agent.lanes.lane_map import LaneMap
 from agent.lanes.raster import Grid
 from agent.live.inference import InferenceResult
-from core.lifeline import exit_with_parent, leave_group_signals_to_parent
+from core.worker import Child, Worker
 
 log = logging.getLogger(__name__)
 
@@ -46,7 +43,7 @@ class _VersionMap:
 
 
 def crop_square(T_world_base: np.ndarray, extent_m: float) -> shapely.Polygon:
-    """The heading-up crop of side `extent_m` centred on the pose (agent/perception/bev/map.py `crop_layers`), world frame."""
+    """The heading-up crop of side `extent_m` centred on the pose, world frame (`BevMap.crop_layers`)."""
     h = extent_m / 2
     corners = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
     return shapely.Polygon(corners @ T_world_base[:2, :2].T + T_world_base[:2, 3])
@@ -69,9 +66,8 @@ class VersionMaps:
         self._cfg, self._grid, self._gt = cfg, grid, gt
         self._fitter = LaneGraphFitter(cfg.graph, grid)  # its own: the live one is in the lane worker
         self._current: _VersionMap | None = None
-        self._done: list[tuple[str, int, Future]] = []
-        self._pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"), initializer=_scorer_init,
-                                         initargs=(os.getpid(),))
+        self._done: list[tuple[str, int]] = []  # (version, inferences) of each map sent to be scored, in order
+        self._scorer: Worker | None = None  # started with the first retired map
 
     def add(self, result: InferenceResult) -> None:
         """Fuse one inference into its version's map; a new version retires the previous map."""
@@ -88,25 +84,28 @@ class VersionMaps:
     def close(self) -> list[dict]:
         """Score the last version's map and wait for the others; entries in the order versions went live."""
         self._retire()
-        entries = [{"version": v, "inferences": n} | future.result() for v, n, future in self._done]
-        self._pool.shutdown()
-        return entries
+        if self._scorer is None:
+            return []
+        try:  # the scorer answers in the order the maps were sent
+            return [{"version": v, "inferences": n} | self._scorer.recv() for v, n in self._done]
+        finally:
+            self._scorer.stop()
 
     def _retire(self) -> None:
         done, self._current = self._current, None
         if done is None:
             return
-        area = shapely.union_all(done.crops)
-        self._done.append((done.version, len(done.crops), self._pool.submit(score_map, done.lane_map, area, self._gt)))
+        if self._scorer is None:
+            self._scorer = Worker("dslp-scorer", _score, self._gt, nice=_NICE)
+        self._scorer.send((done.lane_map, shapely.union_all(done.crops)))
+        self._done.append((done.version, len(done.crops)))
         log.info("lane map of %s retired after %d inferences: scoring it against ground truth", done.version,
                  len(done.crops))
 
 
-def _scorer_init(agent_pid: int) -> None:
-    """The scoring process: low priority, and gone with the agent even after kill -9 (core/lifeline.py)."""
-    os.nice(_NICE)
-    exit_with_parent(agent_pid)
-    leave_group_signals_to_parent()  # the agent's close waits for our scores
+def _score(child: Child, gt: Lanes) -> None:
+    """The scoring process: score each (lane map, area) it is sent against `gt`, in order."""
+    child.serve(lambda job: score_map(*job, gt))
 
 
 class NullVersionMaps:

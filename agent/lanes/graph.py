@@ -82,10 +82,6 @@ class LaneGraph:
         """(K, 2) sample-frame polylines of the edges."""
         return [e.xy_m for e in self.edges]
 
-    def path_polylines_m(self) -> list[np.ndarray]:
-        """(K, 2) sample-frame polylines of the bag of paths."""
-        return [p.xy_m for p in self.paths]
-
 
 def arc_lengths(xy: np.ndarray) -> np.ndarray:
     """(K,) cumulative arc length of a (K, 2) polyline, from 0."""

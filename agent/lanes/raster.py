@@ -20,6 +20,10 @@ log = logging.getLogger(__name__)
 
 TWO_PI = 2.0 * np.pi
 ANGLE_STEPS = 3600  # von Mises lookup resolution: 0.1 deg (METHOD.md 4, Implementation)
+DIRECTION_BINS = 36  # M direction bins of the DP histogram, 10 deg each (docs/method.md §4)
+KAPPA = 88.0  # von Mises concentration of the directional target, sigma ~ 6.1 deg (docs/method.md §4)
+DIRECTION_WIDTH_PX = 2  # direction labels: segments 2 px wide ... (docs/method.md §3)
+DIRECTION_DISC_PX = 2  # ... and a disc of radius 2 px at interior vertices
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,13 +71,13 @@ def pixel_to_metric(rc: np.ndarray, grid: Grid) -> np.ndarray:
     return np.stack([x, y], axis=-1)
 
 
-def heading_to_bin(theta_rad: np.ndarray, bins: int = 36) -> np.ndarray:
+def heading_to_bin(theta_rad: np.ndarray, bins: int = DIRECTION_BINS) -> np.ndarray:
     """b(theta) = floor(theta / Delta) mod M, bin k covering [k Delta, (k+1) Delta) (METHOD.md 4)."""
     theta = np.mod(np.asarray(theta_rad, dtype=np.float64), TWO_PI)
     return np.floor(theta / (TWO_PI / bins)).astype(np.int64) % bins
 
 
-def bin_centres(bins: int = 36) -> np.ndarray:
+def bin_centres(bins: int = DIRECTION_BINS) -> np.ndarray:
     """(M,) bin centres c_k = (k + 0.5) Delta, rad; never linspace(0, 2 pi, M) (METHOD.md 13)."""
     return (np.arange(bins) + 0.5) * (TWO_PI / bins)
 
@@ -84,7 +88,7 @@ def pixel_heading(d_rc: np.ndarray) -> np.ndarray:
 
 
 @lru_cache(maxsize=8)
-def von_mises_table(kappa: float = 88.0, bins: int = 36) -> np.ndarray:
+def von_mises_table(kappa: float = KAPPA, bins: int = DIRECTION_BINS) -> np.ndarray:
     """(3600, M) float32: v_k = exp(kappa (cos(c_k - theta_q) - 1)) for theta_q = q * 0.1 deg."""
     theta = np.arange(ANGLE_STEPS) * (TWO_PI / ANGLE_STEPS)
     table = np.exp(kappa * (np.cos(bin_centres(bins)[None, :] - theta[:, None]) - 1.0)).astype(np.float32)
@@ -143,10 +147,10 @@ def direction_target(
     polylines_m: Sequence[np.ndarray],
     grid: Grid,
     *,
-    width_px: int = 2,
-    disc_px: int = 2,
-    kappa: float = 88.0,
-    bins: int = 36,
+    width_px: int = DIRECTION_WIDTH_PX,
+    disc_px: int = DIRECTION_DISC_PX,
+    kappa: float = KAPPA,
+    bins: int = DIRECTION_BINS,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Directional target (METHOD.md 3-4): w (M, N, N) float32 pmf on labelled cells, mask L (N, N) bool.
 

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from agent.lanes.config import LaneMapConfig
-from agent.lanes.raster import TWO_PI, Grid, T_world_grid
+from agent.lanes.raster import DIRECTION_BINS, TWO_PI, Grid, T_world_grid
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +47,7 @@ def rotate_bins(dp: np.ndarray, angle_rad: float, axis: int) -> np.ndarray:
 class WorldField:
     """World tiles of fused SLP / DP / F evidence."""
 
-    def __init__(self, cfg: LaneMapConfig, grid: Grid, bins: int = 36) -> None:
+    def __init__(self, cfg: LaneMapConfig, grid: Grid, bins: int = DIRECTION_BINS) -> None:
         self.cfg, self.grid, self.bins = cfg, grid, bins
         self.tile_px = max(1, round(cfg.tile_m / grid.resolution_m))
         self.tile_m = self.tile_px * grid.resolution_m

@@ -3,7 +3,7 @@
 Chosen once by `[agent.world_model] enabled` (STYLE.md, null objects): `PartialInput` passes x on with
 F = {r >= 0.5} and D = {r > 0.5}; `CompletedInput` rejection-samples x_hat from the present crop, its
 observation mask and the trajectory cells observed up to now, with F = {r_hat = 1} and D = {r_hat > 0}.
-The world model has its own version line (`wm-vNNNNNN`, agent/weights/check.py), announced on
+The world model has its own version line (`wm-vNNNNNN`, agent/weights/manifest.py), announced on
 `dslp/world_model/announce` (issue 8); a newer verified version is swapped in by `offer` and used
 from the next completion on, like the DSLP weights, and listed in `versions_live`.
 """
@@ -23,7 +23,8 @@ from agent.lanes.raster import Grid, draw_polylines
 from agent.live.config import WorldModelConfig
 from agent.models.world_model.net import ROAD_ONE, WorldModelNet, complete, grid_mismatch
 from agent.perception.trajectories import WorldPath, to_sample
-from agent.weights.check import Arrival, Manifest, live_entry, read_verified
+from agent.weights.check import Arrival, live_entry, read_verified
+from agent.weights.manifest import Manifest
 from core.errors import WeightsError
 
 log = logging.getLogger(__name__)

@@ -3,8 +3,8 @@
 Both are numpy-heavy Python that holds the GIL for most of the 0.1 to 1 s they take per inference
 (more on an untrained net's field). In the agent's process they starved the frame loop: a realtime
 drive dropped a third of its frames and its odometry lost a turn (issue 3). The live agent therefore
-runs them in `LaneWorker`, a child that owns the fitter and the lane map; the inference thread sends
-it each field and waits on the pipe without the GIL. The child runs at a lower priority
+runs them in `LaneWorker`, a child (core/worker.py, on a pipe) that owns the fitter and the lane map; the
+inference thread sends it each field and waits on the pipe without the GIL. The child runs at a lower priority
 (`[agent.inference] lanes_nice`), so under load inference falls behind and skips frames (counted)
 instead of the frame loop dropping sweeps. `LocalLanes` is the same contract in process, for tests
 and tools.
@@ -13,10 +13,7 @@ and tools.
 from __future__ import annotations
 
 import logging
-import multiprocessing as mp
-import os
 import time
-import traceback
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,8 +23,8 @@ from agent.lanes.fit import LaneGraphFitter
 from agent.lanes.graph import LaneGraph
 from agent.lanes.lane_map import LaneMap, MapLane
 from agent.lanes.raster import Grid
-from core import errors
-from core.lifeline import leave_group_signals_to_parent
+from core.errors import DslpError
+from core.worker import Child, Worker
 
 log = logging.getLogger(__name__)
 
@@ -91,15 +88,10 @@ class LaneWorker:
 
     def __init__(self, cfg: LanesSection, grid: Grid, max_refits: int, nice: int) -> None:
         self.grid = grid
-        ctx = mp.get_context("spawn")
-        self._conn, child_conn = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, name="dslp-lanes", daemon=True,
-                                 args=(cfg.model_dump(), grid, max_refits, nice, child_conn))
-        self._proc.start()
-        child_conn.close()  # ours is the only other end: the child sees EOF when the agent is gone
+        self._worker = Worker("dslp-lanes", _serve, cfg.model_dump(), grid, max_refits, nice=nice, pipe=True)
         try:
-            self._reply()  # "ready", or the child's start-up error (a bad [agent.lanes] value) raised here
-        except errors.DslpError:
+            self._worker.recv()  # "ready", or the child's start-up error (a bad [agent.lanes] value) raised here
+        except DslpError:
             self.close()
             raise
 
@@ -113,62 +105,17 @@ class LaneWorker:
         return self._call("final_map")
 
     def close(self, timeout_s: float = 10.0) -> None:
-        """Ask the child to exit and wait; terminate it if it does not."""
-        if self._proc.is_alive():
-            try:
-                self._conn.send(("close", ()))
-            except (BrokenPipeError, OSError):
-                pass
-            self._proc.join(timeout_s)
-        if self._proc.is_alive():
-            log.warning("lane worker did not stop within %.0f s; terminating it", timeout_s)
-            self._proc.kill()  # it ignores SIGTERM (core/lifeline.py leave_group_signals_to_parent)
-            self._proc.join()
-        self._conn.close()
+        """Ask the child to exit and wait; kill it if it does not."""
+        self._worker.stop(timeout_s)
 
     def _call(self, verb: str, *args):
-        try:
-            self._conn.send((verb, args))
-        except (BrokenPipeError, OSError) as e:
-            raise RuntimeError(f"the lane worker process exited (code {self._proc.exitcode})") from e
-        return self._reply()
-
-    def _reply(self):
-        """The child's answer; its error raised here (as the same DslpError where it was one)."""
-        try:
-            kind, *payload = self._conn.recv()
-        except (EOFError, OSError) as e:
-            self._proc.join(1.0)
-            raise RuntimeError(f"the lane worker process exited (code {self._proc.exitcode}); "
-                               "see its log above") from e
-        if kind == "error":
-            name, message, tb = payload
-            log.debug("lane worker failed:\n%s", tb)
-            cls = getattr(errors, name, None)
-            if isinstance(cls, type) and issubclass(cls, errors.DslpError):
-                raise cls(message)
-            raise RuntimeError(f"lane worker: {name}: {message}\n{tb}")
-        return payload[0] if payload else None
+        """One round trip; the child's error raised here (in the inference thread, which stops the agent)."""
+        self._worker.send((verb, args))
+        return self._worker.recv()
 
 
-def _serve(cfg: dict, grid: Grid, max_refits: int, nice: int, conn) -> None:
-    """Child: answer the agent's calls until it says close or goes away (EOF on the pipe)."""
-    leave_group_signals_to_parent()  # the agent stops us (`close`, or EOF when it is gone)
-    os.nice(nice)
-    try:
-        lanes = LocalLanes(LanesSection(**cfg), grid, max_refits)
-    except Exception as e:
-        conn.send(("error", type(e).__name__, str(e), traceback.format_exc()))
-        return
-    conn.send(("ready",))
-    while True:
-        try:
-            verb, args = conn.recv()
-        except (EOFError, OSError):
-            return  # the agent exited, even by SIGKILL: nothing left to answer
-        if verb == "close":
-            return
-        try:
-            conn.send(("ok", getattr(lanes, verb)(*args)))
-        except Exception as e:  # raised again in the agent's inference thread, which stops the agent
-            conn.send(("error", type(e).__name__, str(e), traceback.format_exc()))
+def _serve(child: Child, cfg: dict, grid: Grid, max_refits: int) -> None:
+    """Child: answer the agent's calls until it says stop or goes away (EOF on the pipe)."""
+    lanes = LocalLanes(LanesSection(**cfg), grid, max_refits)
+    child.send("ready")
+    child.serve(lambda call: getattr(lanes, call[0])(*call[1]))

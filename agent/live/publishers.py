@@ -17,6 +17,7 @@ import zenoh
 from agent.lanes.geojson import lanes_to_geojson
 from agent.lanes.lane_map import MapLane
 from agent.live.inference import InferenceResult
+from agent.records import Status
 from replay.codec import encode
 from replay.schema import FIELD, LANE_GRAPH, LANE_MAP, POSE, STATUS, Field, Pose, key, to_unit_u8
 
@@ -54,9 +55,9 @@ class AgentBus:
         self._map.put(text)
         return text
 
-    def publish_status(self, status: dict) -> None:
+    def publish_status(self, status: Status) -> None:
         """The 1 Hz status JSON."""
-        self._status.put(json.dumps(status))
+        self._status.put(json.dumps(status.to_json()))
 
     def close(self) -> None:
         """Undeclare every publisher."""

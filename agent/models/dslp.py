@@ -15,6 +15,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional
 
+from agent.lanes.raster import DIRECTION_BINS
+
 log = logging.getLogger(__name__)
 
 _BLOCK = re.compile(r"^(\d+)x(\d+)$")
@@ -28,7 +30,7 @@ class ModelArgs:
     encoder: str = "1x16,1x16,1x32,1x32,1x64,1x64,1x128,1x256"  # "LxF" per resolution block
     decoder: str = "1x64,1x64,1x32,1x32,1x16,1x16,1x8,1x8"  # same for each of the two decoders
     features: int = 32  # channels of the decoder output the heads see
-    bins: int = 36  # M direction bins of the DP head (METHOD.md 4)
+    bins: int = DIRECTION_BINS  # M direction bins of the DP head
     negative_slope: float = 0.01  # LeakyReLU
     # the grid the net was trained on: inference must crop the same (METHOD.md 1; the fast profile is 128, 0.4)
     grid_px: int = 256

@@ -1,1 +1,1 @@
-"""Training samples: BEV crops and trajectories, finalised once the future horizon is driven (docs/architecture.md, stage 6)."""
+"""Training samples: BEV crops and trajectories, final once their future is driven (docs/architecture.md, stage 6)."""

@@ -29,7 +29,7 @@ from agent.perception.bev.map import BevCrop, BevMap, Mosaic
 from agent.perception.trajectories import WorldPath, to_sample
 from core.config import Section
 from core.growable import Growable
-from replay.schema import LanePolyline, Sample, Trajectory, saturating_u8
+from replay.schema import LanePolyline, Sample, Trajectory, region_of, saturating_u8
 
 log = logging.getLogger(__name__)
 
@@ -184,7 +184,7 @@ class SampleBuilder:
         x, y = T_world_sample[:2, 3]
         self._sink.put(Sample(
             robot_id=self._robot_id, seq=self._first_seq + self.finalised, stamp_ns=p.stamp_ns,
-            region=f"{int(np.floor(x / c.region_size_m))}_{int(np.floor(y / c.region_size_m))}",
+            region=region_of(f"run{self._first_seq}", x, y, c.region_size_m),  # the run, named by its first seq
             resolution_m=c.resolution_m, T_world_sample=T_world_sample,
             present=present.maps, full=full.maps,
             present_count=saturating_u8(present.count), full_count=saturating_u8(full.count),

@@ -1,1 +1,1 @@
-"""SLAM: kiss-icp odometry (in a worker process), the gtsam pose graph and its loop closures (docs/architecture.md, stages 2-3)."""
+"""SLAM: kiss-icp odometry in a worker, the gtsam pose graph and loop closures (docs/architecture.md, stages 2-3)."""

@@ -21,8 +21,6 @@ direction (the degeneracy measure of Zhang, Kaess and Singh, ICRA 2016, on the t
 from __future__ import annotations
 
 import logging
-import multiprocessing as mp
-import queue
 import time
 from dataclasses import dataclass
 
@@ -31,7 +29,8 @@ from pydantic import Field
 from scipy.spatial import cKDTree
 
 from core.config import Section
-from core.lifeline import exit_with_parent, leave_group_signals_to_parent
+from core.errors import WorkerError
+from core.worker import Child, Worker
 
 log = logging.getLogger(__name__)
 
@@ -125,25 +124,17 @@ class LoopCloser:
 
     def __init__(self, cfg: LoopClosureConfig, local_map_range_m: float = 60.0) -> None:
         """`local_map_range_m`: points kept in a local map built from frames (`add_frame`), around its node."""
-        ctx = mp.get_context("spawn")
-        self._in: mp.Queue = ctx.Queue()
-        self._out: mp.Queue = ctx.Queue()
-        self._proc = ctx.Process(target=_serve, args=(cfg.model_dump(), local_map_range_m, self._in, self._out),
-                                 name="dslp-loops", daemon=True)
-        self._proc.start()
+        self._worker = Worker("dslp-loops", _serve, cfg.model_dump(), local_map_range_m)
         self._dead_logged = False
         self.pending = 0
 
     def add_frame(self, map_id: int, points_base: np.ndarray, T_node_base: np.ndarray) -> None:
         """Integrate one sweep (N, 3) into local map `map_id`, built in the detection process: map-closures'
         voxel map holds the GIL for ~10 ms a sweep, which the frame loop cannot spare on 2 cores (issue 3)."""
-        if not self._proc.is_alive():  # its queue would grow by a sweep a frame with nobody reading it
-            if not self._dead_logged:
-                log.error("the loop-closure process exited (code %s): no more loop closures this run",
-                          self._proc.exitcode)
-                self._dead_logged = True
+        if not self._worker.is_alive():  # its queue would grow by a sweep a frame with nobody reading it
+            self._gone(f"the loop-closure process exited (code {self._worker.exitcode})")
             return
-        self._in.put(("frame", map_id, np.asarray(points_base, np.float32), np.asarray(T_node_base, np.float64)))
+        self._worker.send(("frame", map_id, np.asarray(points_base, np.float32), np.asarray(T_node_base, np.float64)))
 
     def submit(self, map_id: int, points: np.ndarray | None = None,
                guesses: dict[int, np.ndarray] | None = None) -> None:
@@ -154,7 +145,7 @@ class LoopCloser:
             guesses: older map id -> (4, 4) T_ref_query from the pose graph, to verify as well.
         """
         pts = None if points is None else np.asarray(points, np.float32)
-        self._in.put(("map", map_id, pts, dict(guesses or {})))
+        self._worker.send(("map", map_id, pts, dict(guesses or {})))
         self.pending += 1
 
     def poll(self, timeout_s: float = 0.0) -> list[LoopResult]:
@@ -163,8 +154,11 @@ class LoopCloser:
         wait = timeout_s
         while True:
             try:
-                item = self._out.get(timeout=wait) if wait > 0 else self._out.get_nowait()
-            except queue.Empty:
+                item = self._worker.recv(wait)
+            except TimeoutError:
+                return out
+            except WorkerError as e:  # the frame loop goes on without loop closures
+                self._gone(str(e))
                 return out
             wait = 0.0
             if item is None:  # the process finished one map
@@ -176,21 +170,20 @@ class LoopCloser:
         """Wait until every submitted map is processed (at most timeout_s); return the results."""
         deadline = time.monotonic() + timeout_s
         results: list[LoopResult] = []
-        while self.pending > 0 and self._proc.is_alive() and time.monotonic() < deadline:
+        while self.pending > 0 and self._worker.is_alive() and time.monotonic() < deadline:
             results += self.poll(timeout_s=min(0.5, max(deadline - time.monotonic(), 0.01)))
         if self.pending > 0:
             log.warning("loop closure: %d local maps left unprocessed", self.pending)
         return results
 
     def close(self) -> None:
-        """Stop the detection process."""
-        if self._proc.is_alive():
-            self._in.put(None)
-            self._proc.join(timeout=5.0)
-            if self._proc.is_alive():
-                self._proc.kill()  # it ignores SIGTERM (core/lifeline.py leave_group_signals_to_parent)
-                self._proc.join()
-        self._in.cancel_join_thread()  # maps a dead child never read must not hold up the agent's exit
+        """Stop the detection process; results not polled by now are dropped."""
+        self._worker.stop(timeout_s=5.0)
+
+    def _gone(self, why: str) -> None:
+        if not self._dead_logged:
+            log.error("%s; no more loop closures this run", why)
+            self._dead_logged = True
 
 
 class _Database:
@@ -238,17 +231,15 @@ class _Database:
         return self._closer.get_closures(len(self._db_ids) - 1, points)
 
 
-def _serve(cfg_dict: dict, local_map_range_m: float, inbox: mp.Queue, outbox: mp.Queue) -> None:
+def _serve(child: Child, cfg_dict: dict, local_map_range_m: float) -> None:
     """Detection process: build local maps from frames, add each finished map to the database, verify
     its candidates against stored maps."""
     from map_closures.voxel_map import VoxelMap
 
-    exit_with_parent(mp.parent_process().pid)  # blocked on the inbox, it would outlive an agent killed outright
-    leave_group_signals_to_parent()  # the agent stops us
     cfg = LoopClosureConfig(**cfg_dict)
     db = _Database(cfg)
     building: dict[int, VoxelMap] = {}  # map id -> the local map its frames are building
-    while (item := inbox.get()) is not None:
+    while (item := child.recv()) is not None:
         if item[0] == "frame":
             _, map_id, points_base, T_node_base = item
             if map_id not in building:
@@ -268,5 +259,5 @@ def _serve(cfg_dict: dict, local_map_range_m: float, inbox: mp.Queue, outbox: mp
             if ref not in db.maps:
                 continue
             T, overlap, reason = verify(cfg, db.maps[ref], points, T_guess)
-            outbox.put(LoopResult(ref, map_id, T, inliers, overlap, reason == "", reason, by))
-        outbox.put(None)
+            child.send(LoopResult(ref, map_id, T, inliers, overlap, reason == "", reason, by))
+        child.send(None)  # this map is done

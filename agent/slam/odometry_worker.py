@@ -4,7 +4,7 @@ kiss-icp holds the GIL for the whole 30-40 ms of a registration (a Python thread
 so in the agent's process odometry and everything after it (pose graph, tracker, BEV, samples, and
 the inference and replay threads) ran one after the other: about 80 ms of a 100 ms frame, and
 realtime drives dropped 10-25 % of their sweeps (issue 3). Here a feeder thread takes each frame
-from the source the moment it exists and sends its sweep to `_serve`; the frame loop receives the
+from the source the moment it exists and sends its sweep to the child (core/worker.py); the frame loop receives the
 frame with its `OdometryStep` once registered, while it was busy with the frame before. The steps
 are exactly those of `Odometry.register` in order, so a run's poses do not change.
 """
@@ -12,19 +12,17 @@ are exactly those of `Odometry.register` in order, so a run's poses do not chang
 from __future__ import annotations
 
 import logging
-import multiprocessing as mp
 import queue
 import threading
 import time
-import traceback
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
 
 from agent.slam.odometry import Odometry, OdometryConfig, OdometryStep
-from core.errors import SensorError
-from core.lifeline import exit_with_parent, leave_group_signals_to_parent
+from core.errors import SensorError, WorkerError
+from core.worker import Child, Worker
 from replay.schema import Frame
 
 log = logging.getLogger(__name__)
@@ -58,12 +56,7 @@ class OdometryProcess:
     def __init__(self, cfg: OdometryConfig, frames: Iterable[Frame], depth: int = 3,
                  is_last: Callable[[Frame], bool] = lambda frame: False) -> None:
         """`depth`: frames sent ahead of the frame loop at most; `is_last(frame)` ends feeding after that frame."""
-        ctx = mp.get_context("spawn")
-        self._in: mp.Queue = ctx.Queue()
-        self._out: mp.Queue = ctx.Queue()
-        self._proc = ctx.Process(target=_serve, args=(cfg.model_dump(), self._in, self._out),
-                                 name="dslp-odometry", daemon=True)
-        self._proc.start()
+        self._worker = Worker("dslp-odometry", _serve, cfg.model_dump())  # two queues: sends return at once
         self._frames: queue.Queue = queue.Queue(maxsize=depth)  # sent, not yet handed to the frame loop
         self._is_last = is_last
         self._stop = threading.Event()
@@ -87,24 +80,13 @@ class OdometryProcess:
                 self._frames.get(timeout=0.1)  # unblock a feeder waiting for room
             except queue.Empty:
                 pass
-        if self._proc.is_alive():
-            self._in.put(None)
-            deadline = time.monotonic() + 5.0
-            while self._proc.is_alive() and time.monotonic() < deadline:
-                try:  # unread steps: the child's queue must flush before it can exit
-                    self._out.get(timeout=0.1)
-                except queue.Empty:
-                    pass
-            if self._proc.is_alive():
-                self._proc.kill()  # it ignores SIGTERM (core/lifeline.py leave_group_signals_to_parent)
-            self._proc.join()
-        self._in.cancel_join_thread()  # sweeps the child never read must not hold up the agent's exit
+        self._worker.stop(timeout_s=5.0)  # steps nobody asked for are dropped
 
     def _feed(self, frames: Iterable[Frame]) -> None:
         try:
             for frame in frames:
                 s = frame.sweep
-                self._in.put(_Sweep(frame.seq, frame.stamp_ns, frame.T_base_lidar, s.points, s.point_time_s))
+                self._worker.send(_Sweep(frame.seq, frame.stamp_ns, frame.T_base_lidar, s.points, s.point_time_s))
                 while not self._stop.is_set():
                     try:
                         self._frames.put(frame, timeout=0.1)
@@ -124,34 +106,25 @@ class OdometryProcess:
         return (SensorError(payload) if kind == "skip" else payload), cpu_ms
 
     def _get(self, seq: int) -> tuple[str, object, float]:
-        """The child's next answer, which must be for frame `seq` (-1: the start-up "ready")."""
-        while True:
-            try:
-                kind, got, payload, cpu_ms = self._out.get(timeout=1.0)
-                break
-            except queue.Empty:
-                if not self._proc.is_alive():
-                    raise RuntimeError(f"the odometry process exited (code {self._proc.exitcode})") from None
-        if kind == "error":
-            raise RuntimeError(f"odometry process failed on frame {got}:\n{payload}")
+        """The child's next answer, which must be for frame `seq` (-1: the start-up "ready"); its failure raises."""
+        kind, got, payload, cpu_ms = self._worker.recv()
         if got != seq:
-            raise RuntimeError(f"odometry process answered frame {got} for frame {seq}")
+            raise WorkerError(f"the odometry process answered frame {got} for frame {seq}")
         return kind, payload, cpu_ms
 
-def _serve(cfg_dict: dict, inbox: mp.Queue, outbox: mp.Queue) -> None:
+
+def _serve(child: Child, cfg_dict: dict) -> None:
     """Child: register each sweep in order; answer (kind, seq, step | message, cpu ms)."""
-    exit_with_parent(mp.parent_process().pid)  # blocked on the inbox, it would outlive an agent killed outright
-    leave_group_signals_to_parent()  # the agent stops us
     odometry = Odometry(OdometryConfig(**cfg_dict))
-    outbox.put(("ready", -1, None, 0.0))
-    while (s := inbox.get()) is not None:
-        t0 = time.thread_time()
-        try:
-            out = ("ok", s.seq, odometry.register_sweep(s.seq, s.stamp_ns, s.T_base_lidar, s.points, s.point_time_s))
-        except SensorError as e:
-            out = ("skip", s.seq, str(e))
-        except Exception:
-            out = ("error", s.seq, traceback.format_exc())
-        outbox.put((*out, 1e3 * (time.thread_time() - t0)))
-        if out[0] == "error":
-            return
+    child.send(("ready", -1, None, 0.0))
+    child.serve(lambda s: _register(odometry, s))
+
+
+def _register(odometry: Odometry, s: _Sweep) -> tuple[str, int, OdometryStep | str, float]:
+    """One sweep's answer: its step, or the SensorError's message that skips the frame (any other error ends us)."""
+    t0 = time.thread_time()
+    try:
+        out = ("ok", s.seq, odometry.register_sweep(s.seq, s.stamp_ns, s.T_base_lidar, s.points, s.point_time_s))
+    except SensorError as e:
+        out = ("skip", s.seq, str(e))
+    return (*out, 1e3 * (time.thread_time() - t0))

@@ -23,11 +23,6 @@ def planar_pose(x: float, y: float, yaw_rad: float, z: float = 0.0) -> np.ndarra
     return T
 
 
-def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Apply a (4, 4) pose to (N, 3) points."""
-    return points @ T[:3, :3].T + T[:3, 3]
-
-
 def pose_distance(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     """(translation m, rotation rad) of the relative pose between two (4, 4) poses."""
     D = np.linalg.inv(T_a) @ T_b

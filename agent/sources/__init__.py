@@ -1,1 +1,1 @@
-"""Frame sources behind one protocol: `sim` (default), `zenoh` (a live robot), `kitti` (recorded)."""
+"""Frame sources behind one protocol (`base.Source`), made by `factory.make_source`: `sim`, `zenoh`, `kitti`."""

@@ -9,12 +9,14 @@ Per-point times come from the azimuth, as the sweep is cut behind the sensor.
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from pydantic import Field
 
+from agent.sources.base import SourceCounts, SourceSummary
 from core.config import Section
 from core.errors import SensorError
 from replay.schema import Frame, SimTruth, Sweep
@@ -29,10 +31,18 @@ class KittiConfig(Section):
     scan_period_s: float = Field(0.1, gt=0)
 
 
+@dataclass(frozen=True, slots=True)
+class KittiSummary(SourceSummary):
+    """The summary.json entries of a recorded sequence."""
+
+    sequence_dir: str
+
+
 class KittiSource:
-    """Verb: iterate `Frame`s of one sequence, in order."""
+    """A `Source` (agent/sources/base.py): iterate the `Frame`s of one sequence, in order."""
 
     def __init__(self, cfg: KittiConfig) -> None:
+        self._sequence_dir = cfg.sequence_dir
         self._dir = Path(cfg.sequence_dir)
         self._period_s = cfg.scan_period_s
         self._scans = sorted((self._dir / "velodyne").glob("*.bin"))
@@ -46,13 +56,36 @@ class KittiSource:
         if len(self._times_s) != len(self._scans):
             raise SensorError(f"{times} has {len(self._times_s)} lines for {len(self._scans)} scans")
         self._gt = self._ground_truth()
+        self._taken = self._points_last = 0
+        log.info("KITTI sequence %s: %d scans", self._dir, len(self._scans))
 
     def __len__(self) -> int:
         return len(self._scans)
 
     def __iter__(self) -> Iterator[Frame]:
         for k, path in enumerate(self._scans):
-            yield self._frame(k, np.fromfile(path, dtype=np.float32).reshape(-1, 4))
+            frame = self._frame(k, np.fromfile(path, dtype=np.float32).reshape(-1, 4))
+            self._taken, self._points_last = k + 1, len(frame.sweep.points)
+            yield frame
+
+    def close(self) -> None:
+        """Nothing to release: each scan file is read and closed in turn."""
+
+    def counts(self) -> SourceCounts:
+        """Frames read so far (a recording drops none) and the last one's points."""
+        return SourceCounts(self._taken, 0, self._points_last)
+
+    def summary(self) -> KittiSummary:
+        """The sequence and the frames read from it."""
+        return KittiSummary("kitti", self._taken, 0, self._sequence_dir)
+
+    def timing_ms(self) -> Mapping[str, float]:
+        """No stage times: a scan is one file read."""
+        return {}
+
+    def gt_lanes(self) -> None:
+        """None: KITTI odometry sequences have no lanes."""
+        return None
 
     def _frame(self, k: int, raw: np.ndarray) -> Frame:
         pts = raw[:, :3].astype(np.float64)

@@ -24,7 +24,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,12 +33,12 @@ import zenoh
 from pydantic import Field
 from scipy.spatial.transform import Rotation
 
-from agent.eval.gt_lanes import GroundTruthLanes
+from agent.eval.gt_lanes import GroundTruthLanes, LateLanes
 from agent.slam.tum import TumWriter
+from agent.sources.base import SourceCounts, SourceSummary
 from agent.sources.inbox import DETECTIONS, LIDAR, Inbox
 from agent.sources.pairing import StampPairer
-from agent.sources.sim.groundtruth import lanes_geojson
-from agent.sources.sim.network import Lane, RoadNetwork
+from agent.sources.sim.groundtruth import lanes_geojson, network_from_geojson
 from core.bus import open_session
 from core.config import BusConfig, Section
 from core.errors import CodecError, SensorError
@@ -51,7 +51,6 @@ from replay.schema import (
     SIM_LANES,
     Detections,
     Frame,
-    LanePolyline,
     SimTruth,
     Sweep,
     key,
@@ -82,8 +81,25 @@ class ZenohStats:
     """What the source took, dropped and refused."""
 
     frames: int = 0
+    points_last: int = 0
     malformed: dict[str, int] = field(default_factory=dict)  # key -> messages refused
     end: str = ""  # why the stream ended
+
+
+@dataclass(frozen=True, slots=True)
+class ZenohSummary(SourceSummary):
+    """The summary.json entries of a robot's stream."""
+
+    robot_id: str
+    dropped_detections: int
+    malformed_messages: int
+    malformed_by_key: Mapping[str, int]  # key expression -> messages refused
+    unpaired_sweeps: int
+    late_messages: int
+    orphan_detections: int
+    sim_truth: bool  # the robot sent its ground truth (a simulated robot)
+    gt_lanes: int
+    end_of_stream: str  # why the stream ended
 
 
 def lidar_mount(cfg: ZenohSourceConfig) -> np.ndarray:
@@ -94,20 +110,8 @@ def lidar_mount(cfg: ZenohSourceConfig) -> np.ndarray:
     return T_base_lidar
 
 
-class LateLanes:
-    """Ground-truth lanes that come with a simulated robot's first frame (a real robot has none)."""
-
-    def __init__(self) -> None:
-        self.lanes: GroundTruthLanes | None = None
-        self.count = 0
-
-    def crop(self, T_world_sample: np.ndarray, half_extent_m: float) -> tuple[LanePolyline, ...]:
-        """Lane pieces inside the canvas, sample frame; () without ground truth."""
-        return self.lanes.crop(T_world_sample, half_extent_m) if self.lanes is not None else ()
-
-
 class ZenohSource:
-    """Verb: iterate the `Frame`s a robot publishes, until its stream ends; `close()` leaves the bus."""
+    """A `Source`: iterate the `Frame`s a robot publishes, until its stream ends; `close()` leaves the bus."""
 
     def __init__(self, cfg: ZenohSourceConfig, robot_id: str, bus: BusConfig, stop: threading.Event,
                  gt_dir: Path | None = None) -> None:
@@ -116,7 +120,7 @@ class ZenohSource:
         self._keys = {LIDAR: key(SENSORS_LIDAR, robot=robot_id), DETECTIONS: key(SENSORS_DETECTIONS, robot=robot_id)}
         self.T_base_lidar = lidar_mount(cfg)
         self.stats = ZenohStats()
-        self.lanes = LateLanes()
+        self._lanes = LateLanes()
         self._pairer = StampPairer(cfg.detections_wait_s)
         self._inbox = Inbox(cfg.queue_frames)
         self._T_world_sim: np.ndarray | None = None  # the publisher's world frame in ours (its truth only)
@@ -152,21 +156,27 @@ class ZenohSource:
                 next_taken = now + TAKEN_EVERY_S
                 self._announce()
 
-    def counts(self) -> dict[str, int]:
-        """Counters for metrics.jsonl and status."""
+    def counts(self) -> SourceCounts:
+        """Frames taken, sweeps dropped, the last frame's points; messages refused, sweeps unpaired or late."""
         pairing = self._pairer.stats
-        return {"frames": self.stats.frames, "dropped": self._inbox.dropped[LIDAR],
-                "malformed": sum(self.stats.malformed.values()), "unpaired": pairing.unpaired, "late": pairing.late}
+        extra = {"malformed": sum(self.stats.malformed.values()), "unpaired": pairing.unpaired, "late": pairing.late}
+        return SourceCounts(self.stats.frames, self._inbox.dropped[LIDAR], self.stats.points_last, extra)
 
-    def summary(self) -> dict:
-        """The summary.json entries that describe the source."""
+    def summary(self) -> ZenohSummary:
+        """The robot, what its stream brought and refused, and why it ended."""
         pairing = self._pairer.stats
-        return {"source": "zenoh", "robot_id": self._robot, "frames": self.stats.frames,
-                "dropped_frames": self._inbox.dropped[LIDAR], "dropped_detections": self._inbox.dropped[DETECTIONS],
-                "malformed_messages": sum(self.stats.malformed.values()), "malformed_by_key": self.stats.malformed,
-                "unpaired_sweeps": pairing.unpaired, "late_messages": pairing.late,
-                "orphan_detections": pairing.orphans, "sim_truth": self._T_world_sim is not None,
-                "gt_lanes": self.lanes.count, "end_of_stream": self.stats.end}
+        return ZenohSummary("zenoh", self.stats.frames, self._inbox.dropped[LIDAR], self._robot,
+                            self._inbox.dropped[DETECTIONS], sum(self.stats.malformed.values()),
+                            dict(self.stats.malformed), pairing.unpaired, pairing.late, pairing.orphans,
+                            self._T_world_sim is not None, self._lanes.count, self.stats.end)
+
+    def timing_ms(self) -> Mapping[str, float]:
+        """No stage times: the robot's own are not on the bus."""
+        return {}
+
+    def gt_lanes(self) -> LateLanes:
+        """The simulated robot's lanes once its first frame has come; they stay empty for a real robot."""
+        return self._lanes
 
     def close(self) -> None:
         """Undeclare everything and close the session and the ground-truth file."""
@@ -218,6 +228,7 @@ class ZenohSource:
         frame = Frame(self.stats.frames, sweep.stamp_ns, sweep, detections.boxes if detections is not None else (),
                       self.T_base_lidar, truth)
         self.stats.frames += 1
+        self.stats.points_last = len(sweep.points)
         self._announce()
         return frame
 
@@ -247,11 +258,11 @@ class ZenohSource:
             log.warning("no ground-truth lanes on %s: samples carry no gt lanes", where)
             return
         try:
-            net = _network_of(texts[0])
+            net = network_from_geojson(texts[0])
         except (KeyError, TypeError, ValueError, IndexError) as e:
             log.warning("ground-truth lanes on %s refused (%s): samples carry no gt lanes", where, e)
             return
-        self.lanes.lanes, self.lanes.count = GroundTruthLanes(net, self._T_world_sim), len(net.lanes)
+        self._lanes.lanes, self._lanes.count = GroundTruthLanes(net, self._T_world_sim), len(net.lanes)
         if self._gt_dir is not None:
             self._gt_dir.mkdir(parents=True, exist_ok=True)
             (self._gt_dir / "lanes.geojson").write_text(json.dumps(lanes_geojson(net, self._T_world_sim)))
@@ -276,15 +287,3 @@ def _checked_detections(detections: Detections) -> Detections:
                          f"{len(truth.vehicle_pose)} poses")
     return detections
 
-
-def _network_of(text: str) -> RoadNetwork:
-    """The lanes of a ground-truth lanes GeoJSON (agent/sources/sim/groundtruth.py) as a lanes-only network."""
-    lanes = {}
-    for f in json.loads(text)["features"]:
-        p = f["properties"]
-        shape = np.asarray(f["geometry"]["coordinates"], np.float64)[:, :2]
-        lanes[p["id"]] = Lane(id=p["id"], edge_id=p["edge"], index=0, internal=bool(p["internal"]), shape=shape,
-                              width_m=float(p["width"]), speed_mps=float(p["speed_mps"]),
-                              successors=tuple(p["successors"]))
-    xy = np.concatenate([lane.shape for lane in lanes.values()]) if lanes else np.zeros((1, 2))
-    return RoadNetwork(lanes=lanes, edges={}, reverse={}, junctions=(), bounds=(*xy.min(0), *xy.max(0)))

@@ -1,21 +1,19 @@
-"""Checking a weights version before it goes live: manifest, hash, signature, shapes, strict load, probe.
+"""Checking a weights version before it goes live: hash, signature, shapes, strict load, probe.
 
 The agent verifies every version it is offered here and `learner/weights.py` builds on the same
-`Manifest` and `verify`, so the two sides can never disagree (DESIGN.md, Contracts; STYLE.md,
-Optional outputs, weights and shutdown). Each model kind has its own version line: DSLP nets as
-`vNNNNNN`, world models (METHOD.md 12) as `wm-vNNNNNN`.
+`verify`, so the two sides can never disagree (docs/architecture.md, "Contracts"). The manifest
+record, its hash and signature live in agent/weights/manifest.py, which imports no torch; this
+module adds the networks of each version line (`NETS`, keyed like the manifest's `KINDS`).
 """
 
 from __future__ import annotations
 
-import hashlib
-import hmac
 import json
 import logging
 import re
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -26,13 +24,10 @@ from torch import nn
 
 from agent.models.dslp import DslpNet, ModelArgs
 from agent.models.world_model.net import WorldModelArgs, WorldModelNet, complete_batch
+from agent.weights.manifest import KINDS, Manifest, check_bytes
 from core.errors import WeightsError
-from replay.schema import MODEL_ANNOUNCE, MODEL_WEIGHTS, WORLD_MODEL_ANNOUNCE, WORLD_MODEL_WEIGHTS
 
 log = logging.getLogger(__name__)
-
-MANIFEST_FORMAT = 1
-SENT_ATTACHMENT = "sent_unix_s="  # an announcement's attachment: the learner's wall clock at the put (issue 7)
 
 
 def _build_dslp(args: dict[str, Any]) -> DslpNet:
@@ -57,30 +52,24 @@ def _probe_world_model(model: WorldModelNet) -> bool:
 
 
 @dataclass(frozen=True, slots=True)
-class Kind:
-    """One version line: its file prefix, its network type and how to build and probe one."""
+class Net:
+    """The network of one version line: its type and how to build and probe one."""
 
-    prefix: str
-    label: str  # in messages
-    announce_key: str  # where new versions are announced (DESIGN.md, Contracts)
-    weights_key: str  # queryable template of the bytes, with {version}
     net: type[nn.Module]
     build: Callable[[dict[str, Any]], nn.Module]
     probe: Callable[[Any], bool]  # True when a probe inference gives finite outputs
     live_layout: torch.memory_format  # how the agent lays the live network out (a strict load keeps a spare's)
 
 
-KINDS = {
-    "dslp": Kind("v", "DSLP net", MODEL_ANNOUNCE, MODEL_WEIGHTS, DslpNet, _build_dslp, _probe_dslp,
-                 torch.channels_last),  # agent/live/inference.py `live_model` (LIBRARIES.md 7)
-    "world_model": Kind("wm-v", "world model", WORLD_MODEL_ANNOUNCE, WORLD_MODEL_WEIGHTS, WorldModelNet,
-                        _build_world_model, _probe_world_model, torch.contiguous_format),
+NETS = {  # the keys of the manifest's KINDS
+    "dslp": Net(DslpNet, _build_dslp, _probe_dslp, torch.channels_last),  # agent/live/inference.py `live_model`
+    "world_model": Net(WorldModelNet, _build_world_model, _probe_world_model, torch.contiguous_format),
 }
 
 
 @dataclass(frozen=True, slots=True)
 class Arrival:
-    """How a verified version reached the agent: when, from where, and the seconds of each step (issue 7)."""
+    """How a verified version reached the agent: when, from where, and the seconds of each step."""
 
     received_s: float  # time.monotonic() when the announcement arrived
     source: str  # "file" (the learner's directory is local) or "bus" (the weights queryable)
@@ -106,57 +95,12 @@ def live_entry(version: str, manifest: Manifest | None, arrival: Arrival | None)
     return entry
 
 
-@dataclass(frozen=True, slots=True)
-class Manifest:
-    """What a weights version is; the announcement on dslp/model/announce carries the same fields."""
-
-    version: int  # 1, 2, ...
-    parent: int | None  # version these weights were trained from; None for a fresh start
-    sha256: str  # hex digest of the safetensors bytes
-    size_bytes: int
-    model_args: dict[str, Any]  # ModelArgs.to_dict()
-    step: int  # optimiser steps behind these weights, over all rounds
-    created_unix_s: float
-    data_range: dict[str, int] = field(default_factory=dict)  # e.g. samples, first and last seq
-    metrics: dict[str, float] = field(default_factory=dict)  # validation metrics (METHOD.md 6)
-    signature: str = ""  # HMAC-SHA256 hex of the manifest without this field; "" = unsigned
-    format: int = MANIFEST_FORMAT
-    kind: str = "dslp"  # a key of KINDS: which network these weights are for
-
-    def to_json(self) -> str:
-        """The manifest as JSON text (sorted keys, so the signature is reproducible)."""
-        return json.dumps(asdict(self), sort_keys=True)
-
-    @classmethod
-    def from_json(cls, text: str) -> Manifest:
-        """Parse manifest JSON; anything malformed raises WeightsError."""
-        try:
-            data = json.loads(text)
-            manifest = cls(**data)
-        except (ValueError, TypeError) as e:
-            msg = f"weights manifest is not valid: {e}; re-publish it with this learner"
-            raise WeightsError(msg) from None
-        if manifest.format != MANIFEST_FORMAT:
-            raise WeightsError(
-                f"weights manifest format {manifest.format}, this code reads {MANIFEST_FORMAT}: "
-                "use weights written by the same dslp version"
-            )
-        if manifest.kind not in KINDS:
-            raise WeightsError(f"weights manifest kind '{manifest.kind}' is not one of {sorted(KINDS)}")
-        return manifest
-
-
-def sign(manifest: Manifest, key: bytes) -> str:
-    """HMAC-SHA256 hex of the manifest with an empty signature (covers sha256, so the bytes too)."""
-    return hmac.new(key, replace(manifest, signature="").to_json().encode(), hashlib.sha256).hexdigest()
-
-
 def verify(blob: bytes, manifest: Manifest, *, hmac_key: bytes | None = None) -> nn.Module:
     """Check `blob` against `manifest` and return the loaded model in eval mode, or raise WeightsError.
 
     Checks, in order: size and sha256, the signature when `hmac_key` is given, that the model
     args build a network, the tensor names and shapes, a strict load, and a finite probe inference.
-    The hot-swap worker runs the three steps itself to time each (issue 7).
+    The hot-swap worker runs the three steps itself to time each.
     """
     check_bytes(blob, manifest, hmac_key)
     model = load_model(blob, manifest)
@@ -164,24 +108,10 @@ def verify(blob: bytes, manifest: Manifest, *, hmac_key: bytes | None = None) ->
     return model
 
 
-def check_bytes(blob: bytes, manifest: Manifest, hmac_key: bytes | None) -> None:
-    """Size and sha256 of `blob`, then the signature when `hmac_key` is given; WeightsError on a mismatch."""
-    v = manifest.version
-    digest = hashlib.sha256(blob).hexdigest()  # the only hash pass over the bytes
-    if len(blob) != manifest.size_bytes or digest != manifest.sha256:
-        raise WeightsError(
-            f"weights v{v}: sha256 {digest[:12]}... ({len(blob)} bytes) does not match the manifest "
-            f"{manifest.sha256[:12]}... ({manifest.size_bytes} bytes): the file is corrupt or was "
-            "changed; fetch it again"
-        )
-    if hmac_key is not None and not hmac.compare_digest(manifest.signature, sign(manifest, hmac_key)):
-        raise WeightsError(f"weights v{v}: HMAC signature missing or wrong: check the key both sides use")
-
-
 def build(kind: str, model_args: dict[str, Any]) -> nn.Module:
     """A fresh, randomly initialised network of `kind` (a key of KINDS); WeightsError if the args do not fit."""
     try:
-        return KINDS[kind].build(model_args)
+        return NETS[kind].build(model_args)
     except (TypeError, ValueError, AttributeError) as e:
         raise WeightsError(f"model args {model_args} do not build a {KINDS[kind].label}: {e}") from None
 
@@ -190,10 +120,10 @@ def load_model(blob: bytes, manifest: Manifest, spare: nn.Module | None = None) 
     """A network of the manifest's model args with `blob` loaded strictly, in eval mode.
 
     `spare`: a network nobody uses, built beforehand (`build`); taken when its args are the manifest's,
-    which saves building one while a swap waits (issue 7).
+    which saves building one while a swap waits.
     """
     v = manifest.version
-    fits = (spare is not None and isinstance(spare, KINDS[manifest.kind].net)
+    fits = (spare is not None and isinstance(spare, NETS[manifest.kind].net)
             and json.loads(json.dumps(spare.args.to_dict())) == manifest.model_args)  # as the manifest has them
     try:
         model = spare if fits else build(manifest.kind, manifest.model_args)
@@ -211,7 +141,7 @@ def load_model(blob: bytes, manifest: Manifest, spare: nn.Module | None = None) 
 def probe(model: nn.Module, manifest: Manifest) -> None:
     """One inference on the smallest input the network takes; WeightsError unless every output is finite."""
     with torch.inference_mode():
-        finite = KINDS[manifest.kind].probe(model)
+        finite = NETS[manifest.kind].probe(model)
     if not finite:
         raise WeightsError(f"weights v{manifest.version}: probe inference gives non-finite outputs; refusing them")
 

@@ -1,6 +1,6 @@
 """Hot-swap, the fetching half: keep the newest announcement, fetch and verify it off the loop (STYLE.md).
 
-One watcher per version line (agent/weights/check.py `KINDS`): DSLP nets on `dslp/model/announce`,
+One watcher per version line (agent/weights/manifest.py `KINDS`): DSLP nets on `dslp/model/announce`,
 world models on `dslp/world_model/announce` (issue 8). The zenoh callback only stores the newest
 announcement (an advanced subscriber with history, so an agent that starts late still learns the
 current version). One worker thread parses it, reads the bytes from the learner's directory when
@@ -24,7 +24,8 @@ from typing import Any
 import zenoh
 from zenoh.ext import HistoryConfig, declare_advanced_subscriber
 
-from agent.weights.check import KINDS, SENT_ATTACHMENT, Arrival, Manifest, build, check_bytes, load_model, probe
+from agent.weights.check import NETS, Arrival, build, load_model, probe
+from agent.weights.manifest import KINDS, SENT_ATTACHMENT, Manifest, check_bytes
 from core.errors import WeightsError
 from replay.schema import key
 
@@ -124,7 +125,7 @@ class WeightsWatcher:
 
     def _build_spare(self) -> Any | None:
         try:
-            return build(self._kind_name, self._spare_args).to(memory_format=self._kind.live_layout)
+            return build(self._kind_name, self._spare_args).to(memory_format=NETS[self._kind_name].live_layout)
         except WeightsError as e:  # the next version brings its own args
             log.info("no spare %s built: %s", self._kind.label, e)
             self._spare_args = None

@@ -19,7 +19,7 @@ LEVELS = 255  # the mixture is discretised to 256 levels 2k/255 - 1 over [-1, 1]
 # mean coefficients of the factorised output, in chain order: eps|r, B|r, G|r, G|B, R|r, R|B, R|G
 N_COEFFS = 7
 MIN_LOG_SCALE = -7.0  # log-scales are floored here, as in PixelCNN++ and VDVAE: a point mass blows up the gradients
-# Ours (issue 8): road is binary on the model grid (its decision, agent/models/world_model/net.py), and a binary channel has a
+# Ours: road is binary on the model grid (its decision, agent/models/world_model/net.py), and a binary channel has a
 # flat optimum at an infinite scale (both edge bins hold 1/2 whatever the mean) where training parked the road at
 # NLL log 2 with no gradient; capped at scale 1 the road must be carried by the means, i.e. by z.
 MAX_ROAD_LOG_SCALE = 0.0

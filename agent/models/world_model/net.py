@@ -39,6 +39,7 @@ log = logging.getLogger(__name__)
 ROAD_ONE = 254.5 / 255  # r_hat counts as 1 from here: quantised values, never float equality (METHOD.md 9)
 CELL_M = 1.6  # side of the model's cells in m, whatever the crop's resolution (module docstring; issue 8)
 SCALES = (1, 2, 4, 8)  # reductions the model supports
+MAX_TRIES = 10  # rejection sampling: up to 10 top-down passes per completion (docs/method.md §12)
 
 
 @dataclass(frozen=True, slots=True)
@@ -350,7 +351,7 @@ def complete_batch(
     observed: Tensor,
     traj: Tensor,
     *,
-    tries: int = 10,
+    tries: int = MAX_TRIES,
     generator: torch.Generator | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Rejection-sample completions x_hat for a batch (METHOD.md 12, Inference).
@@ -394,7 +395,7 @@ def complete(
     observed: np.ndarray,
     traj: np.ndarray,
     *,
-    tries: int = 10,
+    tries: int = MAX_TRIES,
     generator: torch.Generator | None = None,
 ) -> Completion:
     """Complete one present crop: bev (5, N, N) in [0, 1], observed and traj (N, N) bool; see `complete_batch`."""

@@ -305,10 +305,6 @@ class BevMap:
         xy = (keys + 0.5) * (self._cfg.resolution_m / 2)
         return xy @ T_world_node[:2, :2].T + T_world_node[:2, 3]
 
-    def _tiles_of(self, xy_world: np.ndarray) -> set[tuple[int, int]]:
-        t = np.floor(xy_world / (self._cfg.resolution_m * self._cfg.tile_px)).astype(np.int64)
-        return {(int(a), int(b)) for a, b in np.unique(t, axis=0)}
-
     def mosaic(self, T_world_center: np.ndarray, size_px: int, res_m: float, out: np.ndarray | None = None) -> Mosaic:
         """The map's part of a heading-up crop: the sums under it copied out of the tiles, and the map from
         crop pixels into them. `Mosaic.layers` finishes the crop and may run on another thread.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, model_validator
@@ -117,3 +118,8 @@ class SimConfig(Section):
     traffic: TrafficConfig = TrafficConfig()
     scene: SceneConfig = SceneConfig()
     netgen: NetgenConfig = NetgenConfig()
+
+
+def default_cache_dir(configured: str) -> Path:
+    """Where built worlds are cached: `[agent.sim] cache_dir`, or ~/.cache/dslp/worlds when it is empty."""
+    return Path(configured).expanduser() if configured else Path.home() / ".cache" / "dslp" / "worlds"

@@ -13,7 +13,7 @@ import shapely
 from shapely import affinity
 from shapely.geometry import mapping
 
-from agent.sources.sim.network import RoadNetwork
+from agent.sources.sim.network import Lane, RoadNetwork
 
 
 def to_world(xy: np.ndarray, T_world_net: np.ndarray) -> np.ndarray:
@@ -37,6 +37,19 @@ def lanes_geojson(net: RoadNetwork, T_world_net: np.ndarray, decimals: int | Non
                            "edge": lane.edge_id, "internal": lane.internal, "speed_mps": lane.speed_mps},
         })
     return {"type": "FeatureCollection", "features": features}
+
+
+def network_from_geojson(text: str) -> RoadNetwork:
+    """The lanes of a `lanes_geojson` text as a lanes-only network (what a simulated robot serves on zenoh)."""
+    lanes = {}
+    for f in json.loads(text)["features"]:
+        p = f["properties"]
+        shape = np.asarray(f["geometry"]["coordinates"], np.float64)[:, :2]
+        lanes[p["id"]] = Lane(id=p["id"], edge_id=p["edge"], index=0, internal=bool(p["internal"]), shape=shape,
+                              width_m=float(p["width"]), speed_mps=float(p["speed_mps"]),
+                              successors=tuple(p["successors"]))
+    xy = np.concatenate([lane.shape for lane in lanes.values()]) if lanes else np.zeros((1, 2))
+    return RoadNetwork(lanes=lanes, edges={}, reverse={}, junctions=(), bounds=(*xy.min(0), *xy.max(0)))
 
 
 def drivable_geojson(road_area: shapely.Geometry, T_world_net: np.ndarray) -> dict:

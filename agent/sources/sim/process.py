@@ -6,29 +6,27 @@ through a bounded queue. Lockstep: the child waits for room, so the frames are t
 process. Realtime: the child waits for room only until a frame's handover deadline (its due time
 plus `driver_buffer_s`); a frame the agent could not take by then is counted as dropped, as are
 the slots the simulator skipped because it was that far behind its clock. An error in
-the child is raised in the agent with its message; `close` stops the child and waits for it.
+the child is raised in the agent with its message (core/worker.py); `close` stops the child and waits for it.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import multiprocessing as mp
-import queue
-import time
-import traceback
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from agent.eval.gt_lanes import GroundTruthLanes
+from agent.sources.base import SourceCounts, SourceSummary, reached
 from agent.sources.sim.config import SimConfig
 from agent.sources.sim.network import RoadNetwork
 from agent.sources.sim.source import SimSource, SimStats
 from agent.sources.sim.worlds import World
 from core import errors
-from core.lifeline import exit_with_parent, leave_group_signals_to_parent
+from core.worker import Child, Worker
 from replay.codec import decode, encode
 from replay.schema import Frame
 
@@ -37,7 +35,6 @@ log = logging.getLogger(__name__)
 # frames in flight. Realtime: a few ready frames absorb the agent's short stalls (a closure, a node
 # written to disk) that would otherwise cost consecutive sweeps, and the odometry with them (issue 3)
 DEPTH = 5
-POLL_S = 0.1  # how often a blocked side looks at the stop flag and the other side's health
 
 
 @dataclass(frozen=True, slots=True)
@@ -51,24 +48,29 @@ class SimInfo:
     buildings: int
 
 
-def reached(stamp_ns: int, duration_s: float | None) -> bool:
-    """Whether a frame at stamp_ns is the last of a run of duration_s seconds of sensor time."""
-    return duration_s is not None and stamp_ns * 1e-9 >= duration_s - 1e-9
+@dataclass(frozen=True, slots=True)
+class SimSummary(SourceSummary):
+    """The summary.json entries of a simulated run."""
+
+    world: str
+    world_key: str
+    seed: int
+    pace: str
+    dropped_frames_at_handover: int
+    ego_loop_m: float
+    gt_lanes: int
+    buildings: int
 
 
 class SimProcess:
-    """Verbs: iterate the frames, `close`. `info` and `stats` mirror the child's `SimSource`."""
+    """A `Source`: iterate the frames, `close`; `info` and `stats` mirror the child's `SimSource`."""
 
     def __init__(self, cfg: SimConfig, cache_dir: Path, gt_dir: Path | None = None,
                  duration_s: float | None = None) -> None:
         """Start the child and wait until its world is built (raises the child's error if that fails)."""
-        ctx = mp.get_context("spawn")
-        self._queue: mp.Queue = ctx.Queue(maxsize=DEPTH)
-        self._go, self._stop = ctx.Event(), ctx.Event()
-        self._proc = ctx.Process(target=_serve, name="dslp-sim", daemon=True,
-                                 args=(cfg.model_dump(), cache_dir, gt_dir, duration_s, self._queue, self._go,
-                                       self._stop))
-        self._proc.start()
+        self._cfg = cfg
+        self._worker = Worker("dslp-sim", _serve, cfg.model_dump(), cache_dir, gt_dir, duration_s,
+                              outbox_size=DEPTH)
         self.stats = SimStats()
         self._ended = False
         try:
@@ -77,9 +79,11 @@ class SimProcess:
             self.close()
             raise
         self.info: SimInfo = payload[0]  # the child sends "ready" first, or an error
+        self._lanes = GroundTruthLanes(self.info.net, self.info.T_world_net)
+        log.info("world %s, seed %d, %s pacing", self.info.world.name, cfg.seed, cfg.pace)
 
     def __iter__(self) -> Iterator[Frame]:
-        self._go.set()  # the realtime clock starts now, not while the agent was still starting up
+        self._worker.send("go")  # the realtime clock starts now, not while the agent was still starting up
         while not self._ended:
             kind, *payload = self._get()
             if kind == "end":
@@ -90,65 +94,56 @@ class SimProcess:
 
     def close(self, timeout_s: float = 30.0) -> None:
         """Stop the child (a frame in progress is finished first) and wait for it to exit."""
-        self._stop.set()
-        self._go.set()
-        deadline = _deadline(timeout_s)
-        while self._proc.is_alive() and _now() < deadline:
-            try:  # keep the queue moving: the child's feeder thread must flush before it can exit
-                kind, *payload = self._queue.get(timeout=POLL_S)
-            except queue.Empty:
-                continue
+        for kind, *payload in self._worker.stop(timeout_s):  # the frames it still sent carry the newest stats
             if kind in ("end", "frame"):
                 self.stats = payload[-1]
-        if self._proc.is_alive():
-            log.warning("simulator process did not stop within %.0f s; terminating it", timeout_s)
-            self._proc.kill()  # it ignores SIGTERM (core/lifeline.py leave_group_signals_to_parent)
-        self._proc.join()
+
+    def counts(self) -> SourceCounts:
+        """Frames taken, dropped and the last frame's points."""
+        s = self.stats
+        return SourceCounts(s.frames, s.dropped, s.points_last)
+
+    def summary(self) -> SimSummary:
+        """The world, the pacing and the frames taken and dropped."""
+        info, s = self.info, self.stats
+        return SimSummary("sim", s.frames, s.dropped, info.world.name, info.world.key, self._cfg.seed,
+                          self._cfg.pace, s.late, round(info.ego_loop_m, 1), len(info.net.lanes), info.buildings)
+
+    def timing_ms(self) -> Mapping[str, float]:
+        """The simulator's stage times of the last frame (traffic, lidar, camera...), ms."""
+        return dict(self.stats.timing_ms)
+
+    def gt_lanes(self) -> GroundTruthLanes:
+        """The world's lanes, in the run's world frame."""
+        return self._lanes
 
     def _get(self) -> tuple:
-        """The next message; the child's error re-raised here, or a SensorError if it died silently."""
-        while True:
-            try:
-                msg = self._queue.get(timeout=POLL_S)
-            except queue.Empty:
-                if not self._proc.is_alive():
-                    raise errors.SensorError(f"the simulator process exited (code {self._proc.exitcode}) "
-                                             "without a frame or an error; see its log above") from None
-                continue
-            if msg[0] == "error":
-                _, name, message, tb = msg
-                log.error("simulator process failed:\n%s", tb)
-                cls = getattr(errors, name, None)
-                if isinstance(cls, type) and issubclass(cls, errors.DslpError):
-                    raise cls(message)
-                raise errors.SensorError(f"simulator process: {name}: {message}")
-            return msg
+        """The next message; the child's DslpError re-raised here, any other failure as a SensorError."""
+        try:
+            return self._worker.recv()
+        except errors.WorkerError as e:  # its traceback, or how it exited without a frame or an error
+            raise errors.SensorError(f"simulator process: {e}") from e
 
 
-def _serve(cfg_dict: dict, cache_dir: Path, gt_dir: Path | None, duration_s: float | None, out: mp.Queue,
-           go, stop) -> None:
-    """Child: build the world, wait for the agent, then send frames until the run's end or `stop`."""
-    leave_group_signals_to_parent()  # the agent stops us
-    exit_with_parent(mp.parent_process().pid)  # an agent killed outright (SIGKILL) must not leave us running
-    source = None
+def _serve(child: Child, cfg_dict: dict, cache_dir: Path, gt_dir: Path | None, duration_s: float | None) -> None:
+    """Child: build the world, wait for the agent's "go", then send frames until the run's end or a stop."""
+    cfg = SimConfig(**cfg_dict)
+    source = SimSource(cfg, cache_dir, gt_dir)
     try:
-        cfg = SimConfig(**cfg_dict)
-        source = SimSource(cfg, cache_dir, gt_dir)
-        out.put(("ready", SimInfo(source.world, source.net, source.T_world_net, source.ego_loop_m,
-                                  source.scene.building_count)))
-        while not go.wait(POLL_S):
-            if stop.is_set():
-                return
+        child.send(("ready", SimInfo(source.world, source.net, source.T_world_net, source.ego_loop_m,
+                                     source.scene.building_count)))
+        if child.recv() is None:  # stopped before the first frame
+            return
         late = 0  # rendered, but the agent's queue stayed full until the frame's handover deadline
         for frame in source:
-            if stop.is_set():
+            if child.stopping:
                 break
             stats = replace(source.stats, frames=source.stats.frames - late, dropped=source.stats.dropped + late,
                             late=late, timing_ms=dict(source.stats.timing_ms))
             # lockstep waits for room however long; realtime until the driver buffer would overflow
             until = source.handover_deadline if cfg.pace == "realtime" else math.inf
-            if not _put(out, ("frame", encode(frame), stats), stop, until):
-                if stop.is_set():
+            if not child.offer(("frame", encode(frame), stats), until):
+                if child.stopping:
                     break
                 late += 1
             if reached(frame.stamp_ns, duration_s):
@@ -156,32 +151,6 @@ def _serve(cfg_dict: dict, cache_dir: Path, gt_dir: Path | None, duration_s: flo
         s = source.stats
         # waits for room however long the agent takes: in realtime the last frame may have been dropped, so
         # "end" is what ends the agent's loop (a 5 s limit here ended a loaded 20-minute run with an error)
-        _put(out, ("end", replace(s, frames=s.frames - late, dropped=s.dropped + late, late=late)), stop)
-    except Exception as e:  # sent to the agent, which raises it in its frame loop
-        out.put(("error", type(e).__name__, str(e), traceback.format_exc()))
+        child.offer(("end", replace(s, frames=s.frames - late, dropped=s.dropped + late, late=late)))
     finally:
-        if source is not None:
-            source.close()
-
-
-def _put(out: mp.Queue, msg: tuple, stop, until: float = math.inf) -> bool:
-    """Blocking put that gives up when `stop` is set (the agent closing; a dead agent ends us by lifeline)
-    or at monotonic time `until`."""
-    while not stop.is_set():
-        wait = min(POLL_S, until - time.monotonic())
-        if wait <= 0:
-            return False
-        try:
-            out.put(msg, timeout=wait)
-            return True
-        except queue.Full:
-            continue
-    return False
-
-
-def _now() -> float:
-    return time.monotonic()
-
-
-def _deadline(seconds: float) -> float:
-    return _now() + seconds
+        source.close()

@@ -93,11 +93,6 @@ class Traffic:
                               "jam); lower [agent.sim.traffic] vehicles or raise time_to_teleport_s")
         self._fill(self._cfg.vehicles - len(self._states) + 1 - len(sumo.simulation.getPendingVehicles()))
 
-    @property
-    def time_s(self) -> float:
-        """Simulation time (s)."""
-        return self._t
-
     def ego_pose(self) -> tuple[float, float, float]:
         """Ego centre x, y (m) and yaw (rad, CCW from +x), network frame."""
         centre, yaw = self._poses((EGO,))
