@@ -8,8 +8,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
+from rich.console import Console
 
-from core.cli_support import exit_on_errors, setup_logging
+from core.cli_support import SetOpt, exit_on_errors, parse_sets, setup_logging, version_option
 from core.config import default_config
 from core.errors import ConfigError
 
@@ -23,6 +24,11 @@ ConfigOpt = Annotated[
 ]
 
 
+@app.callback()
+def _root(version: Annotated[bool, version_option("dslp-agent")] = False) -> None:
+    """The robot process: drive, map and learn."""
+
+
 def parse_duration_s(text: str) -> float:
     """'90', '90s', '10m', '1h', '1h30m' -> seconds."""
     m = re.fullmatch(r"\s*(?:(\d+(?:\.\d+)?)h)?\s*(?:(\d+(?:\.\d+)?)m)?\s*(?:(\d+(?:\.\d+)?)s?)?\s*", text)
@@ -32,43 +38,76 @@ def parse_duration_s(text: str) -> float:
     return h * 3600 + mins * 60 + s
 
 
+def bag_flags(bag: Path | None, lidar_topic: str | None, detections_topic: str | None) -> dict[str, str | None]:
+    """The config keys --bag and its topic flags set; the topics without --bag are an error."""
+    if bag is None:
+        if lidar_topic is not None or detections_topic is not None:
+            raise typer.BadParameter("--lidar-topic and --detections-topic go with --bag")
+        return {}
+    return {"agent.source": "rosbag", "agent.rosbag.path": str(bag), "agent.rosbag.lidar_topic": lidar_topic,
+            "agent.rosbag.detections_topic": detections_topic}
+
+
 @app.command()
 def run(
     config: ConfigOpt = None,
     world: Annotated[str | None, typer.Option(help="grid | spider | random | helsinki | finland | adlershof | "
-                                                    "PATH.net.xml[.gz] | PATH.osm[.pbf]")] = None,
-    seed: Annotated[int | None, typer.Option(help="simulation seed (default: [agent.sim] seed)")] = None,
+                                                    "PATH.net.xml\\[.gz] | PATH.osm\\[.pbf]; checked at start "
+                                                    "(default: \\[agent.sim] world)")] = None,
+    seed: Annotated[int | None, typer.Option(help="simulation seed (default: \\[agent.sim] seed)")] = None,
     duration: Annotated[str | None, typer.Option(
         help="simulated time to drive, e.g. 30s, 10m (default: until Ctrl-C)")] = None,
     out: Annotated[Path | None, typer.Option(help="run directory (default: runs/<timestamp>)")] = None,
     pace: Annotated[str | None, typer.Option(help="realtime | lockstep | capped (lockstep, never ahead of real "
-                                                  "time); default: [agent.sim] pace")] = None,
+                                                  "time); default: \\[agent.sim] pace")] = None,
     weights: Annotated[Path | None, typer.Option(help="vNNNNNN.safetensors or a learner's weights dir (its newest); "
                                                       "default: an untrained net")] = None,
     learner: Annotated[bool, typer.Option("--learner/--no-learner", help="start a learner child (DIR/learner/) "
                                                                          "when none answers on the bus")] = True,
+    viz: Annotated[str | None, typer.Option(help="the rerun dashboard: off | save (DIR/recording.rrd) | serve "
+                                                 "(a web viewer connects) | spawn (opens a viewer) | connect (to a "
+                                                 "running viewer); default: \\[viz] rerun")] = None,
+    viz_address: Annotated[str | None, typer.Option(help="serve: the address to bind; connect: the viewer's host "
+                                                         "(default: \\[viz] address)")] = None,
+    viz_port: Annotated[int | None, typer.Option(help="serve: the gRPC port to bind; connect/spawn: the viewer's "
+                                                      "port (default: \\[viz] port)")] = None,
+    bag: Annotated[Path | None, typer.Option(help="drive a recorded ROS 2 bag (directory, .db3, .mcap) or ROS 1 "
+                                                 ".bag instead of the simulator (needs the ros extra)")] = None,
+    lidar_topic: Annotated[str | None, typer.Option(help="with --bag: the PointCloud2 topic (default: the bag's "
+                                                         "only one)")] = None,
+    detections_topic: Annotated[str | None, typer.Option(help="with --bag: the vision_msgs/Detection3DArray topic "
+                                                              "(default: the bag's only one, if any)")] = None,
+    sets: SetOpt = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
 ) -> None:
-    """Drive, map and learn; writes a run directory."""
-    setup_logging(verbose)
-    overrides = {k: v for k, v in {"agent.sim.world": world, "agent.sim.seed": seed, "agent.sim.pace": pace}.items()
-                 if v is not None}
+    """Drive, map and learn; writes a run directory. Progress: a panel on a terminal, else a line every 10 s."""
+    console = Console(stderr=True)  # the panel and the log lines share it (core/cli_support.py)
+    setup_logging(verbose, console)
+    flags = {"agent.sim.world": world, "agent.sim.seed": seed, "agent.sim.pace": pace, "viz.rerun": viz,
+             "viz.address": viz_address, "viz.port": viz_port}
+    flags |= bag_flags(bag, lidar_topic, detections_topic)
     with exit_on_errors("dslp-agent"):
+        overrides = parse_sets(sets) | {k: v for k, v in flags.items() if v is not None}
         from agent.config import load_agent_settings
         from agent.learner_link import LearnerPlan
         from agent.pipeline import run_agent
+        from agent.status_view import make_status_view
 
         path = default_config(config)
         settings = load_agent_settings(path, overrides)
         duration_s = parse_duration_s(duration) if duration is not None else None
-        plan = LearnerPlan(path) if learner else None
-        run_dir, summary = run_agent(settings, out=out, duration_s=duration_s, weights=weights, learner=plan)
+        if settings.agent.source == "sim":  # before any child starts: a wrong --world fails here
+            from agent.sources.sim.worlds import check_world
+
+            check_world(settings.agent.sim.world)
+        plan = LearnerPlan(path, tuple(sets or ())) if learner else None
+        run_dir, summary = run_agent(settings, out=out, duration_s=duration_s, weights=weights, learner=plan,
+                                     view=make_status_view(console))
         print_summary(summary, run_dir)
 
 
 def print_summary(summary: RunSummary, run_dir: Path) -> None:
     """The end-of-run tables: driving, data, closures, model versions; lane-map quality per version."""
-    from rich.console import Console
     from rich.table import Table
 
     run = Table(title=f"dslp-agent run -> {run_dir}", show_header=False)
@@ -109,20 +148,20 @@ def _prf(entry: dict, kind: str) -> str:
 
 
 @app.command("check-config")
-def check_config(config: ConfigOpt = None) -> None:
-    """Print the resolved configuration (defaults merged with the file) and exit."""
+def check_config(config: ConfigOpt = None, sets: SetOpt = None) -> None:
+    """Print the resolved configuration (defaults merged with the file and --set) and exit."""
     with exit_on_errors("dslp-agent"):
         from agent.config import load_agent_settings
         from core.config import dump_toml
 
-        typer.echo(dump_toml(load_agent_settings(default_config(config))), nl=False)
+        typer.echo(dump_toml(load_agent_settings(default_config(config), parse_sets(sets))), nl=False)
 
 
 def main() -> None:
     """Console-script entry point."""
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads (LIBRARIES.md 7)
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads (docs/libraries.md §7)
     # OpenCV's own pool (read when cv2 loads; the spawned children inherit it): on 2 cores shared by the
-    # simulator, the odometry and the frame loop its second thread only adds CPU (warps: 16 % more, issue 3)
+    # simulator, the odometry and the frame loop its second thread only adds CPU time to the warps
     os.environ.setdefault("OPENCV_FOR_THREADS_NUM", "1")
     app()
 

@@ -13,11 +13,15 @@ from pydantic import Field
 from agent.lanes.config import LanesSection
 from agent.live.config import InferenceConfig, WorldModelConfig
 from agent.perception.bev.map import BevConfig
+from agent.perception.detection import DetectionConfig
 from agent.perception.tracker import TrackerConfig
 from agent.samples.builder import SamplesConfig
+from agent.slam.continuity import ContinuityConfig
 from agent.slam.odometry import OdometryConfig
 from agent.slam.pose_graph import PoseGraphConfig
 from agent.sources.kitti import KittiConfig
+from agent.sources.ros2_zenoh import Ros2ZenohConfig
+from agent.sources.rosbag import RosbagConfig
 from agent.sources.sim.config import SimConfig
 from agent.sources.zenoh import ZenohSourceConfig
 from core.config import BusConfig, Section, load
@@ -27,19 +31,25 @@ from replay.config import ReplayConfig
 class VizConfig(Section):
     """`[viz]`: the rerun dashboard."""
 
-    rerun: Literal["off", "save", "serve", "connect"] = "off"
+    rerun: Literal["off", "save", "serve", "spawn", "connect"] = "off"
+    address: str = "127.0.0.1"  # serve: the address bound; connect: the viewer's host
+    port: int = Field(9876, ge=1, le=65535)  # serve: the gRPC port bound; spawn/connect: the viewer's port
 
 
 class AgentSection(Section):
     """`[agent]`: the robot process."""
 
     robot_id: str = Field("r1", pattern=r"^[A-Za-z0-9_\-]+$")
-    source: Literal["sim", "kitti", "zenoh"] = "sim"
+    source: Literal["sim", "kitti", "zenoh", "rosbag", "ros2_zenoh"] = "sim"
     sim: SimConfig = SimConfig()
     kitti: KittiConfig = KittiConfig()
     zenoh_source: ZenohSourceConfig = ZenohSourceConfig()
+    rosbag: RosbagConfig = RosbagConfig()
+    ros2_zenoh: Ros2ZenohConfig = Ros2ZenohConfig()
     odometry: OdometryConfig = OdometryConfig()
     pose_graph: PoseGraphConfig = PoseGraphConfig()
+    continuity: ContinuityConfig = ContinuityConfig()
+    detection: DetectionConfig = DetectionConfig()
     tracker: TrackerConfig = TrackerConfig()
     bev: BevConfig = BevConfig()
     samples: SamplesConfig = SamplesConfig()

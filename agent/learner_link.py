@@ -1,7 +1,7 @@
 """The agent's view of the learners on the bus and, when none answers at start, a learner child of its own.
 
-`dslp-agent run` alone runs the whole loop (issue 7, the main job), the way it starts a replay
-daemon (DESIGN.md, Processes). A learner holds a liveliness token per session,
+`dslp-agent run` alone runs the whole loop, learner included, the way it starts a replay
+daemon (docs/architecture.md, Processes). A learner holds a liveliness token per session,
 `dslp/alive/learner/<zid>`; when none shows up within `probe_s`, the agent starts
 `dslp-learner --replay <store> --out <run>/learner`, its output in `<run>/learner/learner.log`.
 The child is never restarted: a learner that dies leaves the agent on its current weights and the
@@ -24,13 +24,14 @@ import psutil
 import zenoh
 
 from agent.records import LearnerOutcome, LearnerState
+from agent.status_view import LearnerProgress, read_learner_progress
 from core.lifeline import parent_env
 from replay.schema import LEARNER_ALIVE, key
 
 log = logging.getLogger(__name__)
 
 # training is background work: at nice 10 it yields the cores to the 10 Hz frame loop, and one
-# torch thread with passive OpenMP waits keeps two processes from spin-waiting on 2 cores (LIBRARIES.md 7)
+# torch thread with passive OpenMP waits keeps two processes from spin-waiting on 2 cores (docs/libraries.md §7)
 CHILD_NICE = 10
 CHILD_ENV = {"OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "1"}
 
@@ -40,11 +41,13 @@ class LearnerPlan:
     """`--learner` (the default): start a learner child when none answers on the bus."""
 
     config: Path | None  # the config.toml the agent read; the child reads its [learner] and [bus] there
+    sets: tuple[str, ...] = ()  # the agent's --set items; the child takes those for its own tables
 
 
-def learner_command(store: Path, out_dir: Path, config: Path | None) -> list[str]:
+def learner_command(store: Path, out_dir: Path, config: Path | None, sets: tuple[str, ...] = ()) -> list[str]:
     """The `dslp-learner` command line of the child (also how to restart it by hand)."""
     cmd = [sys.executable, "-m", "learner.cli", "--replay", str(store), "--out", str(out_dir)]
+    cmd += [arg for item in sets if item.split(".")[0] in ("learner", "bus") for arg in ("--set", item)]
     return cmd + (["--config", str(config)] if config is not None else [])
 
 
@@ -85,12 +88,16 @@ class LearnerLink:
             log.warning("no learner started: the replay daemon is not this agent's and [replay] path is empty, "
                         "so the store's location is unknown; run `dslp-learner --replay PATH` where it is")
         else:
-            self.child = self._start(learner_command(store, run_dir / "learner", plan.config))
+            self.child = self._start(learner_command(store, run_dir / "learner", plan.config, plan.sets))
 
     @property
     def weights_dir(self) -> Path | None:
         """Where our learner child writes its weights versions (None without a child)."""
         return self.log_path.parent / "weights" if self.child is not None else None
+
+    def progress(self) -> LearnerProgress | None:
+        """Our child's newest round, step and loss from its log; None without a child or before its first line."""
+        return read_learner_progress(self.log_path) if self.child is not None else None
 
     def state(self) -> LearnerState:
         """Learners up on the bus, and our child: "up", "starting", "gone" (was up, left) or "none"."""

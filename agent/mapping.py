@@ -15,13 +15,15 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.eval.slam import ate_rmse, false_closures, tracker_metrics
+from agent.eval.slam import ate_rmse_segments, false_closures, tracker_metrics
 from agent.eval.truth_log import TruthLog
 from agent.perception.bev.map import BevMap, classify_points
+from agent.perception.detection import make_detector
 from agent.perception.tracker import Tracker
 from agent.perception.trajectories import WorldPath, ego_path, track_path
 from agent.records import MappingSummary, TruthScores
 from agent.samples.builder import LaneTruth, SampleBuilder, SampleSink
+from agent.slam.continuity import Continuity
 from agent.slam.loop_closure import LoopCloser
 from agent.slam.odometry import Odometry
 from agent.slam.odometry_worker import Registered
@@ -36,6 +38,7 @@ log = logging.getLogger(__name__)
 STAGES = ("odometry", "pose_graph", "tracker", "bev", "samples")
 EVICT_EVERY = 10  # frames between BEV memory checks
 TRACK_EVAL_RANGE_M = 40.0  # ground-truth vehicles this close to the ego count in the tracker metrics
+JUMPS_LISTED = 20  # pose jumps listed in the summary (all are counted)
 
 
 class Mapping:
@@ -50,6 +53,9 @@ class Mapping:
         self._odometry_cfg = cfg.odometry
         self._odometry: Odometry | None = None  # in this process, made on first use (not with OdometryProcess)
         self.graph = PoseGraph(cfg.pose_graph, self._closer)
+        self.continuity = Continuity(cfg.continuity)
+        self._segment = Growable((), np.int32)  # per registered frame: its segment between pose jumps
+        self.detector = make_detector(cfg.detection)  # the source's boxes or the lidar's ([agent.detection])
         self.tracker = Tracker(cfg.tracker)
         self.bev = BevMap(cfg.bev, run_dir / "bev_spill")
         self.samples = SampleBuilder(cfg.samples, robot_id, sink, lanes, first_seq)
@@ -81,6 +87,13 @@ class Mapping:
             self.skipped += 1
             return {}
         t1 = time.perf_counter()
+        # a pose that broke the physical limits splits the run: nothing below joins its two sides
+        truth = frame.truth.T_world_base if frame.truth is not None else None
+        if self.continuity.check(frame.stamp_ns, odom.T_odom_base, odom.health, truth) is not None:
+            self.graph.split()
+            self.samples.split(self.graph.odometer_m)
+            self.bev.split()
+        self._segment.append(self.continuity.segment)
         anchor = self.graph.add(odom)
         idx = len(self.graph.anchors) - 1
         T_before = self.graph.world_pose(anchor)
@@ -91,13 +104,14 @@ class Mapping:
             self.tracker.shift(self.graph.world_pose(anchor) @ np.linalg.inv(T_before))
         T_world_base = self.graph.world_pose(anchor)
         t2 = time.perf_counter()
-        step = self.tracker.update(idx, frame.stamp_ns, frame.detections, T_world_base @ frame.T_base_lidar,
+        detections = self.detector.boxes(frame, odom.points_base, T_world_base)
+        step = self.tracker.update(idx, frame.stamp_ns, detections, T_world_base @ frame.T_base_lidar,
                                    frame.T_base_lidar)
         t3 = time.perf_counter()
         tracked = [i for i, tid in enumerate(step.track_ids) if tid >= 0]
         T_lidar_base = np.linalg.inv(frame.T_base_lidar)
         p_lidar = odom.points_base @ T_lidar_base[:3, :3].T + T_lidar_base[:3, 3]
-        cls = classify_points(p_lidar, tuple(frame.detections[i] for i in tracked), step.moving[tracked],
+        cls = classify_points(p_lidar, tuple(detections[i] for i in tracked), step.moving[tracked],
                               self._box_margin_m)
         self.bev.accumulate(frame.sweep, odom.points_base, cls, T_world_base, anchor)
         self.bev.rebuild(T_world_base[:2, 3], self.graph.T_world_node)  # what closures made stale, a budget a frame
@@ -119,7 +133,7 @@ class Mapping:
         """Ego and confirmed tracks overlapping [t0, t1], resolved through the current poses.
 
         Only the frames from the window's (or an overlapping track's) first one on are resolved: all
-        of them each time made this stage grow with the length of the run (issue 3).
+        of them each time made this stage grow with the length of the run.
         """
         tracks = [tr for tr in self.tracker.all_tracks()
                   if tr.moving and tr.stamps_ns[-1] >= t0_ns and tr.stamps_ns[0] <= t1_ns]
@@ -167,7 +181,9 @@ class Mapping:
             samples_rejected=self.samples.rejected, tracks=len(self.tracker.all_tracks()),
             stage_median_ms={s: round(1e3 * float(np.median(v.view())), 2)
                              for s, v in self.timings_s.items() if len(v)},
-            truth=truth)
+            truth=truth, pose_jumps=len(self.continuity.jumps), segments=self.continuity.segment + 1,
+            loop_closures_refused_across_jumps=self.graph.rejected_across_jumps,
+            jumps=tuple(j.to_json() for j in self.continuity.jumps[:JUMPS_LISTED]))
         (self._run_dir / "slam_summary.json").write_text(json.dumps(summary.to_json(), indent=2))
         return summary
 
@@ -183,14 +199,16 @@ class Mapping:
                              for t in self.tracker.all_tracks()], stamps, gt[:, :2, 3], self._truth.vehicle_ids,
                             self._truth.vehicle_pose, range_m=TRACK_EVAL_RANGE_M)
             for poses in (gt, est))
+        segment = self._segment.view()
+        ate_m, ate_segments_m = ate_rmse_segments(est, gt, segment)
         return TruthScores(
-            ate_alignment="SE(3) Umeyama, no scale", ate_rmse_m=round(ate_rmse(est, gt), 3),
-            ate_rmse_odom_m=round(ate_rmse(odom, gt), 3),
+            ate_alignment="SE(3) Umeyama, no scale, per segment between pose jumps", ate_rmse_m=round(ate_m, 3),
+            ate_rmse_odom_m=round(ate_rmse_segments(odom, gt, segment)[0], 3),
             loop_closures_false=false_closures(self.graph.accepted, first),
             tracked_path_coverage=metrics["tracked_path_coverage"], identity_switches=metrics["identity_switches"],
             gt_path_positions=metrics["gt_path_positions"],
             tracked_path_coverage_slam_poses=slam["tracked_path_coverage"],
-            identity_switches_slam_poses=slam["identity_switches"])
+            identity_switches_slam_poses=slam["identity_switches"], ate_rmse_segments_m=ate_segments_m)
 
     def _frame_pose(self, idx: int) -> np.ndarray:
         return self.graph.world_pose(self.graph.anchors[idx])

@@ -32,7 +32,9 @@ from agent.run_dir import MetricsLog, create_run_dir, write_json
 from agent.slam.odometry_worker import OdometryProcess
 from agent.sources.base import Source, reached
 from agent.sources.factory import make_source
-from core.bus import open_session
+from agent.status_view import NullView, RunProgress
+from agent.weights.watch import hmac_key_from_env
+from core.bus import open_session, require_secure_bus
 from core.cli_support import on_stop_signals
 from core.errors import DslpError
 from core.growable import Growable
@@ -90,6 +92,7 @@ class _Stages:
     mapping: Mapping
     learners: LearnerLink
     live: LiveLoop
+    view: NullView  # the live status display (agent/status_view.py)
     restore: Callable[[], None]  # the signal handlers from before
 
 
@@ -104,12 +107,15 @@ class _Progress:
 
 
 def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | None,
-              weights: Path | None = None, learner: LearnerPlan | None = None) -> tuple[Path, RunSummary]:
+              weights: Path | None = None, learner: LearnerPlan | None = None,
+              view: NullView | None = None) -> tuple[Path, RunSummary]:
     """Drive until `duration_s` of sensor time (or a signal, or the source's end); returns the run directory
-    and the summary written to its summary.json."""
+    and the summary written to its summary.json. `view` shows the run's progress while it drives."""
+    inference = settings.agent.inference  # an open bus beyond loopback: refused before anything starts
+    require_secure_bus(settings.bus, hmac_key_from_env(inference.hmac_key_env), inference.hmac_key_env)
     run_dir = create_run_dir(out, settings)
     stop = threading.Event()
-    stages = _build(settings, run_dir, stop, duration_s, weights, learner)
+    stages = _build(settings, run_dir, stop, duration_s, weights, learner, view or NullView())
     progress = _Progress()
     error: str | None = None
     try:
@@ -125,7 +131,7 @@ def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | 
 
 
 def _build(settings: AgentSettings, run_dir: Path, stop: threading.Event, duration_s: float | None,
-           weights: Path | None, learner: LearnerPlan | None) -> _Stages:
+           weights: Path | None, learner: LearnerPlan | None, view: NullView) -> _Stages:
     """Every stage from its own section. Until all are built, a failure closes what was built so far (the
     replay daemon and learner children with it, which would otherwise outlive the agent)."""
     restore = on_stop_signals(stop, "frame")
@@ -151,7 +157,7 @@ def _build(settings: AgentSettings, run_dir: Path, stop: threading.Event, durati
         live = LiveLoop(settings, session, run_dir, weights, stop, learners=learners, replay=link,
                         source_counts=source.counts)
         built.pop_all()  # built: `_finish` takes over
-    return _Stages(source, frames, metrics, session, link, mapping, learners, live, restore)
+    return _Stages(source, frames, metrics, session, link, mapping, learners, live, view, restore)
 
 
 def _drive(stages: _Stages, progress: _Progress, stop: threading.Event, duration_s: float | None) -> None:
@@ -175,8 +181,18 @@ def _drive(stages: _Stages, progress: _Progress, stop: threading.Event, duration
             stages.metrics.write(MetricsLine(round(time.monotonic() - progress.wall_start, 3),
                                              round(progress.sensor_s, 3), stages.source.counts(), _rss_mib(),
                                              progress.timings.flush()).to_json())
+        if stages.view.due():
+            stages.view.show(_run_progress(stages, progress, duration_s))
         if stop.is_set() or reached(frame.stamp_ns, duration_s):
             break
+
+
+def _run_progress(stages: _Stages, progress: _Progress, duration_s: float | None) -> RunProgress:
+    """What the status view shows: the live loop's status, the run's clock, the learner child's log, the lane F1."""
+    return RunProgress(stages.live.status(stages.mapping), progress.sensor_s, duration_s,
+                       time.monotonic() - progress.wall_start, stages.learners.progress(),
+                       stages.live.version_maps.latest(),
+                       stages.live.version_maps.has_truth)
 
 
 class _Closing:
@@ -198,7 +214,8 @@ class _Closing:
 def _finish(stages: _Stages, progress: _Progress, stop: threading.Event, error: str | None) -> RunSummary:
     """Close every stage, then the summary. Each step runs even when one before it failed (a full disk failed
     poses.tum, and the threads and children that the later steps stop kept the agent from ever exiting)."""
-    closing = _Closing(error)
+    closing = _Closing(error or stages.live.inference.failure)  # a thread that ended the run says why
+    closing.run("status view", stages.view.close)  # the last panel stays; the closing steps log below it
     closing.run("source", stages.frames.close)
     closing.run("source", stages.source.close)  # its zenoh session or simulator process
     closing.run("metrics", stages.metrics.close)

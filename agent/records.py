@@ -107,6 +107,7 @@ class TruthScores:
     gt_path_positions: float
     tracked_path_coverage_slam_poses: float  # the tracker through the optimised poses
     identity_switches_slam_poses: float
+    ate_rmse_segments_m: tuple[float, ...] = ()  # per segment between pose jumps; ate_rmse_m pools them
 
 
 @dataclass(frozen=True, slots=True)
@@ -124,6 +125,10 @@ class MappingSummary:
     tracks: int
     stage_median_ms: Mapping[str, float]
     truth: TruthScores | None  # None when the source has no ground-truth poses
+    pose_jumps: int = 0  # poses that broke [agent.continuity]'s limits; each starts a segment
+    segments: int = 1
+    loop_closures_refused_across_jumps: int = 0
+    jumps: tuple[Mapping[str, object], ...] = ()  # the first JUMPS_LISTED: stamp_ns, what, reason
 
     def to_json(self) -> dict[str, object]:
         """The entries, the truth scores at top level."""

@@ -1,6 +1,6 @@
 """The agent's link to the replay buffer: a daemon (its own child when none answers) and the client.
 
-DESIGN.md: the agent starts a replay daemon child process when none answers on zenoh, so
+docs/architecture.md, Processes: the agent starts a replay daemon child process when none answers on zenoh, so
 `dslp-agent run` alone works, and a fleet points many agents at one daemon.
 """
 

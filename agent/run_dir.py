@@ -1,4 +1,4 @@
-"""The run directory (DESIGN.md "Contracts"): created at start, with the resolved config in it."""
+"""The run directory (docs/architecture.md, "Run directory"): created at start, with the resolved config in it."""
 
 from __future__ import annotations
 

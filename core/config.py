@@ -6,13 +6,17 @@ Every daemon reads the same file but validates only its own tables (`agent`, `le
 
 from __future__ import annotations
 
+import math
+import numbers
 import re
 import tomllib
+import types
+import typing
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
 
 from core.errors import ConfigError
 
@@ -22,13 +26,23 @@ M = TypeVar("M", bound=BaseModel)
 
 
 class Section(BaseModel):
-    """Base of every config table: frozen, and a key the model does not know is an error."""
+    """Base of every config table: frozen, a key the model does not know is an error, and no value is coerced.
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    pydantic's lax mode turns `true` into 1, `"123"` into 123 and `"no"` into false; here a bool field takes
+    only a bool, an int field only an int, a float field an int or a finite float (TOML's `rate_hz = 2`).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _exact_types(cls, value: Any, info: ValidationInfo) -> Any:
+        _check_exact(cls.model_fields[info.field_name].annotation, value)
+        return value
 
 
 class BusConfig(Section):
-    """`[bus]`: the zenoh session every dslp process opens (LIBRARIES.md section 1)."""
+    """`[bus]`: the zenoh session every dslp process opens (docs/libraries.md §1)."""
 
     mode: Literal["peer", "client", "router"] = "peer"
     hub_endpoint: str = "tcp/127.0.0.1:7447"
@@ -36,6 +50,31 @@ class BusConfig(Section):
     connect: tuple[str, ...] = ()
     multicast_scouting: bool = False
     zenoh_config_file: str = ""
+
+
+def _check_exact(hint: Any, value: Any) -> None:
+    """Raise ValueError when `value` is a scalar pydantic would coerce into `hint` (bool, int, float), at any depth
+    of tuples, lists and optionals."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"expected true or false, got {value!r}")
+    elif hint is int:
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+            raise ValueError(f"expected an integer, got {value!r}")
+    elif hint is float:
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise ValueError(f"expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ValueError(f"expected a finite number, got {value!r}")
+    elif origin in (typing.Union, types.UnionType):
+        if value is not None and len(members := [a for a in args if a is not type(None)]) == 1:
+            _check_exact(members[0], value)
+    elif origin in (tuple, list) and isinstance(value, list | tuple):
+        repeated = origin is list or (len(args) == 2 and args[1] is Ellipsis)  # list[X], tuple[X, ...]
+        items = args[:1] * len(value) if repeated else args
+        for item_hint, item in zip(items, value, strict=False):
+            _check_exact(item_hint, item)
 
 
 def default_config(path: Path | None) -> Path | None:

@@ -13,6 +13,14 @@ class CodecError(DslpError):
     """A message or stored record cannot be decoded: truncated, wrong version, wrong type or dtype, oversize."""
 
 
+class SampleError(CodecError):
+    """A sample decodes but makes no sense (replay/validate.py): refused, counted by `reason`, never stored."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"sample refused ({reason}): {detail}; fix the sender's sample builder")
+        self.reason = reason
+
+
 class ReplayError(DslpError):
     """The replay store or daemon cannot do what was asked."""
 

@@ -1,4 +1,4 @@
-"""An appendable numpy array: per-frame records kept for a whole run at their raw size (issue 3).
+"""An appendable numpy array: per-frame records kept for a whole run at their raw size (bounded memory).
 
 A Python list of small arrays or floats costs 3-30x the data (object headers, pointers); over an
 hour of frames that is what grows RSS. Capacity doubles, so appends are amortised O(1).

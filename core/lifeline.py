@@ -1,4 +1,4 @@
-"""Children that end with their parent, even one killed outright (issue 7, process hygiene).
+"""Children that end with their parent, even one killed outright (process hygiene).
 
 An agent killed with `kill -9` runs no clean-up, so each child it starts (the replay daemon, the
 learner and the learner's data-loader workers, the simulator, the loop-closure process) watches

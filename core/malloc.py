@@ -2,8 +2,8 @@
 
 Every insert and every read moves about 0.8 MiB through fresh allocations (the codec's array copies,
 LMDB's dirty pages, the payload copy). glibc trims the top of the heap as soon as more than about
-twice the last large block lies free there, so each read or insert paid 100-180 page faults to get
-that memory back: a read's CPU fell from 0.56 to 0.35 ms once the heap kept it (issue 4).
+twice the last large block lies free there, so each read or insert paid page faults to get that
+memory back, and a read cost clearly more CPU than once the heap kept it (docs/measurements.md).
 With fixed thresholds the heap keeps what it has; the process's memory stays at its peak, which for
 the replay daemon and a learner's readers is a few batches of samples.
 """

@@ -1,6 +1,6 @@
 """Online training augmentation: one geometric draw T per sample, applied to dense maps and polylines alike.
 
-METHOD.md section 8. T maps *output* grid indices to *source* grid indices in four steps: the
+docs/method.md §8. T maps *output* grid indices to *source* grid indices in four steps: the
 separable quadratic warp f per axis, then zoom, rotation and translation. Dense maps use it
 backward (cv2.remap); polylines use its exact inverse forward, so both land on the same index axes.
 Indices are continuous (row, col) with cell centres at integers, as cv2 uses them; polylines are
@@ -22,7 +22,7 @@ from learner.config import AugmentConfig
 
 log = logging.getLogger(__name__)
 
-DENSIFY_PX = 0.5  # polylines are densified to this spacing before warping (METHOD.md 8) ...
+DENSIFY_PX = 0.5  # polylines are densified to this spacing before warping (docs/method.md §8) ...
 SIMPLIFY_PX = 0.1  # ... and simplified back to this tolerance after it
 
 
@@ -36,7 +36,7 @@ class Warp:
 
     @classmethod
     def centred_at(cls, size_px: int, centre_px: float) -> Warp:
-        """The warp that moves output index `centre_px` (N/2 + d) to the middle N/2 (METHOD.md 8)."""
+        """The warp that moves output index `centre_px` (N/2 + d) to the middle N/2 (docs/method.md §8)."""
         n1, w = size_px - 1, centre_px
         a = (size_px / 2 - w * w / n1) / (w * (1 - w / n1))
         return cls(size_px, a, (1 - a) / n1)
@@ -108,7 +108,7 @@ class Transform:
     def remap(self, maps: np.ndarray, fill: np.ndarray | float, *, nearest: bool = False) -> np.ndarray:
         """(C, Hs, Ws) source maps -> (C, N, N) float32; cells outside the source get `fill` (per channel).
 
-        Bilinear for r, eps and RGB, `nearest` for counts, masks and the object layer (METHOD.md 8).
+        Bilinear for r, eps and RGB, `nearest` for counts, masks and the object layer (docs/method.md §8).
         """
         n = self.out_size_px
         rr, cc = np.meshgrid(np.arange(n, dtype=np.float64), np.arange(n, dtype=np.float64), indexing="ij")
@@ -129,8 +129,8 @@ class Transform:
         """(K, 2) source polyline -> (K', 2) output polyline through the images of all K vertices.
 
         Under a warp each segment is densified to <= 0.5 px, mapped, and simplified back to within
-        0.1 px (METHOD.md 8): the curve is exact, and the rasteriser does not see a vertex (a disc
-        and integer-step headings, METHOD.md 3) every half pixel. Without a warp T is affine and
+        0.1 px (docs/method.md §8): the curve is exact, and the rasteriser does not see a vertex (a disc
+        and integer-step headings, docs/method.md §3) every half pixel. Without a warp T is affine and
         maps segments to segments exactly.
         """
         rc_src = np.asarray(rc_src, dtype=np.float64)
@@ -164,7 +164,7 @@ def draw_transform(
     out_size_px: int,
     out_resolution_m: float,
 ) -> Transform:
-    """One parameter set T per sample, with the draws of METHOD.md section 8."""
+    """One parameter set T per sample, with the draws of docs/method.md §8."""
     n = out_size_px
     rotation = rng.uniform(0.0, 2 * math.pi) if cfg.rotation else 0.0
     radius, direction = rng.uniform(0.0, cfg.translation_max_m), rng.uniform(0.0, 2 * math.pi)
@@ -172,7 +172,7 @@ def draw_transform(
     d_max = cfg.warp_max_ratio * n
 
     def warp() -> Warp | None:
-        # clip |g| to d_max, then a random sign: ~32 % of draws land on +-d_max (METHOD.md 8)
+        # clip |g| to d_max, then a random sign: ~32 % of draws land on +-d_max (docs/method.md §8)
         g = rng.normal(cfg.warp_mean_ratio * d_max, d_max) if d_max > 0 else 0.0
         d = min(abs(g), d_max) * rng.choice((-1.0, 1.0))
         return Warp.centred_at(n, n / 2 + d) if d != 0 else None
@@ -200,7 +200,7 @@ def densify(rc: np.ndarray, spacing_px: float) -> np.ndarray:
 
 
 def headings(rc: np.ndarray) -> np.ndarray:
-    """(K, 2) polyline -> (K-1,) segment headings in [0, 2 pi): atan2(-d row, d col) (METHOD.md 1)."""
+    """(K, 2) polyline -> (K-1,) segment headings in [0, 2 pi): atan2(-d row, d col) (docs/method.md §1)."""
     d = np.diff(np.asarray(rc, dtype=np.float64), axis=0)
     return np.mod(np.arctan2(-d[:, 0], d[:, 1]), 2 * math.pi)
 
@@ -215,7 +215,7 @@ def jitter(bev: np.ndarray, observed: np.ndarray, rng: np.random.Generator, cfg:
     """Photometric augmentation of a (5, N, N) float32 BEV in [0, 1]; the road channel is never touched.
 
     Intensity: 1-3 operations, then clip; RGB: brightness, contrast, saturation, then a 3-px
-    Gaussian blur; finally unobserved cells get their fill values back (METHOD.md 8).
+    Gaussian blur; finally unobserved cells get their fill values back (docs/method.md §8).
     """
     out = bev.copy()
     out[1] = _jitter_intensity(out[1], rng, cfg)
@@ -238,7 +238,7 @@ def _jitter_intensity(eps: np.ndarray, rng: np.random.Generator, cfg: AugmentCon
         elif op == 2:
             eps = _sharpen(cv2.blur(eps, (3, 3)), rng)
         else:
-            # ours: symmetric around 1; the reference's factor always darkens (METHOD.md 8)
+            # ours: symmetric around 1; the reference's factor always darkens (docs/method.md §8)
             lo, hi = cfg.intensity_scale_range
             eps = eps * float(np.clip(rng.normal(1.0, cfg.intensity_scale_sigma), lo, hi))
     return np.clip(eps, 0.0, 1.0)

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from core.cli_support import exit_on_errors, setup_logging
+from core.cli_support import SetOpt, exit_on_errors, parse_sets, setup_logging, version_option
 from core.lifeline import exit_with_parent
 
 app = typer.Typer(add_completion=False, help=__doc__.split(":")[1].strip())
@@ -19,11 +19,17 @@ def learn(
     replay: Annotated[Path, typer.Option("--replay", help="the LMDB replay store to learn from (read-only)")],
     config: Annotated[Path | None, typer.Option("--config", "-c", help="config.toml (default: ./config.toml)")] = None,
     out: Annotated[Path, typer.Option(help="where weights/ and metrics.jsonl go")] = Path("learner_out"),
-    device: Annotated[str, typer.Option(help="cpu | cuda")] = "cpu",
-    steps: Annotated[int | None, typer.Option(help="with --exit: train this many steps, publish, exit")] = None,
-    exit_after: Annotated[bool, typer.Option("--exit", help="one round of --steps, then exit (batch mode)")] = False,
+    device: Annotated[str, typer.Option(help="cpu | cuda (under torchrun: GPU LOCAL_RANK per rank)")] = "cpu",
+    steps: Annotated[int | None, typer.Option(
+        help="stop after this many training steps in all (default: train until stopped); with --exit, the length "
+             "of the one round (default: \\[learner] first_round_steps for a new learner, else "
+             "steps_per_round)")] = None,
+    exit_after: Annotated[bool, typer.Option(
+        "--exit", help="train one round now, publish it if it passes validation, then exit (batch mode)")] = False,
     no_bus: Annotated[bool, typer.Option("--no-bus", help="do not announce on zenoh (offline training)")] = False,
+    sets: SetOpt = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+    version: Annotated[bool, version_option("dslp-learner")] = False,
 ) -> None:
     """Train whenever enough new samples arrived; publish versions that pass validation."""
     setup_logging(verbose)
@@ -32,12 +38,12 @@ def learn(
         from learner.runner import run_learner
 
         run_learner(replay, config=config, out=out, device=device, steps=steps, exit_after=exit_after,
-                    announce=not no_bus)
+                    announce=not no_bus, overrides=parse_sets(sets))
 
 
 def main() -> None:
     """Console-script entry point (also under `torchrun`, which sets WORLD_SIZE and RANK)."""
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # agent and learner share cores (LIBRARIES.md 7)
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # agent and learner share cores (docs/libraries.md §7)
     app()
 
 

@@ -1,6 +1,6 @@
 """From a stored `Sample` to one training example on the output grid: input, SLP label, DP target and masks.
 
-The thin assembly of METHOD.md sections 3, 4, 6 and 8: draw T (training) or take the centred crop,
+The thin assembly of docs/method.md §3, 4, 6 and 8: draw T (training) or take the centred crop,
 remap the input BEV and the counts, jitter photometrically, carry the trajectories through the
 same T, and only then rasterise the labels with the shared rasteriser (agent/lanes/raster.py).
 """
@@ -8,16 +8,20 @@ same T, and only then rasterise the labels with the shared rasteriser (agent/lan
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from dataclasses import dataclass
 from typing import Literal
 
+import cv2
 import numpy as np
 
 from agent.lanes.raster import Grid, direction_target, metric_to_pixel, pixel_to_metric, slp_label
 from agent.perception.bev.input import UNOBSERVED, stored_bev
+from core.errors import DslpError
 from learner.augment import Transform, draw_transform, identity, jitter
 from learner.config import AugmentConfig, LabelConfig
 from replay.schema import Sample
+from replay.validate import Refusal, refusal
 
 log = logging.getLogger(__name__)
 
@@ -28,11 +32,11 @@ __all__ = ["Example", "LabelMaker", "stored_bev"]
 class Example:
     """One training or evaluation example, all on the output grid (heading-up unless augmented)."""
 
-    bev: np.ndarray  # (5, N, N) float32 in [0, 1], METHOD.md 2; the model sees network_input(bev)
-    slp_label: np.ndarray  # (N, N) uint8 {0, 1}, Y of METHOD.md 3
-    dp_target: np.ndarray  # (M, N, N) float32 pmf w on L, 0 elsewhere (METHOD.md 4)
+    bev: np.ndarray  # (5, N, N) float32 in [0, 1], docs/method.md §2; the model sees network_input(bev)
+    slp_label: np.ndarray  # (N, N) uint8 {0, 1}, Y of docs/method.md §3
+    dp_target: np.ndarray  # (M, N, N) float32 pmf w on L, 0 elsewhere (docs/method.md §4)
     dp_mask: np.ndarray  # (N, N) bool L, cells with at least one trajectory angle
-    drivable: np.ndarray  # (N, N) bool D = {m = 1 and r > 0.5}; N_obs = D.sum() (METHOD.md 6)
+    drivable: np.ndarray  # (N, N) bool D = {m = 1 and r > 0.5}; N_obs = D.sum() (docs/method.md §6)
 
 
 class LabelMaker:
@@ -51,9 +55,24 @@ class LabelMaker:
         self._train = train
         self._crop = crop or labels.input_crop
         self.grid = Grid(size_px=labels.size_px, resolution_m=labels.resolution_m)
-        # label widths come from metres, so the fast profile keeps the method (METHOD.md 13)
+        # label widths come from metres, so the fast profile keeps the method (docs/method.md §13)
         self._width_px = max(1, round(labels.direction_width_m / labels.resolution_m))
         self._disc_px = max(1, round(labels.direction_disc_m / labels.resolution_m))
+        self.skipped: Counter[str] = Counter()  # samples no example was made of, by reason
+
+    def make_or_skip(self, sample: Sample, rng: np.random.Generator) -> Example | None:
+        """`make`, or None (logged and counted in `skipped`) for a sample the daemon's rules refuse or whose labels
+        cannot be made: a poisoned store costs its bad samples, never the learner (replay/validate.py)."""
+        why = refusal(sample)
+        if why is None:
+            try:
+                return self.make(sample, rng)
+            except (DslpError, ValueError, IndexError, ArithmeticError, cv2.error) as e:
+                why = Refusal("label_error", f"{type(e).__name__}: {e}")
+        self.skipped[why.reason] += 1
+        log.warning("sample (%s, %s) skipped (%s): %s; %d skipped so far", sample.robot_id, sample.seq, why.reason,
+                    why.detail, sum(self.skipped.values()))
+        return None
 
     def transform(self, sample: Sample, rng: np.random.Generator) -> Transform:
         """The geometric draw for `sample` (identity crop unless training with geometric augmentation)."""
@@ -68,7 +87,7 @@ class LabelMaker:
         maps = sample.present if self._crop == "present" else sample.full
         counts = sample.present_count if self._crop == "present" else sample.full_count
         bev = t.remap(stored_bev(maps, counts), UNOBSERVED)
-        observed = t.remap(counts[None], 0.0, nearest=True)[0] > 0  # m from the counts (METHOD.md 2, ours)
+        observed = t.remap(counts[None], 0.0, nearest=True)[0] > 0  # m from the counts (docs/method.md §2, ours)
         if self._train and self._augment.photometric:
             bev = jitter(bev, observed, rng, self._augment)
         src_grid = Grid(size_px=sample.present.shape[-1], resolution_m=sample.resolution_m)
@@ -91,7 +110,7 @@ class LabelMaker:
 
     def _label_polylines(self, sample: Sample) -> list[np.ndarray]:
         """(K, 2) metric polylines the labels are drawn from: tracked trajectories, or GT lanes for the
-        supervised twin (issue 9; METHOD.md 3 keeps GT lanes for evaluation everywhere else)."""
+        supervised twin (docs/method.md §3 keeps GT lanes for evaluation everywhere else)."""
         if self._labels.target == "gt_lanes":
             return [lane.xy_m for lane in sample.gt_lanes]
         return [tr.xy_m for tr in sample.trajectories]

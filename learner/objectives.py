@@ -1,7 +1,7 @@
-"""Training losses and evaluation metrics of the DSLP field, exactly as METHOD.md section 6.
+"""Training losses and evaluation metrics of the DSLP field, exactly as docs/method.md §6.
 
 Pure functions on batched tensors. Maps are (B, H, W); bins are (B, M, H, W); the model's heads
-give logits, so every log-probability comes from log-sigmoid or log-softmax (METHOD.md 13).
+give logits, so every log-probability comes from log-sigmoid or log-softmax (docs/method.md §13).
 """
 
 from __future__ import annotations
@@ -13,12 +13,14 @@ import torch
 from torch import Tensor
 from torch.nn import functional
 
+from agent.eval.field_metrics import DP_EPS, WINDOW_HALF_BINS
+
 log = logging.getLogger(__name__)
 
 AlphaMode = Literal["ib", "const", "mean", "bce"]
 Scope = Literal["frame", "observed"]
-NLL_EPS = 1e-12  # inside log(w_hat + eps) of NLL_DP; the reference has none and can give inf (METHOD.md 6)
-WINDOW_HALF_BINS = 4  # W(theta) = b(theta) +- 4 bins, 9 bins ~ +-45 deg (METHOD.md 6)
+SLP_WEIGHT = 300.0  # L = 300 L_SLP + L_DP, the reference constant (docs/method.md §6)
+CONST_ALPHA = 0.1  # the "const" alpha ablation: the best of the paper's constants (docs/method.md §6)
 
 
 class LossParts(NamedTuple):
@@ -30,7 +32,7 @@ class LossParts(NamedTuple):
 
 
 def guarded_n_obs(n_pos: Tensor, n_obs: Tensor) -> Tensor:
-    """N_obs <- max(N_obs, N_pos + 1): keeps alpha_IB <= 1 and the normaliser positive (METHOD.md 6)."""
+    """N_obs <- max(N_obs, N_pos + 1): keeps alpha_IB <= 1 and the normaliser positive (docs/method.md §6)."""
     return torch.maximum(n_obs, n_pos + 1)
 
 
@@ -45,10 +47,10 @@ def slp_loss(
     drivable: Tensor,
     *,
     alpha: AlphaMode = "ib",
-    alpha_value: float = 0.1,
+    alpha_value: float = CONST_ALPHA,
     scope: Scope = "frame",
 ) -> Tensor:
-    """L_SLP averaged over the batch (METHOD.md 6).
+    """L_SLP averaged over the batch (docs/method.md §6).
 
     Args:
         logits: (B, 1, H, W) or (B, H, W) SLP logits.
@@ -73,7 +75,7 @@ def slp_loss(
 
 
 def dp_loss(logits: Tensor, target: Tensor, mask: Tensor) -> Tensor:
-    """L_DP: per sample, KL(w || w_hat) summed over labelled cells / max(|L|, 1); batch mean (METHOD.md 6).
+    """L_DP: per sample, KL(w || w_hat) summed over labelled cells / max(|L|, 1); batch mean (docs/method.md §6).
 
     Args:
         logits: (B, M, H, W) DP logits.
@@ -96,19 +98,19 @@ def total_loss(
     dp_target: Tensor,
     dp_mask: Tensor,
     *,
-    slp_weight: float = 300.0,
+    slp_weight: float = SLP_WEIGHT,
     alpha: AlphaMode = "ib",
-    alpha_value: float = 0.1,
+    alpha_value: float = CONST_ALPHA,
     scope: Scope = "frame",
 ) -> LossParts:
-    """L = slp_weight * L_SLP + L_DP (the reference's 300:1, METHOD.md 6)."""
+    """L = slp_weight * L_SLP + L_DP (the reference's 300:1, docs/method.md §6)."""
     l_slp = slp_loss(slp, label, drivable, alpha=alpha, alpha_value=alpha_value, scope=scope)
     l_dp = dp_loss(dp, dp_target, dp_mask)
     return LossParts(slp_weight * l_slp + l_dp, l_slp, l_dp)
 
 
 def nll_slp(logits: Tensor, gt: Tensor, drivable: Tensor) -> tuple[Tensor, Tensor]:
-    """Per-sample (NLL_SLP over N_obs, NLL_SLP* over all N^2 cells), each (B,) (METHOD.md 6).
+    """Per-sample (NLL_SLP over N_obs, NLL_SLP* over all N^2 cells), each (B,) (docs/method.md §6).
 
     Args:
         logits: (B, 1, H, W) or (B, H, W); gt: (B, H, W) GT-lane raster g; drivable: (B, H, W) bool D.
@@ -123,7 +125,7 @@ def nll_slp(logits: Tensor, gt: Tensor, drivable: Tensor) -> tuple[Tensor, Tenso
 def nll_dp(logits: Tensor, gt_target: Tensor, gt_mask: Tensor) -> Tensor:
     """Per-sample NLL_DP = mean over GT-labelled cells of -sum_k w_k log(w_hat_k + 1e-12); NaN if none."""
     w_hat = functional.softmax(logits, dim=1)
-    ce = -(gt_target * torch.log(w_hat + NLL_EPS)).sum(dim=1)  # (B, H, W)
+    ce = -(gt_target * torch.log(w_hat + DP_EPS)).sum(dim=1)  # (B, H, W)
     m = gt_mask.to(ce.dtype)
     n = m.sum(dim=(1, 2))
     return torch.where(n > 0, (ce * m).sum(dim=(1, 2)) / n.clamp(min=1), torch.full_like(n, float("nan")))
@@ -133,7 +135,7 @@ def mode_bins(target: Tensor, mask: Tensor, min_mass: float = 1e-3) -> Tensor:
     """GT modes as bins b(theta_g): circular local maxima of the pmf, (B, M, H, W) bool.
 
     A mode exactly on a bin edge splits equally between two bins; `>=` on the left and `>` on the
-    right picks the upper one, which is b(theta) = floor(theta / Delta) (METHOD.md 4).
+    right picks the upper one, which is b(theta) = floor(theta / Delta) (docs/method.md §4).
     """
     left, right = target.roll(1, dims=1), target.roll(-1, dims=1)
     peak = (target >= left) & (target > right) & (target > min_mass)
@@ -141,7 +143,7 @@ def mode_bins(target: Tensor, mask: Tensor, min_mass: float = 1e-3) -> Tensor:
 
 
 def directional_accuracy(logits: Tensor, gt_modes: Tensor, gt_mask: Tensor) -> tuple[Tensor, Tensor]:
-    """Per-sample (correct cells, GT-labelled cells), each (B,) int64 (METHOD.md 6, ours).
+    """Per-sample (correct cells, GT-labelled cells), each (B,) int64 (docs/method.md §6, ours).
 
     A labelled cell is correct iff for each of its GT mode bins b, the predicted mass on
     b-4..b+4 (mod M) exceeds 9/M.

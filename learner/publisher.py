@@ -1,11 +1,11 @@
-"""Publishing weights versions on the bus: an announcement, and the bytes on request (DESIGN.md, Contracts).
+"""Publishing weights versions on the bus: an announcement, and the bytes on request (docs/architecture.md, Contracts).
 
-One publisher per version line (agent/weights/check.py `KINDS`): DSLP nets on `dslp/model/announce`
+One publisher per version line (agent/weights/manifest.py `KINDS`): DSLP nets on `dslp/model/announce`
 and `dslp/model/weights/<version>`, world models on `dslp/world_model/announce` and
-`dslp/world_model/weights/<version>` (issue 8). The announcement carries the manifest as JSON
+`dslp/world_model/weights/<version>`. The announcement carries the manifest as JSON
 through an advanced publisher that caches the newest one, so an agent that starts later still
-learns the current version (LIBRARIES.md 1), and the learner's wall clock at the put as its
-attachment, so the agent can time the transit (issue 7). The queryable answers with the
+learns the current version (docs/libraries.md §1), and the learner's wall clock at the put as its
+attachment, so the agent can time the transit. The queryable answers with the
 safetensors bytes. `dslp/alive/learner/<zid>` is a liveliness token, declared by the DSLP
 publisher: an agent that sees none starts its own learner, and one that sees it go (a crash,
 `kill -9`) says so in its status.
@@ -19,9 +19,9 @@ import time
 import zenoh
 from zenoh.ext import CacheConfig, declare_advanced_publisher
 
-from agent.weights.check import SENT_ATTACHMENT
+from agent.weights.manifest import KINDS, SENT_ATTACHMENT, Manifest
 from core.errors import WeightsError
-from learner.weights import KINDS, Manifest, WeightsDir
+from learner.weights import WeightsDir
 from replay.schema import LEARNER_ALIVE, key
 
 log = logging.getLogger(__name__)

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import logging
-import os
 import threading
 from pathlib import Path
+from typing import Any
 
 import torch.distributed as dist
 
@@ -13,30 +13,35 @@ from core.cli_support import on_stop_signals
 from core.config import default_config, dump_toml
 from learner.config import load_learner_settings
 from learner.daemon import LearnerDaemon
+from learner.distributed import start_ranks
 
 log = logging.getLogger(__name__)
 
 
 def run_learner(replay: Path, *, config: Path | None, out: Path, device: str, steps: int | None,
-                exit_after: bool, announce: bool = True) -> None:
-    """Learn from `replay` until a signal (or, with `exit_after`, for one round of `steps`)."""
-    settings = load_learner_settings(default_config(config))
-    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
-    if distributed:  # torchrun: gloo on CPU, nccl on GPU
-        dist.init_process_group("nccl" if device == "cuda" else "gloo")
+                exit_after: bool, announce: bool = True, overrides: dict[str, Any] | None = None) -> None:
+    """Learn from `replay` on `device` ("cpu" | "cuda") until a signal (or, with `exit_after`, for one round of
+    `steps`); under torchrun each rank on its own device."""
+    settings = load_learner_settings(default_config(config), overrides)
+    ranks = start_ranks(device)  # ConfigError here, at start, where CUDA is asked for and absent
     stop = threading.Event()
     restore = on_stop_signals(stop, "round")
     out.mkdir(parents=True, exist_ok=True)
-    if not distributed or dist.get_rank() == 0:
+    if ranks.rank == 0:  # as loaded: a restart on the other device picks its own values
         (out / "config.toml").write_text(dump_toml(settings))
-    daemon = LearnerDaemon(settings, replay, out, device=device, announce=announce)
+    cfg = settings.learner.on_device(ranks.device.type)
+    log.info("training on %s: batches of %d, %d loader workers, %d threads, %s%s", ranks.device, cfg.optim.batch_size,
+             cfg.loader_workers, cfg.torch_threads, cfg.precision, ", pinned memory" if cfg.pin_memory else "")
     try:
-        if exit_after:
-            daemon.round(steps)
-        else:
-            daemon.serve(stop, max_steps=steps)
+        daemon = LearnerDaemon(settings, replay, out, ranks=ranks, announce=announce)
+        try:
+            if exit_after:
+                daemon.round(steps)
+            else:
+                daemon.serve(stop, max_steps=steps)
+        finally:
+            daemon.close()
     finally:
-        daemon.close()
         restore()
-        if distributed:
+        if ranks.distributed:
             dist.destroy_process_group()

@@ -1,4 +1,4 @@
-"""The DSLP trainer: `Learner.step()` takes one Adam step on the next batch (METHOD.md 6 and 7).
+"""The DSLP trainer: `Learner.step()` takes one Adam step on the next batch (docs/method.md §6 and 7).
 
 Batches come from any iterable: `sample_batches` turns an iterable of replay `Sample`s into them
 (labels and augmentation per sample), so the same trainer runs on a list in a test, on the replay
@@ -7,6 +7,8 @@ reader in the daemon, or on a DataLoader whose workers build the batches.
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import itertools
 import logging
 import time
@@ -16,11 +18,14 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 import torch
-from torch import Tensor
+import torch.distributed as dist
+from torch import Tensor, nn
+from torch.nn.parallel import DistributedDataParallel
 
 from agent.models.dslp import DslpNet, ModelArgs, network_input
 from core.errors import ConfigError, ReplayError
 from learner.config import LearnerConfig
+from learner.distributed import broadcast_state, state_digest
 from learner.objectives import total_loss
 
 if TYPE_CHECKING:  # the trainer needs only their shape, not the rasteriser behind them
@@ -38,6 +43,10 @@ class Batch(NamedTuple):
     dp_target: Tensor  # (B, M, N, N) float32
     dp_mask: Tensor  # (B, N, N) bool
     drivable: Tensor  # (B, N, N) bool
+
+    def to(self, device: torch.device, non_blocking: bool = False) -> Batch:
+        """The batch on `device`; `non_blocking` copies from pinned memory overlap the GPU's work."""
+        return Batch(*(x.to(device, non_blocking=non_blocking) for x in self))
 
 
 @dataclass(frozen=True, slots=True)
@@ -82,8 +91,17 @@ def fresh_model(cfg: LearnerConfig) -> DslpNet:
     return DslpNet(ModelArgs(grid_px=cfg.labels.size_px, resolution_m=cfg.labels.resolution_m))
 
 
+def place(model: DslpNet, device: torch.device) -> DslpNet:
+    """The net on `device`, channels_last: done before DDP wraps it, which keeps the layout it saw."""
+    # channels_last: -35 % CPU per training step at 128 px (tools/bench_train.py), as inference (docs/libraries.md §7)
+    return model.to(device, memory_format=torch.channels_last)
+
+
+AUTOCAST = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
 def round_lr(base_lr: float, i: int, steps: int, power: float, floor_ratio: float) -> float:
-    """Polynomial decay over a round's planned steps, never below floor_ratio * base (METHOD.md 7, ours)."""
+    """Polynomial decay over a round's planned steps, never below floor_ratio * base (docs/method.md §7, ours)."""
     return base_lr * max((1 - min(i, steps) / steps) ** power, floor_ratio)
 
 
@@ -96,13 +114,13 @@ class Learner:
         batches: Iterable[Batch],
         *,
         model: DslpNet | None = None,
-        device: str = "cpu",
+        device: str | torch.device = "cpu",
         step: int = 0,
         round_steps: int = 1000,
     ) -> None:
         self._cfg = cfg
         self._batches = iter(batches)
-        self._device = torch.device(device)
+        self.device = torch.device(device)
         model = fresh_model(cfg) if model is None else model
         args, labels = getattr(model, "module", model).args, cfg.labels  # DDP wraps the net
         if (args.grid_px, args.resolution_m) != (labels.size_px, labels.resolution_m):
@@ -110,14 +128,22 @@ class Learner:
                 f"the weights were trained on a {args.grid_px} px, {args.resolution_m} m/px grid but [learner.labels] "
                 f"says {labels.size_px} px, {labels.resolution_m} m/px: set them back, or start from fresh weights"
             )
-        # channels_last: -35 % CPU per training step at 128 px (tools/bench_train.py), as for inference (LIBRARIES.md 7)
-        self.model = model.to(self._device, memory_format=torch.channels_last)
+        if cfg.precision == "bf16" and self.device.type == "cuda" and not torch.cuda.is_bf16_supported():
+            raise ConfigError(f"{torch.cuda.get_device_name(self.device)} has no bf16: set [learner.cuda] "
+                              f'precision = "fp16" (or "fp32")')
+        self.model: nn.Module = model if isinstance(model, DistributedDataParallel) else place(model, self.device)
+        dtype = AUTOCAST[cfg.precision]
+        self._autocast = functools.partial(torch.autocast, self.device.type, dtype=dtype) if dtype \
+            else contextlib.nullcontext
+        # fp16 gradients underflow without loss scaling; bf16 has fp32's range and needs none
+        self._scaler = torch.amp.GradScaler(self.device.type, enabled=cfg.precision == "fp16")
         opt = cfg.optim
-        # torch Adam adds weight_decay * w to the gradient: L2, not decoupled (METHOD.md 7)
+        # torch Adam adds weight_decay * w to the gradient: L2, not decoupled (docs/method.md §7)
         self.optimizer = torch.optim.Adam(
             self.model.parameters(), lr=opt.lr, betas=opt.betas, weight_decay=opt.weight_decay
         )
         self.global_step = step
+        self.alpha_value = cfg.objective.alpha_value  # "mean": the daemon sets the data's own each round
         self._round_steps = round_steps
         self._round_i = 0
 
@@ -129,7 +155,7 @@ class Learner:
         """One optimiser step on the next batch; ReplayError when the batches run out."""
         t0 = time.perf_counter()
         try:
-            batch = Batch(*(x.to(self._device, non_blocking=True) for x in next(self._batches)))
+            batch = next(self._batches).to(self.device, non_blocking=True)
         except StopIteration:
             raise ReplayError("the batch source ran out: feed the learner an endless sample stream") from None
         opt, obj = self._cfg.optim, self._cfg.objective
@@ -137,15 +163,19 @@ class Learner:
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         self.model.train()
-        out = self.model(network_input(batch.bev).contiguous(memory_format=torch.channels_last))
+        with self._autocast():
+            out = self.model(network_input(batch.bev).contiguous(memory_format=torch.channels_last))
+        # the loss in fp32 whatever the forward ran in: its logs and 36-bin softmax need the precision
         parts = total_loss(
-            out.slp, out.dp, batch.slp_label, batch.drivable, batch.dp_target, batch.dp_mask,
-            slp_weight=obj.slp_weight, alpha=obj.alpha, alpha_value=obj.alpha_value, scope=obj.negative_scope,
+            out.slp.float(), out.dp.float(), batch.slp_label, batch.drivable, batch.dp_target, batch.dp_mask,
+            slp_weight=obj.slp_weight, alpha=obj.alpha, alpha_value=self.alpha_value, scope=obj.negative_scope,
         )
         self.optimizer.zero_grad(set_to_none=True)
-        parts.total.backward()
+        self._scaler.scale(parts.total).backward()
+        self._scaler.unscale_(self.optimizer)  # clip the true gradients, not the scaled ones
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), opt.grad_clip_norm)
-        self.optimizer.step()
+        self._scaler.step(self.optimizer)  # skipped by the scaler when an fp16 gradient overflowed
+        self._scaler.update()
         self.global_step += 1
         self._round_i += 1
         return StepStats(
@@ -154,12 +184,15 @@ class Learner:
         )
 
     def start_round(self, num_steps: int) -> None:
-        """Plan the schedule of a round of exactly `num_steps` steps (METHOD.md 7, ours)."""
+        """Plan the schedule of a round of exactly `num_steps` steps (docs/method.md §7, ours)."""
         self._round_steps, self._round_i = num_steps, 0
 
     def run(self, num_steps: int, on_step: Callable[[StepStats], None] | None = None) -> list[StepStats]:
         """A round of `num_steps` steps; `on_step` sees each step's stats (progress display)."""
         self.start_round(num_steps)
+        ddp = isinstance(self.model, DistributedDataParallel)
+        if ddp:  # every rank starts from rank 0's weights, whatever rank 0 did to its own since (a rollback)
+            broadcast_state(self.model.module)
         stats = []
         for _ in range(num_steps):
             stats.append(self.step())
@@ -167,4 +200,8 @@ class Learner:
                 on_step(stats[-1])
         if stats:
             log.info("round done: %d steps, step %d, loss %.4f", num_steps, stats[-1].step, stats[-1].loss)
+        if ddp:  # DDP averages gradients, not BatchNorm statistics: all ranks keep rank 0's
+            broadcast_state(self.model.module)
+            log.info("rank %d of %d: weights sha256 %s", dist.get_rank(), dist.get_world_size(),
+                     state_digest(self.model.module))
         return stats

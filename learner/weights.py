@@ -1,11 +1,12 @@
 """Versioned weights: safetensors bytes plus a JSON manifest, written atomically, loaded only verified.
 
 Each model kind has its own version line in the same directory: DSLP nets as `vNNNNNN`, world
-models (METHOD.md 12) as `wm-vNNNNNN`, and the manifest names its `kind`.
+models (docs/method.md §12) as `wm-vNNNNNN`, and the manifest names its `kind`.
 `DIR/vNNNNNN.safetensors` holds the state dict (never pickle); `DIR/vNNNNNN.json` the manifest:
 version, parent, sha256 and size of the bytes, model args, step, data range and validation
-metrics, and an optional HMAC-SHA256 signature of everything else. `Manifest` and `verify` live in
-`agent/weights/check.py`, so the agent checks a version exactly as this module does.
+metrics, and an optional HMAC-SHA256 signature of everything else. `Manifest` lives in
+agent/weights/manifest.py and `verify` in agent/weights/check.py, so the agent checks a version
+exactly as this module does.
 """
 
 from __future__ import annotations
@@ -21,10 +22,9 @@ from pathlib import Path
 from safetensors.torch import save as save_tensors
 from torch import nn
 
-from agent.weights.check import KINDS, Manifest, sign, verify
+from agent.weights.check import NETS, verify
+from agent.weights.manifest import KINDS, Manifest, sign
 from core.errors import WeightsError
-
-__all__ = ["KINDS", "Manifest", "WeightsDir", "sign", "verify", "weights_bytes", "write_atomic"]
 
 log = logging.getLogger(__name__)
 
@@ -76,10 +76,13 @@ class WeightsDir:
         metrics: dict[str, float] | None = None,
     ) -> Manifest:
         """Write the next version (bytes, then manifest, each atomically); return its manifest."""
-        if not isinstance(model, KINDS[self.kind].net):
+        if not isinstance(model, NETS[self.kind].net):
             raise WeightsError(f"a {type(model).__name__} cannot be saved in the '{self.kind}' version line")
-        blob = weights_bytes(model)
         versions = self.versions()
+        if parent is not None and parent not in versions:  # lineage: a version names the one it trained from
+            raise WeightsError(f"parent v{parent} is not a {self.kind} version in {self.path}: pass the version "
+                               "the weights trained from, or None for weights trained from scratch")
+        blob = weights_bytes(model)
         manifest = Manifest(
             version=(versions[-1] if versions else 0) + 1,
             parent=parent,

@@ -4,7 +4,9 @@
 is re-sent) nor on the disk. A worker thread writes sent samples to the spool (one fsync per batch),
 applies acks, watches the daemon's liveliness token and re-sends pending samples when the daemon
 (re)appears or a sample stays unacked for `resend_after_s`. The daemon stores each
-(robot_id, seq) once, so re-sending is always safe.
+(robot_id, seq) once, so re-sending is always safe. The outbox holds at most `spool_max_samples`;
+a spool that cannot be written (its disk full) keeps that many in memory and retries, dropping the
+oldest with a count: the worker logs and counts every error and carries on, it never dies.
 """
 
 from __future__ import annotations
@@ -16,10 +18,11 @@ import threading
 import time
 from pathlib import Path
 
+import lmdb
 import numpy as np
 import zenoh
 
-from core.errors import CodecError, ReplayError
+from core.errors import CodecError, DslpError, ReplayError
 from replay import codec
 from replay.config import ReplayConfig
 from replay.schema import REPLAY_ACK, REPLAY_ALIVE, REPLAY_SAMPLES, REPLAY_STATS, Ack, Sample, key
@@ -44,7 +47,9 @@ class ReplayClient:
                                               congestion_control=zenoh.CongestionControl.DROP)
         self._acks = session.declare_subscriber(key(REPLAY_ACK, robot=robot_id))
         self._alive = session.liveliness().declare_subscriber(REPLAY_ALIVE, history=True)
-        self._outbox: queue.SimpleQueue[Sample] = queue.SimpleQueue()  # sent, not yet published and spooled
+        self._outbox: queue.Queue[Sample] = queue.Queue(cfg.spool_max_samples)  # sent, not yet published
+        self._max_unspooled = cfg.spool_max_samples
+        self._unwritten: list[tuple[int, bytes]] = []  # published, not yet in the spool (it could not be written)
         self._lock = threading.Lock()  # the spool, _sent_s and _unspooled are shared with the worker
         # sent and not yet in the spool: counted apart from the outbox, since a sample the worker has
         # taken out and is still encoding is in neither (`pending` read 0 there before any ack)
@@ -53,6 +58,8 @@ class ReplayClient:
         self.daemon_up = False
         self.acked = 0  # samples acked by the daemon
         self.resent = 0  # re-sends
+        self.lost = 0  # samples given up before the spool held them (outbox full, unwritable spool, unencodable)
+        self.errors = 0  # errors the worker caught and carried on after
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._run, name="replay-client", daemon=True)
         self._worker.start()
@@ -65,8 +72,8 @@ class ReplayClient:
 
     @property
     def dropped(self) -> int:
-        """Unacked samples given up because the spool was full."""
-        return self._spool.dropped
+        """Unacked samples given up: the spool was full, or they never reached it."""
+        return self._spool.dropped + self.lost
 
     def send(self, sample: Sample) -> None:
         """Hand over a finalised sample; the worker publishes it and spools it until acked. Returns at once."""
@@ -74,26 +81,32 @@ class ReplayClient:
             raise ReplayError(f"a sample of {sample.robot_id!r} sent through the client of {self.robot_id!r}")
         with self._lock:
             self._unspooled += 1
-        self._outbox.put(sample)  # encoded and published by the worker: a 512 px sample is ~3 MB (issue 3)
+        try:
+            self._outbox.put_nowait(sample)  # encoded and published by the worker: a 512 px sample is ~3 MB
+        except queue.Full:  # the worker is behind by a whole spool: give this one up rather than grow
+            self._give_up(1, f"outbox full ({self._outbox.maxsize} samples): sample {sample.seq} dropped")
 
     def resume_seq(self, timeout_s: float = 2.0) -> int:
-        """The first seq this robot may use: above everything spooled and everything the daemon has seen.
+        """The first seq this robot may use: above the highest its spool ever held, from the robot's own record.
 
-        Waits up to `timeout_s` for the daemon; without one, only the spool counts.
+        Only a new spool asks the daemon for the robot's highest stored seq (waiting up to `timeout_s`), which
+        bounds how far above it stores a seq (replay/daemon.py `MAX_SEQ_JUMP`); without a daemon it is 0.
         """
+        with self._lock:
+            own = self._spool.highest()
+        if own is not None:
+            return own + 1
         deadline = time.monotonic() + timeout_s
         while not self.daemon_up and time.monotonic() < deadline:
             time.sleep(_TICK_S)
-        with self._lock:
-            spooled = self._spool.pending()
-        highest = spooled[-1] if spooled else -1
+        highest = -1
         if not self.daemon_up:
             log.warning("no replay daemon within %.1f s: seq resumes after the spool", timeout_s)
             return highest + 1
         for reply in self._session.get(REPLAY_STATS, timeout=timeout_s):
             if reply.ok is not None:
                 robot = json.loads(reply.ok.payload.to_string())["robots"].get(self.robot_id)
-                highest = max(highest, robot["max_seq"] if robot else -1)
+                highest = max(highest, int(robot["max_seq"]) if robot else -1)
         return highest + 1
 
     def close(self) -> None:
@@ -110,26 +123,66 @@ class ReplayClient:
 
     def _run(self) -> None:
         while not self._stop.wait(_TICK_S):
-            self._spool_outbox()
-            self._take_acks()
-            self._watch_daemon()
-            if self.daemon_up:
-                self._resend_due()
-        self._spool_outbox()  # closing: everything sent is in the spool
+            for step in self._steps():
+                self._guarded(step)
+        self._guarded(self._spool_outbox)  # closing: everything sent is in the spool (or counted as lost)
+
+    def _steps(self) -> tuple:
+        due = (self._resend_due,) if self.daemon_up else ()
+        return (self._spool_outbox, self._take_acks, self._watch_daemon, *due)
+
+    def _guarded(self, step) -> None:
+        """Run one step of the worker; an error is logged and counted, and the worker carries on."""
+        try:
+            step()
+        except (DslpError, lmdb.Error, zenoh.ZError, OSError, ValueError) as e:
+            if self._session.is_closed():  # nothing more can be sent or acked: end, the spool keeps the rest
+                log.warning("replay client: the bus session closed under it; the worker stops")
+                self._stop.set()
+                return
+            self.errors += 1
+            log.error("replay client: %s failed (%s: %s); %d errors so far, carrying on", step.__name__,
+                      type(e).__name__, e, self.errors)
 
     def _spool_outbox(self) -> None:
         batch = []
-        while not self._outbox.empty():
-            sample = self._outbox.get()
-            blob = codec.encode(sample)
+        while True:
+            try:
+                sample = self._outbox.get_nowait()
+            except queue.Empty:
+                break
+            try:
+                blob = codec.encode(sample)
+            except CodecError as e:
+                self._give_up(1, f"sample {sample.seq} does not encode: {e}")
+                continue
             self._pub.put(blob)
             batch.append((sample.seq, blob))
-        if batch:
-            with self._lock:
+        batch = self._unwritten + batch
+        if not batch:
+            return
+        with self._lock:
+            now = time.monotonic()
+            self._sent_s.update((seq, now) for seq, _ in batch)
+            try:
                 self._spool.add(batch)
-                self._unspooled -= len(batch)
-                now = time.monotonic()
-                self._sent_s.update((seq, now) for seq, _ in batch)
+            except ReplayError:
+                over = max(len(batch) - self._max_unspooled, 0)  # kept in memory, at most a spool's worth
+                self._unwritten = batch[over:]
+                if over:
+                    self._give_up(over, f"spool unwritable: {over} unspooled sample(s) dropped", locked=True)
+                raise
+            self._unwritten = []
+            self._unspooled -= len(batch)
+
+    def _give_up(self, n: int, why: str, *, locked: bool = False) -> None:
+        if locked:
+            self._unspooled -= n
+        else:
+            with self._lock:
+                self._unspooled -= n
+        self.lost += n
+        log.warning("replay client: %s; %d lost so far", why, self.lost)
 
     def _take_acks(self) -> None:
         while (smp := self._acks.try_recv()) is not None:
@@ -138,7 +191,7 @@ class ReplayClient:
             except CodecError as e:
                 log.warning("replay client: bad ack on %s dropped: %s", smp.key_expr, e)
                 continue
-            seqs = [int(s) for s in np.asarray(ack.seqs)]
+            seqs = [int(s) for s in np.asarray(ack.seqs) if s >= 0]  # a forged negative seq has no spool key
             with self._lock:
                 self.acked += self._spool.remove(seqs)
                 for s in seqs:

@@ -4,7 +4,7 @@ A message is a msgpack map {"codec": CODEC_VERSION, "schema": SCHEMA_VERSION, "t
 "body": fields}. Arrays are msgpack ext type 1 holding a 1-byte length, msgpack([dtype, shape]), then the raw
 little-endian bytes; decoding is zero-copy (read-only views into the message). uint8 arrays of at least
 `COMPRESS_MIN_BYTES` (the quantised BEV layers, counts, fields) are ext type 2 instead, the same header then an
-LZ4 block, wherever that saves at least a tenth of their bytes (issue 4: see tools/bench_replay.py). Every array is
+LZ4 block, wherever that saves at least a tenth of their bytes (see tools/bench_replay.py). Every array is
 checked against its field's `Array` annotation on the way out and on the way in, and anything
 unexpected (truncation, another version, an unknown type, a wrong dtype, shape or size) raises
 `CodecError`, never a guess.
@@ -132,7 +132,7 @@ class _Unpacker:
             data, offset = self._inflate(memoryview(data)[offset:], dtype, shape, nbytes), 0
         if len(data) - offset != nbytes:
             raise CodecError(f"array {dtype.name}{shape} needs {nbytes} bytes, message has {len(data) - offset}")
-        return np.ndarray(shape, dtype, data, offset)  # a read-only view (a third of frombuffer + reshape)
+        return np.ndarray(shape, dtype, data, offset)  # a read-only view (cheaper than frombuffer + reshape)
 
     def _inflate(self, block: memoryview, dtype: np.dtype, shape: tuple[int, ...], nbytes: int) -> bytes:
         self.inflate_left -= nbytes
@@ -146,7 +146,7 @@ class _Unpacker:
 
 @lru_cache(maxsize=1024)
 def _array_header(head: bytes) -> tuple[np.dtype, tuple[int, ...], int]:
-    """dtype, shape and byte size of an array header; cached, as a stream repeats the same few (issue 4)."""
+    """dtype, shape and byte size of an array header; cached, as a stream repeats the same few."""
     try:
         dtype_name, shape = msgpack.unpackb(head)
     except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as e:
@@ -172,8 +172,7 @@ class _FieldError(Exception):
 
 
 # A field's plan, compiled once per annotation: ("array", Array, dtype) | ("scalar", type) | ("record", cls)
-# | ("tuple", plan) | ("optional", plan) | ("any",). Decoding a 256² sample with 10 trajectories went from
-# 0.79 ms to about a third of that once typing introspection left the per-message path.
+# | ("tuple", plan) | ("optional", plan) | ("any",), so that typing introspection stays off the per-message path.
 @cache
 def _plan(hint: Any) -> tuple:
     origin, args = typing.get_origin(hint), typing.get_args(hint)
@@ -221,7 +220,7 @@ def _plain_value(value: Any) -> Any:
 
 
 # Decoding runs one reader function per field, built once per plan; a sample with 10 trajectories is ~80 fields,
-# and the generic walk over plans cost a third of a replay read (issue 4).
+# and the generic walk over plans cost a large share of a replay read.
 @cache
 def _record_readers(cls: type) -> tuple[frozenset[str], tuple[tuple[str, Callable[[Any], Any]], ...]]:
     fields = _fields(cls)

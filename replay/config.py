@@ -15,7 +15,7 @@ class ReplayConfig(Section):
     capacity_gib: float = Field(64.0, gt=0)
     recent_share: float = Field(0.2, ge=0, lt=1)
     region_floor_samples: int = Field(32, ge=0)
-    reservoir: bool = True  # false: FIFO, only the newest samples stay (issue 9's continual-learning ablation)
+    reservoir: bool = True  # false: FIFO, only the newest samples stay (the continual-learning ablation)
     batch_samples: int = Field(32, ge=1)
     initial_map_mib: int = Field(1024, ge=1)
     min_free_disk_mib: int = Field(1024, ge=0)

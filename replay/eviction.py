@@ -1,6 +1,6 @@
 """Which samples the replay store gives up when it is full: a recent tier plus a reservoir of all history.
 
-Continual learning must not forget old places (issue 4), so a FIFO buffer will not do. The store
+Continual learning must not forget old places, so a FIFO buffer will not do. The store
 holds two tiers:
 
 - the *recent* tier: the newest `recent_share` of the capacity, in insertion order, never evicted;

@@ -1,4 +1,4 @@
-"""Starting a replay daemon child when none answers, so that `dslp-agent run` alone works (DESIGN.md)."""
+"""A replay daemon child when none answers, so `dslp-agent run` alone works (docs/architecture.md, "Processes")."""
 
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ def daemon_alive(session: zenoh.Session, timeout_s: float) -> bool:
 
 def ensure_daemon(bus_cfg: BusConfig, replay_path: Path, replay_cfg: ReplayConfig | None = None, *,
                   probe_s: float = 1.0, start_timeout_s: float = 30.0) -> subprocess.Popen | None:
-    """Start `dslp-replay serve --path replay_path` as a child unless a daemon answers on the bus.
+    """Start `dslp-replay serve --replay replay_path` as a child unless a daemon answers on the bus.
 
     Returns the child (stop it with `stop_daemon`), or None when another daemon serves already.
     The child reads `replay_path/config.toml`, written here from `bus_cfg` and `replay_cfg`.
@@ -47,7 +47,7 @@ def ensure_daemon(bus_cfg: BusConfig, replay_path: Path, replay_cfg: ReplayConfi
         replay_path.mkdir(parents=True, exist_ok=True)
         conf = replay_path / "config.toml"
         conf.write_text(dump_toml(ReplaySettings(replay=replay_cfg or ReplayConfig(), bus=bus_cfg)))
-        cmd = [sys.executable, "-m", "replay.cli", "serve", "--path", str(replay_path), "--config", str(conf)]
+        cmd = [sys.executable, "-m", "replay.cli", "serve", "--replay", str(replay_path), "--config", str(conf)]
         child = subprocess.Popen(cmd, env=parent_env())  # it ends with us, even if we are killed (lifeline.py)
         log.info("no replay daemon answered: started one (pid %d) on %s", child.pid, replay_path)
         deadline = time.monotonic() + start_timeout_s
@@ -55,7 +55,7 @@ def ensure_daemon(bus_cfg: BusConfig, replay_path: Path, replay_cfg: ReplayConfi
             if child.poll() is not None or time.monotonic() > deadline:
                 stop_daemon(child)
                 raise ReplayError(f"the replay daemon child for {replay_path} did not come up (exit code "
-                                  f"{child.returncode}): run `dslp-replay serve --path {replay_path}`")
+                                  f"{child.returncode}): run `dslp-replay serve --replay {replay_path}`")
     return child
 
 

@@ -8,7 +8,7 @@
     meta     b"state"                -> `State`         schema version, counters, per-region and robot counts
 
 The by-robot index is `samples` itself: its keys start with the robot id and sort by seq.
-Big-endian integer keys sort numerically (LIBRARIES.md section 3).
+Big-endian integer keys sort numerically (docs/libraries.md §3).
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from replay.schema import SCHEMA_VERSION
 DB_NAMES = (b"samples", b"entries", b"order", b"slots", b"regions", b"meta")
 STATE_KEY = b"state"
 DATA_FILE = "data.mdb"
+MAX_KEY_BYTES = 511  # LMDB's default key limit (mdb_env_get_maxkeysize); a longer key fails with MDB_BAD_VALSIZE
 
 _U64 = struct.Struct(">Q")
 
@@ -69,7 +70,7 @@ class Entry:
 
     def pack(self) -> bytes:
         """Bytes for the `entries` database."""
-        return msgpack.packb([getattr(self, name) for name in self.__slots__])  # astuple deep-copies: 14 µs, not 1
+        return msgpack.packb([getattr(self, name) for name in self.__slots__])  # astuple deep-copies, many times slower
 
     @classmethod
     def unpack(cls, blob: bytes) -> Entry:
@@ -90,6 +91,7 @@ class State:
     graduated: int = 0  # samples that ever left the recent tier
     inserted: int = 0  # samples ever stored
     duplicates: int = 0  # re-sent samples that were already stored
+    conflicts: int = 0  # samples refused because another sample with other bytes holds their (robot_id, seq)
     evicted: int = 0  # samples ever evicted
     regions: dict[str, int] = field(default_factory=dict)  # region -> samples stored
     robots: dict[str, list[int]] = field(default_factory=dict)  # robot -> [samples stored, highest seq ever]
@@ -111,13 +113,13 @@ class State:
 
 
 def open_env(path: Path, *, readonly: bool, map_size: int = 10 << 20) -> tuple[lmdb.Environment, dict]:
-    """Open the store's LMDB environment and its named databases (once per process, LIBRARIES.md 3)."""
+    """Open the store's LMDB environment and its named databases (once per process, docs/libraries.md §3)."""
     if readonly and not (path / DATA_FILE).is_file():
-        raise ReplayError(f"no replay store at {path}: run `dslp-replay serve --path {path}` or fix the path")
+        raise ReplayError(f"no replay store at {path}: run `dslp-replay serve --replay {path}` or fix the path")
     try:
-        # Fully durable defaults (sync, metasync; safe against kill -9 and power loss, LIBRARIES.md 3) and no
-        # writemap: with 0.8 MiB samples and fsync per transaction, writemap cost 1.7 ms of CPU per insert against
-        # 0.8 ms without (msync of the dirty map pages; tools/bench_replay.py, issue 4).
+        # Fully durable defaults (sync, metasync; safe against kill -9 and power loss, docs/libraries.md §3) and no
+        # writemap: with 0.8 MiB samples and fsync per transaction, writemap cost more CPU per insert (msync of the
+        # dirty map pages; tools/bench_replay.py).
         env = lmdb.open(str(path), map_size=map_size, max_dbs=len(DB_NAMES), readonly=readonly,
                         lock=True, create=not readonly, writemap=False, lib_version=0)
         dbs = {name.decode(): env.open_db(name, create=not readonly) for name in DB_NAMES}

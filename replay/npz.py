@@ -72,5 +72,5 @@ def import_dir(writer: ReplayWriter, src: Path, batch: int = 32) -> tuple[int, i
         for f in files[i : i + batch]:
             with np.load(f, allow_pickle=False) as d:
                 items.append(Encoded.of(from_npz(dict(d))))
-        stored += sum(writer.append(items))
+        stored += sum(done is True for done in writer.append(items))
     return stored, len(files) - stored

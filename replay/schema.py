@@ -88,7 +88,7 @@ class Pose:
 
 @dataclass(frozen=True, slots=True)
 class Trajectory:
-    """A tracked agent's path inside one sample, in the sample's metric frame (METHOD.md section 1)."""
+    """A tracked agent's path inside one sample, in the sample's metric frame (docs/method.md §1)."""
 
     track_id: int  # tracker id; -1 is the ego
     label: str  # "ego" | "car" | "truck" | "bus" | "motorcycle"
@@ -116,7 +116,7 @@ class Sample:
     region: str  # spatial region key, for held-out splits and eviction
     resolution_m: float  # m/px
     T_world_sample: Annotated[np.ndarray, Array("float64", (4, 4))]  # sample frame in the world
-    present: Annotated[np.ndarray, Array("uint8", (5, None, None))]  # (5, N, N) METHOD.md 2 x 255, seen up to t_s
+    present: Annotated[np.ndarray, Array("uint8", (5, None, None))]  # (5, N, N) docs/method.md §2 x 255, seen up to t_s
     full: Annotated[np.ndarray, Array("uint8", (5, None, None))]  # (5, N, N) x 255, past and future window
     present_count: Annotated[np.ndarray, Array("uint8", (None, None))]  # (N, N) lidar points per cell, saturating
     full_count: Annotated[np.ndarray, Array("uint8", (None, None))]  # (N, N)
@@ -135,7 +135,7 @@ class Ack:
 
 @dataclass(frozen=True, slots=True)
 class Field:
-    """The latest DSLP field of one robot (`dslp/<robot>/field`), heading-up around its pose (METHOD.md 1, 5)."""
+    """The latest DSLP field of one robot (`dslp/<robot>/field`), heading-up around its pose (docs/method.md §1, 5)."""
 
     stamp_ns: int  # time of the frame the field was inferred on
     T_world_sample: Annotated[np.ndarray, Array("float64", (4, 4))]  # the field's sample frame in the world
@@ -143,6 +143,20 @@ class Field:
     model_version: str  # weights version that produced it; "" for an untrained model
     slp: Annotated[np.ndarray, Array("uint8", (None, None))]  # (N, N) soft lane probability x 255
     dp: Annotated[np.ndarray, Array("uint8", (None, None, None))]  # (M, N, N) direction pmf x 255, sample frame
+
+
+def region_of(frame: str, x_m: float, y_m: float, size_m: float) -> str:
+    """A sample's region key: its run's world frame and the `size_m` cell its pose lies in, e.g. "run120/3_-1".
+
+    A run's world frame is its robot's first pose (docs/architecture.md), so the same cell of two runs
+    is two places; `frame` names the run.
+    """
+    return f"{frame}/{int(np.floor(x_m / size_m))}_{int(np.floor(y_m / size_m))}"
+
+
+def region_frame(region: str) -> str:
+    """The world frame a region key names ("" for keys without one, which stores wrote one frame per robot)."""
+    return region.rpartition("/")[0]
 
 
 def to_unit_u8(x: np.ndarray) -> np.ndarray:
@@ -188,5 +202,5 @@ REPLAY_ALIVE = "dslp/alive/replay"  # liveliness token of the replay daemon
 LEARNER_ALIVE = "dslp/alive/learner/{zid}"  # liveliness token of each weights publisher (a learner), by session
 MODEL_ANNOUNCE = "dslp/model/announce"
 MODEL_WEIGHTS = "dslp/model/weights/{version}"
-WORLD_MODEL_ANNOUNCE = "dslp/world_model/announce"  # the world model's own version line (issue 8)
+WORLD_MODEL_ANNOUNCE = "dslp/world_model/announce"  # the world model's own version line
 WORLD_MODEL_WEIGHTS = "dslp/world_model/weights/{version}"

@@ -2,7 +2,7 @@
 
 Samples are keyed by (robot_id, seq), so a re-sent sample is stored once. Writes go in
 transactions of `batch_samples` (one fsync each); the map doubles whenever it fills; readers in
-other processes adopt the new size on `MapResizedError` (LIBRARIES.md section 3). The layout is
+other processes adopt the new size on `MapResizedError` (docs/libraries.md §3). The layout is
 in layout.py, the eviction policy in eviction.py.
 """
 
@@ -19,13 +19,14 @@ from typing import Any, TypeVar
 import lmdb
 import numpy as np
 
-from core.errors import ReplayError
+from core.errors import ReplayError, SampleError
 from core.malloc import keep_freed_memory
 from replay import codec
 from replay.config import ReplayConfig
 from replay.eviction import EvictionPolicy, Member
 from replay.layout import STATE_KEY, Entry, State, from_u64, open_env, region_key, sample_key, split_key, u64
 from replay.schema import Sample
+from replay.validate import refusal
 
 log = logging.getLogger(__name__)
 
@@ -52,9 +53,13 @@ class Encoded:
 
     @classmethod
     def parse(cls, blob: bytes) -> Encoded:
-        """Decode bytes that must hold a Sample (raises CodecError)."""
+        """Decode bytes that must hold a sensible Sample (raises CodecError; SampleError, a CodecError, when it
+        decodes and breaks a rule of replay/validate.py)."""
         blob = bytes(blob)
-        return cls._of(codec.decode(blob, Sample), blob)
+        sample = codec.decode(blob, Sample)
+        if (why := refusal(sample)) is not None:
+            raise SampleError(why.reason, why.detail)
+        return cls._of(sample, blob)
 
     @classmethod
     def _of(cls, s: Sample, blob: bytes) -> Encoded:
@@ -71,7 +76,7 @@ class ReplayWriter:
         keep_freed_memory()
         self._env, self._dbs = open_env(self.path, readonly=False, map_size=cfg.initial_map_mib << 20)
         self._batch = cfg.batch_samples
-        # without the reservoir the recent tier is the whole capacity: FIFO (issue 9's ablation)
+        # without the reservoir the recent tier is the whole capacity: FIFO (the continual-learning ablation)
         self._policy = EvictionPolicy(cfg.capacity_samples, int(cfg.capacity_gib * 2**30),
                                       cfg.recent_share if cfg.reservoir else 1.0,
                                       cfg.region_floor_samples if cfg.reservoir else 0)
@@ -84,9 +89,10 @@ class ReplayWriter:
             else:
                 State.unpack(blob, self.path)  # refuses a store of another schema version
 
-    def append(self, items: Sequence[Encoded]) -> list[bool]:
-        """Store samples; per item True if newly stored, False if it was already there."""
-        stored: list[bool] = []
+    def append(self, items: Sequence[Encoded]) -> list[bool | None]:
+        """Store samples; per item True if newly stored, False if the same bytes were already there, None (a
+        conflict, nothing written) if another sample holds its (robot_id, seq)."""
+        stored: list[bool | None] = []
         for i in range(0, len(items), self._batch):
             stored += self._commit(items[i : i + self._batch])
         return stored
@@ -100,7 +106,7 @@ class ReplayWriter:
         """Close the environment (committed data is already on disk)."""
         self._env.close()
 
-    def _commit(self, chunk: Sequence[Encoded]) -> list[bool]:
+    def _commit(self, chunk: Sequence[Encoded]) -> list[bool | None]:
         while True:
             try:
                 with self._env.begin(write=True) as txn:
@@ -112,7 +118,9 @@ class ReplayWriter:
                     view.save()
                 return stored
             except lmdb.MapFullError:
-                self._grow()  # the txn is already aborted: grow and redo it whole (LIBRARIES.md 3)
+                self._grow()  # the txn is already aborted: grow and redo it whole (docs/libraries.md §3)
+            except lmdb.BadValsizeError as e:  # a key over LMDB's limit: that sample's fault, not the disk's
+                raise SampleError("bad_key", f"LMDB refused a key of this batch: {e}") from None
             except lmdb.Error as e:
                 raise ReplayError(f"cannot write the replay store at {self.path}: {e}") from None
 
@@ -134,7 +142,7 @@ def summary(txn: lmdb.Transaction, dbs: dict, path: Path) -> dict[str, Any]:
     return {
         "path": str(path), "schema": st.schema, "count": st.count, "bytes": st.bytes,
         "recent_count": st.recent_count, "inserted": st.inserted, "duplicates": st.duplicates,
-        "evicted": st.evicted, "oldest": ends.get("oldest"), "newest": ends.get("newest"),
+        "conflicts": st.conflicts, "evicted": st.evicted, "oldest": ends.get("oldest"), "newest": ends.get("newest"),
         "robots": {r: {"count": c, "max_seq": m} for r, (c, m) in st.robots.items()},
         "regions": st.regions,
     }
@@ -152,11 +160,16 @@ class _WriteView:
     recent_count = property(lambda self: self._state.recent_count)
     graduated = property(lambda self: self._state.graduated)
 
-    def insert(self, item: Encoded) -> bool:
-        """Put one sample into every index; False (and nothing written) if its key is already stored."""
+    def insert(self, item: Encoded) -> bool | None:
+        """Put one sample into every index; nothing is written if its key is already stored: False when the
+        stored bytes are the same (a re-send), None when they differ (a conflict: another sender's sample)."""
         st, txn = self._state, self._txn
         key = sample_key(item.robot_id, item.seq)
-        if txn.get(key, db=self._dbs["entries"]) is not None:
+        if (old := txn.get(key, db=self._dbs["entries"])) is not None:
+            held = Entry.unpack(bytes(old))
+            if (held.nbytes, held.crc32) != (len(item.blob), item.crc32):
+                st.conflicts += 1
+                return None
             st.duplicates += 1
             return False
         entry = Entry(st.next_insert, st.count, item.region, len(item.blob), item.crc32, item.stamp_ns)
@@ -236,7 +249,7 @@ class _WriteView:
 class ReplayReader:
     """Read-only access to a store from any process; opens on first use, once per process.
 
-    Pickles as its path, so each DataLoader worker opens its own handle (LIBRARIES.md 3).
+    Pickles as its path, so each DataLoader worker opens its own handle (docs/libraries.md §3).
     """
 
     def __init__(self, path: Path) -> None:
@@ -327,7 +340,7 @@ class ReplayReader:
             with env.begin(buffers=True) as txn:
                 return fn(txn)
         except lmdb.MapResizedError:
-            env.set_mapsize(0)  # the writer grew the map: adopt its size and retry (LIBRARIES.md 3)
+            env.set_mapsize(0)  # the writer grew the map: adopt its size and retry (docs/libraries.md §3)
             with env.begin(buffers=True) as txn:
                 return fn(txn)
 
@@ -342,7 +355,7 @@ class ReplayReader:
         return self._env
 
 
-# LMDB allows one handle per path and process (LIBRARIES.md 3): readers of the same store in one process
+# LMDB allows one handle per path and process (docs/libraries.md §3): readers of the same store in one process
 # (the trainer's, a loader running in-process, the validator) share it, counted.
 _READ_ENVS: dict[tuple[str, int], list] = {}
 

@@ -1,4 +1,5 @@
-"""`dslp-replay verify`: a full scan of a replay store; every record decodes, indexes and counts agree."""
+"""`dslp-replay verify`: a full scan of a replay store; every record decodes and makes sense, indexes and counts
+agree."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from core.errors import CodecError, ReplayError
 from replay import codec
 from replay.layout import STATE_KEY, Entry, State, from_u64, open_env, region_key, split_key
 from replay.schema import Sample
+from replay.validate import refusal
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +73,8 @@ class _Scan:
             except CodecError as e:
                 self._problem("samples", f"{split_key(key)} does not decode: {e}")
                 continue
+            if (why := refusal(s)) is not None:  # the daemon's rules: a store older than them may hold such
+                self._problem("samples", f"{split_key(key)} is refused ({why.reason}): {why.detail}")
             if (s.robot_id, s.seq, s.region, s.stamp_ns) != (*split_key(key), entry.region, entry.stamp_ns):
                 self._problem("samples", f"{split_key(key)} holds sample ({s.robot_id}, {s.seq}) of region "
                                          f"{s.region!r}; the index says region {entry.region!r}")

@@ -1,4 +1,4 @@
-"""Shared test set-up: one torch/BLAS thread per process (the libgomp trap, LIBRARIES.md 7)."""
+"""Shared test set-up: one torch/BLAS thread per process (the libgomp trap, docs/libraries.md §7)."""
 
 import os
 
@@ -43,3 +43,11 @@ def sim_run(tmp_path_factory):
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return out
+
+
+@pytest.fixture(scope="session")
+def learner_store(sim_run, tmp_path_factory):
+    """The sim drive's samples in two places 1 km apart (tests/learner_support.py): a training and a held-out one."""
+    from tests.learner_support import two_place_store
+
+    return two_place_store(sim_run / "replay", tmp_path_factory.mktemp("learner_store") / "replay")

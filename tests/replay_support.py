@@ -40,11 +40,11 @@ def bus_config() -> BusConfig:
 
 
 def start_daemon(store: Path, bus: BusConfig, cfg: ReplayConfig | None = None) -> subprocess.Popen:
-    """`dslp-replay serve --path store` as a child process on the test's bus."""
+    """`dslp-replay serve --replay store` as a child process on the test's bus."""
     conf = store.parent / f"{store.name}.toml"
     conf.write_text(dump_toml(ReplaySettings(replay=cfg or ReplayConfig(), bus=bus)))
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    cmd = [sys.executable, "-m", "replay.cli", "serve", "--path", str(store), "--config", str(conf)]
+    cmd = [sys.executable, "-m", "replay.cli", "serve", "--replay", str(store), "--config", str(conf)]
     return subprocess.Popen(cmd, cwd=ROOT, env=env)
 
 

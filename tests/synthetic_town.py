@@ -1,7 +1,7 @@
 """A synthetic sensor for tests: a town of boxes on a ground plane, swept by a 32-beam lidar.
 
-The only fake in the SLAM tests is the sensor ("fakes only at true boundaries", STYLE.md): poses are
-known, so odometry, closures and the BEV can be checked exactly against them. Roads are the bands
+The only fake in the SLAM tests is the sensor ("fakes only at true boundaries", docs/architecture.md, Conventions):
+poses are known, so odometry, closures and the BEV can be checked exactly against them. Roads are the bands
 |x - k*ROAD_SPACING| < ROAD_HALF_WIDTH (and the same in y); a 0.3 m bright marking runs along each
 road centre line.
 """

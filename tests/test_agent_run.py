@@ -53,7 +53,7 @@ def test_run_stores_its_samples_in_its_own_replay(sim_run) -> None:
     assert summary["samples"] > 20 and len(reader) == summary["samples"]
     sample = reader.get(0)
     assert sample.robot_id == "r1" and sample.trajectories
-    reader.close()  # one LMDB handle per path and process (LIBRARIES.md 3)
+    reader.close()  # one LMDB handle per path and process (docs/libraries.md §3)
     assert summary["samples_unacked"] == 0 and verify(sim_run / "replay") == []
 
 

@@ -1,4 +1,4 @@
-"""Augmentation of METHOD.md section 8: one transform for maps (backward) and polylines (forward)."""
+"""Augmentation of docs/method.md §8: one transform for maps (backward) and polylines (forward)."""
 
 import math
 
@@ -35,7 +35,7 @@ def test_warp_fixes_the_ends_and_moves_the_centre() -> None:
     for d in (-d_max, -10.0, 5.76, d_max):
         w = Warp.centred_at(N, N / 2 + d)
         assert w.apply(np.array([0.0, N - 1.0, N / 2 + d])) == pytest.approx([0.0, N - 1.0, N / 2])
-    # minimum slope ~0.34 at |d| = d_max (METHOD.md 8)
+    # minimum slope ~0.34 at |d| = d_max (docs/method.md §8)
     w = Warp.centred_at(N, N / 2 + d_max)
     slopes = np.diff(w.apply(np.arange(N, dtype=np.float64)))
     assert slopes.min() == pytest.approx(0.34, abs=0.01) and (slopes > 0).all()
@@ -120,7 +120,7 @@ def signed_distance(rc: np.ndarray, size: int) -> np.ndarray:
 
 
 def test_polyline_drawn_then_warped_overlays_the_warped_polyline_drawn() -> None:
-    # a curve through a 512 canvas, warped onto the 256 crop (METHOD.md 8: same T, same index axes)
+    # a curve through a 512 canvas, warped onto the 256 crop (docs/method.md §8: same T, same index axes)
     s = np.linspace(0, 1, 60)
     poly = np.stack([256 + 120 * np.sin(3 * s) - 60, 150 + 220 * s], axis=1)
     field = signed_distance(poly, 512)[None]  # zero exactly on the curve, linear across it

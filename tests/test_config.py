@@ -5,14 +5,14 @@ from pathlib import Path
 import pytest
 
 from agent.config import AgentSettings, load_agent_settings
-from core.config import dump_toml, load
+from core.config import _check_exact, dump_toml, load
 from core.errors import ConfigError
 
 REPO_CONFIG = Path(__file__).resolve().parents[1] / "config.toml"
 
 
 def test_repo_config_matches_the_defaults() -> None:
-    # config.toml shows the defaults; a value that departs must say why (STYLE.md, Config)
+    # config.toml shows the defaults; a value that departs must say why (docs/architecture.md, Conventions)
     assert load_agent_settings(REPO_CONFIG) == AgentSettings()
 
 
@@ -50,3 +50,48 @@ def test_dump_reloads_to_the_same_config(tmp_path) -> None:
     path.write_text(dump_toml(cfg))
     assert load(AgentSettings, path) == cfg
     assert cfg.agent.sim.seed == 7
+
+
+@pytest.mark.parametrize(("text", "key"), [
+    ("[replay]\ncapacity_samples = true\n", "replay.capacity_samples"),  # lax pydantic: 1
+    ('[replay]\ncapacity_samples = "123"\n', "replay.capacity_samples"),  # lax pydantic: 123
+    ('[replay]\nreservoir = "no"\n', "replay.reservoir"),  # lax pydantic: false
+    ("[replay]\nreservoir = 1\n", "replay.reservoir"),
+    ("[replay]\ncapacity_gib = inf\n", "replay.capacity_gib"),  # passed, and crashed the daemon
+    ("[replay]\ncapacity_gib = nan\n", "replay.capacity_gib"),
+    ("[replay]\nbatch_samples = 2.0\n", "replay.batch_samples"),
+    ("[replay]\nresend_after_s = true\n", "replay.resend_after_s"),
+    ('[bus]\nmulticast_scouting = "false"\n', "bus.multicast_scouting"),
+])
+def test_values_are_never_coerced(tmp_path, text, key) -> None:
+    from replay.config import ReplaySettings
+
+    path = tmp_path / "c.toml"
+    path.write_text("\n" + text)
+    with pytest.raises(ConfigError, match=rf"c\.toml:3: '{key}'"):
+        load(ReplaySettings, path)
+
+
+def test_integers_still_fill_float_keys(tmp_path) -> None:
+    from replay.config import ReplaySettings
+
+    path = tmp_path / "c.toml"
+    path.write_text("[replay]\ncapacity_gib = 2\nresend_after_s = 1\n")
+    cfg = load(ReplaySettings, path).replay
+    assert (cfg.capacity_gib, cfg.resend_after_s) == (2, 1)
+
+
+def test_a_nested_tuple_of_floats_is_checked_item_by_item() -> None:
+    _check_exact(tuple[float, float], [1, 2.5])
+    with pytest.raises(ValueError, match="finite"):
+        _check_exact(tuple[float, ...], [1.0, float("inf")])
+    with pytest.raises(ValueError, match="integer"):
+        _check_exact(list[int], [1, True])
+
+
+def test_the_repo_config_loads_through_every_settings_model() -> None:
+    from learner.config import LearnerSettings
+    from replay.config import ReplaySettings
+
+    for model in (AgentSettings, LearnerSettings, ReplaySettings):
+        assert isinstance(load(model, REPO_CONFIG), model)  # every value of the file passes the strict types

@@ -21,10 +21,13 @@ from agent.lanes.raster import Grid, T_world_grid, draw_polylines
 from agent.models.dslp import DslpNet, ModelArgs
 from agent.models.world_model.net import WorldModelArgs, WorldModelNet, grid_scale
 from agent.slam.poses import planar_pose
+from learner.config import LearnerConfig
+from learner.split import split_keys
 from learner.weights import WeightsDir
 from replay.config import ReplayConfig
 from replay.schema import LanePolyline, Sample, to_unit_u8
-from replay.store import Encoded, ReplayWriter
+from replay.store import Encoded, ReplayReader, ReplayWriter
+from tests.learner_support import sample_at
 from tools import evaluate
 
 GRID = Grid()
@@ -168,3 +171,14 @@ def test_lanes_within_an_area_keep_their_order_and_successors() -> None:
     np.testing.assert_allclose(got.xy_m[1][[0, -1]], [[5, 0], [10, 0]])
     np.testing.assert_allclose(got.xy_m[2][[0, -1]], [[10, 0], [10, 5]])
     assert got.successors == ((1,), (2,), ())
+
+
+def test_held_out_scores_only_the_samples_the_learner_holds_out(tmp_path) -> None:
+    writer = ReplayWriter(tmp_path / "replay", ReplayConfig())
+    writer.append([Encoded.of(sample_at("a", i, "run0", 10.0 * i)) for i in range(50)])
+    writer.close()
+    reader = ReplayReader(tmp_path / "replay")
+    held = split_keys(reader, LearnerConfig(val_region_share=0.2)).held_out
+    scored = evaluate.spaced_samples(reader, 0.0, 1000, 0.2)
+    reader.close()
+    assert held and sorted((s.robot_id, s.seq) for s in scored) == sorted(held)

@@ -1,4 +1,4 @@
-"""Issue 9's experiment tools: the plan covers every row the issue names, and the report aggregates records."""
+"""The experiment tools: the plan covers every row of the experiment tables, and the report aggregates records."""
 
 import json
 
@@ -6,11 +6,13 @@ from tools.experiments.plan import ORDER, PROFILES, ROW_BY_NAME, ROWS, TABLES
 from tools.experiments.report import write_report
 
 
-def test_the_plan_has_every_row_of_issue_9() -> None:
+def test_the_plan_has_every_row_of_the_tables() -> None:
     overrides = {r.name: r.overrides for r in ROWS}
     assert overrides["alpha_ib"] == {}
     assert overrides["const"] == {"objective.alpha": "const", "objective.alpha_value": 0.1}
-    assert overrides["mean_ib"]["objective.alpha"] == "mean" and overrides["bce"] == {"objective.alpha": "bce"}
+    # the mean row trains with the mean α_IB its learner computes, nothing typed in; the paper's 0.122 is a constant
+    assert overrides["mean_ib"] == {"objective.alpha": "mean"} and overrides["bce"] == {"objective.alpha": "bce"}
+    assert overrides["paper_mean_ib"] == {"objective.alpha": "const", "objective.alpha_value": 0.122}
     assert overrides["full_obs"] == {"labels.input_crop": "full"} and ROW_BY_NAME["full_obs"].input_crop == "full"
     assert overrides["supervised"] == {"labels.target": "gt_lanes"}
     assert overrides["world_model"] == {"world_model.enabled": True}
@@ -48,11 +50,11 @@ def test_the_report_gives_mean_and_spread_over_seeds_and_lists_rows_not_run(tmp_
         (d / "record.json").write_text(json.dumps(record("alpha_ib", seed, iou, nll_dp)))
     md = write_report(root, PROFILES["smoke"], tmp_path / "docs", tmp_path / "drives").read_text()
     lines = md.splitlines()
-    graph = lines.index("## Graph (METHOD.md 11, second table)")
+    graph = lines.index("## Graph (docs/method.md §11, second table)")
     # IoU per seed: town means 0.3 and 0.5 -> 0.400 ± 0.100; map TOPO F1 undefined everywhere
     assert lines[graph + 4] == ("| DSLP α_IB | 0.400 ± 0.100 | 0.400 ± 0.000 | 0.900 ± 0.000 | 0.300 ± 0.000 | – "
                                 "| 2 | 2.0 min |")
-    field = lines.index("## Dense field (METHOD.md 11, first table)")
+    field = lines.index("## Dense field (docs/method.md §11, first table)")
     # NLL = NLL_SLP + NLL_DP: 2.5 and 3.5
     assert lines[field + 4].startswith("| DSLP α_IB | 0.500 ± 0.000 | 0.100 ± 0.000 | 2.500 ± 0.500 | 3.000 ± 0.500 |")
     assert "| plain BCE | not run yet: `python -m tools.experiments run --profile smoke --only bce` |" in md
@@ -80,3 +82,21 @@ def test_the_report_gives_the_256_profile_main_rows_beside_the_128_sweep(tmp_pat
            " | | | | | | |" in body
     assert PROFILES["cpu256"].rows[:2] == ("alpha_ib", "bce")
     assert (PROFILES["cpu256"].size_px, PROFILES["cpu256"].resolution_m) == (256, 0.2)
+
+
+def test_a_rows_learner_config_resolves_and_its_split_is_counted_by_role(tmp_path) -> None:
+    from learner.config import load_learner_settings
+    from replay.config import ReplayConfig
+    from replay.store import Encoded, ReplayWriter
+    from tests.learner_support import sample_at
+    from tools.experiments.rows import RowRun, learner_config, learner_settings, split_counts
+
+    run = RowRun(ROW_BY_NAME["mean_ib"], 0, PROFILES["smoke"], tmp_path, "cpu")
+    (tmp_path / "round0.toml").write_text(learner_config(run, 0))
+    cfg = load_learner_settings(tmp_path / "round0.toml").learner  # what the row's learner process reads
+    assert cfg.objective.alpha == "mean" and cfg.publish == "always" and cfg.labels.size_px == 128
+    writer = ReplayWriter(tmp_path / "replay", ReplayConfig())
+    writer.append([Encoded.of(sample_at("a", i, "run0", 10.0 * i)) for i in range(50)])
+    writer.close()
+    counts = split_counts(tmp_path / "replay", learner_settings(run, 0).learner)
+    assert set(counts) == {"train", "held_out", "guard"} and sum(counts.values()) == 50 and all(counts.values())

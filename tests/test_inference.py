@@ -12,7 +12,7 @@ import zenoh
 from agent.lanes.config import LaneGraphConfig, LaneMapConfig, LanesSection
 from agent.lanes.raster import Grid
 from agent.live.config import InferenceConfig
-from agent.live.inference import Inference, Job, LiveModel, live_model, make_live_model
+from agent.live.inference import Inference, Job, LiveModel, inference_device, live_model, make_live_model, predict
 from agent.live.lane_worker import LocalLanes
 from agent.models.dslp import DslpNet, ModelArgs
 from agent.perception.bev.input import live_bev
@@ -21,7 +21,7 @@ from agent.weights.check import Arrival
 from agent.weights.watch import WeightsWatcher
 from core.bus import zenoh_config
 from core.config import BusConfig
-from core.errors import WeightsError
+from core.errors import ConfigError, WeightsError
 from learner.config import AugmentConfig, LabelConfig
 from learner.labels import LabelMaker
 from learner.publisher import WeightsPublisher
@@ -145,6 +145,20 @@ def test_start_weights_from_a_directory_take_its_newest_version(tmp_path) -> Non
     assert make_live_model(None, None).version == ""
     with pytest.raises(WeightsError, match="no vNNNNNN.json"):
         make_live_model(tmp_path, None)
+
+
+def test_the_net_infers_on_the_configured_device(tmp_path) -> None:
+    device = inference_device(CFG)
+    model = live_model(small_net(1), WeightsDir(tmp_path).save(small_net(1), parent=None, step=1), device)
+    slp, dp = predict(model.net, np.random.default_rng(0).random((5, GRID_PX, GRID_PX), dtype=np.float32))
+    assert next(model.net.parameters()).device == device and slp.shape == (GRID_PX, GRID_PX)
+    assert isinstance(dp, np.ndarray) and np.allclose(dp.sum(axis=0), 1.0, atol=1e-5)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a CUDA GPU")
+def test_inference_on_cuda_without_a_gpu_fails_at_start_with_the_fix() -> None:
+    with pytest.raises(ConfigError, match=r'device = "cuda", but torch .* no CUDA GPU .* use cpu here'):
+        inference_device(InferenceConfig(device="cuda"))
 
 
 @pytest.mark.timeout(120)

@@ -1,4 +1,4 @@
-"""Sample -> training example: labels drawn after the transform (METHOD.md 3, 4, 8)."""
+"""Sample -> training example: labels drawn after the transform (docs/method.md §3, 4, 8)."""
 
 import itertools
 import math
@@ -67,7 +67,7 @@ def test_unaugmented_labels_are_the_rasteriser_of_the_stored_polylines() -> None
     assert np.array_equal(ex.bev, stored)
     observed = sample.present_count > 0
     assert np.array_equal(ex.drivable, observed & (stored[0] > 0.5))
-    # row of y = -2.1 m: 63.5 + 10.5 = 74; its cells point east, bins 35 | 0 (METHOD.md 4)
+    # row of y = -2.1 m: 63.5 + 10.5 = 74; its cells point east, bins 35 | 0 (docs/method.md §4)
     assert ex.slp_label[74, 10] == 1 and ex.slp_label[70, 10] == 0
     assert ex.dp_target[:, 74, 10].argmax() in (35, 0)
 

@@ -1,4 +1,4 @@
-"""The maximum-likelihood lane graph on synthetic and ground-truth-derived fields (METHOD.md 9)."""
+"""The maximum-likelihood lane graph on synthetic and ground-truth-derived fields (docs/method.md §9)."""
 
 import numpy as np
 import pytest
@@ -110,7 +110,7 @@ def test_gt_fields_meet_the_acceptance_bar(scene: str) -> None:
     f = gt_field(lanes, GRID)
     got = graph_scores(FITTER.fit(*_arrays(f)).edge_polylines_m(), lanes.xy_m, f.feasible, GRID)
     ceiling = graph_scores(lanes.xy_m, lanes.xy_m, f.feasible, GRID)  # the GT itself, drawn as a prediction
-    # IoU >= 0.8 and F1 >= 0.85 (issue 6), or near the protocol's own ceiling on diagonal roads
+    # IoU >= 0.8 and F1 >= 0.85 (the acceptance bar), or near the protocol's own ceiling on diagonal roads
     assert got.iou >= min(0.8, 0.97 * ceiling.iou)
     assert got.f1 >= min(0.85, 0.97 * ceiling.f1)
 
@@ -176,7 +176,7 @@ def _deviation_from_gt(xy: np.ndarray, lanes: Lanes) -> float:
 def test_a_flat_dp_leaves_no_border_points_to_pair() -> None:
     # a uniform DP passes the direction test on every strip cell (half the mass, 0.5 > 0.4), so
     # the method's rule finds entries and exits all along a road; none has direction support, so
-    # none is paired (thousands of hopeless pairs took seconds per field, issue 6)
+    # none is paired (thousands of hopeless pairs made each field slow to fit)
     road = gt_field(synthetic.four_way(), GRID).feasible
     n = GRID.size_px
     slp, dp = np.full((n, n), 0.5, np.float32), np.full((36, n, n), 1 / 36, np.float32)

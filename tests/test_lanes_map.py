@@ -1,4 +1,4 @@
-"""The global lane map: fusion of overlapping fields, stable ids, loop closures, GeoJSON (issue 6)."""
+"""The global lane map: fusion of overlapping fields, stable ids, loop closures, GeoJSON."""
 
 import json
 
@@ -33,7 +33,7 @@ def pose(x: float, y: float, heading_rad: float) -> np.ndarray:
 
 
 def field_at(T_world_sample: np.ndarray, world_lanes: Lanes | None = None):
-    """The GT field of world lanes (default: ROAD) seen from a sample pose, heading up (METHOD.md 1)."""
+    """The GT field of world lanes (default: ROAD) seen from a sample pose, heading up (docs/method.md §1)."""
     world_lanes = world_lanes or Lanes((ROAD,), ((),))
     inv = np.linalg.inv(T_world_grid(T_world_sample))
     local = tuple(p @ inv[:2, :2].T + inv[:2, 3] for p in world_lanes.xy_m)
@@ -114,7 +114,7 @@ def test_geojson_round_trip() -> None:
     doc = json.loads(text)
     assert doc["type"] == "FeatureCollection"
     props = doc["features"][0]["properties"]
-    assert set(props) == {"id", "successors", "nll_per_m", "model_version"}
+    assert set(props) == {"id", "successors", "nll_per_m", "model_version", "segment"}
     back = geojson_to_lanes(text)
     assert back.successors == lane_map.as_lanes().successors
     np.testing.assert_allclose(back.xy_m[0], lane_map.lanes()[0].xy_m, atol=1e-3)
@@ -152,8 +152,8 @@ def test_a_local_graph_goes_to_world_geojson() -> None:
 
 
 def test_a_drive_of_heading_up_crops_fuses_onto_the_world_lanes() -> None:
-    # issue 6: samples carry the ego pose (x ahead) while their crops are heading up (y ahead); the
-    # map fused them as if the pose were the crop's axes, 90 deg off (GEO F1 0.05 on a sim drive)
+    # samples carry the ego pose (x ahead) while their crops are heading up (y ahead); a map that fuses them
+    # as if the pose were the crop's axes is 90 deg off and scores next to nothing on a sim drive
     town = synthetic.four_way()
     R, t = np.array([[np.cos(0.35), -np.sin(0.35)], [np.sin(0.35), np.cos(0.35)]]), np.array([300.0, -120.0])
     world = Lanes(tuple(p @ R.T + t for p in town.xy_m), town.successors)

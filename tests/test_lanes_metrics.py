@@ -1,4 +1,4 @@
-"""Field, raster and map metrics against hand-computed cases (METHOD.md 6, 10; UrbanLaneGraph GEO/TOPO)."""
+"""Field, raster and map metrics against hand-computed cases (docs/method.md §6, 10; UrbanLaneGraph GEO/TOPO)."""
 
 import numpy as np
 import pytest
@@ -51,7 +51,7 @@ def test_graph_scores_of_a_perfect_axis_aligned_prediction() -> None:
 
 
 def test_the_protocol_caps_a_perfect_diagonal_prediction() -> None:
-    # G's 3x3 dilations grow a diagonal line by sqrt(2) more than P's round 7 px pen (METHOD.md 10):
+    # G's 3x3 dilations grow a diagonal line by sqrt(2) more than P's round 7 px pen (docs/method.md §10):
     # the GT drawn as the prediction scores IoU 0.76 at 45 deg; no fit can beat the protocol there
     lane = [np.array([[-20.1, -20.1], [20.1, 20.1]])]
     s = graph_scores(lane, lane, np.ones((256, 256), bool), GRID)

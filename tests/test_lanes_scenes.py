@@ -1,4 +1,4 @@
-"""Scene types of GT lanes for per-type evaluation (agent/eval/scenes.py, issue 6)."""
+"""Scene types of GT lanes for per-type evaluation (agent/eval/scenes.py)."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""The main job end to end (issue 7): `dslp-agent run` with its own replay daemon and learner, and the faults.
+"""The main job end to end: `dslp-agent run` with its own replay daemon and learner, and the faults.
 
 Real processes on loopback, a tiny learner config so that versions come within a minute or two on
 2 cores. The test is the zenoh hub and watches `dslp/r1/status`. In one drive, phase by phase:
@@ -44,7 +44,7 @@ retrain_every_samples = 8
 steps_per_round = 2
 first_round_steps = 2
 val_max_samples = 4
-gate_tolerance = 1000.0  # 2 steps on a handful of samples need not improve validation: publish anyway
+publish = "always"  # 2 steps on a handful of samples need not beat the live weights: publish anyway
 
 [learner.optim]
 batch_size = 2
@@ -124,7 +124,7 @@ def test_main_job_learns_survives_faults_and_records(tmp_path) -> None:
             watch.until("the replay daemon down", lambda s: not s["replay"]["daemon_up"])
             s = watch.until("samples spooled", lambda s: s["replay"]["pending"] >= 3)
             # 4. restart the daemon on the same store: the spool drains into it
-            serve = [sys.executable, "-m", "replay.cli", "serve", "--path", str(out / "replay"), "--config",
+            serve = [sys.executable, "-m", "replay.cli", "serve", "--replay", str(out / "replay"), "--config",
                      str(out / "replay" / "config.toml")]
             helpers.append(start(serve, env, tmp_path / "replay.log"))
             watch.until("the spool drained", lambda s: s["replay"]["daemon_up"] and s["replay"]["pending"] == 0)

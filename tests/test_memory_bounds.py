@@ -1,4 +1,4 @@
-"""Bounded per-frame state (issue 3): compact truth, appendable arrays, far BEV tiles spilled or dropped."""
+"""Bounded per-frame state: compact truth, appendable arrays, far BEV tiles spilled or dropped."""
 
 import numpy as np
 

@@ -1,4 +1,4 @@
-"""The DSLP U-Net of METHOD.md section 5: parameter counts, shapes, grid rule, input scaling."""
+"""The DSLP U-Net of docs/method.md §5: parameter counts, shapes, grid rule, input scaling."""
 
 import pytest
 import torch

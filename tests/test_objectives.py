@@ -1,4 +1,4 @@
-"""Losses and metrics of METHOD.md section 6 against values computed by hand on tiny tensors."""
+"""Losses and metrics of docs/method.md §6 against values computed by hand on tiny tensors."""
 
 import math
 
@@ -144,3 +144,39 @@ def test_directional_accuracy_checks_every_mode() -> None:
     one_side[0, 10] = 30.0
     assert directional_accuracy(one_side, two, mask) == (0, 1)
     assert directional_accuracy(split, two, ~mask) == (0, 0)
+
+
+def test_the_mean_alpha_ib_of_the_training_samples_is_the_mean_of_the_per_sample_values(tmp_path) -> None:
+    import itertools
+
+    import numpy as np
+
+    from learner.config import LearnerConfig
+    from learner.dataset import AlphaIbMean
+    from learner.labels import LabelMaker
+    from replay.config import ReplayConfig
+    from replay.store import Encoded, ReplayReader, ReplayWriter
+    from tests.replay_support import make_sample
+
+    samples = [make_sample("a", seq, n=128) for seq in range(12)]
+    writer = ReplayWriter(tmp_path / "replay", ReplayConfig())
+    writer.append([Encoded.of(s) for s in samples])
+    writer.close()
+    cfg = LearnerConfig()  # alpha_mean_samples 256: all 12
+    maker = LabelMaker(cfg.labels, cfg.augment, train=False)
+    by_hand = {}
+    for s in samples:  # (N_pos + 1) / max(N_obs, N_pos + 1) of the unaugmented label (docs/method.md §6)
+        ex = maker.make(s, np.random.default_rng(0))
+        n_pos, n_obs = float(ex.slp_label.sum()), float(ex.drivable.sum())
+        by_hand[(s.robot_id, s.seq)] = (n_pos + 1) / max(n_obs, n_pos + 1)
+    assert len(set(by_hand.values())) > 1
+    reader = ReplayReader(tmp_path / "replay")
+    mean = AlphaIbMean(cfg)
+    keys = list(by_hand)
+    value = mean.of(reader, keys)
+    assert value == pytest.approx(np.mean(list(by_hand.values())), rel=1e-6)
+    assert mean.of(reader, keys) == value  # the per-sample values are kept
+    capped = AlphaIbMean(LearnerConfig(objective={"alpha_mean_samples": 4})).of(reader, keys)
+    assert any(capped == pytest.approx(np.mean(c), rel=1e-6) for c in itertools.combinations(by_hand.values(), 4))
+    assert math.isnan(AlphaIbMean(cfg).of(reader, []))
+    reader.close()

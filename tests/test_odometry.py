@@ -16,7 +16,7 @@ from tests.synthetic_town import frames_along, make_town, straight
 
 
 def relative_to_first(frames: list[Frame]) -> list[Frame]:
-    """The run's world frame is the first pose (DESIGN.md): re-express the synthetic truth so."""
+    """The run's world frame is the first pose (docs/architecture.md): re-express the synthetic truth so."""
     T0 = np.linalg.inv(frames[0].truth.T_world_base)
     return [Frame(f.seq, f.stamp_ns, f.sweep, f.detections, f.T_base_lidar,
                   SimTruth(T0 @ f.truth.T_world_base, f.truth.vehicle_ids, f.truth.vehicle_pose))
@@ -28,7 +28,7 @@ def test_odometry_follows_a_curved_drive() -> None:
     odom = Odometry(OdometryConfig())
     steps = [odom.register(f) for f in frames]
     err_m, err_rad = pose_distance(steps[-1].T_odom_base, frames[-1].truth.T_world_base)
-    # 23 m driven; the synthetic street is near-degenerate along the road (LIBRARIES.md section 4)
+    # 23 m driven; the synthetic street is near-degenerate along the road
     assert err_m < 0.06 * 23.0 and err_rad < 0.02
     assert steps[-1].points_base.shape == frames[-1].sweep.points.shape  # every point kept, deskewed
 

@@ -113,7 +113,7 @@ def test_true_candidate_verified_false_candidate_rejected(town) -> None:
 
 
 def test_false_candidate_along_a_corridor_is_rejected() -> None:
-    # two unbroken facades: ray-cast maps of one street overlap at any shift along it (Helsinki, issue 3)
+    # two unbroken facades: ray-cast maps of one street overlap at any shift along it (as in Helsinki)
     corridor = Town(np.array([[-150.0, 150.0, 7.0, 20.0, 12.0], [-150.0, 150.0, -20.0, -7.0, 12.0]]))
     cfg = LoopClosureConfig()
     ref = local_map(corridor, planar_pose(0.0, 0.0, 0.0), [0.0, 4.0, 8.0])

@@ -1,4 +1,4 @@
-"""Process hygiene (issue 7): an agent killed with `kill -9` leaves no child behind.
+"""Process hygiene: an agent killed with `kill -9` leaves no child behind.
 
 A real `dslp-agent run` on a private bus starts its replay daemon, its learner (training, so its
 data-loader workers are up), the simulator process and the loop-closure process. The test waits

@@ -1,4 +1,4 @@
-"""The shared rasteriser: one pixel convention, bins, labels and direction targets (METHOD.md 1, 3, 4)."""
+"""The shared rasteriser: one pixel convention, bins, labels and direction targets (docs/method.md §1, 3, 4)."""
 
 import numpy as np
 import pytest

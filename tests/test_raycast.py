@@ -1,4 +1,4 @@
-"""The simulated lidar's ray caster against scenes whose returns are known exactly (LIBRARIES.md 10)."""
+"""The simulated lidar's ray caster against scenes whose returns are known exactly (docs/libraries.md §10)."""
 
 import numpy as np
 import pytest

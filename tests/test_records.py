@@ -30,6 +30,8 @@ SUMMARY_KEYS = [
     "model_version", "versions_live", "versions_refused", "world_model_version", "world_model_versions_live",
     "world_model_versions_refused", "inferences", "inference_offered", "frames_skipped_by_inference",
     "inference_lag_s", "lane_map_by_version", "learner", "samples_unacked", "samples_dropped",
+    # added with pose continuity and the simulated ego's safety driver
+    "driving", "pose_jumps", "segments", "loop_closures_refused_across_jumps", "jumps", "ate_rmse_segments_m",
 ]  # fmt: skip
 STATUS_KEYS = [
     "robot_id", "wall_s", "frames", "frame_hz", "inferences", "inference_hz", "inference_lag_s",

@@ -40,19 +40,19 @@ def test_npz_round_trip_keeps_every_field() -> None:
 def test_stats_export_import_verify(tmp_path) -> None:
     store, out, copy = tmp_path / "store", tmp_path / "npz", tmp_path / "copy"
     samples = fill(store)
-    result = runner.invoke(app, ["stats", str(store)])
+    result = runner.invoke(app, ["stats", "--replay", str(store)])
     assert result.exit_code == 0 and json.loads(result.output)["regions"] == {"g0": 3, "g1": 3}
-    result = runner.invoke(app, ["export", str(store), "--out", str(out)])
+    result = runner.invoke(app, ["export", "--replay", str(store), "--out", str(out)])
     assert result.exit_code == 0 and len(list(out.glob("*.npz"))) == 6
-    result = runner.invoke(app, ["import", str(copy), str(out)])
+    result = runner.invoke(app, ["import", "--replay", str(copy), str(out)])
     assert result.exit_code == 0 and "imported 6 samples" in result.output
-    result = runner.invoke(app, ["import", str(copy), str(out)])
+    result = runner.invoke(app, ["import", "--replay", str(copy), str(out)])
     assert "imported 0 samples" in result.output and "(6 were already there)" in result.output
     reader = ReplayReader(copy)
     for s in samples:
         assert_same(reader.load("r1", s.seq), s)
     reader.close()
-    result = runner.invoke(app, ["verify", str(copy)])
+    result = runner.invoke(app, ["verify", "--replay", str(copy)])
     assert result.exit_code == 0 and result.output.endswith(": ok\n")
 
 
@@ -62,12 +62,12 @@ def test_verify_exits_1_on_a_corrupted_record(tmp_path) -> None:
     with env.begin(write=True) as txn:
         txn.put(sample_key("r1", 2), b"not a sample", db=env.open_db(b"samples", txn=txn))
     env.close()
-    result = runner.invoke(app, ["verify", str(tmp_path)])
+    result = runner.invoke(app, ["verify", "--replay", str(tmp_path)])
     assert result.exit_code == 1 and "('r1', 2) does not decode" in result.output
 
 
 def test_a_missing_store_is_one_line_and_exit_1(tmp_path) -> None:
-    result = runner.invoke(app, ["stats", str(tmp_path / "nope")])
+    result = runner.invoke(app, ["stats", "--replay", str(tmp_path / "nope")])
     assert result.exit_code == 1 and "no replay store at" in result.output
 
 

@@ -82,7 +82,7 @@ def test_client_daemon_store_reader_end_to_end(tmp_path, bus, session) -> None:
 
 
 def test_a_sample_being_encoded_still_counts_as_pending(tmp_path, session, monkeypatch) -> None:
-    """The worker holds a sample outside both the outbox and the spool while it encodes it (CI, stop 15)."""
+    """The worker holds a sample outside both the outbox and the spool while it encodes it (a race seen on CI)."""
     entered, release = threading.Event(), threading.Event()
     encode = codec.encode
 

@@ -73,7 +73,7 @@ def test_the_byte_capacity_binds_before_the_sample_capacity(tmp_path) -> None:
 
 
 def test_without_the_reservoir_the_store_is_fifo(tmp_path) -> None:
-    # issue 9's continual-learning ablation: town A, then town B; FIFO forgets A entirely
+    # the continual-learning ablation: town A, then town B; FIFO forgets A entirely
     regions = ["a"] * 300 + ["b"] * 200
     seqs = stream(tmp_path / "fifo", regions, capacity_samples=150, reservoir=False)
     assert seqs == list(range(350, 500))

@@ -135,7 +135,7 @@ def test_warm_reads_take_no_page_faults(tmp_path) -> None:
     write(tmp_path, [make_sample("r1", i, n=256) for i in range(4)])  # 0.8 MiB each, as in the field
     out = subprocess.run([sys.executable, "-c", _FAULTS, str(tmp_path)], capture_output=True, text=True, cwd=ROOT,
                          check=True)
-    assert int(out.stdout) < 40  # glibc trimmed the heap after each read and faulted ~64 pages back in (issue 4)
+    assert int(out.stdout) < 40  # untuned, glibc trims the heap after each read and faults pages back in
 
 
 def test_a_reader_pickles_as_its_path(tmp_path) -> None:

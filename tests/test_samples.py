@@ -64,7 +64,7 @@ def test_finalisation_waits_for_the_horizon_and_holds_past_and_future() -> None:
     assert counts[19] == 0 and counts[20] == 1  # opened at 10 m, finalised after 10 m more
     assert builder.finalised == len(sink.samples) == 6
     s = sink.samples[0]
-    assert s.stamp_ns == 10 * STEP_NS and s.present.shape == (5, CANVAS, CANVAS) and s.region == "0_0"
+    assert s.stamp_ns == 10 * STEP_NS and s.present.shape == (5, CANVAS, CANVAS) and s.region == "run0/0_0"
     ego = next(t for t in s.trajectories if t.track_id == -1)
     car = next(t for t in s.trajectories if t.track_id == 3)
     assert ego.t_s.min() < 0 < ego.t_s.max() and car.t_s.min() < 0 < car.t_s.max()

@@ -85,7 +85,7 @@ def test_ego_moves_on_the_ground_truth_poses(frames) -> None:
 
 def test_dragged_rear_turns_the_heading_gradually_through_a_kink() -> None:
     # the front bumper follows a path with a 90 deg corner, 0.5 m per step, as through a joined OSM
-    # junction where SUMO's lane angle turns in one step (issue 3)
+    # junction where SUMO's lane angle turns in one step
     path = np.r_[np.c_[np.arange(0.0, 10.0, 0.5), np.zeros(20)], np.c_[np.full(20, 10.0), np.arange(0.0, 10.0, 0.5)]]
     length = np.array([4.5])
     rear = path[:1] - [[4.5, 0.0]]

@@ -63,8 +63,7 @@ def test_realtime_frames_the_agent_could_not_take_are_counted_as_dropped(worlds)
 def test_a_realtime_simulator_held_up_catches_up_within_its_driver_buffer(worlds) -> None:
     # the sleeps stand for the simulator starved of CPU: its frames wait, as in a driver's socket buffer.
     # A 3 s buffer leaves each stall ~1 s from the next threshold, so a render slowed by a busy machine
-    # (CI beside other jobs: 0.1-0.15 s a frame) cannot push it over: a 1 s buffer with a 0.9 s stall
-    # failed there with a run of 5 frames lost
+    # (CI beside other jobs) cannot push it over, as it did a 1 s buffer
     src = SimSource(CFG.model_copy(update={"pace": "realtime", "driver_buffer_s": 3.0}), worlds)
     try:
         seqs = [src.next_frame().seq]

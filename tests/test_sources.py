@@ -10,22 +10,30 @@ from agent.config import AgentSection
 from agent.sources.base import Source, SourceCounts, SourceSummary, reached
 from agent.sources.factory import make_source
 from agent.sources.kitti import KittiSource, KittiSummary
+from agent.sources.ros2_zenoh import Ros2ZenohSource, Ros2ZenohSummary
+from agent.sources.rosbag import RosbagSource, RosbagSummary
 from agent.sources.sim.process import SimProcess, SimSummary
 from agent.sources.zenoh import ZenohSource, ZenohSummary
 from core.config import BusConfig
 from core.errors import SensorError
+from tests.rosbag_support import write_bag
 from tests.support import free_port
+from tests.synthetic_town import frames_along, make_town, straight
 from tests.test_kitti import write_sequence
 
-SOURCES = (SimProcess, KittiSource, ZenohSource)
+SOURCES = (SimProcess, KittiSource, ZenohSource, RosbagSource, Ros2ZenohSource)
 # the summary.json entries each source wrote before the protocol (tests/ and tools/ read them)
 SUMMARY_KEYS = {
     SimSummary: {"source", "world", "world_key", "seed", "pace", "frames", "dropped_frames",
-                 "dropped_frames_at_handover", "ego_loop_m", "gt_lanes", "buildings"},
+                 "dropped_frames_at_handover", "ego_loop_m", "gt_lanes", "buildings", "driving"},
     KittiSummary: {"source", "sequence_dir", "frames", "dropped_frames"},
     ZenohSummary: {"source", "robot_id", "frames", "dropped_frames", "dropped_detections", "malformed_messages",
                    "malformed_by_key", "unpaired_sweeps", "late_messages", "orphan_detections", "sim_truth",
                    "gt_lanes", "end_of_stream"},
+    RosbagSummary: {"source", "frames", "dropped_frames", "bag", "lidar_topic", "detections_topic", "lidar_frame",
+                    "lidar_mount", "stamp_offset_ns", "detections", "other_class_boxes"},
+    Ros2ZenohSummary: {"source", "frames", "dropped_frames", "lidar_key", "detections_key", "stamp_offset_ns",
+                       "malformed_messages", "unpaired_sweeps", "end_of_stream"},
 }
 
 
@@ -84,3 +92,12 @@ def test_the_factory_builds_the_simulator_by_default(tmp_path) -> None:
 
 def test_reached_marks_the_last_frame_of_the_duration() -> None:
     assert not reached(900_000_000, 1.0) and reached(1_000_000_000, 1.0) and not reached(10**12, None)
+
+
+def test_the_factory_builds_the_rosbag_source_config_names(tmp_path) -> None:
+    bag = write_bag(tmp_path / "bag", frames_along(make_town(seed=2), straight(8.0), 2, columns=128), "mcap", "t")
+    cfg = AgentSection.model_validate({"source": "rosbag", "rosbag": {"path": str(bag)}})
+    source = make_source(cfg, tmp_path / "run", BusConfig(), threading.Event(), None)
+    assert type(source) is RosbagSource and len(list(source)) == 2
+    assert source.summary().to_json()["lidar_topic"] == "/points" and source.gt_lanes() is None
+    source.close()

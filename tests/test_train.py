@@ -30,7 +30,7 @@ class SyntheticExample:
         self.slp_label[row - 1 : row + 2] = 1
         self.dp_mask = self.slp_label.astype(bool)
         pmf = np.zeros(36, np.float32)
-        pmf[[35, 0, 1]] = [0.171, 0.651, 0.171]  # heading 5 deg, bin 0's centre (METHOD.md 4)
+        pmf[[35, 0, 1]] = [0.171, 0.651, 0.171]  # heading 5 deg, bin 0's centre (docs/method.md §4)
         self.dp_target = np.where(self.dp_mask, (pmf / pmf.sum())[:, None, None], 0.0).astype(np.float32)
         self.drivable = self.bev[0] > 0.5
 

@@ -1,4 +1,4 @@
-"""Lane-map scores per model version: each version's own map against ground truth in the area it covered (issue 7)."""
+"""Lane-map scores per model version: each version's own map against ground truth in the area it covered."""
 
 import json
 

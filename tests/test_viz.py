@@ -1,10 +1,12 @@
 """The rerun dashboard: a saved recording verifies and holds the expected entities."""
 
+import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from rerun.chunk import RrdReader
 
 from agent.config import VizConfig
@@ -13,6 +15,10 @@ from agent.lanes.lane_map import MapLane
 from agent.lanes.raster import Grid
 from agent.live.inference import InferenceResult, Job
 from agent.live.viz import NullViz, RerunViz, dp_wheel, make_viz
+from agent.perception.bev.map import BevConfig, BevMap
+from agent.status_view import LearnerProgress
+from core.errors import ConfigError
+from tests.support import free_port
 
 RERUN = Path(sys.executable).with_name("rerun")
 
@@ -54,3 +60,34 @@ def test_saved_recording_verifies_and_holds_the_entities(tmp_path) -> None:
     entities = {ch.entity_path for ch in RrdReader(str(rrd)).stream()}
     assert {"/world/sweep", "/world/ego", "/world/ego_path", "/world/tracks", "/world/lane_graph",
             "/world/lane_map", "/field/slp", "/field/dp", "/metrics/dslp_ms", "/metrics/frame_hz"} <= entities
+
+
+def test_bev_map_and_learning_curve_entities(tmp_path) -> None:
+    viz = make_viz(VizConfig(rerun="save"), tmp_path, "r1")
+    bev = BevMap(BevConfig(), None)  # nothing accumulated: a dark image, still logged
+    viz.log_inference(result(0))  # the lane map drawn over the BEV image
+    for seq in range(3):
+        viz.log_bev(seq * 10**9, np.eye(4), bev)  # every 5 s of sensor time: the first and the last
+        viz.log_learning(seq * 10**9, LearnerProgress(0, seq, 10, 0.5, "training"), ("untrained", 0.1))
+    viz.close()
+    chunks = list(RrdReader(str(tmp_path / "recording.rrd")).stream())
+    entities = {ch.entity_path for ch in chunks}
+    assert {"/bev/map", "/bev/lane_map", "/bev/ego", "/learning/loss", "/learning/lane_map_geo_f1"} <= entities
+
+
+def test_spawn_without_a_display_fails_at_start(tmp_path, monkeypatch) -> None:
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(ConfigError, match="--viz serve"):
+        make_viz(VizConfig(rerun="spawn"), tmp_path, "r1")
+
+
+def test_serve_binds_the_configured_address_and_port(tmp_path) -> None:
+    port = free_port()
+    viz = make_viz(VizConfig(rerun="serve", address="127.0.0.1", port=port), tmp_path, "r1")
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=5):
+            pass  # a viewer's gRPC connection would land here
+    finally:
+        viz.close()
+    assert (tmp_path / "recording.rrd").exists()  # serve records too

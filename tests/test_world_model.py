@@ -1,4 +1,4 @@
-"""The world model of METHOD.md 12: shapes, args, the reduced grid, input conditioning, the composite, the
+"""The world model of docs/method.md §12: shapes, args, the reduced grid, input conditioning, the composite, the
 mixture head's scale bounds and the rejection sampler."""
 
 import numpy as np
@@ -88,7 +88,7 @@ def test_default_args_and_grid_rule() -> None:
 
 
 def test_the_model_grid_follows_the_crop_resolution() -> None:
-    # 1.6 m cells on every profile (issue 8): the fast profile's 128 px at 0.4 m works at 32 px, like 256 px at 0.2 m
+    # 1.6 m cells on every profile: the fast profile's 128 px at 0.4 m works at 32 px, like 256 px at 0.2 m
     assert (grid_scale(0.2), grid_scale(0.4), grid_scale(0.8), grid_scale(1.6)) == (8, 4, 2, 1)
     for bad in (0.3, 0.1, 3.2):
         with pytest.raises(ConfigError, match="1.6 m cells"):

@@ -1,4 +1,4 @@
-"""Diversity of the world model's completions by region (learner/world_model/diversity.py, issue 8): the
+"""Diversity of the world model's completions by region (learner/world_model/diversity.py): the
 mixture's road probability, the regions, and the law of total variance."""
 
 import numpy as np

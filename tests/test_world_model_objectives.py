@@ -1,5 +1,5 @@
-"""L_WM of METHOD.md 12 on tiny tensors: the mixture likelihood, the KL terms, posterior matching, masking,
-and what the training objective adds against posterior collapse (issue 8): KL warm-up, free bits, the road term."""
+"""L_WM of docs/method.md §12 on tiny tensors: the mixture likelihood, the KL terms, posterior matching, masking,
+and what the training objective adds against posterior collapse: KL warm-up, free bits, the road term."""
 
 import math
 
@@ -179,4 +179,4 @@ def test_posterior_matching_pulls_on_both_encoders() -> None:
     kl_match.mean().backward()
     grad_full = sum(p.grad.abs().sum() for n, p in net.named_parameters() if "q_full" in n and p.grad is not None)
     grad_partial = sum(p.grad.abs().sum() for n, p in net.named_parameters() if "q_partial" in n and p.grad is not None)
-    assert grad_full > 0 and grad_partial > 0  # not detached (METHOD.md 12)
+    assert grad_full > 0 and grad_partial > 0  # not detached (docs/method.md §12)

@@ -33,13 +33,13 @@ def test_a_round_trains_saves_and_completes(tmp_path) -> None:
     cfg = LearnerConfig(labels=LabelConfig(size_px=128, resolution_m=0.4), optim=OptimConfig(batch_size=2),
                         world_model=WorldModelTrainConfig(enabled=True, batch_size=2, tries=2, warmup_steps=0))
     rounds = WorldModelRounds(cfg, path, tmp_path / "weights")
-    assert rounds.learner.model.args.scale == 4  # 1.6 m cells on the 0.4 m crop (issue 8)
+    assert rounds.learner.model.args.scale == 4  # 1.6 m cells on the 0.4 m crop
     m1 = rounds.train(keys, steps=2, seed=0)
     assert (m1.kind, m1.version, m1.step) == ("world_model", 1, 2) and rounds.learner.global_step == 2
     assert WeightsDir(tmp_path / "weights").versions() == []  # the DSLP line is untouched
     batch = next(rounds.dslp_batches(keys, seed=0))
     assert batch.bev.shape == (2, 5, 128, 128)
-    assert torch.equal(batch.drivable, batch.bev[:, 0] > 0)  # D = {r_hat > 0} (METHOD.md 6)
+    assert torch.equal(batch.drivable, batch.bev[:, 0] > 0)  # D = {r_hat > 0} (docs/method.md §6)
     reader = ReplayReader(path)
     val = rounds.validation_examples(reader, keys)  # the gate sees x_hat, as DSLP trains on it
     assert len(val) == 4 and all(np.array_equal(e.drivable, e.bev[0] > 0) for e in val)

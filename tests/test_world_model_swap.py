@@ -1,4 +1,4 @@
-"""The world model's own version line on the bus (issue 8): a learner's rounds announce each wm-v version on
+"""The world model's own version line on the bus: a learner's rounds announce each wm-v version on
 `dslp/world_model/announce`, and a running agent's watcher hot-swaps it into the completion stage, listed in
 its own `versions_live`, while the DSLP line's watcher sees nothing of it."""
 

@@ -1,4 +1,4 @@
-"""World-model training (METHOD.md 12): pairs from samples, a few steps lower the loss, skipped updates,
+"""World-model training (docs/method.md §12): pairs from samples, a few steps lower the loss, skipped updates,
 weights on their own version line with save/load/hot-swap, DSLP batches on completions, the scores."""
 
 import itertools
@@ -129,7 +129,7 @@ def test_dslp_trains_on_completions() -> None:
     maker = LabelMaker(labels, AugmentConfig(), train=True)
     batch = next(completed_batches(samples(6, 2), completer, maker, 2, np.random.default_rng(0)))
     assert batch.bev.shape == (2, 5, 128, 128)
-    assert torch.equal(batch.drivable, batch.bev[:, 0] > 0)  # D = {r_hat > 0} (METHOD.md 6)
+    assert torch.equal(batch.drivable, batch.bev[:, 0] > 0)  # D = {r_hat > 0} (docs/method.md §6)
 
 
 def test_completion_scores_and_their_parts() -> None:
@@ -149,7 +149,7 @@ def test_completion_scores_and_their_parts() -> None:
 
 
 def test_the_posterior_does_not_collapse_on_a_fixed_batch() -> None:
-    """Issue 8: under L_WM alone (no road term, no free bits) the KLs go to ~0 and the road stays at chance; with
+    """Under L_WM alone (no road term, no free bits) the KLs go to ~0 and the road stays at chance; with
     the objective's road term and free bits, z carries the road of x_full (q_theta's reconstruction)."""
     args = WorldModelArgs(scale=2, widths=(16, 16, 16), latents=(1, 1, 1), z_channels=4, mixtures=3)
     grid = Grid(64, 0.8)

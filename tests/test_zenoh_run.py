@@ -1,4 +1,4 @@
-"""Issue 7 acceptance: `dslp-agent run` fed over zenoh by tools/publish_sim.py equals the in-process run, same seed.
+"""Acceptance: `dslp-agent run` fed over zenoh by tools/publish_sim.py equals the in-process run, same seed.
 
 Both runs are real processes (SUMO, kiss-icp, gtsam, LMDB, zenoh on a private loopback port) on a small
 town for 6 s of lockstep driving; during the zenoh run the test also puts malformed messages on the

@@ -1,4 +1,4 @@
-"""Source `zenoh` (issue 7): real zenoh on a private loopback port, synthetic sweeps at the sensor edge."""
+"""Source `zenoh`: real zenoh on a private loopback port, synthetic sweeps at the sensor edge."""
 
 import dataclasses
 import json

@@ -1,7 +1,7 @@
 """Benchmark: lane graph fit time per 256^2 field on every synthetic scene (median, p95), and the lane map.
 
 Wall and CPU time (one thread) per fit; the last line is the acceptance number, the four-way
-intersection against DESIGN.md's budget (<= 50 ms median on 2 cores), with the load average it was
+intersection against docs/architecture.md's budget (<= 50 ms median on 2 cores), with the load average it was
 taken under. Also times a reference-style fit on the same field (a Python loop over pairs and
 control points, one curve at a time, as the reference code does) and prints the ratio. Run on an
 idle machine for numbers to quote: `PYTHONPATH=. python tools/bench_lanes.py --runs 50` from the
@@ -159,13 +159,13 @@ def main() -> None:
 
 
 def acceptance_line(fitter: LaneGraphFitter, f: LaneField, runs: int) -> str:
-    """The issue 6 benchmark: four-way fit time, median and p95, against the DESIGN.md budget."""
+    """The acceptance benchmark: four-way fit time, median and p95, against the docs/architecture.md budget."""
     wall, cpu = time_fit(fitter, f, runs)
     load = " ".join(f"{v:.2f}" for v in os.getloadavg())
     return (
         f"ACCEPTANCE four_way 256^2 fit: wall median {np.median(wall):.1f} ms, p95 {np.percentile(wall, 95):.1f} ms;"
         f" CPU median {np.median(cpu):.1f} ms, p95 {np.percentile(cpu, 95):.1f} ms; budget <= 50 ms median"
-        f" (DESIGN.md); {runs} runs; load average {load}"
+        f" (docs/architecture.md); {runs} runs; load average {load}"
     )
 
 

@@ -1,4 +1,4 @@
-"""Benchmark the sustained main job: `dslp-agent run` with its replay daemon and learner children (issue 7).
+"""Benchmark the sustained main job: `dslp-agent run` with its replay daemon and learner children.
 
 Runs the README's main command on a private loopback port for `--duration` (the agent at the
 lidar's 10 Hz with `--pace realtime`, inference at 2 Hz, the replay daemon storing, the learner
@@ -7,12 +7,12 @@ and reports frames dropped by the source and skipped by inference, the inference
 the stage timings and the RSS of each process at the end and at its peak. `--no-learner` gives
 the baseline that shows what the learner costs the agent.
 
-Each hot-swap is broken down by step (issue 7: announcement -> live <= 1 s): transit (the learner's
+Each hot-swap is broken down by step (budget: announcement -> live <= 1 s): transit (the learner's
 put to the agent's callback), queued, fetch (file or bus), check (size, sha256, signature), load
 (build the net, strict load), probe, swap (probe done -> the reference swapped), and
 `first_inference_s` (put -> the first inference on the version starts). The default learner
-publishes about once in 2 minutes; `--frequent-versions` makes it publish after every 16 new
-samples (5 steps a round, no gate), so a 2-minute run gives a median over several swaps.
+publishes rarely; `--frequent-versions` makes it publish after every 16 new samples (5 steps a
+round, no gate), so a short run gives a median over several swaps.
 
     OMP_WAIT_POLICY=PASSIVE python tools/bench_loop.py --duration 10m
     OMP_WAIT_POLICY=PASSIVE python tools/bench_loop.py --duration 10m --no-learner
@@ -41,7 +41,7 @@ FREQUENT_VERSIONS = """
 min_train_samples = 16
 retrain_every_samples = 16
 steps_per_round = 5
-gate_tolerance = 1000.0  # every round publishes: the bench measures swaps, not learning
+publish = "always"  # every validated round publishes: the bench measures swaps, not learning
 """
 
 

@@ -1,6 +1,6 @@
 """Benchmark the agent's memory on a long drive: RSS of the agent and all its children against time.
 
-The DESIGN.md budget: agent memory after 1 h of driving <= 2 GiB RSS (issue 3 asks for the RSS at
+The docs/architecture.md budget: agent memory after 1 h of driving <= 2 GiB RSS (also wanted: the RSS at
 30 minutes and a flat slope after warm-up). The agent runs for real (`dslp-agent run` of this checkout),
 lockstep by default; every `--every` seconds the RSS of its process tree (loop-closure detector,
 replay daemon and source process included) is sampled. Prints JSON: the samples, the slope after
@@ -109,7 +109,7 @@ def main() -> None:
     cmd += ["--seed", str(args.seed)] if args.seed is not None else []
     cmd += ["--no-learner"] if args.no_learner else []
     # the agent's log goes to a file: a pipe read only at the end fills (64 KiB) and blocks the agent's
-    # logging, which stalled a 30-minute drive at 25.7 minutes
+    # logging, which stalls a long drive
     log_path = scratch / "agent.log"
     with log_path.open("w") as log_file:
         proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=log_file)

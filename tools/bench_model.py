@@ -1,7 +1,7 @@
-"""Benchmark the DSLP forward pass, 1x5x256x256 on CPU (DESIGN.md budget: <= 40 ms median).
+"""Benchmark the DSLP forward pass, 1x5x256x256 on CPU (docs/architecture.md budget: <= 40 ms median).
 
 Compares eager float32 NCHW (autograd on), inference_mode NCHW, and inference_mode + channels_last
-(model and input). Run with OMP_WAIT_POLICY=PASSIVE on a shared machine (LIBRARIES.md 7):
+(model and input). Run with OMP_WAIT_POLICY=PASSIVE on a shared machine (docs/libraries.md §7):
 
     OMP_WAIT_POLICY=PASSIVE python -m tools.bench_model --threads 2 --runs 30
 """

@@ -1,4 +1,4 @@
-"""Benchmark of the replay store with 256 x 256 samples (issue 4): inserts/s and random reads/s.
+"""Benchmark of the replay store with 256 x 256 samples: inserts/s and random reads/s.
 
     python tools/bench_replay.py [--runs 3] [--inserts 640] [--readers 2] [--codec both] [--from-store P] [--e2e 300]
 
@@ -13,17 +13,17 @@
    the first half of the inserts (the file grows) and the second (the store fills, then evicts and LMDB reuses
    freed pages).
    Each run waits `--settle-s` first: on this machine memory freed seconds ago (the previous run's store in the
-   page cache) is cheap to touch again and memory free for longer is not (new page-cache pages cost ~2.6 ms of
-   CPU per MiB written; issue 4), and a daemon whose store grows always writes into new pages.
+   page cache) is cheap to touch again and memory free for longer is not (new page-cache pages cost CPU per
+   MiB written; step 4 measures it), and a daemon whose store grows always writes into new pages.
 3. End to end: a `ReplayClient` sends samples to a real `dslp-replay serve` child over loopback
    zenoh; the rate at which they are acked.
 4. Why a growing store is slower: CPU per MiB to write a transaction's worth of bytes (26 MiB) plus fdatasync
    into new pages of a file in the temp dir, then again into the same, cached pages (what LMDB does once the
    store is full and reuses freed pages).
 
-The synthetic samples (`bev_sample`) compress as 256 px centre crops of real sim samples do (LZ4 x1.7 against
-x1.3-2.1 over three sim runs' stores, zlib-1 x2.3 against x2.1-2.3 medians); `--from-store P` runs everything on
-such crops of the samples in the store at P instead.
+The synthetic samples (`bev_sample`) compress about as 256 px centre crops of real sim samples do, with LZ4 and
+with zlib (docs/measurements.md); `--from-store P` runs everything on such crops of the samples in the store at P
+instead.
 """
 
 from __future__ import annotations
@@ -220,7 +220,7 @@ def bench_end_to_end(samples: list[Sample], n: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp, open_session(bus) as session:
         conf = Path(tmp) / "c.toml"
         conf.write_text(dump_toml(ReplaySettings(replay=cfg, bus=bus)))
-        child = subprocess.Popen([sys.executable, "-m", "replay.cli", "serve", "--path", f"{tmp}/store",
+        child = subprocess.Popen([sys.executable, "-m", "replay.cli", "serve", "--replay", f"{tmp}/store",
                                   "--config", str(conf)], cwd=Path(__file__).resolve().parents[1])
         client = ReplayClient(session, "r1", Path(tmp) / "spool.lmdb", cfg)
         while not client.daemon_up:

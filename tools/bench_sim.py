@@ -2,7 +2,7 @@
 
     OMP_NUM_THREADS=1 python tools/bench_sim.py [--world grid] [--frames 300] [--vehicles 100]
 
-The DESIGN.md budget is ≤ 50 ms median per frame for a 2 km² town with 100 vehicles. Prints the
+The docs/architecture.md budget is ≤ 50 ms median per frame for a 2 km² town with 100 vehicles. Prints the
 town's size, median and p95 per stage, and lidar points per sweep; `--json` also writes them.
 """
 

@@ -1,6 +1,6 @@
 """Benchmark the SLAM front end on real simulated sweeps: per-stage median / p95 timings.
 
-The DESIGN.md budget: odometry + pose graph + tracker + BEV update <= 50 ms median per 32-beam sweep.
+The docs/architecture.md budget: odometry + pose graph + tracker + BEV update <= 50 ms median per 32-beam sweep.
 Frames come from SimSource in lockstep and are cached (codec-encoded) on the first run, so the clock
 only ever sees the front end; the loop-closure detector runs in its own process as in the agent.
 Usage: python tools/bench_slam.py [--world grid] [--seed 2] [--frames 200] [--repeats 3] [--profile]

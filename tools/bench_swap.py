@@ -1,4 +1,4 @@
-"""Benchmark the hot-swap alone (issue 7: announcement -> live <= 1 s): a real agent drives, this script is its learner.
+"""Benchmark the hot-swap alone (budget: announcement -> live <= 1 s): a real agent drives, this script is its learner.
 
 `dslp-agent run --no-learner --weights DIR` drives on a private loopback bus (realtime by default,
 so its frame loop, inference thread and replay daemon load the machine as in the main job); this

@@ -1,10 +1,10 @@
-"""Benchmark world-model inference on CPU, 256 x 256 (issue 8 budget: <= 100 ms per sample on 2 cores).
+"""Benchmark world-model inference on CPU, 256 x 256 (budget: <= 100 ms per sample on 2 cores).
 
 One try = the reduction to the model grid and the q_phi encoder once, one top-down pass, the mixture
 head, one draw, the upsampling and the composite with the observation; each further rejection try
 repeats all but the reduction and the encoder. Prints parameters (all, and the inference path), GMAC
 (convolutions only) and median / p95 wall-clock ms per thread count, and the load average. Run with
-OMP_WAIT_POLICY=PASSIVE on a shared machine (LIBRARIES.md 7):
+OMP_WAIT_POLICY=PASSIVE on a shared machine (docs/libraries.md §7):
 
     OMP_WAIT_POLICY=PASSIVE python -m tools.bench_world_model --threads 1 2 --runs 20
 """

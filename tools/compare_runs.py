@@ -1,4 +1,4 @@
-"""Compare two run directories of the same seed: frames, poses, samples (issue 7: zenoh source vs in-process).
+"""Compare two run directories of the same seed: frames, poses, samples (zenoh source vs in-process).
 
     python tools/compare_runs.py RUN_A RUN_B [--json OUT]
 

@@ -1,13 +1,13 @@
 """Train the world model on CPU on (x_present, x_full) pairs, then score its completions on held-out pairs
-(issue 8 acceptance: road IoU vs x_full road on observed / unobserved cells, diversity of the draws by region,
-learner/world_model/diversity.py).
+(the acceptance scores: road IoU vs x_full road on observed / unobserved cells, diversity of the draws by
+region, learner/world_model/diversity.py).
 
 With --replay, pairs come from a run's replay store, split by region exactly as the learner splits
 it (learner/dataset.py, `[learner] val_region_share`): the model trains on the training regions and
 is scored on the held-out ones. Without it, from disjoint seeds of learner/world_model/synthetic.py.
-Pairs are cut once, unaugmented on the --size-px grid (256 px at 0.2 m by default; slow: ~0.5 s each on a
-busy core; --cache keeps them), and each training batch turns them by a random multiple of 90 degrees. Scores come from
-learner/world_model_eval.completion_scores. The curve goes to stdout and to --curve as JSON lines:
+Pairs are cut once, unaugmented on the --size-px grid (256 px at 0.2 m by default; slow, so --cache keeps
+them), and each training batch turns them by a random multiple of 90 degrees. Scores come from
+learner/world_model/evaluation.completion_scores. The curve goes to stdout and to --curve as JSON lines:
 
     OMP_WAIT_POLICY=PASSIVE python -m tools.eval_world_model --replay RUN/replay --cache PAIRS_DIR \
         --minutes 15 --weights WEIGHTS_DIR --curve curve.jsonl --png completions.png
@@ -36,7 +36,7 @@ from agent.models.world_model.net import (
     grid_scale,
 )
 from learner.config import AugmentConfig, LearnerConfig, WorldModelTrainConfig
-from learner.dataset import split_keys
+from learner.split import split_keys
 from learner.weights import WeightsDir
 from learner.world_model.data import Pair, PairBatch, PairMaker
 from learner.world_model.diversity import diversity_scores
@@ -56,7 +56,8 @@ def replay_pairs(path: Path, grid: Grid, train_every: int, cache: Path | None) -
         loaded = [[np.load(f)[name] for name in FIELDS] for f in files]  # each field decompressed once
         return tuple([Pair(*(a[i] for a in arrays)) for i in range(len(arrays[0]))] for arrays in loaded)
     reader = ReplayReader(path)
-    train, val = split_keys(reader, LearnerConfig().val_region_share)
+    split = split_keys(reader, LearnerConfig())
+    train, val = split.train, split.held_out
     maker = PairMaker(grid, AugmentConfig(), train=False, condition="present")
     rng = np.random.default_rng(0)
     out = [[maker.make(reader.load(*k), rng) for k in keys] for keys in (train[::train_every], val)]

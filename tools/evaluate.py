@@ -1,14 +1,14 @@
 """Evaluate a run against simulation ground truth: DSLP fields and graphs per sample, and the lane map.
 
-Per sample (METHOD.md 6 and 10; samples of the run's replay store, unaugmented, heading-up, at
-least --spacing-m apart, METHOD.md 13): NLL_SLP (over N_obs and over all cells), NLL_DP,
+Per sample (docs/method.md §6 and 10; samples of the run's replay store, unaugmented, heading-up, at
+least --spacing-m apart, docs/method.md §13): NLL_SLP (over N_obs and over all cells), NLL_DP,
 directional accuracy, IoU, F1 and paper-protocol F1 of the graph fitted to
   model       the field predicted from the present crop by the weights given with --weights,
   gt_field    a field rendered from the sample's GT lanes (upper bound of the fitting alone, every cell feasible),
   uninformed  SLP 0.5 and a uniform DP (lower bound),
   model_wm    with --world-model: the same DSLP weights on a world-model completion x_hat of the present
-              crop, with F = {r_hat = 1} (METHOD.md 9 and 12; the ablation of METHOD.md 11, row 2),
-the model and the uninformed field with the sample's feasible set F = {r >= 0.5} (METHOD.md 9, no world model),
+              crop, with F = {r_hat = 1} (docs/method.md §9 and 12; the ablation of docs/method.md §11, row 2),
+the model and the uninformed field with the sample's feasible set F = {r >= 0.5} (docs/method.md §9, no world model),
 and the protocol's own ceiling (the GT lanes drawn as the prediction). The same per scene type of the
 sample's GT lanes (agent/eval/scenes.py: straight, curve, t_junction, four_way, other; multi_lane on top).
 Map level (agent/eval/map_metrics.py GEO/TOPO, agent/eval/apls.py APLS): the run's lane_map.geojson, and lane maps
@@ -62,9 +62,9 @@ from agent.models.world_model.net import ROAD_ONE, WorldModelNet, complete, grid
 from agent.weights.manifest import Manifest  # noqa: E402
 from core.cli_support import setup_logging  # noqa: E402
 from core.errors import DslpError, WeightsError  # noqa: E402
-from learner.config import AugmentConfig, LabelConfig  # noqa: E402
-from learner.dataset import split_keys  # noqa: E402
+from learner.config import AugmentConfig, LabelConfig, LearnerConfig  # noqa: E402
 from learner.labels import LabelMaker  # noqa: E402
+from learner.split import split_keys  # noqa: E402
 from learner.weights import WeightsDir  # noqa: E402
 from learner.world_model.data import PairMaker  # noqa: E402
 from replay.schema import Sample  # noqa: E402
@@ -104,12 +104,13 @@ def predict(model: DslpNet, bev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def spaced_samples(reader: ReplayReader, spacing_m: float, limit: int, held_out_share: float | None) -> list[Sample]:
     """Stored samples in insertion order, each at least `spacing_m` from every one taken before.
 
-    With `held_out_share`, only samples of the regions the learner holds out for validation
-    (learner/dataset.py split_keys), so nothing it trained on is scored.
+    With `held_out_share`, only samples of the places a learner with [learner] val_region_share =
+    `held_out_share` (and the other keys at their defaults) holds out (learner/split.py): no training
+    crop of that learner overlaps their crops.
     """
     keys = list(reversed(reader.newest_keys(len(reader))))
     if held_out_share is not None:
-        held = set(split_keys(reader, held_out_share)[1])
+        held = set(split_keys(reader, LearnerConfig(val_region_share=held_out_share)).held_out)
         keys = [k for k in keys if k in held]
     taken: list[Sample] = []
     for robot_id, seq in keys:
@@ -149,15 +150,15 @@ class RunEvaluation:
     def __init__(self, model: DslpNet | None, panels: int, worst: bool = False, world: WorldTruth | None = None,
                  world_model: WorldModelNet | None = None, *, baselines: bool = True,
                  input_crop: str = "present") -> None:
-        labels = LabelConfig(size_px=256, resolution_m=0.2)  # METHOD.md 10: always the 256 px, 0.2 m/px grid
+        labels = LabelConfig(size_px=256, resolution_m=0.2)  # docs/method.md §10: always the 256 px, 0.2 m/px grid
         self.maker = LabelMaker(labels, AugmentConfig(), train=False)
         self.grid = self.maker.grid
         self.fitter = LaneGraphFitter(LaneGraphConfig(), self.grid)
         self.evaluator = SampleEvaluator(self.fitter)
         self.model = model
         # the model sees, and its graph is fitted on, the grid it was trained on, as in the agent (fast
-        # profile: 128 px, 0.4 m/px); its edges are polylines in metres, scored on the 256 px grid (METHOD.md 10)
-        # input_crop "full": the full-observation row of METHOD.md 11 sees past + future at test time too
+        # profile: 128 px, 0.4 m/px); its edges are polylines in metres, scored on the 256 px grid (docs/method.md §10)
+        # input_crop "full": the full-observation row of docs/method.md §11 sees past + future at test time too
         net_grid = LabelConfig(size_px=model.args.grid_px if model else labels.size_px,
                                resolution_m=model.args.resolution_m if model else labels.resolution_m,
                                input_crop=input_crop)
@@ -195,7 +196,7 @@ class RunEvaluation:
             return
         self.poses.append(sample.T_world_sample)
         ex = self.maker.make(sample, np.random.default_rng(0))
-        feasible = ex.bev[0] >= 0.5  # F: observed road or unobserved (METHOD.md 9, no world model)
+        feasible = ex.bev[0] >= 0.5  # F: observed road or unobserved (docs/method.md §9, no world model)
         truth = sample_truth(gt, ex.drivable, self.grid)
         scene = classify(truth.gt_xy_m, self.grid.extent_m)
         self.groups.append([scene.kind, "all"] + (["multi_lane"] if scene.multi_lane else []))
@@ -234,7 +235,7 @@ class RunEvaluation:
         """(scores, graph, field, observed, input BEV) of the model on its own grid; graph scores on the 256 px grid.
 
         `completed`: DSLP on a world-model completion x_hat of the present crop, with F = {r_hat = 1}
-        (METHOD.md 9 and 12; the ablation of METHOD.md 11), seeded per sample.
+        (docs/method.md §9 and 12; the ablation of docs/method.md §11), seeded per sample.
         """
         ex = self.net_maker.make(sample, np.random.default_rng(0))
         bev, feasible = ex.bev, ex.bev[0] >= 0.5

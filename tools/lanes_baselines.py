@@ -1,6 +1,6 @@
 """Sanity baselines of the lane graph fit on synthetic scenes: GT field (upper bound) and uninformed field.
 
-For each scene: IoU, F1 and paper-protocol F1 (METHOD.md 10) and GEO/TOPO F1 (map_metrics) of the
+For each scene: IoU, F1 and paper-protocol F1 (docs/method.md §10) and GEO/TOPO F1 (map_metrics) of the
 graph fitted to the field rendered from the scene's ground-truth lanes, beside the protocol's own
 ceiling (the GT lanes drawn as the prediction) and the uninformed field's graph (lower bound).
 `python tools/lanes_baselines.py [--tau 1.5]`

@@ -1,10 +1,10 @@
 """Does the loop visibly learn? Train rounds on a run's replay, then score every version against ground truth.
 
-Issue 7's learning acceptance, offline, as a run would see it: the learner daemon's own rounds
+The learning check, offline, as a run would see it: the learner daemon's own rounds
 (`LearnerDaemon.round`, `[learner]` settings from --config) on the run's replay store, in one
 process with one torch thread, timed in wall and CPU seconds; then every published version, and
 the untrained net as version 0, through tools/evaluate.py's scoring on the held-out regions:
-NLL_DP, directional accuracy, per-sample graph IoU/F1 (METHOD.md 6, 10) and the GEO/TOPO F1 of
+NLL_DP, directional accuracy, per-sample graph IoU/F1 (docs/method.md §6, 10) and the GEO/TOPO F1 of
 the lane map fused from the evaluated fields (agent/eval/map_metrics.py).
 
     OMP_WAIT_POLICY=PASSIVE OMP_NUM_THREADS=1 python -m tools.learning_curve RUN_DIR --out DIR \\
@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("-v", "--verbose", action="store_true")
     args = parser.parse_args(argv)
     setup_logging(args.verbose)
-    torch.set_num_threads(1)  # one core for the learner, as beside the agent (LIBRARIES.md 7)
+    torch.set_num_threads(1)  # one core for the learner, as beside the agent (docs/libraries.md §7)
     replay = args.replay or args.run_dir / "replay"
     if args.rounds:
         train(replay, args.out, args.config, args.rounds, args.steps)

@@ -12,7 +12,7 @@ Pacing: "realtime" publishes at the lidar rate whether or not anybody listens, l
 what a slow network cannot carry). "lockstep" waits for the agent: it starts once the agent announces
 itself on `.../sensors/taken`, keeps at most `--window` frames ahead of what the agent took, and at the
 end waits until the agent has taken every frame, so nothing is dropped and a run is deterministic
-(issue 7: the zenoh-source run equals the in-process run on the same seed).
+(the zenoh-source run equals the in-process run on the same seed).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Replay cached simulated frames through odometry, pose graph and loop closure; score them against truth.
 
-Issue 3's acceptance in minutes instead of a full agent run: the frames of a lockstep drive are cast
+The SLAM acceptance check in minutes instead of a full agent run: the frames of a lockstep drive are cast
 once (tools/bench_slam.py's cache, streamed), then each run replays them through the real stages with
 config overrides and prints the closures (accepted / rejected, each checked against ground truth), the
 ATE with closures and the odometry-only ATE. The detector is drained after every local map, so a run

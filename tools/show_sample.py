@@ -23,7 +23,7 @@ from replay.schema import Sample  # noqa: E402
 
 
 def to_pixels(xy_m: np.ndarray, n: int, res_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Sample metric frame (x right, y up) -> image (col, row) of a side-n canvas (METHOD.md section 1)."""
+    """Sample metric frame (x right, y up) -> image (col, row) of a side-n canvas (docs/method.md §1)."""
     return xy_m[:, 0] / res_m + n / 2, n / 2 - xy_m[:, 1] / res_m
 
 

@@ -1,4 +1,4 @@
-"""APLS of a directed lane graph against ground-truth lanes (METHOD.md 10, graph-level metrics).
+"""APLS of a directed lane graph against ground-truth lanes (docs/method.md §10, Graph metrics).
 
 After SpaceNet's APLS (Van Etten et al. 2018), as UrbanLaneGraph reports it: both graphs become
 point graphs (map_metrics.point_graph, 0.4 m interpolation, edges along lanes and from lane ends

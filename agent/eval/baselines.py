@@ -1,7 +1,7 @@
 """Sanity-baseline fields: rendered from ground-truth lanes (upper bound of the fit) or uninformed.
 
 The graph fitted to a GT field measures the fitting alone; the uninformed field (flat SLP, uniform
-DP, everything feasible) is the lower bound (issue 6, Metrics and evaluation tool).
+DP, everything feasible) is the lower bound.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ def gt_field(
     """The field an ideal model would predict for `lanes` (sample frame).
 
     SLP = exp(-d^2 / 2 sigma^2) of the distance d to the centrelines; DP = the directional target
-    (METHOD.md 4), extended to every cell from its nearest labelled one; F = `drivable`, or else
+    (docs/method.md §4), extended to every cell from its nearest labelled one; F = `drivable`, or else
     the lanes drawn `road_width_m` wide.
     """
     line = draw_polylines(lanes.xy_m, grid, width_px=1)

@@ -1,7 +1,7 @@
-"""Per-sample field and graph metrics (METHOD.md 6 and 10); map-level metrics live in map_metrics.py.
+"""Per-sample field and graph metrics (docs/method.md §6 and 10); map-level metrics live in map_metrics.py.
 
-All rasters are on the evaluation grid (256 px, 0.2 m/px, METHOD.md 10) and must be (H, W): the
-reference indexes its GT raster one dimension too deep and scores only row 0 (METHOD.md 10).
+All rasters are on the evaluation grid (256 px, 0.2 m/px, docs/method.md §10) and must be (H, W): the
+reference indexes its GT raster one dimension too deep and scores only row 0 (docs/method.md §10).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from agent.lanes.raster import (
 
 log = logging.getLogger(__name__)
 
-PRED_WIDTH_M = 1.4  # predicted edges are drawn 7 px wide (METHOD.md 10, IoU)
+PRED_WIDTH_M = 1.4  # predicted edges are drawn 7 px wide (docs/method.md §10, IoU)
 GT_EXTRA_DILATIONS = 3  # the GT raster is dilated 3 more times, ~9 px
 DP_EPS = 1e-12  # inside log(w_hat + eps) of NLL_DP; the reference has none and can give inf (docs/method.md §6)
 WINDOW_HALF_BINS = 4  # W(theta) = b(theta) +- 4 bins, 9 bins ~ +-45 deg (docs/method.md §6)
@@ -51,7 +51,7 @@ def _check_hw(name: str, a: np.ndarray, grid: Grid) -> None:
 
 
 def densify(xy: np.ndarray, step_m: float = 1.0) -> np.ndarray:
-    """(K, 2) polyline with extra vertices so no segment is longer than `step_m` (GT lanes, METHOD.md 3)."""
+    """(K, 2) polyline with extra vertices so no segment is longer than `step_m` (GT lanes, docs/method.md §3)."""
     seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
     parts = [xy[:1]]
     for a, b, n in zip(xy[:-1], xy[1:], np.maximum(1, np.ceil(seg / step_m)).astype(int), strict=True):
@@ -60,12 +60,12 @@ def densify(xy: np.ndarray, step_m: float = 1.0) -> np.ndarray:
 
 
 def gt_raster(gt_polylines_m: Sequence[np.ndarray], grid: Grid) -> np.ndarray:
-    """(N, N) uint8 GT lane raster g: centrelines at 1 m, 1 px + 3x3 dilation (METHOD.md 3)."""
+    """(N, N) uint8 GT lane raster g: centrelines at 1 m, 1 px + 3x3 dilation (docs/method.md §3)."""
     return slp_label([densify(p) for p in gt_polylines_m], grid)
 
 
 def nll_slp(slp_pred: np.ndarray, g: np.ndarray, drivable: np.ndarray, grid: Grid) -> tuple[float, float]:
-    """(NLL_SLP over N_obs, NLL_SLP* over all N^2 cells) of one sample (METHOD.md 6)."""
+    """(NLL_SLP over N_obs, NLL_SLP* over all N^2 cells) of one sample (docs/method.md §6)."""
     for name, a in (("slp_pred", slp_pred), ("g", g), ("drivable", drivable)):
         _check_hw(name, a, grid)
     y = np.clip(slp_pred.astype(np.float64), SLP_CLIP, 1 - SLP_CLIP)
@@ -75,7 +75,7 @@ def nll_slp(slp_pred: np.ndarray, g: np.ndarray, drivable: np.ndarray, grid: Gri
 
 
 def nll_dp(dp_pred: np.ndarray, w_gt: np.ndarray, mask_gt: np.ndarray) -> float:
-    """NLL_DP: mean over GT-labelled cells of -sum_k w_k log(w_hat_k + 1e-12) (METHOD.md 6); NaN if none."""
+    """NLL_DP: mean over GT-labelled cells of -sum_k w_k log(w_hat_k + 1e-12) (docs/method.md §6); NaN if none."""
     if not mask_gt.any():
         return float("nan")
     w, p = w_gt[:, mask_gt].astype(np.float64), dp_pred[:, mask_gt].astype(np.float64)
@@ -90,7 +90,7 @@ def directional_accuracy(
     width_px: int = DIRECTION_WIDTH_PX,
     disc_px: int = DIRECTION_DISC_PX,
 ) -> float:
-    """Share of GT-labelled cells where each GT angle gets > |W|/M of the mass in b +- 4 (METHOD.md 6)."""
+    """Share of GT-labelled cells where each GT angle gets > |W|/M of the mass in b +- 4 (docs/method.md §6)."""
     bins = dp_pred.shape[0]
     n = grid.size_px
     flat_dp = dp_pred.reshape(bins, -1)
@@ -118,7 +118,7 @@ def graph_scores(
     drivable: np.ndarray,
     grid: Grid,
 ) -> GraphScores:
-    """IoU, F1 and paper-protocol F1 of one sample's graph edges against its GT lanes (METHOD.md 10).
+    """IoU, F1 and paper-protocol F1 of one sample's graph edges against its GT lanes (docs/method.md §10).
 
     P: the edges drawn with opencv thickness 7 px (1.4 m; about 9 px across, as the reference draws);
     G: the GT raster (1 px + 3x3) dilated 3 more times with 3x3, about 9 px.
@@ -138,6 +138,6 @@ def raster_scores(p: np.ndarray, g: np.ndarray, d: np.ndarray) -> GraphScores:
     tp, fp, fn = int((p & g & d).sum()), int((p & ~g & d).sum()), int((~p & g & d).sum())
     tn = int((~p & ~g & d).sum())
     f1 = 2 * tp / (2 * tp + fp + fn) if tp + fp + fn else float("nan")
-    # the reference counts true negatives inside D as true positives (METHOD.md 10, comparison only)
+    # the reference counts true negatives inside D as true positives (docs/method.md §10, comparison only)
     f1_paper = 2 * (tp + tn) / (2 * (tp + tn) + fp + fn) if d.any() else float("nan")
     return GraphScores(iou=iou, f1=float(f1), f1_paper=float(f1_paper))

@@ -2,7 +2,7 @@
 
 The simulator's lane centrelines are moved into the run's world frame once and indexed with a
 shapely STRtree; each sample asks for the lanes inside its square canvas, clipped to it and
-expressed in the sample's metric frame (x right, y along the ego heading at t_s, METHOD.md section 1).
+expressed in the sample's metric frame (x right, y along the ego heading at t_s, docs/method.md §1).
 """
 
 from __future__ import annotations

@@ -25,7 +25,7 @@ NODE_RGB = (255, 255, 255)
 
 
 def rgb_input(bev: np.ndarray) -> np.ndarray:
-    """(N, N, 3) uint8: the BEV's colour channels (METHOD.md 2), road posterior where no colour was seen."""
+    """(N, N, 3) uint8: the BEV's colour channels (docs/method.md §2), road posterior where no colour was seen."""
     rgb = np.moveaxis(bev[2:5], 0, -1).astype(np.float32)
     grey = np.repeat(bev[0][..., None], 3, axis=-1)
     out = np.where(rgb.sum(-1, keepdims=True) > 0, rgb, grey)

@@ -1,10 +1,10 @@
-"""Per-sample evaluation of a DSLP field and of the graph fitted to it (METHOD.md 6 and 10).
+"""Per-sample evaluation of a DSLP field and of the graph fitted to it (docs/method.md §6 and 10).
 
 A `SampleTruth` holds what one sample is scored against on the evaluation grid: its GT lane
 centrelines, their raster g, their directional target (w, L) and the drivable set D. A
 `SampleEvaluator` fits the graph to a field and returns every per-sample number; `summarise`
 averages them over samples, skipping undefined (NaN) values and saying how many it skipped
-(METHOD.md 10: IoU over an empty union).
+(docs/method.md §10: IoU over an empty union).
 """
 
 from __future__ import annotations
@@ -32,10 +32,10 @@ class SampleTruth:
     """Ground truth of one sample on the evaluation grid (sample frame)."""
 
     gt_xy_m: tuple[np.ndarray, ...]  # each (K, 2) float64 GT centreline, driving direction
-    g: np.ndarray  # (N, N) uint8 GT lane raster (METHOD.md 3, GT lanes)
-    w_gt: np.ndarray  # (M, N, N) float32 pmf on mask_gt (METHOD.md 4)
+    g: np.ndarray  # (N, N) uint8 GT lane raster (docs/method.md §3, Ground-truth lanes)
+    w_gt: np.ndarray  # (M, N, N) float32 pmf on mask_gt (docs/method.md §4)
     mask_gt: np.ndarray  # (N, N) bool GT-labelled cells
-    drivable: np.ndarray  # (N, N) bool D (METHOD.md 6)
+    drivable: np.ndarray  # (N, N) bool D (docs/method.md §6)
 
 
 def sample_truth(
@@ -51,11 +51,11 @@ def sample_truth(
 class SampleScores:
     """Every per-sample number; NaN where undefined."""
 
-    nll_slp: float  # over N_obs (METHOD.md 6)
+    nll_slp: float  # over N_obs (docs/method.md §6)
     nll_slp_all: float  # NLL_SLP*, over all N^2 cells
     nll_dp: float
     dir_acc: float
-    iou: float  # METHOD.md 10, paper protocol
+    iou: float  # docs/method.md §10, paper protocol
     f1: float  # standard, inside D
     f1_paper: float  # reference protocol: true negatives count as TP
     paths: int  # kept best paths (bag of paths)
@@ -126,7 +126,7 @@ class WorldTruth:
         """Median distance (m) from a sample's GT lane vertices, placed by its ego pose, to the world GT lanes.
 
         About 0 for the run's own samples; metres for samples of another run that shared the store
-        (or a frame bug like issue 6's); NaN without GT vertices.
+        (or a bug in placing them); NaN without GT vertices.
         """
         pts = [np.asarray(p, np.float64) for p in gt_xy_m if len(p)]
         if not pts:

@@ -1,4 +1,4 @@
-"""Scene types of a sample's ground-truth lanes, for per-type evaluation (issue 6, acceptance).
+"""Scene types of a sample's ground-truth lanes, for per-type evaluation.
 
 The rule reads only the GT lane geometry inside the evaluation frame:
 - A *crossing* is a GT lane piece's end on the frame border (within `BORDER_M`), with its inward

@@ -31,6 +31,22 @@ def ate_rmse(est: np.ndarray, gt: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((aligned - q) ** 2, axis=1))))
 
 
+def ate_rmse_segments(est: np.ndarray, gt: np.ndarray, segment: np.ndarray) -> tuple[float, tuple[float, ...]]:
+    """ATE with each segment of the run aligned on its own: (pooled RMSE m, RMSE m per segment).
+
+    A pose jump splits a run (agent/slam/continuity.py): one alignment across it would charge the jump to
+    every frame. Segments of fewer than three frames cannot be aligned and count with an error of 0.
+    segment: (K,) int segment index of each frame, non-decreasing.
+    """
+    per, sq = [], 0.0
+    for k in np.unique(segment):
+        at = segment == k
+        rmse = ate_rmse(est[at], gt[at]) if at.sum() >= 3 else 0.0
+        per.append(round(rmse, 3))
+        sq += rmse**2 * at.sum()
+    return float(np.sqrt(sq / max(len(segment), 1))), tuple(per)
+
+
 def false_closures(accepted: list[LoopResult], T_gt_node: dict[int, np.ndarray]) -> int:
     """Accepted closures whose relative pose disagrees with ground truth by more than FALSE_CLOSURE_M."""
     bad = 0

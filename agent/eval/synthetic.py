@@ -13,7 +13,7 @@ from agent.lanes.graph import Lanes
 
 REACH_M = 40.0
 LANE_WIDTH_M = 3.2
-STEP_M = 1.0  # GT centrelines are discretised at 1 m (METHOD.md 3, GT lanes)
+STEP_M = 1.0  # GT centrelines are discretised at 1 m (docs/method.md §3, Ground-truth lanes)
 
 
 def _line(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -1,7 +1,7 @@
-"""The simulator's ground truth kept for the end-of-run evaluation, compactly (issue 3: bounded memory).
+"""The simulator's ground truth kept for the end-of-run evaluation, compactly (bounded memory).
 
 A `SimTruth` lists every vehicle in the world each frame (a new string per id and a (K, 3) array);
-kept whole for an hour that is ~1 GiB. The evaluation only looks at the ego pose and at vehicles
+kept whole, that grows with the run's length. The evaluation only looks at the ego pose and at vehicles
 within `range_m` of the ego (`agent/eval/slam.py` `tracker_metrics`), so only those are kept, and
 each vehicle id string is stored once.
 """

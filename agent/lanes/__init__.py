@@ -1,1 +1,1 @@
-"""Maximum-likelihood lane graphs from DSLP fields, and the global lane map (METHOD.md 9-10)."""
+"""Maximum-likelihood lane graphs from DSLP fields, and the global lane map (docs/method.md §9-10)."""

@@ -1,7 +1,7 @@
-"""`[agent.lanes]`: the maximum-likelihood lane graph fit and the global lane map (METHOD.md 9).
+"""`[agent.lanes]`: the maximum-likelihood lane graph fit and the global lane map (docs/method.md §9).
 
 Every length is in metres; `PixelParams` derives the pixel values for a grid, so the fast profile
-(0.4 m/px) keeps the method unchanged (METHOD.md 13, Fast profile).
+(0.4 m/px) keeps the method unchanged (docs/method.md §13, Fast profile).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ if TYPE_CHECKING:  # the config stays importable without opencv and shapely
 
 
 class LaneGraphConfig(Section):
-    """The graph fit on one DSLP field (METHOD.md 9)."""
+    """The graph fit on one DSLP field (docs/method.md §9)."""
 
     search_resolution_m: float = Field(0.4, gt=0)  # entry/exit search grid
     border_strip_m: float = Field(0.8, gt=0)
@@ -38,7 +38,7 @@ class LaneGraphConfig(Section):
     coarse_keep: int = Field(16, ge=1)  # ours: per pair and family, the coarse best that get the exact S
     refine_sigmas_m: tuple[float, ...] = (1.0, 0.3)  # ours: perturbation rounds around each winner
     refine_samples: int = Field(64, ge=1)  # perturbations per round and pair
-    max_nll_per_m: float = Field(2.0, gt=0)  # tau_m, METHOD.md 9 (b): 0.93 x the uninformed field's 2.14 nats/m
+    max_nll_per_m: float = Field(2.0, gt=0)  # tau_m, docs/method.md §9 (b): 0.93 x the uninformed field's 2.14 nats/m
     support_half_bins: int = Field(1, ge=0)  # ours: the DP supports a heading with mass in +-this many bins
     max_unsupported_m: float = Field(1.0, ge=0)  # ours: longest stretch of a kept path without that support
     trace_half_width_m: float = Field(4.0, ge=0)  # ours: unsupported paths re-traced within this of the Bezier; 0 off
@@ -63,7 +63,7 @@ class LaneGraphConfig(Section):
 
 
 class LaneMapConfig(Section):
-    """The world-frame lane map fused from successive fields (issue 6, Global lane map)."""
+    """The world-frame lane map fused from successive fields (beyond the paper, docs/method.md §9)."""
 
     tile_m: float = Field(25.6, gt=0)  # world tiles; each is fitted in a window of one field around it
     half_life_updates: float = Field(
@@ -88,7 +88,7 @@ class LanesSection(Section):
 
 @dataclass(frozen=True, slots=True)
 class PixelParams:
-    """The pixel values of a `LaneGraphConfig` on one grid (METHOD.md 9, default-profile values)."""
+    """The pixel values of a `LaneGraphConfig` on one grid (docs/method.md §9, default-profile values)."""
 
     search_factor: int  # full-res px per search px: 2 at 0.2 m/px, 1 at 0.4 m/px
     strip_px: int  # search grid

@@ -1,4 +1,4 @@
-"""Entry and exit points on the frame border of a DSLP field (METHOD.md 9, Entry/exit detection)."""
+"""Entry and exit points on the frame border of a DSLP field (docs/method.md §9, Entries and exits)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from agent.lanes.raster import bin_centres
 
 log = logging.getLogger(__name__)
 
-# outward normals of the four border strips: right 0, top pi/2, left pi, bottom 3 pi/2 (METHOD.md 9)
+# outward normals of the four border strips: right 0, top pi/2, left pi, bottom 3 pi/2 (docs/method.md §9)
 _NORMALS_RAD = {"right": 0.0, "top": np.pi / 2, "left": np.pi, "bottom": 1.5 * np.pi}
 _KERNEL = np.ones((3, 3), np.uint8)
 
@@ -28,7 +28,7 @@ class BorderPoints:
 
 
 def search_fields(slp: np.ndarray, dp: np.ndarray, factor: int) -> tuple[np.ndarray, np.ndarray]:
-    """SLP bilinear and DP nearest-neighbour per bin on the search grid (METHOD.md 9).
+    """SLP bilinear and DP nearest-neighbour per bin on the search grid (docs/method.md §9).
 
     The DP is a strided view, not yet renormalised: the direction tests renormalise the few cells
     they read (`_in_out`).
@@ -49,7 +49,7 @@ def _in_out(w: np.ndarray, outward: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 def direction_flags(
     slp_s: np.ndarray, dp_s: np.ndarray, strip: int, min_mass: float
 ) -> tuple[np.ndarray, ...]:
-    """(entry, exit) bool maps of strip cells whose DP flows in / out through their border (METHOD.md 9)."""
+    """(entry, exit) bool maps of strip cells whose DP flows in / out through their border (docs/method.md §9)."""
     n = slp_s.shape[0]
     entry = np.zeros((n, n), dtype=bool)
     exit_ = np.zeros((n, n), dtype=bool)
@@ -98,7 +98,7 @@ def _frame_strip(n: int, strip: int) -> np.ndarray:
 def find_border_points(
     slp: np.ndarray, dp: np.ndarray, cfg: LaneGraphConfig, px: PixelParams, known: np.ndarray | None = None
 ) -> BorderPoints:
-    """Entries and exits of one masked field: NMS peaks plus region centroids (METHOD.md 9).
+    """Entries and exits of one masked field: NMS peaks plus region centroids (docs/method.md §9).
 
     `known` (N, N) bool marks where the field is defined (default: everywhere); where it ends inside
     the frame, that edge is searched like the frame border (ours, for the lane map's windows).
@@ -121,7 +121,7 @@ def find_border_points(
         rc = np.concatenate([typed, _region_centroids(flags, peaks & flags)])
         rc = rc[slp_s[rc[:, 0], rc[:, 1]] > cfg.min_slp] if len(rc) else rc
         # ours: the strongest max_border_points by SLP; an untrained net's field passes the direction test
-        # almost everywhere, and the pairs (hence the fit time) grow with the square of the points (issue 3)
+        # almost everywhere, and the pairs (hence the fit time) grow with the square of the points
         rc = rc[np.argsort(-slp_s[rc[:, 0], rc[:, 1]], kind="stable")[: cfg.max_border_points]]
         out.append(rc.astype(np.float64) * px.search_factor + (px.search_factor - 1) / 2)
     log.debug("border points: %d entries, %d exits", len(out[0]), len(out[1]))

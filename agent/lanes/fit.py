@@ -1,4 +1,4 @@
-"""`LaneGraphFitter.fit`: one DSLP field -> its maximum-likelihood directed lane graph (METHOD.md 9)."""
+"""`LaneGraphFitter.fit`: one DSLP field -> its maximum-likelihood directed lane graph (docs/method.md §9)."""
 
 from __future__ import annotations
 
@@ -47,7 +47,7 @@ class LaneGraphFitter:
         return LaneGraph(grid=self.grid, nodes=nodes, edges=edges, paths=tuple(paths))
 
     def _costs(self, slp: np.ndarray, dp: np.ndarray, feasible: np.ndarray) -> FieldCosts:
-        """Check the shapes and mask the SLP outside F (METHOD.md 9, Pre-processing)."""
+        """Check the shapes and mask the SLP outside F (docs/method.md §9, Pre-processing)."""
         n = self.grid.size_px
         if slp.shape != (n, n) or feasible.shape != (n, n) or dp.ndim != 3 or dp.shape[1:] != (n, n):
             raise ValueError(
@@ -59,7 +59,7 @@ class LaneGraphFitter:
         return FieldCosts(masked.ravel(), dp.ravel(), feasible.ravel(), n, dp.shape[0])
 
     def _score(self, polylines_m: list[np.ndarray], costs: FieldCosts) -> tuple[np.ndarray, np.ndarray]:
-        """(S, length m) of sample-frame polylines, each scored like a path (METHOD.md 9, Path score).
+        """(S, length m) of sample-frame polylines, each scored like a path (docs/method.md §9, Pairs and paths).
 
         They are padded to one length by repeating their last vertex, which adds no length.
         """
@@ -77,7 +77,7 @@ class LaneGraphFitter:
         return metric_to_pixel(xy_m, self.grid)
 
     def _best_paths(self, border: BorderPoints, dp: np.ndarray, costs: FieldCosts) -> list[LanePath]:
-        """Pair entries and exits, search, then reject by S-bar, u-turns and direction support (METHOD.md 9 (b))."""
+        """Pair entries and exits, search, then drop by S-bar, u-turns and direction support (docs/method.md §9 (b))."""
         ei, xi = np.meshgrid(
             np.arange(len(border.entries_rc)), np.arange(len(border.exits_rc)), indexing="ij"
         )
@@ -117,7 +117,7 @@ class LaneGraphFitter:
 
     def _retrace(self, dense_rc, polylines, ok, nll, length, slp, dp, costs: FieldCosts) -> tuple:
         """Ours: the unsupported paths re-traced along their lanes (trace.py); a trace replaces its Bezier
-        if it is supported and keeps S-bar <= tau_m, with its own S and length (METHOD.md 9 (b))."""
+        if it is supported and keeps S-bar <= tau_m, with its own S and length (docs/method.md §9 (b))."""
         cfg, res = self.cfg, self.grid.resolution_m
         redo = np.flatnonzero(~ok)
         traced = trace_paths(
@@ -162,11 +162,11 @@ class LaneGraphFitter:
     def _supported(self, border: BorderPoints, dp: np.ndarray) -> BorderPoints:
         """Ours: only border points whose DP supports some heading into (entries) or out of (exits) the frame.
 
-        A flat DP passes METHOD.md 9's direction test everywhere (half the mass, 0.5 > 0.4), so an
+        A flat DP passes docs/method.md §9's direction test everywhere (half the mass, 0.5 > 0.4), so an
         uninformed field makes every strip cell an entry and an exit; no path from a point without
         direction support could be kept (support.py: more mass within +-k bins of a heading than a
         uniform pmf, at the cell or a neighbour), and searching their thousands of pairs took
-        seconds per field (issue 6).
+        seconds per field.
         """
         return BorderPoints(
             entries_rc=border.entries_rc[self._supports(border.entries_rc, dp, inward=True)],
@@ -193,7 +193,7 @@ class LaneGraphFitter:
 
         The two differ because one lane may feed the two lanes of the road it turns into, or fork into a
         turn lane beside itself (a 4 m rule on that side too cost the GT-field four-ways of a grid drive
-        0.03 IoU, issue 6); two entry lanes into one exit lane are rare, and that is how a lane switch
+        IoU); two entry lanes into one exit lane are rare, and that is how a lane switch
         at a crossing shows (tests/test_lanes_fit.py, spurious turns).
         """
         cfg = self.cfg

@@ -1,8 +1,9 @@
 """Lane maps and lane graphs as GeoJSON text: what `dslp/<robot>/lane_map` and `lane_map.geojson` carry.
 
-Directed LineStrings in the run's world frame (ENU metres from the robot's first pose, DESIGN.md,
-Run directory), with properties id, successors, nll_per_m and model_version. Coordinates are local
-metres, not WGS84; the collection says so in its foreign member `frame`.
+Directed LineStrings in the run's world frame (ENU metres from the robot's first pose, docs/architecture.md,
+"Run directory"), with properties id, successors, nll_per_m, model_version and segment (the run's part between
+pose jumps it was mapped in). Coordinates are local metres, not WGS84; the collection says so in its foreign
+member `frame`.
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ def lanes_to_geojson(lanes: Sequence[MapLane]) -> str:
                 "successors": list(lane.successors),
                 "nll_per_m": round(float(lane.nll_per_m), 4),
                 "model_version": lane.model_version,
+                "segment": lane.segment,
             },
         }
         for lane in lanes

@@ -1,4 +1,4 @@
-"""The directed lane graph of one field: nodes, edges and the raw bag of paths (METHOD.md 9 (c))."""
+"""The directed lane graph of one field: nodes, edges and the raw bag of paths (docs/method.md §9 (c))."""
 
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ class LanePath:
 
     @property
     def nll_per_m(self) -> float:
-        """S-bar = S / L, nats/m (METHOD.md 9 (b))."""
+        """S-bar = S / L, nats/m (docs/method.md §9 (b))."""
         return self.nll / max(self.length_m, 1e-9)
 
 

@@ -1,4 +1,4 @@
-"""The global lane map: graphs fitted on fused world tiles, joined across tile borders (issue 6).
+"""The global lane map: graphs fitted on fused world tiles, joined across tile borders.
 
 Beyond the paper, which stops at per-frame graphs. Each changed tile is fitted in a window of one
 field (51.2 m) centred on it, so lanes crossing its border are fitted with context; the edges are
@@ -37,13 +37,30 @@ class MapLane:
     successors: tuple[int, ...]  # lane ids
     nll_per_m: float  # S-bar of the graph edge it was cut from, nats/m
     model_version: str  # weights version of the latest field fused into its tile
+    segment: int = 0  # the run's segment between pose jumps whose fields it was fitted on (agent/lanes/segments.py)
+
+
+class LaneIds:
+    """Hands out lane ids; the maps of a run's segments share one, so ids stay unique across them."""
+
+    def __init__(self) -> None:
+        self._next = 0
+
+    def take(self) -> int:
+        """A new id."""
+        self._next += 1
+        return self._next - 1
 
 
 class LaneMap:
     """Fuses fields into world tiles and keeps the lane graph of what has been seen."""
 
-    def __init__(self, cfg: LaneMapConfig, fitter: LaneGraphFitter) -> None:
+    def __init__(self, cfg: LaneMapConfig, fitter: LaneGraphFitter, segment: int = 0,
+                 ids: LaneIds | None = None) -> None:
+        """`segment`: carried by every lane; `ids`: the counter shared with the other segments' maps."""
         self.cfg, self._fitter = cfg, fitter
+        self.segment = segment
+        self._ids = ids if ids is not None else LaneIds()
         self.field = WorldField(cfg, fitter.grid)
         if 2 * self.field.tile_px > fitter.grid.size_px:
             raise ConfigError(
@@ -56,7 +73,6 @@ class LaneMap:
         self._version: dict[Tile, str] = {}
         self._fit_at: dict[Tile, int] = {}  # tile -> the update that last fitted it
         self._updates = 0
-        self._next_id = 0
 
     def accumulate(
         self,
@@ -91,8 +107,8 @@ class LaneMap:
         """Refit tiles whose evidence changed (at most `max_refits`, longest unfitted first), relink;
         True if any lane changed.
 
-        The live loop bounds the refits per update so one inference costs a bounded time (issue 3:
-        a drive into new ground dirties many tiles at once); the rest stay changed for the next update.
+        The live loop bounds the refits per update so one inference costs a bounded time
+        (a drive into new ground dirties many tiles at once); the rest stay changed for the next update.
         """
         dirty = sorted((k for k in self.field.tiles if self._changed(k)), key=lambda k: self._fit_at.get(k, -1))
         dirty = dirty[:max_refits] if max_refits is not None else dirty
@@ -164,7 +180,7 @@ class LaneMap:
                     and len(xy) >= 2
                     and part.length > 0.5 * self.cfg.join_distance_m
                 ):
-                    out.append(MapLane(-1, xy, (), edge.nll_per_m, self._version.get(key, "")))
+                    out.append(MapLane(-1, xy, (), edge.nll_per_m, self._version.get(key, ""), self.segment))
         return out
 
     def _keep_ids(self, new: list[MapLane], old: list[MapLane]) -> list[MapLane]:
@@ -185,7 +201,7 @@ class LaneMap:
         out = []
         for a, lane in enumerate(new):
             if a not in ids:
-                ids[a], self._next_id = self._next_id, self._next_id + 1
+                ids[a] = self._ids.take()
             out.append(replace(lane, id=ids[a]))
         return out
 

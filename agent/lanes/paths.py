@@ -1,4 +1,4 @@
-"""The maximum-likelihood path per entry/exit pair, vectorised over pairs x curves x points (METHOD.md 9).
+"""The maximum-likelihood path per entry/exit pair, vectorised over pairs x curves x points (docs/method.md §9).
 
 Candidates per pair: the reference's quadratic Beziers through one seeded set of control points
 shared by all pairs, plus (ours) cubic Beziers whose end tangents follow the DP at the entry and
@@ -7,7 +7,7 @@ subsets of the Bezier samples drops most curves cheaply (a necessary condition, 
 is lost). Ours, coarse to fine: on each subset a pair also keeps only its best candidates by a
 coarse score (the path integral of the NLL as a Riemann sum over the samples), so only
 `coarse_keep` per pair and family are resampled at equal arc length and get the exact S. The best
-per pair are checked at <= 1 px spacing in score order until one passes (METHOD.md 9 (a)). Ours:
+per pair are checked at <= 1 px spacing in score order until one passes (docs/method.md §9 (a)). Ours:
 the winner is then refined by a few rounds of seeded perturbations of its inner control points.
 """
 
@@ -24,7 +24,7 @@ from agent.lanes.raster import TWO_PI, Grid
 
 log = logging.getLogger(__name__)
 
-EPS = 1e-24  # inside -log(p + eps) (METHOD.md 9, Path score)
+EPS = 1e-24  # inside -log(p + eps) (docs/method.md §9, Pairs and paths)
 _FINE_BATCH = 8  # candidates per pair checked at <= 1 px per round, after the best alone
 PointsFn = Callable[[int, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
@@ -174,7 +174,7 @@ class PathSearch:
         return [slice(lo, lo + self._chunk) for lo in range(0, n, self._chunk)]
 
     def _score(self, r: np.ndarray, c: np.ndarray, costs: FieldCosts) -> tuple[np.ndarray, np.ndarray]:
-        """S and length (m) of (K, T) Bezier samples resampled at equal arc length (METHOD.md 9)."""
+        """S and length (m) of (K, T) Bezier samples resampled at equal arc length (docs/method.md §9)."""
         qr, qc, valid, length_px = resample_equal_arc(
             r, c, self._grid.resolution_m, self._cfg.resample_step_m
         )
@@ -275,7 +275,7 @@ def coarse_score(r: np.ndarray, c: np.ndarray, costs: FieldCosts, step_px: float
 
 
 def _bin_of(d_row: np.ndarray, d_col: np.ndarray, bins: int) -> np.ndarray:
-    """int32 bin b(theta) of pixel increments (METHOD.md 4): floor(theta / Delta + M), less M past M."""
+    """int32 bin b(theta) of pixel increments (docs/method.md §4): floor(theta / Delta + M), less M past M."""
     b = (np.arctan2(-d_row, d_col) * np.float32(bins / TWO_PI) + np.float32(bins)).astype(np.int32)
     return np.where(b >= bins, b - bins, b)
 
@@ -325,7 +325,7 @@ def resample_equal_arc(
 
 
 def score_points(qr: np.ndarray, qc: np.ndarray, valid: np.ndarray, costs: FieldCosts) -> np.ndarray:
-    """S of (K, n) resampled points: SLP NLL over unique cells + DP NLL per segment (METHOD.md 9)."""
+    """S of (K, n) resampled points: SLP NLL over unique cells + DP NLL per segment (docs/method.md §9)."""
     flat = np.where(valid, _cells(qr, qc, costs.n), -1)
     srt = np.sort(flat, axis=1)
     unique = (srt >= 0) & np.concatenate([np.ones_like(srt[:, :1], bool), srt[:, 1:] != srt[:, :-1]], axis=1)

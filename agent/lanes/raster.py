@@ -1,4 +1,4 @@
-"""The sample grid, its one metric <-> pixel conversion, and the label rasterisers (METHOD.md 1, 3, 4).
+"""The sample grid, its one metric <-> pixel conversion, and the label rasterisers (docs/method.md §1, 3, 4).
 
 Pixel coordinates are float (row, col) with integer values at cell centres, so `np.rint` gives the
 cell. Sample-frame metres are (x right, y up = heading at t_s); the ego sits at the grid centre.
@@ -19,7 +19,7 @@ import shapely
 log = logging.getLogger(__name__)
 
 TWO_PI = 2.0 * np.pi
-ANGLE_STEPS = 3600  # von Mises lookup resolution: 0.1 deg (METHOD.md 4, Implementation)
+ANGLE_STEPS = 3600  # von Mises lookup resolution: 0.1 deg (docs/method.md §4)
 DIRECTION_BINS = 36  # M direction bins of the DP histogram, 10 deg each (docs/method.md §4)
 KAPPA = 88.0  # von Mises concentration of the directional target, sigma ~ 6.1 deg (docs/method.md §4)
 DIRECTION_WIDTH_PX = 2  # direction labels: segments 2 px wide ... (docs/method.md §3)
@@ -28,7 +28,7 @@ DIRECTION_DISC_PX = 2  # ... and a disc of radius 2 px at interior vertices
 
 @dataclass(frozen=True, slots=True)
 class Grid:
-    """A square sample grid centred on the ego (METHOD.md 1)."""
+    """A square sample grid centred on the ego (docs/method.md §1)."""
 
     size_px: int = 256  # N
     resolution_m: float = 0.2  # s, m/px
@@ -44,17 +44,17 @@ _T_EGO_GRID = np.array([[0.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 
 
 
 def T_world_grid(T_world_ego: np.ndarray) -> np.ndarray:
-    """(4, 4) pose of the heading-up sample frame from the ego pose at t_s (METHOD.md 1).
+    """(4, 4) pose of the heading-up sample frame from the ego pose at t_s (docs/method.md §1).
 
     Samples, fields and the inference carry the ego pose (x along the heading, yaw psi) as their
     `T_world_sample`; the sample frame's metres are (x, y) = R(pi/2 - psi)(p - p_e), x right and y
-    ahead, so the sample frame sits in the world at R(psi - pi/2) (issue 6: the lane map's frame bug).
+    ahead, so the sample frame sits in the world at R(psi - pi/2) (the other sign misplaces the lane map).
     """
     return np.asarray(T_world_ego, dtype=np.float64) @ _T_EGO_GRID
 
 
 def metric_to_pixel(xy_m: np.ndarray, grid: Grid) -> np.ndarray:
-    """(K, 2) sample-frame metres -> (K, 2) float (row, col): the one y/row conversion (METHOD.md 1)."""
+    """(K, 2) sample-frame metres -> (K, 2) float (row, col): the one y/row conversion (docs/method.md §1)."""
     xy = np.asarray(xy_m, dtype=np.float64)
     half = grid.size_px / 2.0
     col = xy[..., 0] / grid.resolution_m + half - 0.5
@@ -72,18 +72,18 @@ def pixel_to_metric(rc: np.ndarray, grid: Grid) -> np.ndarray:
 
 
 def heading_to_bin(theta_rad: np.ndarray, bins: int = DIRECTION_BINS) -> np.ndarray:
-    """b(theta) = floor(theta / Delta) mod M, bin k covering [k Delta, (k+1) Delta) (METHOD.md 4)."""
+    """b(theta) = floor(theta / Delta) mod M, bin k covering [k Delta, (k+1) Delta) (docs/method.md §4)."""
     theta = np.mod(np.asarray(theta_rad, dtype=np.float64), TWO_PI)
     return np.floor(theta / (TWO_PI / bins)).astype(np.int64) % bins
 
 
 def bin_centres(bins: int = DIRECTION_BINS) -> np.ndarray:
-    """(M,) bin centres c_k = (k + 0.5) Delta, rad; never linspace(0, 2 pi, M) (METHOD.md 13)."""
+    """(M,) bin centres c_k = (k + 0.5) Delta, rad; never linspace(0, 2 pi, M) (docs/method.md §13)."""
     return (np.arange(bins) + 0.5) * (TWO_PI / bins)
 
 
 def pixel_heading(d_rc: np.ndarray) -> np.ndarray:
-    """Headings (rad, [0, 2 pi)) of (..., 2) pixel increments: atan2(-d_row, d_col) (METHOD.md 1)."""
+    """Headings (rad, [0, 2 pi)) of (..., 2) pixel increments: atan2(-d_row, d_col) (docs/method.md §1)."""
     return np.mod(np.arctan2(-d_rc[..., 0], d_rc[..., 1]), TWO_PI)
 
 
@@ -97,7 +97,7 @@ def von_mises_table(kappa: float = KAPPA, bins: int = DIRECTION_BINS) -> np.ndar
 
 
 def crop_polylines(polylines_m: Sequence[np.ndarray], grid: Grid) -> list[np.ndarray]:
-    """Sample-frame polylines -> (K, 2) float pixel pieces cut exactly at the frame edge (METHOD.md 3)."""
+    """Sample-frame polylines -> (K, 2) float pixel pieces cut exactly at the frame edge (docs/method.md §3)."""
     keep = [np.asarray(p, dtype=np.float64) for p in polylines_m if len(p) >= 2]
     if not keep:
         return []
@@ -113,7 +113,7 @@ def crop_polylines(polylines_m: Sequence[np.ndarray], grid: Grid) -> list[np.nda
 
 
 def integer_vertices(rc: np.ndarray, grid: Grid) -> np.ndarray:
-    """(K, 2) int32 cells of a cropped polyline with consecutive duplicates dropped (METHOD.md 3)."""
+    """(K, 2) int32 cells of a cropped polyline with consecutive duplicates dropped (docs/method.md §3)."""
     cells = np.clip(np.rint(rc), 0, grid.size_px - 1).astype(np.int32)
     keep = np.ones(len(cells), dtype=bool)
     keep[1:] = np.any(cells[1:] != cells[:-1], axis=1)
@@ -125,7 +125,7 @@ def _cv_points(cells: np.ndarray) -> np.ndarray:
 
 
 def draw_polylines(polylines_m: Sequence[np.ndarray], grid: Grid, *, width_px: int) -> np.ndarray:
-    """(N, N) bool: the polylines drawn `width_px` wide (predicted edges for IoU, METHOD.md 10)."""
+    """(N, N) bool: the polylines drawn `width_px` wide (predicted edges for IoU, docs/method.md §10)."""
     img = np.zeros((grid.size_px, grid.size_px), dtype=np.uint8)
     pts = [_cv_points(integer_vertices(p, grid)) for p in crop_polylines(polylines_m, grid)]
     if pts:
@@ -136,7 +136,7 @@ def draw_polylines(polylines_m: Sequence[np.ndarray], grid: Grid, *, width_px: i
 def slp_label(
     polylines_m: Sequence[np.ndarray], grid: Grid, *, line_px: int = 1, dilate_px: int = 1
 ) -> np.ndarray:
-    """(N, N) uint8 {0, 1} SLP label: 1-px lines, then a (2 dilate_px + 1)^2 dilation (METHOD.md 3)."""
+    """(N, N) uint8 {0, 1} SLP label: 1-px lines, then a (2 dilate_px + 1)^2 dilation (docs/method.md §3)."""
     img = draw_polylines(polylines_m, grid, width_px=line_px).astype(np.uint8)
     if dilate_px > 0:
         img = cv2.dilate(img, np.ones((2 * dilate_px + 1,) * 2, np.uint8))
@@ -152,7 +152,7 @@ def direction_target(
     kappa: float = KAPPA,
     bins: int = DIRECTION_BINS,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Directional target (METHOD.md 3-4): w (M, N, N) float32 pmf on labelled cells, mask L (N, N) bool.
+    """Directional target (docs/method.md §3-4): w (M, N, N) float32 pmf on labelled cells, mask L (N, N) bool.
 
     Each polyline adds at most one angle per cell (segments `width_px` wide, interior vertices a disc
     of radius `disc_px` with the circular mean of the adjacent headings); polylines combine by

@@ -1,8 +1,8 @@
-"""Ours: the kept paths' polylines moved onto the lane they follow, the ridge of the SLP (issue 6).
+"""Ours: the kept paths' polylines moved onto the lane they follow, the ridge of the SLP.
 
-A path is one Bezier curve from border to border (METHOD.md 9), which cannot bend twice: a turn
+A path is one Bezier curve from border to border (docs/method.md §9), which cannot bend twice: a turn
 through a junction lies 0.4-0.7 m off its lanes along both arms, and where it shares an arm with
-the straight path, the trunk emitted as their mean polyline (METHOD.md 9 (c)) is off as well.
+the straight path, the trunk emitted as their mean polyline (docs/method.md §9 (c)) is off as well.
 Selection and S stay the method's; only the output geometry is refined. Each vertex moves along
 its normal to the centroid of SLP x (DP mass within +-k bins of the path's heading) over a window
 of +-`half_width_m`, so a lane crossing at another heading does not pull it, and a lane 3.2 m to

@@ -1,4 +1,4 @@
-"""Direction support of a path along its whole length (ours, issue 6: spurious turns).
+"""Direction support of a path along its whole length (ours: against spurious turns).
 
 S sums the NLL over 2 m points, so a path can collect a low S-bar from well-supported stretches
 while somewhere in between it leaves one lane for another: on a multi-lane junction an outer-lane
@@ -6,7 +6,7 @@ left turn rides the straight lane, swings over where the lane lines cross and ri
 turn. The SLP is high all along such a path; what gives it away is its heading, which for a few
 metres matches no direction the DP predicts there. A cell supports the path's heading when the
 DP, at the cell or one of its neighbours, puts more mass within +-k bins of it than a uniform pmf
-would (METHOD.md 6's directional accuracy rule, with a narrower window); a path is kept only if no
+would (docs/method.md §6's directional accuracy rule, with a narrower window); a path is kept only if no
 unsupported stretch is longer than `max_unsupported_m`.
 """
 
@@ -28,7 +28,7 @@ def unsupported_m(rc: np.ndarray, dp: np.ndarray, half_bins: int, resolution_m: 
     """(K,) longest stretch (m) of each (K, T, 2) pixel polyline whose heading the DP (M, N, N) does not support.
 
     The polylines should be dense (about 1 px spacing). Each segment is judged at its start cell
-    and that cell's 8 neighbours, so that a lane's label width (about 2 px, METHOD.md 3) does not
+    and that cell's 8 neighbours, so that a lane's label width (about 2 px, docs/method.md §3) does not
     leave false gaps where the path crosses another lane.
     """
     bins, n = dp.shape[0], dp.shape[1]

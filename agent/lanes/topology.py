@@ -1,4 +1,4 @@
-"""Splits and merges: turn a bag of best paths into a directed graph (METHOD.md 9 (c)).
+"""Splits and merges: turn a bag of best paths into a directed graph (docs/method.md §9 (c)).
 
 Paths from one entry share a prefix while they stay closer than `split_distance_m` with headings
 within `split_angle_deg`; the sharing is a complete-linkage dendrogram over the shared prefix

@@ -1,13 +1,13 @@
-"""Ours: a path the DP does not support, re-traced along its lane by a lateral Viterbi (issue 6).
+"""Ours: a path the DP does not support, re-traced along its lane by a lateral Viterbi.
 
-One Bezier from border to border (METHOD.md 9) cannot follow a lane that jogs sideways, as the
+One Bezier from border to border (docs/method.md §9) cannot follow a lane that jogs sideways, as the
 simulator's lanes do where a turn lane opens 20-30 m before a junction: straight, a 3 m S-bend
 over about 8 m, straight again, and often a turn. The best Bezier of such a pair cuts the bend,
-its heading goes unsupported there for metres (support.py), and the lane is lost (a third of the
-GT pixels of the multi-lane junctions of a grid drive). Re-tracing gives such a path a second
+its heading goes unsupported there for metres (support.py), and the lane is lost (much of the GT
+of a grid drive's multi-lane junctions). Re-tracing gives such a path a second
 chance: vertices every `step_m` along the Bezier, each free to move along its normal within
 +-`half_width_m` in steps of one pixel, choose the offsets that minimise the path score's two
-terms per step (METHOD.md 9, Path score): -log SLP at the vertex and -log of the DP mass within
+terms per step (docs/method.md §9, Pairs and paths): -log SLP at the vertex and -log of the DP mass within
 +-k bins of the step's heading (the heading test of support.py, so a 10 deg bin edge does not
 decide). The lateral step per vertex is at most `_MAX_SLOPE` of the step and changes by at
 most one pixel per vertex (a second-order state: offset and last lateral step), and the trace
@@ -29,7 +29,7 @@ from agent.lanes.raster import heading_to_bin, pixel_heading
 
 log = logging.getLogger(__name__)
 
-EPS = 1e-24  # as in the path score (METHOD.md 9)
+EPS = 1e-24  # as in the path score (docs/method.md §9)
 _MAX_SLOPE = 0.8  # lateral metres per metre along the Bezier (39 deg off it); a sim jog is 3 m over ~8 m
 _END_PX = 1  # the ends stay within this many offset steps of the entry and exit
 MIN_RADIUS_M = 3.0  # the tightest bend of a trace

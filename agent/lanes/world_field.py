@@ -1,4 +1,4 @@
-"""Successive DSLP fields fused in world-frame tiles, weighted by observation and recency (issue 6).
+"""Successive DSLP fields fused in world-frame tiles, weighted by observation and recency.
 
 A tile holds weighted sums in one (C, T, T) float32 array: [weight, weight x SLP, weight x F,
 weight x DP (M bins)], rows north to south and columns west to east at the field's resolution, so
@@ -62,7 +62,7 @@ class WorldField:
         `T_world_sample` is the ego pose at t_s (x ahead), as samples and the inference carry it;
         `observed` (N, N) bool weighs observed cells 1 and the others `unobserved_weight`.
         """
-        T_world_frame = T_world_grid(T_world_sample)  # heading-up grid axes (METHOD.md 1)
+        T_world_frame = T_world_grid(T_world_sample)  # heading-up grid axes (docs/method.md §1)
         n = self.grid.size_px
         w = np.ones((n, n), np.float32)
         if observed is not None:

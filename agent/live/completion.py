@@ -1,10 +1,10 @@
-"""What DSLP sees live: the partial crop x, or a world-model completion x_hat of it (METHOD.md 6, 9, 12).
+"""What DSLP sees live: the partial crop x, or a world-model completion x_hat of it (docs/method.md §6, 9, 12).
 
-Chosen once by `[agent.world_model] enabled` (STYLE.md, null objects): `PartialInput` passes x on with
+Chosen once by `[agent.world_model] enabled` (docs/architecture.md, Conventions): `PartialInput` passes x on with
 F = {r >= 0.5} and D = {r > 0.5}; `CompletedInput` rejection-samples x_hat from the present crop, its
 observation mask and the trajectory cells observed up to now, with F = {r_hat = 1} and D = {r_hat > 0}.
 The world model has its own version line (`wm-vNNNNNN`, agent/weights/manifest.py), announced on
-`dslp/world_model/announce` (issue 8); a newer verified version is swapped in by `offer` and used
+`dslp/world_model/announce`; a newer verified version is swapped in by `offer` and used
 from the next completion on, like the DSLP weights, and listed in `versions_live`.
 """
 
@@ -35,13 +35,13 @@ class DslpInput:
     """One DSLP input and the sets the graph fit and the lane map use."""
 
     bev: np.ndarray  # (5, N, N) float32 in [0, 1], sample frame: x, or x_hat with the world model
-    feasible: np.ndarray  # (N, N) bool F (METHOD.md 9)
-    drivable: np.ndarray  # (N, N) bool D (METHOD.md 6)
+    feasible: np.ndarray  # (N, N) bool F (docs/method.md §9)
+    drivable: np.ndarray  # (N, N) bool D (docs/method.md §6)
     tries: int  # world-model top-down passes; 0 without the world model
 
 
 class PartialInput:
-    """No world model: DSLP on x (METHOD.md 12, optional; the paper's ablation row 2)."""
+    """No world model: DSLP on x (docs/method.md §12, optional; the paper's ablation row 2)."""
 
     version = ""
     versions_live: tuple[dict, ...] = ()
@@ -55,7 +55,7 @@ class CompletedInput:
     """DSLP on x_hat; verbs `prepare` (inference thread) and `offer` (weights worker)."""
 
     def __init__(self, model: WorldModelNet, manifest: Manifest, tries: int, grid: Grid) -> None:
-        """`grid`: the inference crop; a world model for other cells is refused (like DSLP weights, issue 8)."""
+        """`grid`: the inference crop; a world model for other cells is refused (like DSLP weights)."""
         if (problem := grid_mismatch(model.args, grid.size_px, grid.resolution_m)) is not None:
             raise WeightsError(f"world-model weights refused: {problem}")
         self._model, self._manifest, self._tries, self._grid = model.eval(), manifest, tries, grid
@@ -88,7 +88,7 @@ class CompletedInput:
                  entry["announce_to_live_s"], entry["phases_s"])
 
     def prepare(self, bev: np.ndarray, observed: np.ndarray | None, traj: np.ndarray | None) -> DslpInput:
-        """x_hat of the present crop bev (5, N, N), observed and traj (N, N) bool (METHOD.md 12, Inference)."""
+        """x_hat of the present crop bev (5, N, N), observed and traj (N, N) bool (docs/method.md §12, Inference)."""
         if observed is None or traj is None:
             raise ValueError("the world model needs the crop's observation mask and trajectory cells")
         with self._lock:
@@ -128,7 +128,7 @@ def make_dslp_input(cfg: WorldModelConfig, weights: Path | None, hmac_key: bytes
 def trajectory_cells(paths: Sequence[WorldPath], T_world_base: np.ndarray, stamp_ns: int, past_ns: int,
                      grid: Grid) -> np.ndarray:
     """(N, N) bool: the paths' last `past_ns` up to `stamp_ns` drawn 1 px wide in the heading-up crop
-    around T_world_base (the conditioning trajectories of METHOD.md 12: observed up to t_s only)."""
+    around T_world_base (the conditioning trajectories of docs/method.md §12: observed up to t_s only)."""
     trajectories = [t for p in paths for t in to_sample(p, T_world_base, stamp_ns, stamp_ns - past_ns, stamp_ns,
                                                           grid.extent_m / 2)]
     return draw_polylines([t.xy_m.astype(np.float64) for t in trajectories], grid, width_px=1)

@@ -6,6 +6,8 @@ published world-model weights; off, DSLP runs on the partial observation (docs/m
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field
 
 from core.config import Section
@@ -15,9 +17,10 @@ class InferenceConfig(Section):
     """`[agent.inference]`."""
 
     rate_hz: float = Field(2.0, gt=0)  # inferences per second of sensor time
-    grid_px: int = Field(128, ge=16)  # N of the crop the net sees (METHOD.md 1): the learner's [learner.labels] grid
+    grid_px: int = Field(128, ge=16)  # N of the net's crop (docs/method.md §1): the learner's [learner.labels] grid
     resolution_m: float = Field(0.4, gt=0)
     torch_threads: int = Field(1, ge=1)
+    device: Literal["cpu", "cuda"] = "cpu"  # where the DSLP net runs; cuda fails at start where there is none
     lane_map_update_s: float = Field(1.0, gt=0)  # wall seconds between lane-map refits
     lane_map_max_refits: int = Field(2, ge=1)  # tiles refitted per lane-map update at most (bounds its cost)
     thread_nice: int = Field(10, ge=0, le=19)  # the inference thread's own nice (Linux nice is per thread)

@@ -1,14 +1,15 @@
-"""Online inference (DESIGN.md stage 7): its own thread, newest frame only, weights swapped between inferences.
+"""Online inference (docs/architecture.md, stage 7): its own thread, newest frame only, weights swapped
+between inferences.
 
 The frame loop `offer`s a prepared crop at `[agent.inference] rate_hz` of sensor time and never
 waits: the one-slot mailbox keeps the newest job and counts the ones it overwrote as skips. The
 thread runs the DSLP net, has the lanes (agent/live/lane_worker.py, a child process in the live agent)
-fit the local lane graph (METHOD.md 9) and fuse the field into the global lane map (refit about
+fit the local lane graph (docs/method.md §9) and fuse the field into the global lane map (refit about
 once a second), and hands an `InferenceResult` to its sink.
 `offer_weights` (from the weights worker) swaps one reference to a verified model; the thread takes
 that reference once at the start of each inference, so an inference always runs on one set of weights
 and a new version is live from the next inference on, without waiting for the one in progress to end
-(issue 7: announcement -> live <= 1 s, and one inference on a loaded machine can take longer).
+(announcement -> live within 1 s, and one inference on a loaded machine can take longer).
 """
 
 from __future__ import annotations
@@ -31,11 +32,16 @@ from agent.lanes.raster import Grid
 from agent.live.completion import CompletedInput, PartialInput
 from agent.live.config import InferenceConfig
 from agent.live.lane_worker import Field, LaneWorker, LocalLanes
+from agent.models.device import torch_device
 from agent.models.dslp import DslpNet, network_input
-from agent.weights.check import Arrival, Manifest, live_entry, load_weights
-from core.errors import WeightsError
+from agent.weights.check import Arrival, live_entry, load_weights
+from agent.weights.manifest import Manifest
+from core.errors import DslpError, WeightsError
 
 log = logging.getLogger(__name__)
+
+CPU = torch.device("cpu")
+MAX_FAILED_IN_A_ROW = 5  # inferences that may fail one after another (each skipped, counted) before the run ends
 
 
 @dataclass(frozen=True, slots=True)
@@ -49,8 +55,9 @@ class Job:
     offered_s: float  # time.monotonic() when offered
     observed: np.ndarray | None = None  # (N, N) bool m from the crop's counts; the world model needs it
     traj: np.ndarray | None = None  # (N, N) bool trajectory cells observed up to now; the world model needs it
-    anchor: int = 0  # pose-graph node the frame hangs from: the lane map's evidence moves with it (issue 6)
+    anchor: int = 0  # pose-graph node the frame hangs from: the lane map's evidence moves with it
     T_world_anchor: np.ndarray | None = None  # (4, 4) that node's pose when the frame was offered
+    segment: int = 0  # the run's segment between pose jumps (agent/slam/continuity.py)
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,33 +83,39 @@ class InferenceResult:
     timing_ms: dict[str, float]
 
 
-def live_model(net: DslpNet, manifest: Manifest) -> LiveModel:
-    """A verified net, laid out channels_last for the CPU (LIBRARIES.md 7)."""
-    return LiveModel(net.to(memory_format=torch.channels_last), f"v{manifest.version}", manifest)
+def inference_device(cfg: InferenceConfig) -> torch.device:
+    """The device `[agent.inference] device` names; ConfigError at start where it does not exist."""
+    return torch_device(cfg.device, asked=f'[agent.inference] device = "{cfg.device}"')
 
 
-def make_live_model(weights: Path | None, hmac_key: bytes | None) -> LiveModel:
-    """The start-up model: verified weights from `--weights PATH`, else an untrained net (seed 0)."""
+def live_model(net: DslpNet, manifest: Manifest, device: torch.device = CPU) -> LiveModel:
+    """A verified net on `device`, laid out channels_last (docs/libraries.md §7)."""
+    return LiveModel(net.to(device, memory_format=torch.channels_last), f"v{manifest.version}", manifest)
+
+
+def make_live_model(weights: Path | None, hmac_key: bytes | None, device: torch.device = CPU) -> LiveModel:
+    """The start-up model on `device`: verified weights from `--weights PATH`, else an untrained net (seed 0)."""
     if weights is None:
         torch.manual_seed(0)
         net = DslpNet().eval()
-        log.info("inference starts from an untrained DSLP net (random init, seed 0)")
-        return LiveModel(net.to(memory_format=torch.channels_last), "", None)
+        log.info("inference starts from an untrained DSLP net (random init, seed 0) on %s", device)
+        return LiveModel(net.to(device, memory_format=torch.channels_last), "", None)
     net, manifest = load_weights(weights, hmac_key=hmac_key)
-    log.info("inference starts from weights v%d (%s)", manifest.version, weights)
-    return live_model(net, manifest)
+    log.info("inference starts from weights v%d (%s) on %s", manifest.version, weights, device)
+    return live_model(net, manifest, device)
 
 
 def predict(net: DslpNet, bev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(5, N, N) BEV in [0, 1] -> SLP (N, N) and DP (M, N, N) float32 (METHOD.md 5)."""
-    x = network_input(torch.from_numpy(bev)[None]).contiguous(memory_format=torch.channels_last)
+    """(5, N, N) BEV in [0, 1] -> SLP (N, N) and DP (M, N, N) float32 (docs/method.md §5), on the net's device."""
+    device = next(net.parameters()).device
+    x = network_input(torch.from_numpy(bev)[None].to(device)).contiguous(memory_format=torch.channels_last)
     with torch.inference_mode():
         out = net(x)
-        return torch.sigmoid(out.slp)[0, 0].numpy(), torch.softmax(out.dp, dim=1)[0].numpy()
+        return torch.sigmoid(out.slp)[0, 0].cpu().numpy(), torch.softmax(out.dp, dim=1)[0].cpu().numpy()
 
 
 def grid_mismatch(model: LiveModel, cfg: InferenceConfig) -> str | None:
-    """Why `model` cannot run on the inference crop, or None: a net sees the grid it was trained on (METHOD.md 1)."""
+    """Why `model` cannot run on the inference crop, or None: a net sees its training grid (docs/method.md §1)."""
     args = model.net.args
     if model.manifest is None or (args.grid_px, args.resolution_m) == (cfg.grid_px, cfg.resolution_m):
         return None  # an untrained net has no grid
@@ -124,7 +137,7 @@ class Inference:
         torch.set_num_threads(cfg.torch_threads)
         self._cfg, self._lanes, self._sink, self._stop = cfg, lanes, sink, stop
         self.model = model
-        self.dslp_input = dslp_input or PartialInput()  # x, or the world model's x_hat (METHOD.md 12)
+        self.dslp_input = dslp_input or PartialInput()  # x, or the world model's x_hat (docs/method.md §12)
         self._cond = threading.Condition()
         self._job: Job | None = None
         self._first: tuple[dict, float] | None = None  # live entry, put time (monotonic) of a version not yet used
@@ -132,6 +145,9 @@ class Inference:
         self._last_map_s = 0.0
         self._closing = False
         self.offered = self.skipped = self.done = 0
+        self.failed = 0  # inferences that raised a DslpError (the lane child's, say): skipped, counted
+        self.failure: str | None = None  # why the thread ended the run, for summary.json; None while it runs
+        self._newest_bev: np.ndarray | None = None  # the last crop inferred on: the weights probe's real input
         self.lag_s: list[float] = []
         self.live: list[dict] = [live_entry(model.version, model.manifest, None)]
         self._thread = threading.Thread(target=self._run, name="inference", daemon=True)
@@ -140,7 +156,7 @@ class Inference:
     @property
     def waiting(self) -> bool:
         """Whether an offered job has not started yet: the frame loop then builds no other to overwrite it
-        (a crop costs ~10 ms of the frame loop; 206 of 231 were thrown away so; issue 3), and the job
+        (a crop costs frame-loop time, and most were thrown away unused; docs/measurements.md), and the job
         waiting runs as soon as the thread is free, the drive's last one too."""
         return self._job is not None
 
@@ -172,6 +188,11 @@ class Inference:
         log.info("weights %s live, %.3f s after the announcement (%s s)", model.version, entry["announce_to_live_s"],
                  entry["phases_s"])
 
+    def recent_crops(self) -> list[np.ndarray]:
+        """The newest (5, N, N) BEV crop of the live map inferred on (none before the first inference)."""
+        bev = self._newest_bev
+        return [] if bev is None else [bev]
+
     def reanchor(self, T_world_node: dict[int, np.ndarray]) -> None:
         """A loop closure moved these nodes: the lane map follows before the next inference (never during one)."""
         with self._cond:
@@ -195,6 +216,7 @@ class Inference:
         tid = threading.get_native_id()  # Linux nice is per thread: this one only; never raised above the
         # process's own (an agent started under `nice` stays there, and only root may lower a nice)
         os.setpriority(os.PRIO_PROCESS, tid, max(self._cfg.thread_nice, os.getpriority(os.PRIO_PROCESS, tid)))
+        in_a_row = 0
         try:
             while True:
                 with self._cond:
@@ -207,15 +229,27 @@ class Inference:
                     moved, self._moved = self._moved, {}
                 if first is not None:  # the key exists already: status may be serialising the entry meanwhile
                     first[0]["first_inference_s"] = round(time.monotonic() - first[1], 3)
-                if moved:
-                    self._lanes.reanchor(moved)
-                self._sink(self._infer(job, model))
-        except Exception:
+                self._newest_bev = job.bev
+                try:
+                    if moved:
+                        self._lanes.reanchor(moved)
+                    result = self._infer(job, model)
+                except DslpError as e:
+                    self.failed, in_a_row = self.failed + 1, in_a_row + 1
+                    if in_a_row >= MAX_FAILED_IN_A_ROW:
+                        raise
+                    log.warning("inference of frame %d failed (%s); skipped, %d failed so far", job.seq, e,
+                                self.failed)
+                    continue
+                in_a_row = 0
+                self._sink(result)
+        except Exception as e:  # the thread's last guard: the run ends cleanly, the reason in summary.json
+            self.failure = f"inference thread failed: {type(e).__name__}: {e}"
             log.exception("inference thread failed; stopping the agent")
             self._stop.set()
 
     def _infer(self, job: Job, model: LiveModel) -> InferenceResult:
-        # completion (with the world model) -> DSLP field -> local graph -> global map (DESIGN.md stage 7)
+        # completion (with the world model) -> DSLP field -> local graph -> global map (docs/architecture.md, stage 7)
         tw = time.perf_counter()
         inp = self.dslp_input.prepare(job.bev, job.observed, job.traj)
         t0 = time.perf_counter()
@@ -225,7 +259,7 @@ class Inference:
         if update_map:
             self._last_map_s = time.monotonic()
         fitted = self._lanes.fit(Field(slp, dp, inp.feasible, inp.drivable | ~inp.feasible, job.T_world_base,
-                                       job.anchor, job.T_world_anchor, model.version), update_map)
+                                       job.anchor, job.T_world_anchor, model.version, job.segment), update_map)
         t2 = time.perf_counter()
         self.done += 1
         self.lag_s.append(time.monotonic() - job.offered_s)

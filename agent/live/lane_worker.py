@@ -1,13 +1,14 @@
 """The local lane-graph fit and the global lane map, in the agent's process or in a child process.
 
-Both are numpy-heavy Python that holds the GIL for most of the 0.1 to 1 s they take per inference
-(more on an untrained net's field). In the agent's process they starved the frame loop: a realtime
-drive dropped a third of its frames and its odometry lost a turn (issue 3). The live agent therefore
+Both are numpy-heavy Python that holds the GIL for most of the time they take per inference
+(longer on an untrained net's field). In the agent's process they starved the frame loop: a realtime
+drive dropped frames and its odometry lost a turn. The live agent therefore
 runs them in `LaneWorker`, a child (core/worker.py, on a pipe) that owns the fitter and the lane map; the
 inference thread sends it each field and waits on the pipe without the GIL. The child runs at a lower priority
 (`[agent.inference] lanes_nice`), so under load inference falls behind and skips frames (counted)
-instead of the frame loop dropping sweeps. `LocalLanes` is the same contract in process, for tests
-and tools.
+instead of the frame loop dropping sweeps. A call that fails in the child is answered with the error,
+raised in the parent as a WorkerError, and the child serves on (the inference thread skips that
+frame and counts it). `LocalLanes` is the same contract in process, for tests and tools.
 """
 
 from __future__ import annotations
@@ -21,9 +22,10 @@ import numpy as np
 from agent.lanes.config import LanesSection
 from agent.lanes.fit import LaneGraphFitter
 from agent.lanes.graph import LaneGraph
-from agent.lanes.lane_map import LaneMap, MapLane
+from agent.lanes.lane_map import MapLane
 from agent.lanes.raster import Grid
-from core.errors import DslpError
+from agent.lanes.segments import SegmentedLaneMap
+from core.errors import DslpError, WorkerError
 from core.worker import Child, Worker
 
 log = logging.getLogger(__name__)
@@ -35,12 +37,13 @@ class Field:
 
     slp: np.ndarray  # (N, N) float32 probability, sample frame
     dp: np.ndarray  # (M, N, N) float32 pmf over direction bins
-    feasible: np.ndarray  # (N, N) bool, F of METHOD.md 9
+    feasible: np.ndarray  # (N, N) bool, F of docs/method.md §9
     observed: np.ndarray  # (N, N) bool, cells that count as observed in the lane map's weights
     T_world_base: np.ndarray  # (4, 4) float64, the sample frame in the world
     anchor: int  # pose-graph node the field hangs from
     T_world_anchor: np.ndarray | None  # (4, 4) that node's pose when the frame was offered
     model_version: str
+    segment: int = 0  # the run's segment between pose jumps: the field fuses only into that segment's map
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,13 +56,20 @@ class Fitted:
     map_ms: float  # CPU of fusing the field and refitting the map
 
 
+@dataclass(frozen=True, slots=True)
+class CallFailed:
+    """The child's answer to a call that raised: what it raised, the child still serving."""
+
+    error: str
+
+
 class LocalLanes:
     """Verbs: `fit` a field (and fuse it into the map), `reanchor`, `final_map`; in this process."""
 
     def __init__(self, cfg: LanesSection, grid: Grid, max_refits: int) -> None:
         self.grid = grid
         self._fitter = LaneGraphFitter(cfg.graph, grid)
-        self._map = LaneMap(cfg.map, self._fitter)
+        self._map = SegmentedLaneMap(cfg.map, self._fitter)
         self._max_refits = max_refits
 
     def fit(self, field: Field, update_map: bool) -> Fitted:
@@ -67,8 +77,8 @@ class LocalLanes:
         t0 = time.thread_time()
         graph = self._fitter.fit(field.slp, field.dp, field.feasible)
         t1 = time.thread_time()
-        self._map.accumulate(field.slp, field.dp, field.feasible, field.T_world_base, observed=field.observed,
-                             anchor=field.anchor, T_world_anchor=field.T_world_anchor,
+        self._map.accumulate(field.segment, field.slp, field.dp, field.feasible, field.T_world_base,
+                             observed=field.observed, anchor=field.anchor, T_world_anchor=field.T_world_anchor,
                              model_version=field.model_version)
         changed = self._map.lanes() if update_map and self._map.update(self._max_refits) else None
         return Fitted(graph, changed, 1e3 * (t1 - t0), 1e3 * (time.thread_time() - t1))
@@ -111,11 +121,22 @@ class LaneWorker:
     def _call(self, verb: str, *args):
         """One round trip; the child's error raised here (in the inference thread, which stops the agent)."""
         self._worker.send((verb, args))
-        return self._worker.recv()
+        reply = self._worker.recv()
+        if isinstance(reply, CallFailed):
+            raise WorkerError(f"dslp-lanes: {verb} failed: {reply.error}; the lane child carries on")
+        return reply
 
 
 def _serve(child: Child, cfg: dict, grid: Grid, max_refits: int) -> None:
     """Child: answer the agent's calls until it says stop or goes away (EOF on the pipe)."""
     lanes = LocalLanes(LanesSection(**cfg), grid, max_refits)
     child.send("ready")
-    child.serve(lambda call: getattr(lanes, call[0])(*call[1]))
+
+    def answer(call: tuple) -> object:
+        try:
+            return getattr(lanes, call[0])(*call[1])
+        except (DslpError, ValueError, ArithmeticError, IndexError) as e:  # one field's fault: answer, serve on
+            log.exception("dslp-lanes: %s failed", call[0])
+            return CallFailed(f"{type(e).__name__}: {e}")
+
+    child.serve(answer)

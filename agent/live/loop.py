@@ -3,8 +3,8 @@
 `agent/pipeline.py` calls `step` after the front end on every frame and `close` at the end. Per
 frame it publishes the optimised pose and logs the sweep; at `[agent.inference] rate_hz` of sensor
 time it crops the present BEV heading-up around the pose and offers it to the inference thread;
-once a second of wall time it publishes status (DESIGN.md stages 7 and 8), with the state of the
-learner and the replay daemon, so that a user sees when either is gone (issue 7, Faults).
+once a second of wall time it publishes status (docs/architecture.md, stages 7 and 8), with the state of the
+learner and the replay daemon, so that a user sees when either is gone.
 """
 
 from __future__ import annotations
@@ -68,14 +68,14 @@ class LiveLoop:
         self.version_maps = make_version_maps(settings.agent.lanes, grid, run_dir / "gt" / "lanes.geojson")
         self._lanes = LaneWorker(settings.agent.lanes, grid, cfg.lane_map_max_refits, cfg.lanes_nice)
         self.inference = Inference(cfg, self._lanes, model, self._publish, stop, dslp_input=dslp_input)
-        # a learner's directory this process can read: the bytes need not cross the bus (issue 7)
+        # a learner's directory this process can read: the bytes need not cross the bus
         local = [d for d in (weights if weights is not None and weights.is_dir() else None, learners.weights_dir)
                  if d is not None]  # the child's directory may not exist yet
         current = model.manifest.version if model.manifest else 0
         self.watcher = WeightsWatcher(session, self._offer_dslp, current=current, hmac_key=key,
                                       timeout_s=cfg.fetch_timeout_s, local_dirs=local,
-                                      model_args=model.net.args.to_dict())
-        # the world model's own version line, swapped like the DSLP weights (issue 8); none without it
+                                      model_args=model.net.args.to_dict(), crops=self.inference.recent_crops)
+        # the world model's own version line, swapped like the DSLP weights; none without it
         self.world_watcher = (WeightsWatcher(session, dslp_input.offer, current=dslp_input.manifest.version,
                                              hmac_key=key, timeout_s=cfg.fetch_timeout_s, local_dirs=local,
                                              kind="world_model", model_args=dslp_input.manifest.model_args)
@@ -96,6 +96,7 @@ class LiveLoop:
             self.inference.reanchor(mapping.moved)
         tracks = {t.track_id: t.x[:2] for t in mapping.tracker.all_tracks() if t.last_ns == frame.stamp_ns}
         self.viz.log_frame(idx, frame.stamp_ns, T_world_base, frame.sweep.points, frame.T_base_lidar, tracks)
+        self.viz.log_bev(frame.stamp_ns, T_world_base, mapping.bev)
         if self._next_infer_ns is None or frame.stamp_ns >= self._next_infer_ns:
             self._next_infer_ns = frame.stamp_ns + int(1e9 / self._cfg.rate_hz)
             if self.inference.waiting:
@@ -109,6 +110,7 @@ class LiveLoop:
             self.viz.log_metrics(frame.stamp_ns, {"frame_hz": status.frame_hz,
                                                   "inference_lag_s": status.inference_lag_s,
                                                   "frames_skipped_by_inference": status.frames_skipped_by_inference})
+            self.viz.log_learning(frame.stamp_ns, self._learners.progress(), self.version_maps.latest())
 
     def _offer(self, frame: Frame, mapping: Mapping, T_world_base: np.ndarray, idx: int) -> None:
         """Crop around the pose, cropped at the map's resolution and resampled like the learner's crops
@@ -121,7 +123,7 @@ class LiveLoop:
         traj = trajectory_cells(paths, T_world_base, frame.stamp_ns, self._past_ns, self._grid)
         node = graph.anchors[-1].node_id
         self.inference.offer(Job(idx, frame.stamp_ns, T_world_base, live_bev(crop, f), time.monotonic(),
-                                 seen, traj, node, graph.T_world_node(node).copy()))
+                                 seen, traj, node, graph.T_world_node(node).copy(), mapping.continuity.segment))
 
     def status(self, mapping: Mapping) -> Status:
         """Rates, lag, counts and the live model version (the `dslp/<robot>/status` JSON)."""
@@ -134,7 +136,7 @@ class LiveLoop:
             frames_skipped_by_inference=inf.skipped, samples=mapping.samples.finalised,
             loop_closures=len(mapping.graph.accepted), distance_m=round(mapping.graph.odometer_m, 1),
             model_version=inf.model.version or "untrained", start_weights=self.start_weights,
-            versions_live=tuple(inf.live), versions_refused=len(self.watcher.refused), source=self._source_counts(),
+            versions_live=tuple(inf.live), versions_refused=self.watcher.refused_total, source=self._source_counts(),
             world_model_version=inf.dslp_input.version or None,
             world_model_versions_live=tuple(inf.dslp_input.versions_live),
             learner=self._learners.state(), replay=self._replay.state())

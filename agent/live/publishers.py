@@ -1,4 +1,4 @@
-"""The agent's publishers on the DESIGN.md key expressions: pose, lane graph, lane map, field, status.
+"""The agent's publishers on the docs/architecture.md key expressions: pose, lane graph, lane map, field, status.
 
 Pose and field are codec records, lane graph and lane map GeoJSON text in the world frame
 (agent/lanes/geojson.py), status JSON. Every publisher drops rather than blocks when a subscriber

@@ -1,4 +1,4 @@
-"""The DSLP network: a U-Net with one encoder and two decoders (SLP and DP heads), METHOD.md section 5.
+"""The DSLP network: a U-Net with one encoder and two decoders (SLP and DP heads), docs/method.md §5.
 
 Pure torch. `ModelArgs` is the small frozen record that rebuilds the architecture; it travels with
 every weights file, so a reader builds the network before it loads the state dict (strictly).
@@ -26,13 +26,13 @@ _BLOCK = re.compile(r"^(\d+)x(\d+)$")
 class ModelArgs:
     """Architecture of the DSLP U-Net; the defaults are the reference configuration (1,379,221 params)."""
 
-    in_channels: int = 5  # r, eps, R, G, B (METHOD.md 2)
+    in_channels: int = 5  # r, eps, R, G, B (docs/method.md §2)
     encoder: str = "1x16,1x16,1x32,1x32,1x64,1x64,1x128,1x256"  # "LxF" per resolution block
     decoder: str = "1x64,1x64,1x32,1x32,1x16,1x16,1x8,1x8"  # same for each of the two decoders
     features: int = 32  # channels of the decoder output the heads see
     bins: int = DIRECTION_BINS  # M direction bins of the DP head
     negative_slope: float = 0.01  # LeakyReLU
-    # the grid the net was trained on: inference must crop the same (METHOD.md 1; the fast profile is 128, 0.4)
+    # the grid the net was trained on: inference must crop the same (docs/method.md §1; the fast profile is 128, 0.4)
     grid_px: int = 256
     resolution_m: float = 0.2
 
@@ -52,7 +52,7 @@ class ModelArgs:
 
 
 class DslpOutput(NamedTuple):
-    """Logits of both heads; the losses apply log-sigmoid and log-softmax (METHOD.md 5)."""
+    """Logits of both heads; the losses apply log-sigmoid and log-softmax (docs/method.md §5)."""
 
     slp: Tensor  # (B, 1, H, W) logit of the soft lane probability
     dp: Tensor  # (B, M, H, W) logits over direction bins
@@ -70,7 +70,7 @@ def parse_blocks(spec: str) -> list[tuple[int, int]]:
 
 
 def conv_unit(c_in: int, c_out: int, slope: float, stride: int = 1) -> nn.Sequential:
-    """Conv 3x3 (no bias) -> BatchNorm -> LeakyReLU, the one building block (METHOD.md 5)."""
+    """Conv 3x3 (no bias) -> BatchNorm -> LeakyReLU, the one building block (docs/method.md §5)."""
     return nn.Sequential(
         nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1, bias=False),
         nn.BatchNorm2d(c_out),
@@ -121,11 +121,11 @@ class Decoder(nn.Module):
         self.blocks = nn.ModuleList()
         c_up = enc_channels[-1]
         for j, (layers, c_out) in enumerate(blocks):
-            # skips keyed by level, not by size (METHOD.md 5): block j meets encoder level L-1-j
+            # skips keyed by level, not by size (docs/method.md §5): block j meets encoder level L-1-j
             c_in = c_up if j == 0 else c_up + enc_channels[-1 - j]
             self.blocks.append(_stack(c_in, layers, c_out, args.negative_slope))
             c_up = c_out
-        # the heads see sigmoid features in (0, 1), as in the reference (METHOD.md 5)
+        # the heads see sigmoid features in (0, 1), as in the reference (docs/method.md §5)
         self.out = nn.Sequential(nn.Conv2d(c_up, args.features, 3, padding=1), nn.Sigmoid())
 
     def forward(self, feats: list[Tensor]) -> Tensor:
@@ -153,7 +153,7 @@ class DslpNet(nn.Module):
         """x (B, in_channels, N, N), N a multiple of `args.multiple_px`."""
         n = self.args.multiple_px
         if x.shape[-1] % n or x.shape[-2] % n:
-            raise ValueError(f"grid {tuple(x.shape[-2:])} is not a multiple of {n} px (METHOD.md 5)")
+            raise ValueError(f"grid {tuple(x.shape[-2:])} is not a multiple of {n} px (docs/method.md §5)")
         feats = self.encoder(x)
         slp = self.slp_head(self.slp_decoder(feats))  # (B, 1, N, N)
         dp = self.dp_head(self.dp_decoder(feats))  # (B, M, N, N)
@@ -161,7 +161,7 @@ class DslpNet(nn.Module):
 
 
 def network_input(bev: Tensor) -> Tensor:
-    """BEV (B, 5, N, N) in [0, 1] -> x_in in [-1, 1], with eps := 0.5 where r <= 0.5 (METHOD.md 2)."""
+    """BEV (B, 5, N, N) in [0, 1] -> x_in in [-1, 1], with eps := 0.5 where r <= 0.5 (docs/method.md §2)."""
     road, eps = bev[:, 0:1], bev[:, 1:2]
     eps = torch.where(road <= 0.5, torch.full_like(eps, 0.5), eps)
     return torch.cat([road, eps, bev[:, 2:]], dim=1) * 2.0 - 1.0

@@ -1,9 +1,9 @@
-"""Vehicle tracker: constant-velocity Kalman tracks in the world frame (DESIGN.md stage 4).
+"""Vehicle tracker: constant-velocity Kalman tracks in the world frame (docs/architecture.md, stage 4).
 
 Assignment is `scipy.optimize.linear_sum_assignment` on centre distance with a gate. Each matched
 detection is also kept in the base frame of the frame that saw it, so a track's path re-anchors
 with the pose graph (`agent/perception/trajectories.py` resolves it); moving means it moved more than
-`moving_threshold_m` from where it was first seen (METHOD.md section 2, object layer).
+`moving_threshold_m` from where it was first seen (docs/method.md §2, Static-vehicle layer).
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ class Track:
     moving: bool = False
     frames: list[int] = field(default_factory=list)  # frame index of each matched detection
     # (K, 3) box centre in each of those frames' base frame; an array, not a list of rows: turning a long
-    # track's list into one for every sample it crossed cost the frame loop 10 % of its time (issue 3)
+    # track's list into one for every sample it crossed cost the frame loop a large share of its time
     p_base: Growable = field(default_factory=lambda: Growable((3,)))
     stamps_ns: list[int] = field(default_factory=list)
 

@@ -1,7 +1,7 @@
 """Tracked paths as polylines: re-anchored through the pose graph, smoothed, cut to a sample.
 
 A path is resolved from its frame anchors each time it is needed, so it follows every loop closure
-(DESIGN.md stage 3). Sample-frame coordinates follow METHOD.md section 1: (x, y) = R(pi/2 - psi)
+(docs/architecture.md, stage 3). Sample-frame coordinates follow docs/method.md §1: (x, y) = R(pi/2 - psi)
 (p - p_e), x right and y along the ego heading at t_s; headings gain pi/2 - psi.
 """
 
@@ -61,7 +61,7 @@ def to_sample(path: WorldPath, T_world_sample: np.ndarray, stamp_ns: int, t0_ns:
     """The parts of `path` inside [t0, t1] and the square canvas around the sample pose, as records.
 
     Each run inside the square keeps one vertex beyond each edge, so the edge crossing can be cut
-    exactly later (METHOD.md section 3, polyline preparation).
+    exactly later (docs/method.md §3, polyline preparation).
     """
     sel = (path.stamps_ns >= t0_ns) & (path.stamps_ns <= t1_ns)
     if sel.sum() < 2:

@@ -2,13 +2,13 @@
 
 At opening it takes the *present* crop (what was seen up to t_s); once the robot has driven
 `future_horizon_m` further it takes the *full* crop and the trajectories of the window, checks the
-acceptance rule of METHOD.md section 3 and hands the `Sample` to a sink (DESIGN.md stage 6). Crops
-are the stored canvas of METHOD.md section 8 (512 px at 0.2 m/px), heading-up at the sample pose.
+acceptance rule of docs/method.md §3 and hands the `Sample` to a sink (docs/architecture.md, stage 6). Crops
+are the stored canvas of docs/method.md §8 (512 px at 0.2 m/px), heading-up at the sample pose.
 
 The frame loop only copies the map cells under each crop (`BevMap.mosaic`) and resolves the
 trajectories; resampling, the layers, the acceptance test and the `Sample` are made on a worker
-thread, in order. At 10 m/s two 512 px crops a frame took 30-90 ms of the loop on a loaded 2-core
-machine, which dropped realtime frames (issue 3); the copy is a third of a crop. The samples are
+thread, in order. At speed, two 512 px crops a frame done in the loop on a loaded 2-core
+machine dropped realtime frames; the copy is a small part of a crop's work. The samples are
 exactly those of doing it all in the loop: every crop reads the map as it was at its frame.
 """
 
@@ -28,6 +28,7 @@ from pydantic import Field, model_validator
 from agent.perception.bev.map import BevCrop, BevMap, Mosaic
 from agent.perception.trajectories import WorldPath, to_sample
 from core.config import Section
+from core.errors import DslpError
 from core.growable import Growable
 from replay.schema import LanePolyline, Sample, Trajectory, region_of, saturating_u8
 
@@ -74,7 +75,7 @@ MAX_IN_FLIGHT = 8
 
 @dataclass(frozen=True, slots=True)
 class _Pending:
-    """An open sample; its present crop is being made (issue 3: ~10 are open at once, 2.3 MB each as uint8)."""
+    """An open sample; its present crop is being made (bounded memory: ~10 are open at once, 2.3 MB each as uint8)."""
 
     frame_idx: int
     stamp_ns: int
@@ -95,6 +96,7 @@ class SampleBuilder:
         self._first_seq = first_seq  # seqs stay unique per robot across runs: (robot_id, seq) is the replay key
         self._pending: list[_Pending] = []
         self._last_open_m = -np.inf
+        self._segment_start_m = 0.0  # odometer at the last pose jump (agent/slam/continuity.py)
         self._odometer = Growable((), np.float64)  # per frame, for the past-horizon lookup
         self._stamps = Growable((), np.int64)
         self._worker = ThreadPoolExecutor(1, thread_name_prefix="dslp-samples")  # one: samples stay in order
@@ -104,6 +106,8 @@ class SampleBuilder:
         self._storage_lock = threading.Lock()
         self.finalised = 0  # counted on the worker
         self.rejected = 0
+        self.dropped_at_jumps = 0
+        self.failed = 0  # finalisations that raised: logged, counted, the sample given up (on the worker)
 
     def advance(self, frame_idx: int, stamp_ns: int, odometer_m: float, T_world_base: np.ndarray, bev: BevMap,
                 pose_of: Callable[[int], np.ndarray], paths: Callable[[int, int], list[WorldPath]]) -> None:
@@ -118,7 +122,8 @@ class SampleBuilder:
         c = self._cfg
         self._odometer.append(odometer_m)
         self._stamps.append(stamp_ns)
-        opening = odometer_m - self._last_open_m >= c.spacing_m and odometer_m >= c.past_horizon_m
+        opening = (odometer_m - self._last_open_m >= c.spacing_m
+                   and odometer_m - self._segment_start_m >= c.past_horizon_m)
         done = [p for p in self._pending if odometer_m - p.odometer_m >= c.future_horizon_m]
         self._pending = self._pending[len(done):]  # opened in odometer order, so the done ones lead
         samples_at = [pose_of(p.frame_idx) for p in done]
@@ -131,9 +136,17 @@ class SampleBuilder:
             first = int(np.searchsorted(self._odometer.view(), p.odometer_m - c.past_horizon_m))
             t0_ns = int(self._stamps.view()[first])
             window = paths(t0_ns, stamp_ns)
-            self._jobs.append(self._worker.submit(self._finalise, p, mosaic, T_world_sample, t0_ns, stamp_ns, window))
+            self._jobs.append(self._worker.submit(self._finalise_or_skip, p, mosaic, T_world_sample, t0_ns, stamp_ns,
+                                                  window))
         while self._jobs and (self._jobs[0].done() or len(self._jobs) > MAX_IN_FLIGHT):
             self._jobs.popleft().result()
+
+    def split(self, odometer_m: float) -> None:
+        """The pose jumped: the open samples would span it and are dropped, and the next one opens only after
+        past_horizon_m more of driving, so neither its past nor its future reaches back over the jump."""
+        self.dropped_at_jumps += len(self._pending)
+        self._pending = []
+        self._segment_start_m = odometer_m
 
     def flush(self) -> None:
         """Wait until every sample started is finalised or rejected (raises what the worker raised)."""
@@ -168,6 +181,15 @@ class SampleBuilder:
                 self._storage.append(mosaic.storage)
         return crop
 
+    def _finalise_or_skip(self, *args) -> None:
+        """Worker: `_finalise`; a sample that cannot be made is logged and counted, the others go on."""
+        try:
+            self._finalise(*args)
+        except (DslpError, ValueError, ArithmeticError, IndexError) as e:
+            self.failed += 1
+            log.warning("sample at frame %d given up (%s: %s); %d failed so far", args[0].frame_idx,
+                        type(e).__name__, e, self.failed)
+
     def _finalise(self, p: _Pending, mosaic: Mosaic, T_world_sample: np.ndarray, t0_ns: int, now_ns: int,
                   window: list[WorldPath]) -> None:
         """Worker: the full crop, the acceptance rule, the trajectories; the sample to the sink."""
@@ -194,7 +216,7 @@ class SampleBuilder:
         self.finalised += 1
 
     def _observed_enough(self, present_count: np.ndarray, full_count: np.ndarray) -> bool:
-        """>= min_observed_fraction of the grid observed in present, future and full (METHOD.md section 3)."""
+        """>= min_observed_fraction of the grid observed in present, future and full (docs/method.md §3)."""
         c = self._cfg
         a = (c.canvas_px - c.grid_px) // 2
         grid = np.s_[a:a + c.grid_px, a:a + c.grid_px]

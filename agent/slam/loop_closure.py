@@ -2,18 +2,18 @@
 estimate (nearby older nodes), each verified by ICP and an overlap test.
 
 kiss-icp's and map-closures' Python bindings hold the GIL for the whole call (a thread stalled the
-frame loop by ~1 s in a measurement), so detection runs in a child process, not a thread: the frame
-loop only puts sweeps and finished-map notices on a queue and polls for verified closures (DESIGN.md
+frame loop), so detection runs in a child process, not a thread: the frame
+loop only puts sweeps and finished-map notices on a queue and polls for verified closures (docs/architecture.md,
 stage 3); the local maps are built in the child too.
 On the simulated towns map-closures alone proposes too little: their density images (walls as thin
-lines, tree rings, a grid of look-alike blocks) give 3-4 ORB inliers on true revisits, as many as on
+lines, tree rings, a grid of look-alike blocks) give few ORB inliers on true revisits, as many as on
 false ones, so the nearby-node proposals carry most closures there. Memory stays bounded: only the
 newest `max_maps` local maps are kept, and the map-closures database, which never forgets a map
-(LIBRARIES.md section 5), is rebuilt from them when it holds twice as many.
+(docs/libraries.md §5), is rebuilt from them when it holds twice as many.
 
 A street walled by one continuous facade on each side (central Helsinki's perimeter blocks) lets two
-local maps overlap well at any shift along it, so overlap alone accepted a closure 4.8 m off there
-(issue 3). Verification therefore also asks whether the aligned maps constrain every horizontal
+local maps overlap well at any shift along it, so overlap alone accepted a closure metres off there.
+Verification therefore also asks whether the aligned maps constrain every horizontal
 direction: the surface normals at the matched reference points must not all be perpendicular to one
 direction (the degeneracy measure of Zhang, Kaess and Singh, ICRA 2016, on the translation block).
 """
@@ -130,7 +130,7 @@ class LoopCloser:
 
     def add_frame(self, map_id: int, points_base: np.ndarray, T_node_base: np.ndarray) -> None:
         """Integrate one sweep (N, 3) into local map `map_id`, built in the detection process: map-closures'
-        voxel map holds the GIL for ~10 ms a sweep, which the frame loop cannot spare on 2 cores (issue 3)."""
+        voxel map holds the GIL at every sweep, time the frame loop cannot spare on 2 cores."""
         if not self._worker.is_alive():  # its queue would grow by a sweep a frame with nobody reading it
             self._gone(f"the loop-closure process exited (code {self._worker.exitcode})")
             return
@@ -210,7 +210,7 @@ class _Database:
         out = []
         for c in self._query(map_id, points):
             ref = self._db_ids[c.source_id]
-            # the C++ side ignores the inlier threshold (LIBRARIES.md section 5)
+            # the C++ side ignores the inlier threshold (docs/libraries.md §5)
             if c.number_of_inliers > self._cfg.min_candidate_inliers and ref in self.maps:
                 out.append((ref, np.linalg.inv(np.asarray(c.pose)), int(c.number_of_inliers)))
         return out

@@ -1,9 +1,9 @@
-"""Lidar odometry: kiss-icp on each sweep, deskewed with per-point times (DESIGN.md stage 2)."""
+"""Lidar odometry: kiss-icp on each sweep, deskewed with per-point times (docs/architecture.md, stage 2)."""
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import gtsam
 import numpy as np
@@ -20,7 +20,7 @@ log = logging.getLogger(__name__)
 
 
 class OdometryConfig(Section):
-    """`[agent.odometry]`: kiss-icp settings (LIBRARIES.md section 4)."""
+    """`[agent.odometry]`: kiss-icp settings (docs/libraries.md §4)."""
 
     voxel_size_m: float = Field(1.5, gt=0)
     max_range_m: float = Field(80.0, gt=0)
@@ -31,6 +31,18 @@ class OdometryConfig(Section):
     convergence_criterion: float = Field(1e-2, gt=0)  # ICP stops once an update is below this (kiss-icp: 1e-4)
     threads: int = Field(1, ge=0)
     min_points: int = Field(500, ge=1)
+    min_inlier_fraction: float = Field(0.5, ge=0, le=1)  # less of the sweep where the last one was: failed
+    max_model_deviation_m: float = Field(3.0, gt=0)  # ICP moving the pose further (and past 3 sigma) off its prediction
+
+
+@dataclass(frozen=True, slots=True)
+class OdometryHealth:
+    """kiss-icp's own account of one registration (agent/slam/continuity.py judges it)."""
+
+    inlier_fraction: float  # registered source points landing in a voxel the previous sweep occupied, 0..1
+    model_deviation_m: float  # how far ICP moved the pose off the constant-velocity prediction
+    sigma_m: float  # kiss-icp's adaptive correspondence threshold for this sweep
+    failed: str = ""  # why the registration failed (the pose is then the prediction, the map restarted); "" if not
 
 
 @dataclass(frozen=True, slots=True)
@@ -40,6 +52,7 @@ class OdometryStep:
     stamp_ns: int
     T_odom_base: np.ndarray  # (4, 4) float64, base at stamp_ns in the odometry frame (first base pose)
     points_base: np.ndarray  # (N, 3) float64, all sweep points deskewed to stamp_ns, base frame
+    health: OdometryHealth | None = None  # None where the step did not come from kiss-icp
 
 
 class Odometry:
@@ -81,13 +94,31 @@ class Odometry:
         periods = self._periods(stamp_ns)
         self._icp.last_delta = gtsam.Pose3.Expmap(periods * self._velocity).matrix()
         self._icp.register_frame(deskewed, np.array([]))
+        if failed := self._failure(self._icp.health):
+            # a failed registration would poison the local map: the sweep starts a new one at the predicted pose
+            log.warning("sweep %d: registration failed (%s); the local map restarts", seq, failed)
+            self._icp.restart()
+            self._icp.health = replace(self._icp.health, failed=failed)
         if self._last_ns is not None:
             self._velocity = gtsam.Pose3.Logmap(gtsam.Pose3(self._icp.last_delta)) / periods
         self._last_ns = stamp_ns
         T_bl = self._T_base_lidar
         T_odom_base = T_bl @ self._icp.last_pose @ np.linalg.inv(T_bl)
         points_base = deskewed @ T_bl[:3, :3].T + T_bl[:3, 3]
-        return OdometryStep(stamp_ns=stamp_ns, T_odom_base=T_odom_base, points_base=points_base)
+        return OdometryStep(stamp_ns=stamp_ns, T_odom_base=T_odom_base, points_base=points_base,
+                            health=self._icp.health)
+
+    def _failure(self, health: OdometryHealth) -> str:
+        """Why kiss-icp's outputs say the registration failed, or ""."""
+        c = self._cfg
+        if health.inlier_fraction < c.min_inlier_fraction:
+            return (f"{100 * health.inlier_fraction:.0f} % of the sweep landed where the last one was "
+                    f"(min_inlier_fraction {c.min_inlier_fraction:g})")
+        # past kiss-icp's own correspondence gate (3 sigma) the result no longer follows from the prediction
+        if health.model_deviation_m > max(c.max_model_deviation_m, 3 * health.sigma_m):
+            return (f"ICP moved the pose {health.model_deviation_m:.1f} m off its prediction "
+                    f"(max_model_deviation_m {c.max_model_deviation_m:g}, 3 sigma {3 * health.sigma_m:.1f} m)")
+        return ""
 
     def _periods(self, stamp_ns: int) -> float:
         """Sensor periods since the last registered sweep (1 for consecutive sweeps)."""
@@ -101,11 +132,11 @@ class Odometry:
 def deskew(points: np.ndarray, times: np.ndarray, xi: np.ndarray) -> np.ndarray:
     """Every point moved to the end-of-sweep pose under the constant-velocity motion `xi` of one sweep.
 
-    kiss-icp's own deskew (LIBRARIES.md section 4), to 1e-13 m: point i at normalised time s_i - 1 in
+    kiss-icp's own deskew (docs/libraries.md §4), to 1e-13 m: point i at normalised time s_i - 1 in
     [-1, 0] maps through exp((s_i - 1) xi). exp of a scaled twist is closed form, so the whole sweep is
     a few array products: R(s) p = p + a W p + b W^2 p and V(s) s v = s v + b W v + d W^2 v, with W the
-    rotation's skew matrix and per-point scalars a, b, d. Its C++ takes 1.6 x as long on the sim's 29k
-    points, mostly converting them to and from Eigen vectors (issue 3).
+    rotation's skew matrix and per-point scalars a, b, d. Its C++ is slower on the sim's sweeps,
+    mostly converting the points to and from Eigen vectors.
     xi: Pose3 tangent [rotation, translation] (gtsam order) of the lidar motion over one sweep.
     """
     lo, hi = float(times.min()), float(times.max())
@@ -130,8 +161,8 @@ def deskew(points: np.ndarray, times: np.ndarray, xi: np.ndarray) -> np.ndarray:
 class _RangeFilter:
     """kiss-icp's preprocessing step for sweeps we already deskewed: only the range limits of registration.
 
-    kiss-icp's own C++ preprocessor with deskew off costs 2.5 ms a sweep, mostly converting 30k points to
-    and from Eigen vectors, for the same result (issue 3: grid seed 2, 800 sweeps, the same ATE).
+    kiss-icp's own C++ preprocessor with deskew off spends its time converting the points to
+    and from Eigen vectors, for the same result.
     """
 
     def __init__(self, min_range_m: float, max_range_m: float) -> None:
@@ -145,16 +176,53 @@ class _RangeFilter:
 class _KissICP(KissICP):
     """KissICP registering a coarser source: points on a `source_factor` x voxel grid (kiss-icp: 1.5 x).
 
-    At 2.0 x a sweep registers 22 % faster with a lower odometry ATE on the sim's 32-beam lidar (issue 3, voxel 1.25 m:
-    Helsinki seed 2, 1,000 sweeps: 22.9 vs 29.5 ms median, ATE 0.54 vs 0.61 m; grid seed 2, 800 sweeps:
-    25.0 vs 28.4 ms, 0.62 vs 0.73 m; at 2.5 x the Helsinki ATE doubles). The map keeps 0.5 x voxel points.
+    At 2.0 x a sweep registers faster and the odometry ATE is lower on the sim's 32-beam lidar; at 2.5 x the ATE
+    grows. The map keeps 0.5 x voxel points.
     """
 
     def __init__(self, config: KISSConfig, min_range_m: float, max_range_m: float, source_factor: float) -> None:
         super().__init__(config=config)
         self.preprocessor = _RangeFilter(min_range_m, max_range_m)
         self._source_voxel_m = config.mapping.voxel_size * source_factor
+        self._last_cells: np.ndarray | None = None  # sorted voxel keys of the previous sweep, odometry frame
+        self.health: OdometryHealth | None = None
+        self._before: tuple[np.ndarray, np.ndarray] = (np.eye(4), np.eye(4))  # the last prediction and delta
+        self._frame = np.zeros((0, 3))  # the last sweep registered
+
+    def register_frame(self, frame: np.ndarray, timestamps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """kiss-icp's registration, then its health from the same outputs: the prediction's deviation, the
+        adaptive threshold, and how much of the registered sweep lands where the previous one was."""
+        sigma = float(self.adaptive_threshold.get_threshold())
+        predicted = self.last_pose @ self.last_delta
+        self._before = (predicted, self.last_delta)
+        frame, source = super().register_frame(frame, timestamps)
+        self._frame = frame
+        deviation = np.linalg.inv(predicted) @ self.last_pose
+        cells = self._cells(source @ self.last_pose[:3, :3].T + self.last_pose[:3, 3])
+        last, self._last_cells = self._last_cells, np.unique(cells)
+        inliers = 1.0 if last is None or not len(cells) or not len(last) else _share_in(cells, last)
+        self.health = OdometryHealth(inliers, float(np.linalg.norm(deviation[:3, 3])), sigma)
+        return frame, source
+
+    def restart(self) -> None:
+        """Undo the last registration: its pose becomes the prediction, and its sweep the whole local map."""
+        predicted, delta = self._before
+        self.local_map.clear()
+        self.local_map.update(voxel_down_sample(self._frame, self.config.mapping.voxel_size * 0.5), predicted)
+        self.last_pose, self.last_delta = predicted, delta
+        self._last_cells = None
+
+    def _cells(self, points: np.ndarray) -> np.ndarray:
+        """(N,) int64 keys of the voxels, of twice the source voxel size, holding (N, 3) points."""
+        ijk = np.floor(points / (2 * self._source_voxel_m)).astype(np.int64) + (1 << 20)
+        return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
 
     def voxelize(self, iframe: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         frame_downsample = voxel_down_sample(iframe, self.config.mapping.voxel_size * 0.5)
         return voxel_down_sample(frame_downsample, self._source_voxel_m), frame_downsample
+
+
+def _share_in(keys: np.ndarray, sorted_keys: np.ndarray) -> float:
+    """The fraction of `keys` found in `sorted_keys`."""
+    at = np.clip(np.searchsorted(sorted_keys, keys), 0, len(sorted_keys) - 1)
+    return float(np.mean(sorted_keys[at] == keys))

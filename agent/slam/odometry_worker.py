@@ -1,9 +1,9 @@
 """kiss-icp in a child process, fed as frames arrive, so registration overlaps the rest of the front end.
 
-kiss-icp holds the GIL for the whole 30-40 ms of a registration (a Python thread beside it stops),
+kiss-icp holds the GIL for the whole of a registration (a Python thread beside it stops),
 so in the agent's process odometry and everything after it (pose graph, tracker, BEV, samples, and
-the inference and replay threads) ran one after the other: about 80 ms of a 100 ms frame, and
-realtime drives dropped 10-25 % of their sweeps (issue 3). Here a feeder thread takes each frame
+the inference and replay threads) ran one after the other, filling most of each frame's period, and
+realtime drives dropped sweeps. Here a feeder thread takes each frame
 from the source the moment it exists and sends its sweep to the child (core/worker.py); the frame loop receives the
 frame with its `OdometryStep` once registered, while it was busy with the frame before. The steps
 are exactly those of `Odometry.register` in order, so a run's poses do not change.

@@ -1,10 +1,10 @@
 """Pose graph: a node per local map, odometry between-factors, verified loop closures, iSAM2.
 
 Every frame pose is kept relative to its node (`Anchor`), so the trajectory, the BEV map and the
-tracks move with the optimised nodes (DESIGN.md stage 3; gtsam facts in LIBRARIES.md section 6).
+tracks move with the optimised nodes (docs/architecture.md, stage 3; gtsam facts in docs/libraries.md §6).
 A ground robot's base is level on average, so each node gets a weak roll/pitch prior (what an IMU's
-gravity would give): on the simulated towns kiss-icp drifts ~0.02 deg of pitch per metre, 3.7 m of
-height after 150 m, which would otherwise put revisits metres apart vertically.
+gravity would give): on the simulated towns kiss-icp drifts in pitch, metres of
+height over a drive, which would otherwise put revisits metres apart vertically.
 """
 
 from __future__ import annotations
@@ -44,6 +44,8 @@ class PoseGraphConfig(Section):
     gate_min_m: float = Field(3.0, ge=0)
     moved_threshold_m: float = Field(0.02, gt=0)
     level_sigma_rad: float = Field(0.01, ge=0)
+    jump_sigma_trans_m: float = Field(100.0, gt=0)
+    jump_sigma_rot_rad: float = Field(1.0, gt=0)
     loop_closure: LoopClosureConfig = LoopClosureConfig()
 
 
@@ -75,6 +77,10 @@ class PoseGraph:
         self.T_odom_base: list[np.ndarray] = []
         self.accepted: list[LoopResult] = []
         self.rejected = 0
+        self.rejected_across_jumps = 0  # closures between two segments of the run (agent/slam/continuity.py)
+        self._node_segment: list[int] = []
+        self._segment = 0
+        self._split = False  # the next `add` starts a new segment
 
     @property
     def num_nodes(self) -> int:
@@ -86,13 +92,21 @@ class PoseGraph:
         """Distance driven so far, m."""
         return self._odometer_m
 
+    def split(self) -> None:
+        """The pose jumped before the next sweep: it starts a new node in a new segment, tied to the last one
+        only loosely, and no closure joins the two segments."""
+        self._split = True
+        self._segment += 1
+
     def add(self, step: OdometryStep) -> Anchor:
-        """Anchor one registered sweep, starting a new node every node_spacing_m of travel."""
-        if self._last_T is not None:
+        """Anchor one registered sweep, starting a new node every node_spacing_m of travel (and after a split)."""
+        if self._last_T is not None and not self._split:  # a jump is no distance driven
             self._odometer_m += float(np.linalg.norm(step.T_odom_base[:3, 3] - self._last_T[:3, 3]))
         self._last_T = step.T_odom_base
-        if not self._T_odom_node or self._odometer_m - self._node_odometer_m[-1] >= self._cfg.node_spacing_m:
+        if (not self._T_odom_node or self._split
+                or self._odometer_m - self._node_odometer_m[-1] >= self._cfg.node_spacing_m):
             self._start_node(step.T_odom_base)
+            self._split = False
         k = self.num_nodes - 1
         anchor = Anchor(k, np.linalg.inv(self._T_odom_node[k]) @ step.T_odom_base)
         if self._closer is not None:
@@ -109,7 +123,11 @@ class PoseGraph:
             results = self._closer.poll() if self._closer else []
         added = 0
         for r in results:
-            if r.accepted and self._gate(r):
+            if r.accepted and self._node_segment[r.ref_id] != self._node_segment[r.query_id]:
+                log.info("loop %d->%d refused: it spans a pose jump", r.ref_id, r.query_id)
+                self.rejected_across_jumps += 1
+                self.rejected += 1
+            elif r.accepted and self._gate(r):
                 log.info("loop %d->%d accepted (%s, overlap %.2f)", r.ref_id, r.query_id, r.proposed_by, r.overlap)
                 self._isam.update(self._loop_factor(r), gtsam.Values())
                 self.accepted.append(r)
@@ -156,7 +174,9 @@ class PoseGraph:
             if self._closer is not None:
                 self._closer.submit(k - 1, None, self._nearby(k - 1))  # the map its frames built
             T_prev_cur = np.linalg.inv(self._T_odom_node[-1]) @ T_odom_node
-            noise = self._odom_noise(self._odometer_m - self._node_odometer_m[-1])
+            noise = (self._odom_noise(self._odometer_m - self._node_odometer_m[-1]) if not self._split else
+                     gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, self._cfg.jump_sigma_rot_rad),
+                                                           np.full(3, self._cfg.jump_sigma_trans_m)]))
             graph.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), gtsam.Pose3(T_prev_cur), noise))
             T_guess = self._T_world_node[k - 1] @ T_prev_cur
             values.insert(X(k), gtsam.Pose3(T_guess))
@@ -165,6 +185,7 @@ class PoseGraph:
         self._isam.update(graph, values)
         self._T_odom_node.append(T_odom_node)
         self._node_odometer_m.append(self._odometer_m)
+        self._node_segment.append(self._segment)
         self._refresh()
 
     def _level_prior(self, k: int, T_world_node: np.ndarray) -> gtsam.PriorFactorPose3:
@@ -177,7 +198,8 @@ class PoseGraph:
         """Older nodes whose estimate lies near node k, at least min_loop_path_m of travel back,
         with their planar T_ref_query guess: local maps are level in their node frames."""
         c = self._cfg.loop_closure
-        older = np.nonzero(np.asarray(self._node_odometer_m[:k]) <= self._node_odometer_m[k] - c.min_loop_path_m)[0]
+        older = np.nonzero((np.asarray(self._node_odometer_m[:k]) <= self._node_odometer_m[k] - c.min_loop_path_m)
+                           & (np.asarray(self._node_segment[:k]) == self._node_segment[k]))[0]
         if not c.nearby_candidates or not len(older):
             return {}
         dist = np.linalg.norm(self._T_world_node[older, :2, 3] - self._T_world_node[k, :2, 3], axis=1)

@@ -10,8 +10,11 @@ from pathlib import Path
 from agent.config import AgentSection
 from agent.sources.base import Source
 from agent.sources.kitti import KittiSource
+from agent.sources.ros2_zenoh import Ros2ZenohSource
+from agent.sources.rosbag import RosbagSource
 from agent.sources.sim.config import default_cache_dir
 from agent.sources.sim.process import SimProcess
+from agent.sources.sim.worlds import require_simulator
 from agent.sources.zenoh import ZenohSource
 from core.config import BusConfig
 
@@ -20,7 +23,8 @@ log = logging.getLogger(__name__)
 
 def make_source(cfg: AgentSection, run_dir: Path, bus: BusConfig, stop: threading.Event,
                 duration_s: float | None) -> Source:
-    """The source `cfg.source` names: the simulated world (default), a KITTI-layout sequence or a robot on zenoh.
+    """The source `cfg.source` names: the simulated world (default), a KITTI-layout sequence, a robot on zenoh,
+    a ROS bag or ROS 2 topics on zenoh.
 
     Args:
         cfg: the `[agent]` section; each source gets only its own sub-table.
@@ -33,6 +37,10 @@ def make_source(cfg: AgentSection, run_dir: Path, bus: BusConfig, stop: threadin
         "sim": lambda: SimProcess(cfg.sim, default_cache_dir(cfg.sim.cache_dir), gt_dir=gt_dir, duration_s=duration_s),
         "kitti": lambda: KittiSource(cfg.kitti),
         "zenoh": lambda: ZenohSource(cfg.zenoh_source, cfg.robot_id, bus, stop, gt_dir=gt_dir),
+        "rosbag": lambda: RosbagSource(cfg.rosbag),
+        "ros2_zenoh": lambda: Ros2ZenohSource(cfg.ros2_zenoh, bus, stop),
     }
     log.info("run directory %s; source %s", run_dir, cfg.source)
+    if cfg.source == "sim":
+        require_simulator()  # before the simulator's child starts: a robot's install has no SUMO
     return makers[cfg.source]()

@@ -1,8 +1,8 @@
 """The bounded hand-over from zenoh's callback threads to the thread that decodes sensor messages.
 
 A zenoh subscriber's default FIFO blocks the publisher once full, and a `RingChannel` drops without
-telling anyone (LIBRARIES.md 1); here each kind of message has its own bound and every message that
-finds its kind full is counted, so "frames the agent could not take" is a number (issue 7). Detection
+telling anyone (docs/libraries.md §1); here each kind of message has its own bound and every message that
+finds its kind full is counted, so "frames the agent could not take" is a number. Detection
 sets are small and may wait `DETECTIONS_PER_SWEEP` times as many: with equal bounds a full inbox
 kept sweeps whose detections it had just dropped (a realtime run lost the truth of those frames).
 """

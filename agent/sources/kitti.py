@@ -2,7 +2,7 @@
 
 For measuring odometry and loop closures on public data a user has. The base frame is the lidar
 frame; KITTI's camera-frame ground truth is moved into it with calib.txt's `Tr` (identity without
-the file) and expressed relative to the first pose, the run's world frame (DESIGN.md, run directory).
+the file) and expressed relative to the first pose, the run's world frame (docs/architecture.md, "Run directory").
 Per-point times come from the azimuth, as the sweep is cut behind the sensor.
 """
 

@@ -1,6 +1,6 @@
 """Pair each lidar sweep with the detections of the same stamp, and hand the pairs on in stamp order.
 
-A live robot publishes sweeps and detections on two keys (DESIGN.md "Contracts"), usually from two
+A live robot publishes sweeps and detections on two keys (docs/architecture.md, "Key expressions"), usually from two
 processes: the detections of a sweep arrive shortly after it, or never (a dropped message, a robot
 without a detector). A sweep waits up to `wait_s` for its detections, then goes on without them;
 a sweep or detection set older than the last one handed on comes too late and is dropped, so the

@@ -1,6 +1,6 @@
 """Source `zenoh`: the frames a live robot (or tools/publish_sim.py) publishes on `dslp/<robot>/sensors/...`.
 
-The protocol (DESIGN.md "Contracts", README "Plug in a real robot"):
+The protocol (docs/architecture.md, "Key expressions"; README "Plug in a real robot"):
 - `.../sensors/lidar` carries codec `Sweep` records, `.../sensors/detections` codec `Detections` records
   stamped with their sweep's stamp; the two are paired by stamp (agent/sources/pairing.py).
 - The publisher declares the liveliness token `.../sensors/alive`; once it goes (close or crash) and
@@ -11,10 +11,10 @@ The protocol (DESIGN.md "Contracts", README "Plug in a real robot"):
   `.../sim/lanes` queryable; both are moved into the agent's world frame (its first frame), so ATE, tracker
   metrics and gt lanes in samples come out as with the in-process sim, and gt/ is written as there.
 
-The zenoh callbacks only copy payloads into a bounded inbox (LIBRARIES.md 1: keep callbacks tiny); a
+The zenoh callbacks only copy payloads into a bounded inbox (docs/libraries.md §1: keep callbacks tiny); a
 sweep that finds it full is dropped and counted. Decoding, checks and pairing run in the iterating
 thread; a malformed message (not a codec record, the wrong record, inconsistent arrays) is counted,
-logged with its key and dropped, and the stream goes on (issue 7).
+logged with its key and dropped, and the stream goes on.
 """
 
 from __future__ import annotations

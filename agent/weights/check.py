@@ -1,7 +1,11 @@
 """Checking a weights version before it goes live: hash, signature, shapes, strict load, probe.
 
+The probe refuses weights that load and make no sense: a parameter that is not finite or of a magnitude
+no training reaches (a layer of 1e30), and outputs on real crops of the live map (random crops before the
+map has any) that are not finite, out of range, or degenerate (the same everywhere: all-zero weights).
+
 The agent verifies every version it is offered here and `learner/weights.py` builds on the same
-`verify`, so the two sides can never disagree (docs/architecture.md, "Contracts"). The manifest
+`verify`, so the two sides can never disagree (docs/architecture.md, "Weights"). The manifest
 record, its hash and signature live in agent/weights/manifest.py, which imports no torch; this
 module adds the networks of each version line (`NETS`, keyed like the manifest's `KINDS`).
 """
@@ -17,12 +21,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load as load_tensors
 from torch import nn
 
-from agent.models.dslp import DslpNet, ModelArgs
+from agent.models.dslp import DslpNet, ModelArgs, network_input
 from agent.models.world_model.net import WorldModelArgs, WorldModelNet, complete_batch
 from agent.weights.manifest import KINDS, Manifest, check_bytes
 from core.errors import WeightsError
@@ -30,25 +35,40 @@ from core.errors import WeightsError
 log = logging.getLogger(__name__)
 
 
+MAX_PARAMETER = 1e4  # |parameter| above this is no trained network's: refused
+MAX_LOGIT = 1e4  # |output logit| above this saturates every probability: refused
+_FLAT = 1e-6  # output std over the crop below this: the network ignores its input (degenerate)
+_PROBE_SEED = 0  # the random crops probed before the live map has any
+
+
 def _build_dslp(args: dict[str, Any]) -> DslpNet:
     return DslpNet(ModelArgs.from_dict(args))
 
 
-def _probe_dslp(model: DslpNet) -> bool:
-    side = model.args.multiple_px
-    out = model(torch.zeros(1, model.args.in_channels, side, side))
-    return bool(torch.isfinite(out.slp).all() and torch.isfinite(out.dp).all())
+def _probe_dslp(model: DslpNet, crops: list[np.ndarray]) -> str | None:
+    side = model.args.multiple_px * max(1, 64 // model.args.multiple_px)
+    bev = (torch.from_numpy(np.stack(crops[-1:])).float() if crops  # the newest: a probe costs one inference
+           else torch.rand(2, 5, side, side, generator=torch.Generator().manual_seed(_PROBE_SEED)))
+    out = model(network_input(bev))
+    for name, logits in (("SLP", out.slp), ("DP", out.dp)):
+        if not torch.isfinite(logits).all():
+            return f"{name} outputs are non-finite"
+        if logits.abs().max() > MAX_LOGIT:
+            return f"{name} logits reach {float(logits.abs().max()):.3g}, over {MAX_LOGIT:g}"
+    if float(out.slp.flatten(1).std(dim=1).max()) < _FLAT and float(out.dp.flatten(2).std(dim=2).max()) < _FLAT:
+        return "outputs are the same in every cell: degenerate weights"
+    return None
 
 
 def _build_world_model(args: dict[str, Any]) -> WorldModelNet:
     return WorldModelNet(WorldModelArgs.from_dict(args))
 
 
-def _probe_world_model(model: WorldModelNet) -> bool:
+def _probe_world_model(model: WorldModelNet, _crops: list[np.ndarray]) -> str | None:
     side = model.args.multiple_px
     cells = torch.zeros(1, side, side, dtype=torch.bool)
     x_hat, _, _ = complete_batch(model, torch.full((1, 5, side, side), 0.5), cells, cells, tries=1)
-    return bool(torch.isfinite(x_hat).all())
+    return None if bool(torch.isfinite(x_hat).all()) else "completions are not finite"
 
 
 @dataclass(frozen=True, slots=True)
@@ -57,7 +77,7 @@ class Net:
 
     net: type[nn.Module]
     build: Callable[[dict[str, Any]], nn.Module]
-    probe: Callable[[Any], bool]  # True when a probe inference gives finite outputs
+    probe: Callable[[Any, list[np.ndarray]], str | None]  # what is wrong with a probe inference on crops, or None
     live_layout: torch.memory_format  # how the agent lays the live network out (a strict load keeps a spare's)
 
 
@@ -138,12 +158,20 @@ def load_model(blob: bytes, manifest: Manifest, spare: nn.Module | None = None) 
     return model.eval()
 
 
-def probe(model: nn.Module, manifest: Manifest) -> None:
-    """One inference on the smallest input the network takes; WeightsError unless every output is finite."""
+def probe(model: nn.Module, manifest: Manifest, crops: list[np.ndarray] = ()) -> None:
+    """Parameters finite and in range, then an inference on `crops` ((5, N, N) float32 BEV in [0, 1] from the
+    live map; seeded random ones without) whose outputs are finite, in range and not degenerate; else WeightsError."""
+    v = manifest.version
+    for name, p in model.named_parameters():
+        p = p.detach()
+        if not torch.isfinite(p).all():
+            raise WeightsError(f"weights v{v}: parameter {name} is non-finite; refusing them")
+        if (top := float(p.abs().max())) > MAX_PARAMETER:
+            raise WeightsError(f"weights v{v}: parameter {name} reaches {top:.3g}, over {MAX_PARAMETER:g}; refusing")
     with torch.inference_mode():
-        finite = NETS[manifest.kind].probe(model)
-    if not finite:
-        raise WeightsError(f"weights v{manifest.version}: probe inference gives non-finite outputs; refusing them")
+        problem = NETS[manifest.kind].probe(model, list(crops))
+    if problem is not None:
+        raise WeightsError(f"weights v{v}: probe inference: {problem}; refusing them")
 
 
 def _check_shapes(version: int, model: nn.Module, state: dict[str, torch.Tensor]) -> None:

@@ -12,7 +12,9 @@ import hashlib
 import hmac
 import json
 import logging
-from dataclasses import asdict, dataclass, field, replace
+import math
+import re
+from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 from typing import Any
 
 from core.errors import WeightsError
@@ -30,7 +32,7 @@ class VersionLine:
 
     prefix: str
     label: str  # in messages
-    announce_key: str  # where new versions are announced (docs/architecture.md, "Contracts")
+    announce_key: str  # where new versions are announced (docs/architecture.md, "Key expressions")
     weights_key: str  # queryable template of the bytes, with {version}
 
 
@@ -62,14 +64,22 @@ class Manifest:
         return json.dumps(asdict(self), sort_keys=True)
 
     @classmethod
-    def from_json(cls, text: str) -> Manifest:
-        """Parse manifest JSON; anything malformed raises WeightsError."""
+    def from_json(cls, text: str, hmac_key: bytes | None = None) -> Manifest:
+        """Parse manifest JSON strictly: every field present or defaulted, of its exact type, none unknown.
+
+        With `hmac_key` the signature is checked first, on the JSON object as it came, before any other field is
+        trusted or even typed. Anything wrong raises WeightsError.
+        """
         try:
             data = json.loads(text)
-            manifest = cls(**data)
         except (ValueError, TypeError) as e:
-            msg = f"weights manifest is not valid: {e}; re-publish it with this learner"
-            raise WeightsError(msg) from None
+            raise _invalid(f"not JSON ({e})") from None
+        if not isinstance(data, dict):
+            raise _invalid(f"a JSON {type(data).__name__}, not an object")
+        if hmac_key is not None:
+            _check_signature(data, hmac_key)
+        _check_fields(data)
+        manifest = cls(**data)
         if manifest.format != MANIFEST_FORMAT:
             raise WeightsError(
                 f"weights manifest format {manifest.format}, this code reads {MANIFEST_FORMAT}: "
@@ -78,6 +88,60 @@ class Manifest:
         if manifest.kind not in KINDS:
             raise WeightsError(f"weights manifest kind '{manifest.kind}' is not one of {sorted(KINDS)}")
         return manifest
+
+
+_HEX64 = re.compile(r"[0-9a-f]{64}")
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+_RULES: dict[str, tuple[str, Any]] = {  # field -> (what it must be, test)
+    "version": ("an integer >= 1", lambda v: _is_int(v) and v >= 1),
+    "parent": ("null or an integer >= 1", lambda v: v is None or (_is_int(v) and v >= 1)),
+    "sha256": ("64 lowercase hex digits", lambda v: isinstance(v, str) and _HEX64.fullmatch(v) is not None),
+    "size_bytes": ("an integer >= 0", lambda v: _is_int(v) and v >= 0),
+    "model_args": ("an object", lambda v: isinstance(v, dict)),
+    "step": ("an integer >= 0", lambda v: _is_int(v) and v >= 0),
+    "created_unix_s": ("a finite number", lambda v: _is_number(v) and math.isfinite(v)),
+    "data_range": ("an object of integers", lambda v: isinstance(v, dict) and all(map(_is_int, v.values()))),
+    "metrics": ("an object of numbers", lambda v: isinstance(v, dict) and all(map(_is_number, v.values()))),
+    "signature": ("a string", lambda v: isinstance(v, str)),
+    "format": ("an integer", _is_int),
+    "kind": ("a string", lambda v: isinstance(v, str)),
+}
+
+
+def _invalid(what: str) -> WeightsError:
+    return WeightsError(f"weights manifest is not valid: {what}; re-publish it with this learner")
+
+
+def _check_fields(data: dict[str, Any]) -> None:
+    names = {f.name for f in fields(Manifest)}
+    if unknown := sorted(set(data) - names):
+        raise _invalid(f"unknown field(s) {unknown[:5]}")
+    required = {f.name for f in fields(Manifest) if f.default is MISSING and f.default_factory is MISSING}
+    if missing := sorted(required - set(data)):
+        raise _invalid(f"missing field(s) {missing}")
+    for name, value in data.items():
+        what, ok = _RULES[name]
+        if not ok(value):
+            raise _invalid(f"'{name}' must be {what}, got {value!r:.60}")
+    if data["parent"] is not None and data["parent"] >= data["version"]:
+        raise _invalid(f"v{data['version']} names parent v{data['parent']}, not an older version")
+
+
+def _check_signature(data: dict[str, Any], key: bytes) -> None:
+    """The HMAC over the object as it came (its `to_json` form with an empty signature), before trusting it."""
+    got = data.get("signature")
+    want = hmac.new(key, json.dumps({**data, "signature": ""}, sort_keys=True).encode(), hashlib.sha256).hexdigest()
+    if not isinstance(got, str) or not hmac.compare_digest(got, want):
+        raise WeightsError("weights announcement: HMAC signature missing or wrong: check the key both sides use")
 
 
 def sign(manifest: Manifest, key: bytes) -> str:

@@ -1,14 +1,17 @@
-"""Hot-swap, the fetching half: keep the newest announcement, fetch and verify it off the loop (STYLE.md).
+"""Hot-swap, the fetching half: keep the newest announcement, fetch and verify it off the loop.
 
 One watcher per version line (agent/weights/manifest.py `KINDS`): DSLP nets on `dslp/model/announce`,
-world models on `dslp/world_model/announce` (issue 8). The zenoh callback only stores the newest
-announcement (an advanced subscriber with history, so an agent that starts late still learns the
-current version). One worker thread parses it, reads the bytes from the learner's directory when
+world models on `dslp/world_model/announce`. The zenoh callback only stores the last few
+announcements (an advanced subscriber with history, so an agent that starts late still learns the
+current version). One worker thread parses them, takes the newest that parses, reads the bytes from the learner's directory when
 that is local (no copy through the bus), else asks the queryable, checks hash and signature (one
 hash pass), loads the bytes into a spare network it built while idle (building one is the
 slowest step on a loaded machine), runs a probe inference, and offers the model with its
-`Arrival` (the seconds of each step, issue 7). A bad version is refused with a log line and the
-current weights stay.
+`Arrival` (the seconds of each step). A bad version is refused with a log line and the
+current weights stay (docs/architecture.md, "Weights"). With a key the signature is checked first,
+on the announcement as it came; a version must then come from the live one's lineage (its parent
+the live version or a newer one). Every error of one announcement is caught, logged and counted:
+the worker never dies of one.
 """
 
 from __future__ import annotations
@@ -17,19 +20,24 @@ import logging
 import os
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
 from zenoh.ext import HistoryConfig, declare_advanced_subscriber
 
 from agent.weights.check import NETS, Arrival, build, load_model, probe
 from agent.weights.manifest import KINDS, SENT_ATTACHMENT, Manifest, check_bytes
-from core.errors import WeightsError
+from core.errors import DslpError, WeightsError
 from replay.schema import key
 
 log = logging.getLogger(__name__)
+
+_KEEP_REFUSED = 100  # refusals kept with their reasons; `refused_total` counts them all
+_PENDING = 16  # announcements kept until the worker looks at them
 
 
 def hmac_key_from_env(name: str) -> bytes | None:
@@ -50,13 +58,17 @@ def sent_unix_s(sample: zenoh.Sample) -> float | None:
 class WeightsWatcher:
     """Verb: `close`. Verified versions of `kind` go to `offer(model, manifest, arrival)`.
 
-    Networks are typed `Any` here: torch stays in the model modules (STYLE.md), this one only passes them on.
+    Networks are typed `Any` here: torch stays in the model modules (docs/architecture.md, Conventions); this
+    one only passes them on.
     """
 
     def __init__(self, session: zenoh.Session, offer: Callable[[Any, Manifest, Arrival], None], *,
                  current: int, hmac_key: bytes | None, timeout_s: float, local_dirs: Sequence[Path] = (),
-                 kind: str = "dslp", model_args: dict | None = None) -> None:
-        """`model_args`: those of the live network, for the first spare (None: build one when a version comes)."""
+                 kind: str = "dslp", model_args: dict | None = None,
+                 crops: Callable[[], Sequence[np.ndarray]] = tuple) -> None:
+        """`model_args`: those of the live network, for the first spare (None: build one when a version comes);
+        `crops`: recent (5, N, N) BEV crops of the live map, for the probe (agent/weights/check.py `probe`)."""
+        self._crops = crops
         self._session, self._offer, self._key, self._timeout_s = session, offer, hmac_key, timeout_s
         self._kind = KINDS[kind]
         self._kind_name = kind
@@ -64,11 +76,15 @@ class WeightsWatcher:
         self._current = current  # newest version offered so far; 0 = none
         self._spare_args = model_args  # the next spare is built with these
         self._spare: Any | None = None  # a network nobody uses, for the next version to load into
-        self._newest: tuple[str, float, float | None, float] | None = None
+        # announcements not yet looked at (text, received monotonic, sent unix, received unix): a few, so that
+        # garbage arriving after a good one cannot push it out unseen
+        self._pending: deque[tuple[str, float, float | None, float]] = deque(maxlen=_PENDING)
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._closed = threading.Event()
-        self.refused: list[dict] = []
+        self.refused: deque[dict] = deque(maxlen=_KEEP_REFUSED)  # the newest refusals, for status and summary
+        self.refused_total = 0  # refusals ever: a flood of bad announcements must not grow the memory
+        self.errors = 0  # unexpected errors the worker caught and carried on after (each also in `refused`)
         self._thread = threading.Thread(target=self._work, name=f"weights-{kind}", daemon=True)
         self._thread.start()
         self._sub = declare_advanced_subscriber(
@@ -84,9 +100,9 @@ class WeightsWatcher:
         self._thread.join(10.0)
 
     def _on_announce(self, sample: zenoh.Sample) -> None:
-        # a zenoh thread: store the newest and wake the worker, nothing else
+        # a zenoh thread: store it and wake the worker, nothing else
         with self._lock:
-            self._newest = (sample.payload.to_string(), time.monotonic(), sent_unix_s(sample), time.time())
+            self._pending.append((sample.payload.to_string(), time.monotonic(), sent_unix_s(sample), time.time()))
         self._wake.set()
 
     def _work(self) -> None:
@@ -96,37 +112,64 @@ class WeightsWatcher:
             self._wake.wait()
             self._wake.clear()
             with self._lock:
-                newest, self._newest = self._newest, None
-            if newest is not None and not self._closed.is_set():
-                self._consider(*newest)
+                pending = list(self._pending)
+                self._pending.clear()
+            if pending and not self._closed.is_set():
+                try:
+                    self._consider_newest(pending)
+                except Exception as e:  # the last guard: one announcement never ends the watcher
+                    self.errors += 1
+                    log.exception("%s announcement failed unexpectedly; the current weights stay", self._kind.label)
+                    self._refuse(f"{type(e).__name__}: {e}")
 
-    def _consider(self, text: str, received_s: float, sent_unix: float | None, received_unix: float) -> None:
+    def _consider_newest(self, pending: list[tuple[str, float, float | None, float]]) -> None:
+        """Parse every pending announcement (the signature first, then the typed fields); consider the newest."""
+        best: tuple[Manifest, float, float | None, float] | None = None
+        for text, *times in pending:
+            try:
+                manifest = Manifest.from_json(text, self._key)
+            except WeightsError as e:
+                log.warning("%s announcement refused: %s", self._kind.label, e)
+                self._refuse(str(e))
+                continue
+            if best is None or manifest.version > best[0].version:
+                best = (manifest, *times)
+        if best is not None:
+            self._consider(*best)
+
+    def _consider(self, manifest: Manifest, received_s: float, sent_unix: float | None, received_unix: float) -> None:
         phases = {"transit": max(received_unix - sent_unix, 0.0)} if sent_unix is not None else {}
         phases["queued"] = time.monotonic() - received_s
         try:
-            manifest = Manifest.from_json(text)
             if manifest.kind != self._kind_name or manifest.version <= self._current:
                 log.info("announcement of %s v%d ignored: live is v%d", manifest.kind, manifest.version,
                          self._current)
                 return
+            if self._current and (manifest.parent is None or manifest.parent < self._current):
+                raise WeightsError(f"v{manifest.version} descends from v{manifest.parent}, not from the live "
+                                   f"v{self._current}: another lineage")
             blob, source = self._fetch_checked(manifest, phases)
             t0 = time.monotonic()
             spare, self._spare = self._spare, None  # used once: a refused load may leave it half-written
             model = load_model(blob, manifest, spare)
             t1 = time.monotonic()
-            probe(model, manifest)
+            probe(model, manifest, list(self._crops()))
             phases |= {"load": t1 - t0, "probe": time.monotonic() - t1}
-        except WeightsError as e:
+        except (DslpError, zenoh.ZError, RuntimeError, OSError, ValueError) as e:  # torch's load errors too
             log.warning("%s weights refused, the current ones stay: %s", self._kind.label, e)
-            self.refused.append({"error": str(e), "unix_s": round(time.time(), 3)})
+            self._refuse(str(e))
             return
         self._current, self._spare_args = manifest.version, manifest.model_args
         self._offer(model, manifest, Arrival(received_s, source, {k: round(v, 4) for k, v in phases.items()}))
 
+    def _refuse(self, why: str) -> None:
+        self.refused.append({"error": why, "unix_s": round(time.time(), 3)})
+        self.refused_total += 1
+
     def _build_spare(self) -> Any | None:
         try:
             return build(self._kind_name, self._spare_args).to(memory_format=NETS[self._kind_name].live_layout)
-        except WeightsError as e:  # the next version brings its own args
+        except (WeightsError, RuntimeError) as e:  # the next version brings its own args
             log.info("no spare %s built: %s", self._kind.label, e)
             self._spare_args = None
             return None

@@ -1,9 +1,9 @@
 """From stored `Sample`s to world-model training pairs, and to DSLP training samples on completions x_hat.
 
 A pair is (x_present, m, trajectory cells, x_full, m_full) on the training grid under one geometric
-draw T (METHOD.md 8): the robot's own (present, full) crops, no pseudo-GT (METHOD.md 12, ours). The
+draw T (docs/method.md §8): the robot's own (present, full) crops, no pseudo-GT (docs/method.md §12, ours). The
 trajectory cells come from the present part of each track (t <= t_s), or from all of it with
-`condition = "all"`, the paper's setting (METHOD.md 12, Conditioning on the future).
+`condition = "all"`, the paper's setting (docs/method.md §12, Conditioning on the future).
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ Condition = Literal["present", "all"]
 class Pair:
     """One world-model training pair on the training grid (heading-up unless augmented)."""
 
-    present: np.ndarray  # (5, N, N) float32 in [0, 1], METHOD.md 2
+    present: np.ndarray  # (5, N, N) float32 in [0, 1], docs/method.md §2
     observed: np.ndarray  # (N, N) bool m of the present crop, from its counts
     traj: np.ndarray  # (N, N) bool 1-px cells of the conditioning trajectories
     full: np.ndarray  # (5, N, N) float32 in [0, 1]
@@ -112,7 +112,7 @@ def pair_batches(
 
 
 class Completer:
-    """Replaces a sample's present crop by a completion x_hat of it, for DSLP training (METHOD.md 7, 12)."""
+    """Replaces a sample's present crop by a completion x_hat of it, for DSLP training (docs/method.md §7, 12)."""
 
     def __init__(
         self, model: WorldModelNet, grid: Grid, *, condition: Condition, tries: int, generator: torch.Generator
@@ -147,6 +147,6 @@ class Completer:
 def completed_batches(
     samples: Iterable[Sample], completer: Completer, maker: LabelMaker, batch_size: int, rng: np.random.Generator
 ) -> Iterator[Batch]:
-    """DSLP batches on completions x_hat, with D = {r_hat > 0} (METHOD.md 6, with the world model)."""
+    """DSLP batches on completions x_hat, with D = {r_hat > 0} (docs/method.md §6, with the world model)."""
     for batch in sample_batches(map(completer.complete, samples), maker, batch_size, rng):
         yield batch._replace(drivable=batch.bev[:, 0] > 0)

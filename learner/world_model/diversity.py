@@ -1,5 +1,5 @@
-"""Where the world model's completions differ (issue 8 acceptance: "samples are diverse where the future is
-uncertain"; METHOD.md 12).
+"""Where the world model's completions differ ("samples are diverse where the future is
+uncertain"; docs/method.md §12).
 
 Two measures over `draws` completions of each pair, region by region:
 
@@ -30,7 +30,7 @@ from scipy.ndimage import distance_transform_edt
 from torch.nn import functional
 
 from agent.models.world_model.mixture import Mixture, road_probability
-from agent.models.world_model.net import WorldModelNet, complete_batch, condition
+from agent.models.world_model.net import MAX_TRIES, WorldModelNet, complete_batch, condition
 from learner.world_model.data import Pair
 from learner.world_model.evaluation import disagreement, partial_road
 
@@ -71,7 +71,7 @@ def road_probabilities(model: WorldModelNet, bev: torch.Tensor, observed: torch.
 
 
 def diversity_scores(model: WorldModelNet, pairs: Iterable[Pair], *, resolution_m: float, draws: int = 8,
-                     tries: int = 10, near_m: float = 8.0, seed: int = 0) -> dict[str, RegionDiversity]:
+                     tries: int = MAX_TRIES, near_m: float = 8.0, seed: int = 0) -> dict[str, RegionDiversity]:
     """`RegionDiversity` of each of `REGIONS` over `draws` completions of each pair (unaugmented pairs)."""
     if draws < 2:
         raise ValueError(f"diversity needs at least 2 draws, got {draws}")

@@ -1,4 +1,4 @@
-"""How well completions x_hat agree with x_full, and how diverse they are (issue 8, acceptance; METHOD.md 12).
+"""How well completions x_hat agree with x_full, and how diverse they are (docs/method.md §12).
 
 Road is r > 0.5. On every pair, cells observed in x_full are split into *observed* (also seen in x)
 and *unobserved* (seen only later); on each split the road of x_full is compared with three
@@ -6,7 +6,7 @@ candidates: the partial observation as DSLP would see it without the world model
 x, plus the dilated conditioning trajectories), each of `draws` completions x_hat, and each raw
 sample (the model's draw upsampled, before `composite` puts the observation back: on observed cells
 x_hat equals the partial observation by construction). IoU is per pair, then averaged over pairs
-with a non-empty union (METHOD.md 10 does the same for graphs). Diversity of the raw samples'
+with a non-empty union (docs/method.md §10 does the same for graphs). Diversity of the raw samples'
 road: the mean share of cells where two draws disagree, and the mean per-cell std over the draws.
 Works on any pairs: synthetic ones in tests and tools, replay samples through `PairMaker` later.
 """
@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch.nn import functional
 
-from agent.models.world_model.net import WorldModelNet, complete_batch, condition, dilate3
+from agent.models.world_model.net import MAX_TRIES, WorldModelNet, complete_batch, condition, dilate3
 from learner.world_model.data import Pair
 
 log = logging.getLogger(__name__)
@@ -81,7 +81,7 @@ def raw_samples(model: WorldModelNet, bev: torch.Tensor, observed: torch.Tensor,
 
 
 def completion_scores(
-    model: WorldModelNet, pairs: Iterable[Pair], *, draws: int = 4, tries: int = 10, seed: int = 0
+    model: WorldModelNet, pairs: Iterable[Pair], *, draws: int = 4, tries: int = MAX_TRIES, seed: int = 0
 ) -> CompletionScores:
     """Score `draws` completions of each pair (unaugmented pairs: `PairMaker(..., train=False)`)."""
     generator = torch.Generator().manual_seed(seed)

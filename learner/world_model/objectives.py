@@ -1,4 +1,4 @@
-"""Training loss of the world model, METHOD.md section 12: the ELBO on x_full plus posterior matching.
+"""Training loss of the world model, docs/method.md §12: the ELBO on x_full plus posterior matching.
 
     L_WM = distortion(x*_full | z) + sum_k KL(q_theta || p) / n_dims + w_pm sum_k KL(q_theta || q_phi) / n_dims
 
@@ -7,7 +7,7 @@ log-likelihood of the factorised discretised logistic mixture, masked to the cel
 and normalised by (observed cells x 5) (ours: x_full is itself partial); n_dims = H W 5. The
 posterior-matching KL is not detached, so it pulls on q_theta too.
 
-Ours (issue 8), against the posterior collapse that made every completion a coin flip: training back-
+Ours, against the posterior collapse that made every completion a coin flip: training back-
 propagates `objective`. It differs from L_WM in two ways, and each is a no-op at its neutral setting
 (kl_weight 1, free_nats 0, road_weight 0). The road's capped scale, agent/models/world_model/mixture.py, also helps.
 - Each KL is split by side. Its pull on q_theta (the other side detached) is weighted by kl_weight during
@@ -127,7 +127,7 @@ def world_model_loss(
     free_nats: float = 0.0,
     road_weight: float = 0.0,
 ) -> WmLossParts:
-    """L_WM of METHOD.md 12 as batch means, and the objective that trains it (module docstring).
+    """L_WM of docs/method.md §12 as batch means, and the objective that trains it (module docstring).
 
     Args:
         out: the training pass on (x*_full, x_cond).

@@ -1,10 +1,10 @@
-"""The world model inside the learner's rounds (METHOD.md 7 and 12; issue 8): train it, save its own version
+"""The world model inside the learner's rounds (docs/method.md §7 and §12): train it, save its own version
 line, and make the round's DSLP batches from its completions x_hat, as the paper trains DSLP.
 
 `learner/daemon.py` holds one `WorldModelRounds` when `[learner.world_model] enabled`. Each round it
 first takes `steps` world-model steps on (x_present, x_full) pairs of the training regions
-(geometrically augmented, METHOD.md 8), saves the EMA weights as the next `wm-vNNNNNN`, announces
-it on `dslp/world_model/announce` for the agents to hot-swap (issue 8: "published and hot-swapped
+(geometrically augmented, docs/method.md §8), saves the EMA weights as the next `wm-vNNNNNN`, announces
+it on `dslp/world_model/announce` for the agents to hot-swap ("published and hot-swapped
 like the DSLP weights"), and then feeds DSLP with batches whose present crop is a completion x_hat
 by those weights.
 """
@@ -22,13 +22,14 @@ import zenoh
 
 from agent.lanes.raster import Grid
 from agent.models.world_model.net import WorldModelArgs, WorldModelNet, grid_mismatch, grid_scale
+from agent.weights.manifest import Manifest
 from core.errors import ConfigError, WeightsError
 from learner.config import LearnerConfig
 from learner.dataset import validation_examples
 from learner.labels import Example, LabelMaker
 from learner.publisher import WeightsPublisher
 from learner.train import Batch
-from learner.weights import Manifest, WeightsDir
+from learner.weights import WeightsDir
 from learner.world_model.data import Completer, PairMaker, completed_batches, pair_batches
 from learner.world_model.train import WorldModelLearner
 from replay.schema import Sample
@@ -61,7 +62,7 @@ class WorldModelRounds:
         self._cfg, self._replay_path = cfg, Path(replay_path)
         self.weights = WeightsDir(weights_dir, kind="world_model", hmac_key=hmac_key)
         self._grid = Grid(cfg.labels.size_px, cfg.labels.resolution_m)
-        # the model's 1.6 m cells on the learner's crop: scale 4 on the fast profile's 0.4 m (issue 8)
+        # the model's 1.6 m cells on the learner's crop: scale 4 on the fast profile's 0.4 m
         args = WorldModelArgs(scale=grid_scale(cfg.labels.resolution_m))
         if (problem := grid_mismatch(args, cfg.labels.size_px, cfg.labels.resolution_m)) is not None:
             raise ConfigError(f"[learner.labels]: {problem}")
@@ -102,7 +103,7 @@ class WorldModelRounds:
     def validation_examples(self, reader: ReplayReader, keys: Sequence[Key]) -> list[Example]:
         """The round's validation examples on completions x_hat by the live world model, D = {r_hat > 0}: DSLP is
         gated on the input it trains on and the agent feeds it (gated on x, rounds trained on x_hat regressed and
-        were never published; issue 8). Seeded, so the new and the live net see the same completions."""
+        were never published). Seeded, so the new and the live net see the same completions."""
         wm = self._cfg.world_model
         completer = Completer(self.learner.inference_model, self._grid, condition=wm.condition, tries=wm.tries,
                               generator=torch.Generator().manual_seed(self._cfg.seed))

@@ -1,10 +1,10 @@
-"""Synthetic (x_present, x_full) samples for tests and benchmarks of the world model (METHOD.md 12).
+"""Synthetic (x_present, x_full) samples for tests and benchmarks of the world model (docs/method.md §12).
 
 A random road network around the ego: a gently curving main road through the ego, heading up, and
 up to two crossing or T-joining side roads, drawn as thick polylines. The ego drives the main road's
 right lane; x_present is what lidar saw within a radius of its past poses, x_full adds its next
 `future_m` metres. An oncoming car, tracked ahead of the ego, gives a present trajectory in cells
-the ego has not seen. Channel values follow METHOD.md 2: a Beta-like road posterior, bright lane
+the ego has not seen. Channel values follow docs/method.md §2: a Beta-like road posterior, bright lane
 markings, grey asphalt, a per-sample verge colour, and the unobserved fill elsewhere.
 """
 

@@ -1,9 +1,9 @@
-"""The world-model trainer: `WorldModelLearner.step()` takes one AdamW step on the next pair batch (METHOD.md 12).
+"""The world-model trainer: `WorldModelLearner.step()` takes one AdamW step on the next pair batch (docs/method.md §12).
 
 It runs in the same learner rounds as the DSLP `Learner` (same `step()` / `run(num_steps)` verbs),
 with the reference recipe scaled to a CPU: decoupled weight decay, linear warm-up then a constant
 rate, global-norm clipping, an update skipped when the gradient norm is not finite or above a bound,
-and an EMA of the weights that inference uses and the weights store publishes. Ours (issue 8), against
+and an EMA of the weights that inference uses and the weights store publishes. Ours, against
 posterior collapse: the KLs' pull on q_theta ramps linearly from 0 to 1 over `kl_warmup_steps`, is
 floored per layer (`free_nats_per_latent`), and the road channel's NLL is added with `road_weight`
 (learner/world_model/objectives.py).
@@ -47,7 +47,7 @@ class WmStepStats:
 
 
 def warmup_lr(base_lr: float, step: int, warmup_steps: int) -> float:
-    """Linear warm-up over the first `warmup_steps` steps, then constant (METHOD.md 12, reference optimiser)."""
+    """Linear warm-up over the first `warmup_steps` steps, then constant (docs/method.md §12, reference optimiser)."""
     return base_lr * min(1.0, (step + 1) / warmup_steps) if warmup_steps else base_lr
 
 
@@ -101,13 +101,13 @@ class WorldModelLearner:
         scale = self.model.args.scale
         x_full, full_observed = full_input(batch.full, batch.full_observed, scale)
         out = self.model(x_full, condition(batch.present, batch.observed, batch.traj, scale))
-        kl_weight = warmup_lr(1.0, self.global_step, cfg.kl_warmup_steps)  # the KLs' pull ramps up (issue 8)
+        kl_weight = warmup_lr(1.0, self.global_step, cfg.kl_warmup_steps)  # the KLs' pull ramps up
         parts = world_model_loss(out, x_full, full_observed, pm_weight=cfg.pm_weight, kl_weight=kl_weight,
                                  free_nats=cfg.free_nats_per_latent, road_weight=cfg.road_weight)
         self.optimizer.zero_grad(set_to_none=True)
         parts.objective.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip_norm).item()
-        # skip an update whose gradient is not finite or above the bound (METHOD.md 12, reference optimiser)
+        # skip an update whose gradient is not finite or above the bound (docs/method.md §12, reference optimiser)
         skipped = not math.isfinite(grad_norm) or grad_norm > cfg.skip_grad_norm
         if skipped:
             self.skipped += 1

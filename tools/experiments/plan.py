@@ -1,7 +1,7 @@
 """The experiment plan as data: towns, profiles (grid, steps, drive length) and the rows of every table.
 
 A row is one learner config override plus its training data; the same row is trained once per seed
-(issue 9: mean and spread over at least 2 seeds). The tables follow METHOD.md section 11.
+(mean and spread over at least 2 seeds). The tables follow docs/method.md §11.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ class Profile:
 
     name: str
     drive_s: int  # simulated seconds of driving per town
-    spacing_m: float  # ego travel between samples ([agent.samples] spacing_m; METHOD.md 3 says 1 m)
+    spacing_m: float  # ego travel between samples ([agent.samples] spacing_m; docs/method.md §3 says 1 m)
     size_px: int  # training grid ([learner.labels] size_px, resolution_m)
     resolution_m: float
     rounds: int  # learner invocations per row: one point of the learning curve each
@@ -37,7 +37,7 @@ class Profile:
     seeds: tuple[int, ...]
     train: tuple[Town, ...]  # training towns, in the order the data-amount rows add them
     evaluate: tuple[Town, ...]  # held-out towns and real cities, never trained on
-    eval_samples: int  # samples per evaluation town, >= 10 m apart (METHOD.md 13)
+    eval_samples: int  # samples per evaluation town, >= 10 m apart (docs/method.md §13)
     rows: tuple[str, ...] = ()  # the rows `run` trains without --only, in this order (empty: all, in ORDER)
 
 
@@ -48,10 +48,10 @@ PROFILES = {
     "smoke": Profile("smoke", drive_s=40, spacing_m=2.0, size_px=128, resolution_m=0.4, rounds=2, steps=3,
                      seeds=(0, 1), train=TRAIN_TOWNS[:2], evaluate=(Town("finland", 1),),
                      eval_samples=4),
-    # the 2-core machine shared with two other developers: 40 s drives, 90 steps per row (issue 9's CPU budget)
+    # the 2-core machine shared with two other developers: 40 s drives, 90 steps per row (the CPU budget)
     "cpu": Profile("cpu", drive_s=40, spacing_m=2.0, size_px=128, resolution_m=0.4, rounds=3, steps=30,
                    seeds=(0, 1), train=TRAIN_TOWNS, evaluate=EVAL_TOWNS, eval_samples=20),
-    # issue 9 accepts the 128² sweep "if the main rows are also given at 256²": those rows at 256² / 0.2 m on the
+    # the 128² sweep stands only with the main rows also given at 256²: those rows at 256² / 0.2 m on the
     # same drives (the stored 512 px / 0.2 m canvas holds the grid), fewer steps: a step costs ~4.5x the CPU
     "cpu256": Profile("cpu256", drive_s=40, spacing_m=2.0, size_px=256, resolution_m=0.2, rounds=2, steps=15,
                       seeds=(0, 1), train=TRAIN_TOWNS, evaluate=EVAL_TOWNS, eval_samples=20,
@@ -77,7 +77,10 @@ class Row:
 ROWS = (
     Row("alpha_ib", "DSLP α_IB"),
     Row("const", "DSLP const α = 0.1", {"objective.alpha": "const", "objective.alpha_value": 0.1}),
-    Row("mean_ib", "DSLP mean α_IB (0.122)", {"objective.alpha": "mean", "objective.alpha_value": 0.122}),
+    # the mean α_IB of the row's own training samples, computed by the learner; the paper's mean as a constant beside
+    Row("mean_ib", "DSLP mean α_IB (of our data)", {"objective.alpha": "mean"}),
+    Row("paper_mean_ib", "DSLP α = 0.122 (the paper's mean α_IB)",
+        {"objective.alpha": "const", "objective.alpha_value": 0.122}),
     Row("bce", "plain BCE", {"objective.alpha": "bce"}),
     Row("full_obs", "DSLP full obs. (past + future)", {"labels.input_crop": "full"}, input_crop="full"),
     Row("supervised", "supervised twin (GT-lane labels)", {"labels.target": "gt_lanes"}),
@@ -91,17 +94,16 @@ ROWS = (
 )
 
 # each table: its title and its rows (a row may appear in several; it is trained once)
+MAIN = ("alpha_ib", "const", "mean_ib", "paper_mean_ib", "bce", "full_obs", "supervised")  # the paper's two tables
 TABLES = {
-    "field": ("Dense field (METHOD.md 11, first table)", ("alpha_ib", "const", "mean_ib", "bce", "full_obs",
-                                                         "supervised")),
-    "graph": ("Graph (METHOD.md 11, second table)", ("alpha_ib", "const", "mean_ib", "bce", "full_obs",
-                                                    "supervised")),
+    "field": ("Dense field (docs/method.md §11, first table)", MAIN),
+    "graph": ("Graph (docs/method.md §11, second table)", MAIN),
     "ablation": ("Ablations (ours: the default runs without a world model)", ("alpha_ib", "world_model",
                                                                             "no_augment")),
     "data": ("Data amount: training towns", ("alpha_ib", "towns_2", "towns_3")),
     "continual": ("Continual learning: town A, then town B", ("cl_reservoir", "cl_fifo")),
 }
-ORDER = ("alpha_ib", "const", "mean_ib", "bce", "full_obs", "supervised", "no_augment", "towns_2", "towns_3",
-         "cl_reservoir", "cl_fifo", "world_model")  # the run order: main rows first, the costliest last
+ORDER = (*MAIN, "no_augment", "towns_2", "towns_3", "cl_reservoir", "cl_fifo",
+         "world_model")  # the run order: main rows first, the costliest last
 
 ROW_BY_NAME = {r.name: r for r in ROWS}

@@ -52,7 +52,7 @@ def field_metric(metric: str, key: str = "eval", part: str = "model") -> Metric:
 
 
 def nll_total(r: Record) -> float | None:
-    """NLL = NLL_SLP + NLL_DP, the paper's column (METHOD.md 6)."""
+    """NLL = NLL_SLP + NLL_DP, the paper's column (docs/method.md §6)."""
     a, b = field_metric("nll_slp")(r), field_metric("nll_dp")(r)
     return None if a is None or b is None else a + b
 
@@ -178,7 +178,7 @@ def other_profiles(root: Path, shown: Profile) -> list[str]:
 
 
 def profile_sections(root: Path, shown: Profile) -> list[str]:
-    """Per other profile that has row records (cpu256: the main rows at 256², issue 9): its rows in one table."""
+    """Per other profile that has row records (cpu256: the main rows at 256²): its rows in one table."""
     from tools.experiments.plan import PROFILES
 
     lines = []
@@ -198,11 +198,22 @@ def profile_sections(root: Path, shown: Profile) -> list[str]:
 
 def split_note(records: dict[str, list[Record]], rows: tuple[str, ...]) -> list[str]:
     """What the learner trained on per data row: its spatial split of the training towns."""
-    counts = [f"{name} {r['split']['train']} / {r['split']['held_out']}" for name in rows
-              if (r := next(iter(records.get(name, [])), None)) and "split" in r]
-    return ["The learner holds out, per town, the 100 m regions whose hash falls under `[learner] val_region_share` "
-            "(at least one region of a town that has two, never all of them: learner/dataset.py `split_keys`). "
-            f"Samples trained on / held out: {', '.join(counts)}."] if counts else []
+    counts = [f"{name} {r['split']['train']} / {r['split']['held_out']} / {r['split'].get('guard', '?')}"
+              for name in rows if (r := next(iter(records.get(name, [])), None)) and "split" in r]
+    return ["The learner holds out, per town, the `[learner] val_region_m` squares of each run's world frame whose "
+            "hash falls under `[learner] val_region_share` (at least one of a town that has two, never all of "
+            "them), and trains only on samples whose crops, augmented, cannot reach a held-out one "
+            "(learner/split.py). Samples trained on / held out / in the guard band between: "
+            f"{', '.join(counts)}."] if counts else []
+
+
+def alpha_note(records: dict[str, list[Record]]) -> list[str]:
+    """The mean α_IB the "mean" row trained with: computed by its learner over its training samples."""
+    values = [r["alpha_ib_mean"] for r in records.get("mean_ib", []) if r.get("alpha_ib_mean") is not None]
+    if not values:
+        return []
+    return [f"The mean α_IB row trains with the mean α_IB its learner computed over its training samples "
+            f"({', '.join(f'{v:.3f}' for v in values)} per seed; the paper's 0.122 is the row beside it)."]
 
 
 def continual_note(records: dict[str, list[Record]], rows: tuple[str, ...]) -> list[str]:
@@ -222,7 +233,7 @@ def write_report(root: Path, profile: Profile, out: Path, towns: Path) -> Path:
     p = profile
     steps = p.rounds * p.steps
     md = [
-        "# Results (issue 9)",
+        "# Results",
         "",
         f"Produced by `python -m tools.experiments run --profile {p.name}` and then "
         f"`python -m tools.experiments report --profile {p.name}`; every number below is read from the run records "
@@ -235,10 +246,11 @@ def write_report(root: Path, profile: Profile, out: Path, towns: Path) -> Path:
         f"each. Training towns: {', '.join(t.name for t in p.train)}, {p.drive_s} s of simulated driving each, "
         f"a sample every {p.spacing_m} m. Evaluation: {', '.join(t.name for t in p.evaluate)} (never trained on), "
         f"at most {p.eval_samples} samples ≥ 10 m apart per town, graphs scored on the 256 px / 0.2 m grid "
-        f"(METHOD.md 10). The paper trains 1.4 M parameters on 175,700 samples for up to 1000 epochs; this is {steps} "
+        f"(docs/method.md §10). The paper trains 1.4 M parameters on 175,700 samples for up to 1000 epochs; "
+        f"this is {steps} "
         "steps per row on the samples of the drives below, so the numbers are noisy and small differences between "
         "rows mean nothing. Compare orderings with the spread in mind, and our NLL_DP (pmf targets) with the "
-        "paper's only in order (METHOD.md 6). Wall-clock times come from a 2-core machine shared with other "
+        "paper's only in order (docs/method.md §6). Wall-clock times come from a 2-core machine shared with other "
         "jobs (the runs are niced): the CPU times are the better measure of cost.",
         "",
         *(["**The smoke profile only proves the pipeline end to end**: its nets are barely trained and its "
@@ -255,6 +267,8 @@ def write_report(root: Path, profile: Profile, out: Path, towns: Path) -> Path:
             md += [f"![{kind}](results/{plots[kind].name})", ""]
         if kind == "data":
             md += [*split_note(records, rows), ""]
+        if kind == "field":
+            md += [*alpha_note(records), ""]
         if kind == "continual":
             md += [*continual_note(records, rows), ""]
     md += profile_sections(root, p)

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from core.config import dump_toml, load
-from learner.config import LearnerSettings
-from learner.dataset import split_keys
+from learner.config import LearnerConfig, LearnerSettings
+from learner.split import split_keys
 from replay.config import ReplayConfig
 from replay.store import ReplayReader
 from tools.experiments.collect import merge, training_store
@@ -49,19 +49,24 @@ class RowRun:
         return self.root / "rows" / self.row.name / f"seed{self.seed}"
 
 
-def learner_config(run: RowRun, round_no: int) -> str:
-    """The resolved learner config of one round (each round draws fresh augmentation: its own seed)."""
+def learner_settings(run: RowRun, round_no: int) -> LearnerSettings:
+    """The resolved learner settings of one round (each round draws fresh augmentation: its own seed)."""
     p = run.profile
     overrides = {
         "learner.seed": run.seed + 1000 * round_no,  # round 0 also seeds the initial weights
-        "learner.gate_tolerance": 1e9,  # experiments keep every round; the gate guards a live robot
+        "learner.publish": "always",  # experiments keep every validated round; the gate guards a live robot
         "learner.loader_workers": 0,  # one core per row: two rows train side by side on 2 cores
         "learner.min_train_samples": 8,
         "learner.val_region_share": HELD_OUT_SHARE,
         "learner.labels.size_px": p.size_px,
         "learner.labels.resolution_m": p.resolution_m,
     } | {f"learner.{k}": v for k, v in run.row.overrides.items()}
-    return dump_toml(load(LearnerSettings, None, overrides))
+    return load(LearnerSettings, None, overrides)
+
+
+def learner_config(run: RowRun, round_no: int) -> str:
+    """`learner_settings` as the config.toml the round's learner reads."""
+    return dump_toml(learner_settings(run, round_no))
 
 
 def train_rounds(run: RowRun, store: Path, first_round: int, rounds: int) -> list[Step]:
@@ -78,10 +83,12 @@ def train_rounds(run: RowRun, store: Path, first_round: int, rounds: int) -> lis
 
 
 def curve(run: RowRun) -> list[dict]:
-    """The learner's per-round validation metrics (its metrics.jsonl), with the step they were taken at."""
+    """The learner's per-round validation metrics (its metrics.jsonl), with the step they were taken at and the
+    training samples' mean α_IB it computed (what the "mean" row trains with, docs/method.md §6)."""
     path = run.dir / "learner" / "metrics.jsonl"
     lines = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
-    return [{"step": x["step"], "loss": x["loss"], "val": x["val"]} for x in lines]
+    return [{"step": x["step"], "loss": x["loss"], "val": x["val"], "alpha_ib_mean": x.get("alpha_ib_mean")}
+            for x in lines]
 
 
 def store_stats(path: Path) -> dict:
@@ -93,12 +100,12 @@ def store_stats(path: Path) -> dict:
         reader.close()
 
 
-def split_counts(path: Path) -> dict:
-    """How many of a store's samples the learner trains on and holds out (learner/dataset.py split_keys)."""
+def split_counts(path: Path, cfg: LearnerConfig) -> dict:
+    """How many of a store's samples the row's learner trains on, holds out and leaves in the guard band
+    (learner/split.py)."""
     reader = ReplayReader(path)
     try:
-        train, val = split_keys(reader, HELD_OUT_SHARE)
-        return {"train": len(train), "held_out": len(val)}
+        return split_keys(reader, cfg).counts()
     finally:
         reader.close()
 
@@ -118,10 +125,11 @@ def train_row(run: RowRun, towns: list[Path], eval_towns: list[Path]) -> dict:
         steps = train_rounds(run, store, 0, run.profile.rounds)
         evals, eval_steps = evaluate_weights(run, eval_towns)
         record = {"train_towns": [t.name for t in towns[: run.row.towns]], "store": str(store),
-                  "train_samples": store_stats(store)["count"], "split": split_counts(store), "eval": evals,
-                  "steps": as_json(steps + eval_steps)}
+                  "train_samples": store_stats(store)["count"], "split": split_counts(store, _cfg(run)),
+                  "eval": evals, "steps": as_json(steps + eval_steps)}
+    rounds = curve(run)
     record = {"row": run.row.name, "seed": run.seed, "profile": run.profile.name, "device": run.device,
-              "curve": curve(run)} | record
+              "curve": rounds, "alpha_ib_mean": rounds[-1]["alpha_ib_mean"] if rounds else None} | record
     record["wall_s"] = round(sum(s["wall_s"] for s in record["steps"]), 1)
     record["cpu_s"] = round(sum(s["cpu_s"] for s in record["steps"]), 1)
     record_path.write_text(json.dumps(record, indent=1))
@@ -137,19 +145,27 @@ def _continual(run: RowRun, towns: list[Path]) -> dict:
     rng = np.random.default_rng(run.seed)
     merge([a / "replay"], store, cfg, rng=rng)
     rounds = run.profile.rounds
+    split_a = split_counts(store, _cfg(run))
     steps = train_rounds(run, store, 0, rounds)
     before, s1 = evaluate_weights(run, [a, b], held_out=HELD_OUT_SHARE, tag="after_a")
     merge([b / "replay"], store, cfg, rng=rng)
-    _refuse_a_leak(a, store)
+    _refuse_a_leak(a, store, _cfg(run))
     robots = {r: v["count"] for r, v in store_stats(store)["robots"].items()}
+    split_b = split_counts(store, _cfg(run))
     steps += train_rounds(run, store, rounds, rounds)
     after, s2 = evaluate_weights(run, [a, b], held_out=HELD_OUT_SHARE, tag="after_b")
     shutil.rmtree(store)  # a copy of A and B's samples (GBs); the record keeps what it held
     return {"train_towns": [a.name, b.name], "capacity_samples": capacity, "store_after_b": robots,
-            "eval_after_a": before, "eval": after, "steps": as_json(steps + s1 + s2)}
+            "split_after_a": split_a, "split": split_b, "eval_after_a": before, "eval": after,
+            "steps": as_json(steps + s1 + s2)}
 
 
-def _refuse_a_leak(a: Path, store: Path) -> None:
+def _cfg(run: RowRun) -> LearnerConfig:
+    """The row's [learner] config (its split: val_region_m, share, the crop that sets the guard band)."""
+    return learner_settings(run, 0).learner
+
+
+def _refuse_a_leak(a: Path, store: Path, cfg: LearnerConfig) -> None:
     """Stop if the learner would now train on samples town A is scored on.
 
     Eviction can leave A with only its held-out place in the store, which split_keys then trains on
@@ -157,7 +173,7 @@ def _refuse_a_leak(a: Path, store: Path) -> None:
     """
     reader, own = ReplayReader(store), ReplayReader(a / "replay")
     try:
-        leak = set(split_keys(reader, HELD_OUT_SHARE)[0]) & set(split_keys(own, HELD_OUT_SHARE)[1])
+        leak = set(split_keys(reader, cfg).train) & set(split_keys(own, cfg).held_out)
     finally:
         reader.close()
         own.close()

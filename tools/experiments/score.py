@@ -2,7 +2,7 @@
 
 Evaluation towns are never trained on (held-out generated towns, the real OSM cities); the continual rows
 score their own training towns on the regions the learner held out (`--held-out`). Evaluation data is
-never augmented and samples are >= 10 m apart (METHOD.md 13).
+never augmented and samples are >= 10 m apart (docs/method.md §13).
 """
 
 from __future__ import annotations

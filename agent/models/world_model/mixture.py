@@ -1,6 +1,6 @@
 """The world model's output p(x|z): a discretised logistic mixture, p(r) p(eps|r) p(B|r) p(G|B,r) p(R|G,B,r).
 
-METHOD.md 12 (decoder output; ours: the paper's chain order). Pure torch, per cell; the net
+docs/method.md §12 (decoder output; ours: the paper's chain order). Pure torch, per cell; the net
 (agent/models/world_model/net.py) predicts the parameters, the learner scores them (learner/world_model/objectives.py)
 and the sampler draws from them.
 """
@@ -15,7 +15,7 @@ from torch import Tensor
 
 log = logging.getLogger(__name__)
 
-LEVELS = 255  # the mixture is discretised to 256 levels 2k/255 - 1 over [-1, 1] (METHOD.md 12)
+LEVELS = 255  # the mixture is discretised to 256 levels 2k/255 - 1 over [-1, 1] (docs/method.md §12)
 # mean coefficients of the factorised output, in chain order: eps|r, B|r, G|r, G|B, R|r, R|B, R|G
 N_COEFFS = 7
 MIN_LOG_SCALE = -7.0  # log-scales are floored here, as in PixelCNN++ and VDVAE: a point mass blows up the gradients
@@ -23,7 +23,7 @@ MIN_LOG_SCALE = -7.0  # log-scales are floored here, as in PixelCNN++ and VDVAE:
 # flat optimum at an infinite scale (both edge bins hold 1/2 whatever the mean) where training parked the road at
 # NLL log 2 with no gradient; capped at scale 1 the road must be carried by the means, i.e. by z.
 MAX_ROAD_LOG_SCALE = 0.0
-R, EPS, RED, GREEN, BLUE = range(5)  # channel order of the BEV (METHOD.md 2)
+R, EPS, RED, GREEN, BLUE = range(5)  # channel order of the BEV (docs/method.md §2)
 
 
 class Mixture(NamedTuple):
@@ -47,7 +47,7 @@ def split_head(out: Tensor, k: int) -> Mixture:
 def conditional_means(mix: Mixture, x: Tensor) -> Tensor:
     """(B, 5, K, n, n) means of each channel given the earlier channels of x (B, 5, n, n) in [-1, 1].
 
-    Chain order r -> eps|r, B|r -> G|B,r -> R|G,B,r (METHOD.md 12, ours: the paper's order).
+    Chain order r -> eps|r, B|r -> G|B,r -> R|G,B,r (docs/method.md §12, ours: the paper's order).
     """
     mu, c = mix.means, torch.tanh(mix.coeffs)
     r, red, green, blue = (x[:, i : i + 1] for i in (R, RED, GREEN, BLUE))

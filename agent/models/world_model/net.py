@@ -1,4 +1,4 @@
-"""The predictive world model: a small hierarchical VAE that completes partial BEV observations (METHOD.md 12).
+"""The predictive world model: a small hierarchical VAE that completes partial BEV observations (docs/method.md §12).
 
 Pure torch: the agent runs it, the learner trains it (learner/world_model/objectives.py). Two
 bottom-up encoders with one architecture, q_theta on the full world x*_full (5 channels) and q_phi
@@ -6,15 +6,15 @@ on the partial observation x (5 channels + mask m); one top-down path whose stoc
 have a prior head and one posterior head per encoder; a head to the discretised logistic mixture of
 agent/models/world_model/mixture.py. `complete_batch` is the agent's rejection sampler.
 
-Ours (METHOD.md 12, budget; issue 8): the model works on 1.6 m cells, n = N / scale px with scale =
+Ours (docs/method.md §12): the model works on 1.6 m cells, n = N / scale px with scale =
 1.6 m / the crop's resolution (`grid_scale`: 32 px for the 256 px crop at 0.2 m and for the fast profile's
 128 px at 0.4 m). Inputs and targets are area-reduced to that grid (`reduce`), and a sample is
 upsampled back and fills only the cells x did not observe (`composite`): our roads are 6-13 m wide
 (4-8 cells), so the completion that matters (how roads continue) survives at 1.6 m, while the fine
-detail DSLP uses in observed cells (lane markings) is kept exactly. On 0.8 m cells one training
-step costs ~3x more, too much to learn within the learner's CPU rounds. Road enters the model as its
+detail DSLP uses in observed cells (lane markings) is kept exactly. On 0.8 m cells a training
+step costs too much to learn within the learner's CPU rounds. Road enters the model as its
 decision (r > 0.5 -> 1, else 0): the paper's x*_full is a completed road mask, and a Beta posterior
-(0.64-0.96 on our road cells) would never reach r_hat = 1, so neither F (METHOD.md 9) nor the
+(0.64-0.96 on our road cells) would never reach r_hat = 1, so neither F (docs/method.md §9) nor the
 rejection test could hold.
 """
 
@@ -36,8 +36,8 @@ from core.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
-ROAD_ONE = 254.5 / 255  # r_hat counts as 1 from here: quantised values, never float equality (METHOD.md 9)
-CELL_M = 1.6  # side of the model's cells in m, whatever the crop's resolution (module docstring; issue 8)
+ROAD_ONE = 254.5 / 255  # r_hat counts as 1 from here: quantised values, never float equality (docs/method.md §9)
+CELL_M = 1.6  # side of the model's cells in m, whatever the crop's resolution (module docstring)
 SCALES = (1, 2, 4, 8)  # reductions the model supports
 MAX_TRIES = 10  # rejection sampling: up to 10 top-down passes per completion (docs/method.md §12)
 
@@ -46,10 +46,10 @@ MAX_TRIES = 10  # rejection sampling: up to 10 top-down passes per completion (d
 class WorldModelArgs:
     """Architecture of the world model; it travels with every weights file (like agent.model.ModelArgs)."""
 
-    map_channels: int = 5  # r, eps, R, G, B (METHOD.md 2); q_phi sees one more, the mask m
+    map_channels: int = 5  # r, eps, R, G, B (docs/method.md §2); q_phi sees one more, the mask m
     scale: int = 8  # the model works at N / scale px of CELL_M: `grid_scale` of the crop (8 at 0.2 m/px, 4 at 0.4)
     widths: tuple[int, ...] = (32, 48, 64, 64)  # channels of level l, at N / (scale 2^l) px
-    latents: tuple[int, ...] = (2, 3, 4, 3)  # stochastic layers of level l (12: METHOD.md 12 asks 8-16)
+    latents: tuple[int, ...] = (2, 3, 4, 3)  # stochastic layers of level l (12: docs/method.md §12 asks 8-16)
     enc_blocks: int = 1  # residual blocks per level in each bottom-up encoder
     z_channels: int = 8  # channels of every z_k
     bottleneck_ratio: float = 0.25  # inner width of the residual blocks / their width
@@ -124,7 +124,7 @@ class TrainOutput(NamedTuple):
 
 
 class Bottleneck(nn.Module):
-    """GELU, 1x1 -> 3x3 -> 3x3 -> 1x1 (METHOD.md 12, Blocks); residual when c_in == c_out is asked for."""
+    """GELU, 1x1 -> 3x3 -> 3x3 -> 1x1 (docs/method.md §12, Reference); residual when c_in == c_out is asked for."""
 
     def __init__(self, c_in: int, c_mid: int, c_out: int, *, residual: bool, out_scale: float = 1.0) -> None:
         super().__init__()
@@ -204,7 +204,7 @@ class LatentLayer(nn.Module):
         return h, LayerDists(prior, full, partial)
 
     def sample_step(self, h: Tensor, act_partial: Tensor, generator: torch.Generator | None) -> Tensor:
-        """Inference: z ~ q_phi at temperature 1 (METHOD.md 12, Inference 2)."""
+        """Inference: z ~ q_phi at temperature 1 (docs/method.md §12, Inference 2)."""
         _, feat = self._prior(h)
         z = self._posterior(self.q_partial, h, act_partial).sample(generator)
         return self.res(h + feat + self.z_proj(z))
@@ -269,7 +269,7 @@ class WorldModelNet(nn.Module):
         return TrainOutput(self.decoder.run(acts_full, step), layers)
 
     def encode(self, x_cond: Tensor) -> list[Tensor]:
-        """The q_phi bottom-up pass, run once per completion (METHOD.md 12, Inference: ours)."""
+        """The q_phi bottom-up pass, run once per completion (docs/method.md §12, Inference: ours)."""
         self._check(x_cond)
         return self.enc_partial(x_cond)
 
@@ -284,7 +284,7 @@ def reduce(bev: Tensor, observed: Tensor, scale: int) -> tuple[Tensor, Tensor]:
 
     A reduced cell is road (1) when most of its observed cells have r > 0.5, else 0, and 0.5 where
     nothing was seen; eps and RGB are the means over the observed cells, with eps := 0.5 where
-    r <= 0.5 and the fill values where nothing was seen (METHOD.md 2).
+    r <= 0.5 and the fill values where nothing was seen (docs/method.md §2).
 
     Args:
         bev: (B, 5, N, N) in [0, 1], N = n * scale.
@@ -315,11 +315,11 @@ def dilate3(cells: Tensor) -> Tensor:
 
 def condition(bev: Tensor, observed: Tensor, traj: Tensor, scale: int) -> Tensor:
     """q_phi's input (B, 6, n, n): the reduced maps with r := 1 where the trajectory cells dilated 3 x 3
-    fall, then the observed share as m (METHOD.md 12, Inference 1).
+    fall, then the observed share as m (docs/method.md §12, Inference 1).
 
     Args:
         bev: (B, 5, N, N) present BEV in [0, 1].
-        observed: (B, N, N) bool m, from the counts (METHOD.md 2).
+        observed: (B, N, N) bool m, from the counts (docs/method.md §2).
         traj: (B, N, N) bool cells of the trajectories observed up to t_s (undilated).
     """
     x, share = reduce(bev, observed, scale)
@@ -354,7 +354,7 @@ def complete_batch(
     tries: int = MAX_TRIES,
     generator: torch.Generator | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Rejection-sample completions x_hat for a batch (METHOD.md 12, Inference).
+    """Rejection-sample completions x_hat for a batch (docs/method.md §12, Inference).
 
     Encodes once, then repeats the top-down pass for the samples not yet accepted, up to `tries`
     times; a sample is accepted when r_hat = 1 on every trajectory cell, otherwise it keeps its best try.

@@ -1,11 +1,11 @@
 """The BEV map: world-frame tiles of per-cell sums, re-rendered from node rasters after a closure.
 
-Cells hold sums (`SUMS`); the five channels of METHOD.md section 2 are derived only when cropping:
+Cells hold sums (`SUMS`); the five channels of docs/method.md §2 are derived only when cropping:
 r = (n_road + 1)/(n + 2), eps = sigmoid(a (i_bar - b)) with i_bar = sum intensity / (n_road + 1),
 RGB = running mean / 255; plus the observation count n = n_road + n_other and the static-vehicle
 layer n_static / (n_static + n). Crops come out as samples store them (uint8 k/255). Every sweep
 also goes into its pose-graph node's raster (node frame, half the cell size), from which the tiles
-a closure moved are rebuilt (DESIGN.md stage 5).
+a closure moved are rebuilt (docs/architecture.md, stage 5).
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ class BevConfig(Section):
     max_height_m: float = 3.0
     road_threshold: float = Field(0.5, gt=0, lt=1)
     # recalibrated for the simulated lidar: asphalt returns ~0.02-0.07, paint ~0.3-0.8; slope x
-    # midpoint stays 3.6 so that i_bar = 0 still gives 0.027 (METHOD.md section 2)
+    # midpoint stays 3.6 so that i_bar = 0 still gives 0.027 (docs/method.md §2)
     intensity_slope: float = Field(24.0, gt=0)
     intensity_midpoint: float = Field(0.15, gt=0)
     box_margin_m: float = Field(0.3, ge=0)
@@ -51,7 +51,7 @@ class BevConfig(Section):
     spill: Literal["disk", "drop"] = "disk"
     rebuild_budget_ms: float = Field(15.0, gt=0)  # per frame, for re-rendering tiles a closure made stale
     rebuild_tiles: int = Field(4, ge=1)  # stale tiles re-rendered together, nearest the robot first
-    # only stale tiles this near are re-rendered; farther ones wait until the robot comes back (issue 3: each
+    # only stale tiles this near are re-rendered; farther ones wait until the robot comes back (each
     # closure made the whole loop stale again, and the frame loop re-rendered it from disk, node by node)
     rebuild_radius_m: float = Field(150.0, gt=0)
 
@@ -83,7 +83,7 @@ def classify_points(points_lidar: np.ndarray, detections: tuple[Detection, ...],
 
 
 class BevMap:
-    """Verbs: `accumulate` a sweep, `reanchor` after a closure, `crop` around any pose."""
+    """Verbs: `accumulate` a sweep, `reanchor` after a closure, `split` at a pose jump, `crop` around any pose."""
 
     def __init__(self, cfg: BevConfig, spill_dir: Path | None) -> None:
         self._cfg = cfg
@@ -103,7 +103,7 @@ class BevMap:
                    T_world_base: np.ndarray, anchor: Anchor) -> None:
         """Add one deskewed sweep (base frame) to the tiles and to its node's raster."""
         keep = np.isfinite(sweep.road_prob) & (points_base[:, 2] <= self._cfg.max_height_m)
-        keep &= point_class != MOVING  # moving vehicles never enter the map (METHOD.md section 2)
+        keep &= point_class != MOVING  # moving vehicles never enter the map (docs/method.md §2)
         kept = np.flatnonzero(keep)  # once, for the six arrays indexed by it
         p, vals = points_base[kept], self._point_sums(sweep, kept, point_class[kept])
         xy_world = p[:, :2] @ T_world_base[:2, :2].T + T_world_base[:2, 3]
@@ -114,7 +114,7 @@ class BevMap:
             reach = float(np.sqrt(np.einsum("ij,ij->i", xy_node, xy_node).max()))
             self._node_radius[anchor.node_id] = max(self._node_radius.get(anchor.node_id, 0.0), reach)
         # kept per point until the fold: at half the cell size a sweep's points hardly share cells, so
-        # summing each sweep first cost ~3 ms a frame for nothing (issue 3)
+        # summing each sweep first cost time for nothing
         pending = self._pending.setdefault(anchor.node_id, [])
         pending.append((np.floor(xy_node / (self._cfg.resolution_m / 2)).astype(np.int64), vals))
         if len(pending) >= _FOLD_SWEEPS:
@@ -123,17 +123,30 @@ class BevMap:
             previous, self._open_node = self._open_node, anchor.node_id
             self._close_node(previous)
 
+    def split(self) -> int:
+        """The pose jumped: forget every tile and node raster, so no crop mixes cells of two segments of
+        the run (agent/slam/continuity.py); returns the tiles dropped. Memory and spill files go with them."""
+        dropped = self.tiles.clear()
+        self.nodes.clear()
+        self._pending.clear()
+        self._node_tiles.clear()
+        self._node_radius.clear()
+        self.stale.clear()
+        self._open_node, self._job = None, None
+        log.info("BEV map reset at a pose jump: %d tiles dropped", dropped)
+        return dropped
+
     def reanchor(self, moved: Iterable[int], T_world_node: Callable[[int], np.ndarray]) -> int:
         """Mark every tile a moved node touches now or may touch at its new pose stale; returns their number.
 
         `rebuild` re-renders them, a frame's budget at a time: re-rendering all at once stalled the frame
-        loop 5-10 s per closure on a long drive, every node of the loop having moved (issue 3).
+        loop at each closure on a long drive, every node of the loop having moved.
         """
         self._job = None  # a rebuild in progress used the old poses
         cell = self._cfg.resolution_m * self._cfg.tile_px
         before = len(self.stale)
-        for n in moved:
-            self.stale |= self._node_tiles.get(n, set())
+        for n in (n for n in moved if n in self._node_tiles):  # a node of an earlier segment is forgotten
+            self.stale |= self._node_tiles[n]
             x, y = T_world_node(n)[:2, 3]
             r = self._node_radius.get(n, 0.0) + self._cfg.resolution_m
             ti, tj = np.meshgrid(np.arange(np.floor((x - r) / cell), np.floor((x + r) / cell) + 1),
@@ -220,7 +233,7 @@ class BevMap:
             job.current = None
 
     def crop(self, T_world_center: np.ndarray, size_px: int, res_m: float) -> np.ndarray:
-        """(5, size_px, size_px) float32 heading-up channels around a pose (METHOD.md section 1), k/255."""
+        """(5, size_px, size_px) float32 heading-up channels around a pose (docs/method.md §1), k/255."""
         return from_unit_u8(self.crop_layers(T_world_center, size_px, res_m).maps)
 
     def crop_layers(self, T_world_center: np.ndarray, size_px: int, res_m: float) -> BevCrop:
@@ -293,7 +306,7 @@ class BevMap:
         entry = self.nodes.get(n)
         parts = self._pending.pop(n, [])
         if not parts:  # folded already: its keys are unique (re-folding a finished node for every rebuild that
-            # reads it, twice, cost 30 ms of frame loop CPU a frame after each closure, issue 3)
+            # reads it, twice, cost frame loop CPU every frame after each closure)
             return None if entry is None else (entry["keys"], entry["sums"])
         keys, sums = _cell_sums(np.vstack([k for k, _ in parts]), np.vstack([s for _, s in parts]))
         if entry is not None:
@@ -310,7 +323,7 @@ class BevMap:
         crop pixels into them. `Mosaic.layers` finishes the crop and may run on another thread.
 
         Crop pixel (col c, row r) sits at p = p_e + R(psi - pi/2) (x, y) with x = res (c + 1/2 - N/2),
-        y = res (N/2 - r - 1/2) (METHOD.md section 1); one affine map takes it to world cell indices.
+        y = res (N/2 - r - 1/2) (docs/method.md §1); one affine map takes it to world cell indices.
 
         Args:
             out: flat float32 storage to copy into when it is large enough (else a new array); the
@@ -322,7 +335,7 @@ class BevMap:
                 out: np.ndarray | None = None) -> list[Mosaic]:
         """`mosaic` for several crops at once, from one copy of the cells under all of them (their `storage`
         is shared). A frame's sample crops (one opening, one finishing 10 m back) overlap mostly: copied
-        apart, the copies were a fifth of the realtime frame loop (issue 3)."""
+        apart, the copies were a large share of the realtime frame loop."""
         cell = self._cfg.resolution_m
         maps = []  # per crop: (2, 3) crop pixel -> world cell (i, j) as (j, i), before the mosaic's offset
         corners = []
@@ -346,7 +359,7 @@ class BevMap:
         """(7, hi_i - lo_i, hi_j - lo_j) sums of the world cells [lo, hi), zeros where unmapped.
 
         Written into `out` when it is large enough: a fresh 15 MB mosaic a crop, zeroed and then mostly
-        overwritten, cost as much as the warps (issue 3). Each cell is written once.
+        overwritten, cost as much as the warps. Each cell is written once.
         """
         T = self._cfg.tile_px
         shape = (len(SUMS), int(hi[0] - lo[0]), int(hi[1] - lo[1]))
@@ -391,7 +404,7 @@ class Mosaic:
 
     def _channels(self, s: np.ndarray) -> BevCrop:
         """The layers from the sums, straight to k/255: cv2's saturating round replaces numpy's clip, rint and
-        cast, and no float layer is kept, 6x faster than deriving floats first (two 512 px crops a frame, issue 3)."""
+        cast, and no float layer is kept, much faster than deriving floats first (two 512 px crops a frame)."""
         n_road, n_static = s[0], s[6]
         n = n_road + s[1]
         road1 = n_road + 1.0
@@ -434,11 +447,11 @@ class _Rebuild:
     current: _NodePart | None = None
 
 
-_REBUILD_CHUNK = 40_000  # cells per step of a rebuild: ~5 ms, so the frame budget holds
+_REBUILD_CHUNK = 40_000  # cells per step of a rebuild: small, so the frame budget holds
 
 _OFFSET = 1 << 28  # cells of up to ±2.7e8 px; (2 * _OFFSET) << 32 stays below 2**63
 # pending sweeps of a node folded into its raster this often: a robot standing at a light for a minute
-# left 600 sweeps to fold when it drove on, a 1 s stall that cost realtime frames (issue 3)
+# left 600 sweeps to fold when it drove on, a stall that cost realtime frames
 _FOLD_SWEEPS = 10
 
 
@@ -456,7 +469,7 @@ def _tile_cell_sums(cells: np.ndarray, tile_px: int, vals: np.ndarray) -> tuple[
     """Sum (N, C) values per unique (N, 2) integer cell; returns ((K,) keys sorted tile first, (C, K) sums).
 
     A key is (tile i, tile j, cell within the tile) in 20 bits each, so a tile's cells are one slice of the
-    sorted keys: finding each tile's cells by a second unique and a mask per tile cost ~3 ms a sweep (issue 3).
+    sorted keys: finding each tile's cells by a second unique and a mask per tile cost time every sweep.
     """
     ti, li = np.divmod(cells[:, 0], tile_px)
     tj, lj = np.divmod(cells[:, 1], tile_px)
@@ -474,8 +487,8 @@ def _flat(cells: np.ndarray) -> np.ndarray:
 def _merge_cells(a_keys: np.ndarray, a_sums: np.ndarray, b_keys: np.ndarray,
                  b_sums: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """`_cell_sums` of two cell sets it returned, without sorting them again: b's cells found in a are
-    added, the rest inserted in order. Folding 10 sweeps into a node raster of ~500k cells re-sorted it
-    whole, 2.7x the time of this merge (issue 3)."""
+    added, the rest inserted in order. Folding sweeps into a large node raster re-sorted it
+    whole, several times slower than this merge."""
     fa, fb = _flat(a_keys), _flat(b_keys)
     pos = np.searchsorted(fa, fb)
     hit = pos < len(fa)

@@ -2,8 +2,8 @@
 
 Both are dicts of numpy arrays keyed by a small tuple; entries far from the robot leave memory
 (`evict`), and with a spill directory they come back from disk when asked for again. Files are
-written by a thread: a node raster is ~25 MB, and saving it in the frame loop cost ~100 ms at
-every new node (issue 3).
+written by a thread: a node raster is ~25 MB, and saving it in the frame loop stalled the loop at
+every new node.
 """
 
 from __future__ import annotations
@@ -80,6 +80,13 @@ class SpillStore:
         if key in self._on_disk:
             self._on_disk.discard(key)
             self._path(key).unlink(missing_ok=True)
+
+    def clear(self) -> int:
+        """Forget every entry, in memory and on disk; returns how many there were."""
+        keys = self.keys()
+        for key in keys:
+            self.drop(key)
+        return len(keys)
 
     def evict(self, far: Callable[[Hashable], bool]) -> int:
         """Move (or drop, without a spill directory) every in-memory entry for which far(key) holds."""

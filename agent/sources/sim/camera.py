@@ -1,7 +1,7 @@
 """Cameras + a road segmenter, as what they add to each lidar point: a colour and P(road).
 
-Real pipelines project lidar points into images and read a segmentation there (METHOD.md section
-2). We model the result: the true surface colour with shading and noise, and a road probability
+Real pipelines project lidar points into images and read a segmentation there (docs/method.md
+§2). We model the result: the true surface colour with shading and noise, and a road probability
 that is wrong more often far away and near road edges. Points outside the rig's field of view (or
 too far) carry no colour (0) and no road value (NaN).
 """

@@ -60,7 +60,8 @@ class DetectionConfig(Section):
 class TrafficConfig(Section):
     """`[agent.sim.traffic]`: SUMO vehicles around the ego."""
 
-    vehicles: int = Field(100, ge=0)
+    vehicles: int = Field(100, ge=0)  # at most; the network's size sets the demand below it
+    vehicles_per_lane_km: float = Field(3.0, ge=0)
     car_share: float = Field(0.75, ge=0)
     truck_share: float = Field(0.08, ge=0)
     bus_share: float = Field(0.05, ge=0)
@@ -69,7 +70,18 @@ class TrafficConfig(Section):
     lateral_wander_tau_s: float = Field(4.0, gt=0)
     ego_loop_length_m: float = Field(1500.0, gt=100)
     ego_speed_factor: float = Field(0.9, gt=0)
-    time_to_teleport_s: float = 120.0
+    time_to_teleport_s: float = Field(120.0, gt=0)
+    ego_stuck_s: float = Field(20.0, gt=0)
+    ignore_junction_blocker_s: float = Field(20.0, gt=0)
+    reroute_period_s: float = Field(60.0, gt=0)
+
+    @model_validator(mode="after")
+    def _ego_resolved_before_teleport(self) -> TrafficConfig:
+        # SUMO cannot exempt one vehicle from teleporting: the ego's stops are resolved well before it would
+        if not self.ego_stuck_s < 0.5 * self.time_to_teleport_s:
+            raise ValueError("ego_stuck_s must be below half of time_to_teleport_s, so the ego's stops are "
+                             "resolved before SUMO would teleport it")
+        return self
 
 
 class SceneConfig(Section):

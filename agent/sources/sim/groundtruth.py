@@ -1,6 +1,6 @@
 """Ground truth for evaluation (never for training): lanes with successors and the drivable area.
 
-Everything is exported in the run's world frame (the robot's first pose), DESIGN.md "Contracts".
+Everything is exported in the run's world frame (the robot's first pose), docs/architecture.md, "Run directory".
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 Reflectivities are the 0..1 intensity a return gets at normal incidence; paint is several times
 brighter than asphalt, which is what makes lane markings visible in the intensity channel
-(METHOD.md section 2). Colours are the camera's view (sRGB 0..255).
+(docs/method.md §2). Colours are the camera's view (sRGB 0..255).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The drivable part of a SUMO network as plain records: lanes, successors, junction shapes.
 
 Coordinates are SUMO's network frame (metres, x east, y north). Only lanes that allow passenger
-cars are kept (multimodal OSM nets also carry rail and foot lanes, LIBRARIES.md section 8).
+cars are kept (multimodal OSM nets also carry rail and foot lanes, docs/libraries.md §8).
 """
 
 from __future__ import annotations

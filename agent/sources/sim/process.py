@@ -1,7 +1,7 @@
 """The simulated world in its own process, so the simulator and the SLAM front end use one core each.
 
-In one process the GIL serialised much of the two (issue 3: two thirds of the frames dropped in
-realtime pacing on 2 cores). The child builds the `SimSource` and sends each frame codec-encoded
+In one process the GIL serialised much of the two (realtime pacing on 2 cores dropped
+most frames). The child builds the `SimSource` and sends each frame codec-encoded
 through a bounded queue. Lockstep: the child waits for room, so the frames are the same as in one
 process. Realtime: the child waits for room only until a frame's handover deadline (its due time
 plus `driver_buffer_s`); a frame the agent could not take by then is counted as dropped, as are
@@ -22,6 +22,7 @@ import numpy as np
 from agent.eval.gt_lanes import GroundTruthLanes
 from agent.sources.base import SourceCounts, SourceSummary, reached
 from agent.sources.sim.config import SimConfig
+from agent.sources.sim.driver import DrivingStats
 from agent.sources.sim.network import RoadNetwork
 from agent.sources.sim.source import SimSource, SimStats
 from agent.sources.sim.worlds import World
@@ -33,7 +34,7 @@ from replay.schema import Frame
 log = logging.getLogger(__name__)
 
 # frames in flight. Realtime: a few ready frames absorb the agent's short stalls (a closure, a node
-# written to disk) that would otherwise cost consecutive sweeps, and the odometry with them (issue 3)
+# written to disk) that would otherwise cost consecutive sweeps, and the odometry with them
 DEPTH = 5
 
 
@@ -60,6 +61,7 @@ class SimSummary(SourceSummary):
     ego_loop_m: float
     gt_lanes: int
     buildings: int
+    driving: DrivingStats = DrivingStats()  # distance, standstills, the safety driver's stops resolved, teleports
 
 
 class SimProcess:
@@ -107,7 +109,8 @@ class SimProcess:
         """The world, the pacing and the frames taken and dropped."""
         info, s = self.info, self.stats
         return SimSummary("sim", s.frames, s.dropped, info.world.name, info.world.key, self._cfg.seed,
-                          self._cfg.pace, s.late, round(info.ego_loop_m, 1), len(info.net.lanes), info.buildings)
+                          self._cfg.pace, s.late, round(info.ego_loop_m, 1), len(info.net.lanes), info.buildings,
+                          s.driving.rounded())
 
     def timing_ms(self) -> Mapping[str, float]:
         """The simulator's stage times of the last frame (traffic, lidar, camera...), ms."""
@@ -150,7 +153,7 @@ def _serve(child: Child, cfg_dict: dict, cache_dir: Path, gt_dir: Path | None, d
                 break
         s = source.stats
         # waits for room however long the agent takes: in realtime the last frame may have been dropped, so
-        # "end" is what ends the agent's loop (a 5 s limit here ended a loaded 20-minute run with an error)
+        # "end" is what ends the agent's loop (a time limit here ended a loaded long run with an error)
         child.offer(("end", replace(s, frames=s.frames - late, dropped=s.dropped + late, late=late)))
     finally:
         source.close()

@@ -1,4 +1,4 @@
-"""The simulated spinning lidar: a 2.5D ray caster against vertical walls and the ground (LIBRARIES.md 10).
+"""The simulated spinning lidar: a 2.5D ray caster against vertical walls and the ground (docs/libraries.md §10).
 
 Firing order and conventions: the lidar frame has x forward, y left, z up. Column j of a sweep fires at
 t_j = j / (azimuth_steps * rate_hz) s after the sweep start, all beams at once, at azimuth
@@ -341,5 +341,5 @@ def _ground(rays: _Rays, ground: Ground, reach_m: float) -> np.ndarray:
 
 
 def _rows(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """a[idx] for a 2-D array: np.take gathers rows ~10x faster than fancy indexing here."""
+    """a[idx] for a 2-D array: np.take gathers rows much faster than fancy indexing here."""
     return np.take(a, idx, axis=0)

@@ -4,7 +4,7 @@ Pacing: "lockstep" produces the next frame whenever asked; "realtime" delivers f
 lidar's wall-clock schedule and, when the consumer is late, simulates the missed frames' traffic
 without rendering them and counts them as dropped; "capped" is lockstep never ahead of the wall clock
 (nothing is dropped, and an agent faster than real time leaves the CPU to its learner: in lockstep a
-fast machine drove 3 minutes in 96 s, and the learner's first 10 steps took 72 s beside it). Every
+fast machine outran real time and starved the learner beside it). Every
 random draw comes from a generator seeded by (seed, frame number), so the same seed gives the same frames.
 """
 
@@ -25,6 +25,7 @@ from agent.sources.sim import materials as mat
 from agent.sources.sim.camera import CameraModel
 from agent.sources.sim.config import SimConfig
 from agent.sources.sim.detections import Boxes, Detector
+from agent.sources.sim.driver import DrivingStats
 from agent.sources.sim.ground import GroundRaster
 from agent.sources.sim.groundtruth import write_ground_truth
 from agent.sources.sim.network import RoadNetwork
@@ -48,6 +49,7 @@ class SimStats:
     late: int = 0  # rendered, but the agent had not taken the previous ones yet (its queue was full)
     points_last: int = 0
     timing_ms: dict[str, float] = field(default_factory=dict)
+    driving: DrivingStats = field(default_factory=DrivingStats)  # the ego's distance, stops, teleports
 
 
 class SimSource:
@@ -102,7 +104,7 @@ class SimSource:
                 due += self._dt
             # more than half the buffer behind: every other frame is dropped until it catches up, so the
             # agent gets single gaps it can bridge, not the run of lost sweeps that made kiss-icp diverge in a
-            # turn (issue 3), and half the frames to work off
+            # turn, and half the frames to work off
             if now - due > self._dt + self._cfg.driver_buffer_s / 2 and not self._decimated:
                 self._advance()
                 self._seq += 1
@@ -135,6 +137,7 @@ class SimSource:
         if self._seq > 0:
             self._traffic.step()
         self._T_net_base = planar_pose(*self._traffic.ego_pose())
+        self.stats.driving = self._traffic.driving
         if self._gt_poses is not None:
             self._gt_poses.write(self._stamp_ns(), self.T_world_net @ self._T_net_base)
         return T_start, self._T_net_base, self._traffic.others()

@@ -2,10 +2,16 @@
 
 Positions are the vehicle centres in the network frame with a smooth lateral wander inside the lane
 added on top of SUMO's centreline driving (SUMO trajectories lie exactly on centrelines,
-LIBRARIES.md section 8, which would make the learning task trivial). Headings come from each
+docs/libraries.md §8, which would make the learning task trivial). Headings come from each
 vehicle's rear dragged behind its front bumper, not from SUMO's lane angle: that angle jumps where a
-joined OSM junction's lanes kink (Helsinki: 47 deg in one 0.1 s step, the centre 2.3 m sideways), a
-motion no car makes and no odometry can follow (issue 3).
+joined OSM junction's lanes kink (a jump of tens of degrees, the centre metres sideways, within one step), a
+motion no car makes and no odometry can follow.
+
+Demand is sized to the network (`vehicles_per_lane_km`, at most `vehicles`): a fixed crowd that flows
+in a generated town jams a small real city. Other vehicles are rerouted around jams and SUMO's
+junction-deadlock remedies are on; one stuck too long is removed (`--time-to-teleport.remove`), never
+set down elsewhere, so no box jumps in the lidar. The ego is never teleported: its safety driver
+(agent/sources/sim/driver.py) resolves its stops first.
 """
 
 from __future__ import annotations
@@ -20,18 +26,20 @@ import networkx as nx
 import numpy as np
 
 from agent.sources.sim.config import TrafficConfig
+from agent.sources.sim.driver import EGO, DrivingStats, SafetyDriver
 from agent.sources.sim.materials import VEHICLES
 from agent.sources.sim.network import RoadNetwork
+from agent.sources.sim.signals import repair_signals
 from agent.sources.sim.worlds import World
 from core.errors import SensorError
 
 log = logging.getLogger(__name__)
 
-EGO = "ego"
 # length, width, height (m), max speed (m/s)
 CLASSES = {"car": (4.5, 1.8, 1.5, 50.0), "truck": (8.5, 2.5, 3.4, 25.0), "bus": (12.0, 2.55, 3.1, 20.0),
            "motorcycle": (2.2, 0.8, 1.4, 40.0)}
 _MAX_INSERT_PER_STEP = 4
+_EGO_LAPS = 2  # laps in the ego's first route; its safety driver appends one lap at a time after
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,12 +78,19 @@ class Traffic:
         self._mix = shares / shares.sum() if shares.sum() > 0 else np.array([1.0, 0, 0, 0])
         self._sumo.start(["sumo", "-n", str(world.net_path), "--step-length", f"{step_s:.6f}", "--seed", str(seed),
                           "--no-step-log", "true", "--no-warnings", "true", "--time-to-teleport",
-                          str(cfg.time_to_teleport_s), "--lanechange.duration", "2.5",
+                          str(cfg.time_to_teleport_s), "--time-to-teleport.remove", "true",
+                          "--ignore-junction-blocker", str(cfg.ignore_junction_blocker_s),
+                          "--device.rerouting.probability", "1", "--device.rerouting.period",
+                          str(cfg.reroute_period_s), "--lanechange.duration", "2.5",
                           "--collision.action", "warn", "--default.speeddev", "0.1"])
+        repair_signals(self._sumo)
         self._define_types()
         self._routes = self._load_routes(world)
+        self.vehicles = demand(net, cfg)
+        self._graph = edge_graph(net)
         self.ego_route_m = self._add_ego()
-        self._fill(cfg.vehicles)
+        self._driver = SafetyDriver(self._sumo, net, self._graph, list(self.ego_edges), cfg, step_s)
+        self._fill(self.vehicles)
         self.step()  # the ego is on the road after the first step
 
     def step(self) -> None:
@@ -87,11 +102,18 @@ class Traffic:
             sumo.vehicle.subscribe(vid, [sumo.constants.VAR_POSITION, sumo.constants.VAR_ANGLE,
                                          sumo.constants.VAR_LANE_ID, sumo.constants.VAR_SPEED])
         self._states = sumo.vehicle.getAllSubscriptionResults()
-        self._drag_rears()
+        self._driver.watch(self._states)
         if EGO not in self._states:
-            raise SensorError("the ego vehicle left the simulation (route ended or it was teleported out of a "
-                              "jam); lower [agent.sim.traffic] vehicles or raise time_to_teleport_s")
-        self._fill(self._cfg.vehicles - len(self._states) + 1 - len(sumo.simulation.getPendingVehicles()))
+            raise SensorError("the ego vehicle left the simulation (SUMO removed it from a jam its safety "
+                              "driver could not resolve); lower [agent.sim.traffic] ego_stuck_s or "
+                              "vehicles_per_lane_km")
+        self._drag_rears()
+        self._fill(self.vehicles - len(self._states) + 1 - len(sumo.simulation.getPendingVehicles()))
+
+    @property
+    def driving(self) -> DrivingStats:
+        """The ego's distance, standstills and the safety driver's interventions so far."""
+        return self._driver.stats
 
     def ego_pose(self) -> tuple[float, float, float]:
         """Ego centre x, y (m) and yaw (rad, CCW from +x), network frame."""
@@ -155,6 +177,7 @@ class Traffic:
             vt.setMaxSpeed(name, vmax)
             vt.setMinGap(name, 2.0 if name in ("truck", "bus") else 2.5 - 0.5 * (name == "motorcycle"))
         vt.copy("car", "ego_type")
+        vt.setParameter("ego_type", "has.rerouting.device", "false")  # a reroute would cut its loop short
 
     def _load_routes(self, world: World) -> list[str]:
         routes = []
@@ -168,10 +191,9 @@ class Traffic:
         return routes
 
     def _add_ego(self) -> float:
-        edges, length = plan_ego_loop(self._net, self._cfg.ego_loop_length_m, self._rng)
+        edges, length = plan_ego_loop(self._net, self._cfg.ego_loop_length_m, self._rng, self._graph)
         self.ego_edges = tuple(edges)
-        repeats = 40  # far longer than any run; the loop comes back over the same streets each lap
-        self._sumo.route.add("ego_route", edges + [e for _ in range(repeats - 1) for e in edges[1:]])
+        self._sumo.route.add("ego_route", edges + [e for _ in range(_EGO_LAPS - 1) for e in edges[1:]])
         self._sumo.vehicle.add(EGO, "ego_route", typeID="ego_type", departLane="best", departSpeed="0")
         self._sumo.vehicle.setSpeedFactor(EGO, self._cfg.ego_speed_factor)
         self._sumo.vehicle.setColor(EGO, (255, 0, 255, 255))
@@ -235,13 +257,23 @@ def edge_graph(net: RoadNetwork) -> nx.DiGraph:
     return graph
 
 
-def plan_ego_loop(net: RoadNetwork, target_m: float, rng: np.random.Generator) -> tuple[list[str], float]:
+def demand(net: RoadNetwork, cfg: TrafficConfig) -> int:
+    """Other vehicles to keep on the road: `vehicles_per_lane_km` of the drivable lanes, at most `vehicles`."""
+    lane_km = sum(float(np.sum(np.linalg.norm(np.diff(ln.shape, axis=0), axis=1)))
+                  for ln in net.lanes.values() if not ln.internal) / 1e3
+    n = min(cfg.vehicles, int(round(cfg.vehicles_per_lane_km * lane_km)))
+    log.info("traffic: %d vehicles on %.1f lane-km", n, lane_km)
+    return n
+
+
+def plan_ego_loop(net: RoadNetwork, target_m: float, rng: np.random.Generator,
+                  graph: nx.DiGraph | None = None) -> tuple[list[str], float]:
     """A figure-eight of about `target_m`: two petals of two waypoints each, joined at a start near the centre.
 
     Each lap passes the start street twice and the whole loop once more on the next lap, so the
     robot keeps revisiting what it mapped (loop closures) well within a kilometre.
     """
-    graph = edge_graph(net)
+    graph = edge_graph(net) if graph is None else graph
     core = max(nx.strongly_connected_components(graph), key=len)
     ids = sorted(core)
     mid = np.array([net.lanes[net.edges[e].lane_ids[0]].shape.mean(axis=0) for e in ids])
@@ -255,7 +287,10 @@ def plan_ego_loop(net: RoadNetwork, target_m: float, rng: np.random.Generator) -
     radius = target_m / 8.0
     for _ in range(6):
         targets = mid[ids.index(start)] + radius * np.c_[np.cos(angles), np.sin(angles)]
-        near = [ids[int(np.argmin(np.linalg.norm(mid - t, axis=1)))] for t in targets]
+        # never the start itself: on a net of long edges (a motorway junction) every target is nearest to
+        # it, and the "loop" was the start edge alone, driven to its end in seconds
+        not_start = np.where(np.asarray(ids) == start, np.inf, 0.0)
+        near = [ids[int(np.argmin(np.linalg.norm(mid - t, axis=1) + not_start))] for t in targets]
         waypoints = [start, near[0], near[1], start, near[2], near[3], start]
         route = [start]
         for a, b in zip(waypoints[:-1], waypoints[1:], strict=True):
@@ -265,5 +300,7 @@ def plan_ego_loop(net: RoadNetwork, target_m: float, rng: np.random.Generator) -
         if best is None or abs(length - target_m) < abs(best[1] - target_m):
             best = (route, length)
         radius *= (target_m / length) ** 0.8 if length > 0 else 1.5
-    assert best is not None
+    if best is None or len(best[0]) < 3:
+        raise SensorError("the network has no loop for the ego to drive (its largest strongly connected part "
+                          f"has {len(core)} edges); give a larger or better connected --world")
     return best

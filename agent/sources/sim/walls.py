@@ -1,4 +1,4 @@
-"""Vertical wall segments of the 2.5D scene, their builders, and a grid index over them (LIBRARIES.md 10)."""
+"""Vertical wall segments of the 2.5D scene, their builders, and a grid index over them (docs/libraries.md §10)."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ _BOX_CORNERS = np.array([[0.5, -0.5], [0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5]])
 
 @dataclass(frozen=True, slots=True)
 class Walls:
-    """Vertical wall segments of the 2.5D scene (LIBRARIES.md section 10), world frame."""
+    """Vertical wall segments of the 2.5D scene (docs/libraries.md §10), world frame."""
 
     p0: np.ndarray  # (S, 2) float64, segment start x, y (m)
     p1: np.ndarray  # (S, 2) float64, segment end
