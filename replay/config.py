@@ -23,6 +23,7 @@ class ReplayConfig(Section):
     spool_path: str = ""
     spool_max_samples: int = Field(256, ge=1)
     resend_after_s: float = Field(5.0, gt=0)
+    daemon_probe_s: float = Field(2.5, gt=0)  # how long the agent listens for a daemon before starting its own
 
 
 class ReplaySettings(Section):

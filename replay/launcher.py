@@ -33,20 +33,21 @@ def daemon_alive(session: zenoh.Session, timeout_s: float) -> bool:
 
 
 def ensure_daemon(bus_cfg: BusConfig, replay_path: Path, replay_cfg: ReplayConfig | None = None, *,
-                  probe_s: float = 1.0, start_timeout_s: float = 30.0) -> subprocess.Popen | None:
+                  start_timeout_s: float = 30.0) -> subprocess.Popen | None:
     """Start `dslp-replay serve --replay replay_path` as a child unless a daemon answers on the bus.
 
     Returns the child (stop it with `stop_daemon`), or None when another daemon serves already.
     The child reads `replay_path/config.toml`, written here from `bus_cfg` and `replay_cfg`.
     """
+    replay_cfg = replay_cfg or ReplayConfig()
     with open_session(bus_cfg) as session:
-        if daemon_alive(session, probe_s):
+        if daemon_alive(session, replay_cfg.daemon_probe_s):
             log.info("a replay daemon answers on the bus: using it")
             return None
         replay_path = Path(replay_path)
         replay_path.mkdir(parents=True, exist_ok=True)
         conf = replay_path / "config.toml"
-        conf.write_text(dump_toml(ReplaySettings(replay=replay_cfg or ReplayConfig(), bus=bus_cfg)))
+        conf.write_text(dump_toml(ReplaySettings(replay=replay_cfg, bus=bus_cfg)))
         cmd = [sys.executable, "-m", "replay.cli", "serve", "--replay", str(replay_path), "--config", str(conf)]
         child = subprocess.Popen(cmd, env=parent_env())  # it ends with us, even if we are killed (lifeline.py)
         log.info("no replay daemon answered: started one (pid %d) on %s", child.pid, replay_path)

@@ -118,7 +118,7 @@ def test_a_loop_closure_moves_the_live_lane_map_with_its_node() -> None:
     j = job(0)
     inference.offer(Job(j.seq, j.stamp_ns, j.T_world_base, j.bev, j.offered_s, anchor=3, T_world_anchor=np.eye(4)))
     wait_for(lambda: inference.done == 1)
-    tiles = inference._lanes._map.field.tiles
+    tiles = inference._lanes._map.maps[0].field.tiles  # one segment: no pose jump
     assert tiles and all(t.anchor == 3 for t in tiles.values())
     shift = np.eye(4)
     shift[0, 3] = 6.4  # the pose graph moved node 3 one tile east
@@ -130,7 +130,7 @@ def test_a_loop_closure_moves_the_live_lane_map_with_its_node() -> None:
     inference.offer(Job(j.seq, j.stamp_ns, far, j.bev, j.offered_s))  # the move is applied before this inference
     wait_for(lambda: inference.done == 2)
     inference.close()
-    tiles = inference._lanes._map.field.tiles
+    tiles = inference._lanes._map.maps[0].field.tiles  # one segment: no pose jump
     moved = {key for key, t in tiles.items() if t.anchor == 3}
     assert moved == before and all(np.allclose(tiles[k].T_world_anchor, shift) for k in moved)
 

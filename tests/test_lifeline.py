@@ -72,7 +72,7 @@ def test_without_a_parent_variable_nothing_is_watched(monkeypatch) -> None:
 def test_a_parent_gone_already_stops_the_child_at_once(tmp_path) -> None:
     gone = subprocess.Popen([sys.executable, "-c", "pass"])
     gone.wait()
-    code = subprocess.run([sys.executable, "-c", "import time; from replay.lifeline import exit_with_parent; "
+    code = subprocess.run([sys.executable, "-c", "import time; from core.lifeline import exit_with_parent; "
                            f"exit_with_parent({gone.pid}, grace_s=0.5); time.sleep(30)"],
                           env=dict(os.environ, PYTHONPATH=os.getcwd()), timeout=20).returncode
     assert code == -signal.SIGTERM

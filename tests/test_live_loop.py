@@ -69,5 +69,7 @@ def test_agent_swaps_weights_publishes_lane_graphs_and_records(tmp_path) -> None
     assert summary["samples_unacked"] == 0 and summary["inferences"] >= 2
     lane_map = json.loads((out / "lane_map.geojson").read_text())
     assert lane_map["type"] == "FeatureCollection"
+    assert all(f["properties"]["segment"] == 0 for f in lane_map["features"])  # the drive never jumped
+    assert all([s["segment"] for s in e["segments"]] == [0] for e in summary["lane_map_by_version"])
     verify = subprocess.run([str(RERUN), "rrd", "verify", str(out / "recording.rrd")], capture_output=True, text=True)
     assert verify.returncode == 0, verify.stderr

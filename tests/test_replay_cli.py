@@ -77,7 +77,7 @@ def test_ensure_daemon_starts_a_child_only_when_none_answers(tmp_path) -> None:
     child = ensure_daemon(bus, tmp_path / "replay", ReplayConfig(resend_after_s=0.5))
     try:
         assert child is not None and child.poll() is None
-        assert ensure_daemon(bus, tmp_path / "other", probe_s=2.0) is None  # the child answers
+        assert ensure_daemon(bus, tmp_path / "other") is None  # the child answers
         assert not (tmp_path / "other").exists()
         with open_session(bus) as session:
             client = ReplayClient(session, "r1", tmp_path / "spool.lmdb", ReplayConfig(resend_after_s=0.5))

@@ -53,5 +53,5 @@ def test_a_world_model_round_is_announced_and_hot_swapped_into_the_agent(tmp_pat
         dslp.close()
     assert m2.version == 2 and live.manifest.sha256 == m2.sha256
     assert [e["version"] for e in live.versions_live] == ["wm-v1", "wm-v2"]
-    assert live.versions_live[1]["source"] == "file" and watcher.refused == []
-    assert dslp_offers == [] and dslp.refused == []
+    assert live.versions_live[1]["source"] == "file" and not watcher.refused
+    assert dslp_offers == [] and not dslp.refused

@@ -1,6 +1,6 @@
-"""Every docs/architecture.md performance budget measured on this machine, in one command, into docs/PERFORMANCE.md.
+"""Every docs/architecture.md performance budget measured on this machine, in one command, into docs/benchmarks.md.
 
-    python tools/bench.py [--quick] [--loop 10m] [--only sim,slam,...] [--out docs/PERFORMANCE.md]
+    python tools/bench.py [--quick] [--loop 10m] [--only sim,slam,...] [--out docs/benchmarks.md]
 
 Runs the per-stage benchmarks of tools/ one after another (never two at once), each in its own
 process with `--json`, and tabulates median and p95 against the budget, beside the reference-style
@@ -214,7 +214,7 @@ def run_step(step: Step, step_args: list[str]) -> tuple[list[Row], str, float, f
 
 
 def markdown(results: list[tuple[Step, list[Row], str, float, float, float]], argv: list[str]) -> str:
-    """docs/PERFORMANCE.md: the machine, the table, and the command of every row."""
+    """docs/benchmarks.md: the machine, the table, and the command of every row."""
     mark = {True: "met", False: "**missed**", None: ""}
     lines = [
         "# Performance against the docs/architecture.md budgets",
@@ -249,7 +249,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="fewer repetitions and a 2-minute loop (a smoke run)")
     ap.add_argument("--only", default="", help=f"comma-separated subset of {','.join(s.name for s in STEPS)}")
     ap.add_argument("--loop", default=None, help="duration of the sustained loop, e.g. 10m (default 10m, quick 2m)")
-    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "PERFORMANCE.md")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "benchmarks.md")
     args = ap.parse_args()
     wanted = {s for s in args.only.split(",") if s} or {s.name for s in STEPS}
     unknown = wanted - {s.name for s in STEPS}

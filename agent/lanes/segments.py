@@ -25,14 +25,14 @@ class SegmentedLaneMap:
     def __init__(self, cfg: LaneMapConfig, fitter: LaneGraphFitter) -> None:
         self._cfg, self._fitter = cfg, fitter
         self._ids = LaneIds()
-        self.maps: dict[int, LaneMap] = {}  # segment -> its map, in the order the segments began
+        # segment 0's map is built now, so its config is checked at start-up, not at the first fit
+        self.maps: dict[int, LaneMap] = {0: LaneMap(cfg, fitter, 0, self._ids)}  # segment -> map, in order
 
     def accumulate(self, segment: int, slp, dp, feasible, T_world_sample, **where) -> None:
         """Fuse one field into its segment's map (a new segment starts a new map); see `LaneMap.accumulate`."""
-        if segment not in self.maps:
-            if self.maps:
-                log.info("lane map: segment %d starts at a pose jump; segment %d's tiles take no more fields",
-                         segment, max(self.maps))
+        if segment not in self.maps:  # segment 0's map exists from the start
+            log.info("lane map: segment %d starts at a pose jump; segment %d's tiles take no more fields",
+                     segment, max(self.maps))
             self.maps[segment] = LaneMap(self._cfg, self._fitter, segment, self._ids)
         self.maps[segment].accumulate(slp, dp, feasible, T_world_sample, **where)
 

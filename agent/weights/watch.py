@@ -3,9 +3,9 @@
 One watcher per version line (agent/weights/manifest.py `KINDS`): DSLP nets on `dslp/model/announce`,
 world models on `dslp/world_model/announce`. The zenoh callback only stores the last few
 announcements (an advanced subscriber with history, so an agent that starts late still learns the
-current version). One worker thread parses them, takes the newest that parses, reads the bytes from the learner's directory when
-that is local (no copy through the bus), else asks the queryable, checks hash and signature (one
-hash pass), loads the bytes into a spare network it built while idle (building one is the
+current version). One worker thread parses them, takes the newest that parses, reads the bytes
+from the learner's directory when that is local (no copy through the bus), else asks the queryable,
+checks hash and signature (one hash pass), loads the bytes into a spare network it built while idle (building one is the
 slowest step on a loaded machine), runs a probe inference, and offers the model with its
 `Arrival` (the seconds of each step). A bad version is refused with a log line and the
 current weights stay (docs/architecture.md, "Weights"). With a key the signature is checked first,
