@@ -7,6 +7,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest  # noqa: E402
 
+from core.bus import open_session  # noqa: E402
+from tests.replay_support import bus_config  # noqa: E402
 from tests.support import private_bus_toml  # noqa: E402
 
 
@@ -51,3 +53,16 @@ def learner_store(sim_run, tmp_path_factory):
     from tests.learner_support import two_place_store
 
     return two_place_store(sim_run / "replay", tmp_path_factory.mktemp("learner_store") / "replay")
+
+
+@pytest.fixture
+def bus():
+    """A private loopback bus for one test."""
+    return bus_config()
+
+
+@pytest.fixture
+def session(bus):
+    """A zenoh session on that bus, closed after the test."""
+    with open_session(bus) as s:
+        yield s

@@ -8,7 +8,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from replay_support import bus_config, make_sample, start_daemon, stop, wait_for
+from replay_support import make_sample, start_daemon, stop, wait_for
 from test_codec import assert_same
 
 from core.bus import open_session
@@ -23,17 +23,6 @@ from replay.verify import verify
 pytestmark = pytest.mark.timeout(120)
 
 FAST = ReplayConfig(resend_after_s=0.5)
-
-
-@pytest.fixture
-def bus():
-    return bus_config()
-
-
-@pytest.fixture
-def session(bus):
-    with open_session(bus) as s:
-        yield s
 
 
 def up(proc, session) -> None:

@@ -6,9 +6,8 @@ import json
 import numpy as np
 import pytest
 import zenoh
-from replay_support import bus_config, make_sample, start_daemon, stop, wait_for
+from replay_support import make_sample, start_daemon, stop, wait_for
 
-from core.bus import open_session
 from core.errors import ReplayError, SampleError
 from replay import codec
 from replay.client import ReplayClient
@@ -121,17 +120,6 @@ def test_verify_reports_samples_an_older_daemon_stored(tmp_path) -> None:
     problems = verify(tmp_path)
     assert len(problems) == 2
     assert "(non_finite)" in problems[0] and "(bad_shape)" in problems[1]
-
-
-@pytest.fixture
-def bus():
-    return bus_config()
-
-
-@pytest.fixture
-def session(bus):
-    with open_session(bus) as s:
-        yield s
 
 
 def stats(session) -> dict:
