@@ -20,7 +20,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import psutil
 import zenoh
 
 from agent.records import LearnerOutcome, LearnerState
@@ -30,9 +29,9 @@ from replay.schema import LEARNER_ALIVE, key
 
 log = logging.getLogger(__name__)
 
-# training is background work: at nice 10 it yields the cores to the 10 Hz frame loop, and one
-# torch thread with passive OpenMP waits keeps two processes from spin-waiting on 2 cores (docs/libraries.md §7)
-CHILD_NICE = 10
+# training is background work: the learner lowers itself to its `[learner] nice` (19) at start, so it gets
+# the CPU that the 10 Hz frame loop, inference and the lane fit leave (docs/architecture.md, Priorities), and
+# one torch thread with passive OpenMP waits keeps two processes from spin-waiting on 2 cores (docs/libraries.md §7)
 CHILD_ENV = {"OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "1"}
 
 
@@ -148,7 +147,5 @@ class LearnerLink:
                                      process_group=0)  # its own group: `stop_child` ends all of it
         # a process group, not a new session: with the kernel's autogroup scheduling every session is
         # a scheduling group of its own, which would get half the cores whatever its nice
-        with contextlib.suppress(psutil.NoSuchProcess):  # it failed at once: `state` reports the exit code
-            psutil.Process(child.pid).nice(CHILD_NICE)  # before it starts threads, which inherit it
         log.info("no learner answered: started one (pid %d), log %s", child.pid, self.log_path)
         return child

@@ -104,6 +104,7 @@ class _Progress:
     points: Growable = field(default_factory=lambda: Growable((), np.int32))
     wall_start: float = field(default_factory=time.monotonic)
     sensor_s: float = 0.0
+    rss_mib: _TreeRss = field(default_factory=lambda: _TreeRss())
 
 
 def run_agent(settings: AgentSettings, *, out: Path | None, duration_s: float | None,
@@ -179,7 +180,7 @@ def _drive(stages: _Stages, progress: _Progress, stop: threading.Event, duration
         progress.sensor_s = frame.stamp_ns * 1e-9  # sensor clocks start at 0 (the sim's, KITTI's times.txt)
         if stages.metrics.due():
             stages.metrics.write(MetricsLine(round(time.monotonic() - progress.wall_start, 3),
-                                             round(progress.sensor_s, 3), stages.source.counts(), _rss_mib(),
+                                             round(progress.sensor_s, 3), stages.source.counts(), progress.rss_mib(),
                                              progress.timings.flush()).to_json())
         if stages.view.due():
             stages.view.show(_run_progress(stages, progress, duration_s))
@@ -229,19 +230,34 @@ def _finish(stages: _Stages, progress: _Progress, stop: threading.Event, error: 
     points = progress.points.view()
     return RunSummary(
         source=stages.source.summary(), sim_time_s=round(progress.sensor_s, 3),
-        wall_time_s=round(time.monotonic() - progress.wall_start, 3), rss_mib=_rss_mib(),
+        wall_time_s=round(time.monotonic() - progress.wall_start, 3), rss_mib=progress.rss_mib(),
         points_per_sweep_median=int(np.median(points)) if len(points) else 0, timings=progress.timings.summary(),
         stopped_by="error" if closing.error else ("signal" if stop.is_set() else "duration"), error=closing.error,
         mapping=mapping, live=live, learner=learner, replay=replay)
 
 
-def _rss_mib() -> float:
-    """Resident memory of this process and its children (simulator, loop closure, replay daemon), MiB."""
-    me = psutil.Process()
-    total = me.memory_info().rss
-    for child in me.children(recursive=True):
-        try:
-            total += child.memory_info().rss
-        except psutil.NoSuchProcess:
-            continue
-    return round(total / 2**20, 1)
+class _TreeRss:
+    """Resident memory of this process and its children (simulator, loop closure, replay daemon), MiB.
+
+    The children are listed again only every `CHILDREN_EVERY_S`: listing them reads every process of the
+    machine (psutil's ppid map), which at a metrics line a second cost the frame loop more than its tracker.
+    """
+
+    CHILDREN_EVERY_S = 30.0
+
+    def __init__(self) -> None:
+        self._me = psutil.Process()
+        self._children: list[psutil.Process] = []
+        self._listed_at = -float("inf")
+
+    def __call__(self) -> float:
+        if time.monotonic() - self._listed_at >= self.CHILDREN_EVERY_S:
+            self._children, self._listed_at = self._me.children(recursive=True), time.monotonic()
+        total = self._me.memory_info().rss
+        for child in self._children:
+            try:
+                total += child.memory_info().rss
+            except psutil.NoSuchProcess:  # gone since listed: listed again next time
+                self._listed_at = -float("inf")
+        return round(total / 2**20, 1)
+

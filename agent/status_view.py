@@ -2,9 +2,8 @@
 
 Both show one `RunProgress`: simulated time against the duration with an ETA, frames and dropped, distance, loop
 closures, samples acked and pending, the learner's round, step and loss (from its log), the live model version,
-inference rate and lag, and the GEO F1 of the newest version map scored against ground truth
-(agent/eval/version_maps.py: a version's map is scored when the next one goes live, so the live map's own score
-comes at the end of the run).
+inference rate and lag, and the GEO F1 against ground truth of the live lane map (scored every 30 s,
+agent/eval/version_maps.py) or, before its first score, of the newest retired version's own map.
 """
 
 from __future__ import annotations
@@ -52,7 +51,7 @@ class RunProgress:
     duration_s: float | None
     loop_wall_s: float  # wall time since the frame loop started
     learner: LearnerProgress | None  # None without a learner child or before its first round
-    lane_f1: tuple[str, float] | None  # (version, GEO F1) of the newest map scored; None before one was
+    lane_f1: tuple[str, float] | None  # (which map, GEO F1) of the newest map scored; None before one was
     has_truth: bool  # the source has ground-truth lanes to score against
 
     def eta_s(self) -> float | None:
@@ -186,5 +185,5 @@ def _lane_f1(score: tuple[str, float] | None, has_truth: bool) -> str:
     if not has_truth:
         return "- (no ground truth)"
     if score is None:
-        return "- (scored when a version retires)"
-    return f"{score[1]:.3f} ({score[0]}'s map, GEO)"
+        return "- (the live map is scored every 30 s)"
+    return f"{score[1]:.3f} ({score[0]}, GEO)"

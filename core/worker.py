@@ -32,6 +32,7 @@ from core.lifeline import exit_with_parent, leave_group_signals_to_parent
 log = logging.getLogger(__name__)
 
 POLL_S = 0.1  # how often a blocked side looks at the other side's health or at the stop flag
+INBOX_SIZE = 64  # messages a parent may leave unread in a queue child's inbox (a 32-beam sweep is ~0.5 MB)
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,6 +59,9 @@ class _Queues:
     def get(self, timeout_s: float | None) -> Any:
         return self._rx.get(timeout=timeout_s)  # queue.Empty after timeout_s
 
+    def pending(self) -> bool:
+        return not self._rx.empty()
+
     def close(self) -> None:
         self._tx.cancel_join_thread()  # messages the child never read must not hold up the parent's exit
 
@@ -77,6 +81,9 @@ class _Pipe:
         if timeout_s is not None and not self._conn.poll(timeout_s):
             raise queue.Empty
         return self._conn.recv()
+
+    def pending(self) -> bool:
+        return self._conn.poll()
 
     def close(self) -> None:
         self._conn.close()
@@ -99,6 +106,13 @@ class Child:
             return self._end.get(None)
         except (EOFError, OSError):
             return None  # the parent closed its end, even by dying: nothing is left to answer
+
+    def pending(self) -> bool:
+        """Whether a message from the parent waits to be read (deferred work yields to it)."""
+        try:
+            return self._end.pending()
+        except (EOFError, OSError):
+            return True  # the parent is gone: `recv` says so at once
 
     def send(self, msg: Any) -> None:
         """Send a message, waiting for room in a bounded queue however long."""
@@ -127,7 +141,7 @@ class Worker:
     """A child process running `target(child, *args)`; verbs: `send`, `recv`, `stop`."""
 
     def __init__(self, name: str, target: Callable[..., None], *args: Any, nice: int = 0, pipe: bool = False,
-                 outbox_size: int = 0) -> None:
+                 outbox_size: int = 0, inbox_size: int = INBOX_SIZE) -> None:
         """Start the child; it runs until its target returns or `stop`.
 
         Args:
@@ -136,6 +150,8 @@ class Worker:
             nice: added to the child's niceness (a lower priority than the parent's).
             pipe: one duplex pipe instead of two queues (no feeder threads: for a strict request/reply).
             outbox_size: queues only: messages the child's `send` may leave unread before it waits (0: no limit).
+            inbox_size: queues only: messages our `send` may leave unread before it waits for the child; bounded,
+                so a child that falls behind holds up its sender instead of growing the memory.
         """
         ctx = mp.get_context("spawn")
         self.name = name
@@ -144,7 +160,7 @@ class Worker:
             mine, theirs = ctx.Pipe()
             self._end, child_end = _Pipe(mine), _Pipe(theirs)
         else:
-            inbox, outbox = ctx.Queue(), ctx.Queue(maxsize=outbox_size)
+            inbox, outbox = ctx.Queue(maxsize=inbox_size), ctx.Queue(maxsize=outbox_size)
             self._end, child_end = _Queues(outbox, inbox), _Queues(inbox, outbox)
         self._proc = ctx.Process(target=_main, name=name, daemon=True,
                                  args=(os.getpid(), nice, pickle.dumps((target, args)), child_end, self._stopping))
@@ -167,11 +183,16 @@ class Worker:
         return self._proc.is_alive()
 
     def send(self, msg: Any) -> None:
-        """Hand the child a message; raises WorkerError when it is gone (pipes only notice)."""
-        try:
-            self._end.put(msg)
-        except OSError:  # BrokenPipeError
-            raise self._exited() from None
+        """Hand the child a message, waiting while its inbox is full; raises WorkerError when it is gone."""
+        while True:
+            try:
+                self._end.put(msg, POLL_S)
+                return
+            except queue.Full:
+                if not self._proc.is_alive():
+                    raise self._exited() from None
+            except OSError:  # BrokenPipeError
+                raise self._exited() from None
 
     def recv(self, timeout_s: float | None = None) -> Any:
         """The child's next message, waiting at most timeout_s (None: as long as the child runs).
@@ -211,8 +232,8 @@ class Worker:
         left: list = []
         if self._proc.is_alive():
             try:
-                self._end.put(None)  # the child's `recv` returns None
-            except OSError:  # BrokenPipeError: it has just exited
+                self._end.put(None, timeout_s)  # the child's `recv` returns None
+            except (OSError, queue.Full):  # BrokenPipeError: it has just exited; Full: it reads no more (killed below)
                 pass
             deadline = time.monotonic() + timeout_s
             while self._proc.is_alive() and time.monotonic() < deadline:

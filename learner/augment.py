@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -63,6 +64,43 @@ class Warp:
 
 
 @dataclass(frozen=True, slots=True)
+class Sampling:
+    """Where each output cell of one draw reads the source grid, relative to the window of source cells it reads."""
+
+    row: np.ndarray  # (N, N) float32 source row of each output cell, minus rows.start
+    col: np.ndarray  # (N, N) float32 source col, minus cols.start
+    rows: slice  # the source rows and cols read (bilinear's neighbours included), within the source grid
+    cols: slice
+
+    def crop(self, maps: np.ndarray) -> np.ndarray:
+        """(..., Hs, Ws) source maps -> (..., h, w), the window `remap` reads: decode only that much."""
+        return maps[..., self.rows, self.cols]
+
+    def remap(self, window: np.ndarray, fill: np.ndarray | float, *, nearest: bool = False) -> np.ndarray:
+        """(C, h, w) maps of the window -> (C, N, N) float32; cells outside the source get `fill` (per channel)."""
+        n = self.row.shape[0]
+        fills = np.broadcast_to(np.asarray(fill, dtype=np.float64), (window.shape[0],))
+        interp = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+        out = np.empty((window.shape[0], n, n), dtype=np.float32)
+        for ch in range(window.shape[0]):
+            out[ch] = cv2.remap(
+                np.ascontiguousarray(window[ch], dtype=np.float32), self.col, self.row, interp,
+                borderMode=cv2.BORDER_CONSTANT, borderValue=float(fills[ch]),
+            )
+        return out
+
+
+def _reach(src: np.ndarray, size_px: int) -> slice:
+    """The source cells that sampling at `src` reads: bilinear's floor and floor + 1, a cell of margin for cv2's
+    1/32 px rounding, clipped to [0, size) yet never empty (cells beyond it read the border fill either way).
+
+    The window starts at an even index: cv2 rounds half to even, so an odd shift would move a nearest cell."""
+    lo = min(max(int(np.floor(src.min())) - 1, 0), size_px - 1)
+    lo -= lo % 2
+    return slice(lo, min(max(int(np.floor(src.max())) + 3, lo + 1), size_px))
+
+
+@dataclass(frozen=True, slots=True)
 class Transform:
     """One geometric draw T from an output grid onto a source grid, both square and centred on the pose."""
 
@@ -79,8 +117,12 @@ class Transform:
     def source_of(self, rc_out: np.ndarray) -> np.ndarray:
         """(K, 2) output (row, col) -> (K, 2) source (row, col): the backward map of the dense remap."""
         rc_out = np.asarray(rc_out, dtype=np.float64)
-        row = self.warp_row.apply(rc_out[:, 0]) if self.warp_row else rc_out[:, 0]
-        col = self.warp_col.apply(rc_out[:, 1]) if self.warp_col else rc_out[:, 1]
+        return np.stack(self._source(rc_out[:, 0], rc_out[:, 1]), axis=1)
+
+    def _source(self, row: np.ndarray, col: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`source_of` on broadcastable output rows and cols: each warp runs on its own axis only."""
+        row = self.warp_row.apply(row) if self.warp_row else row
+        col = self.warp_col.apply(col) if self.warp_col else col
         c_out, c_src = (self.out_size_px - 1) / 2, (self.src_size_px - 1) / 2
         scale = self.out_resolution_m * self.zoom
         qx, qy = (col - c_out) * scale, (c_out - row) * scale  # view frame, metres
@@ -88,7 +130,7 @@ class Transform:
         cos, sin = math.cos(self.rotation_rad), math.sin(self.rotation_rad)
         px = cos * qx + sin * qy + self.shift_m[0]
         py = -sin * qx + cos * qy + self.shift_m[1]
-        return np.stack([c_src - py / self.src_resolution_m, c_src + px / self.src_resolution_m], axis=1)
+        return c_src - py / self.src_resolution_m, c_src + px / self.src_resolution_m
 
     def output_of(self, rc_src: np.ndarray) -> np.ndarray:
         """(K, 2) source (row, col) -> (K, 2) output (row, col): the exact inverse of `source_of`."""
@@ -105,48 +147,60 @@ class Transform:
         col = self.warp_col.invert(col) if self.warp_col else col
         return np.stack([row, col], axis=1)
 
+    def sampling(self) -> Sampling:
+        """Where every output cell reads the source: the backward map of the dense remap, once per draw."""
+        axis = np.arange(self.out_size_px, dtype=np.float64)
+        map_row, map_col = (m.astype(np.float32) for m in self._source(axis[:, None], axis[None, :]))
+        rows, cols = _reach(map_row, self.src_size_px), _reach(map_col, self.src_size_px)
+        # float32 minus an integer is exact here, so cv2 reads the very cells it read on the whole grid
+        return Sampling(map_row - np.float32(rows.start), map_col - np.float32(cols.start), rows, cols)
+
     def remap(self, maps: np.ndarray, fill: np.ndarray | float, *, nearest: bool = False) -> np.ndarray:
         """(C, Hs, Ws) source maps -> (C, N, N) float32; cells outside the source get `fill` (per channel).
 
         Bilinear for r, eps and RGB, `nearest` for counts, masks and the object layer (docs/method.md §8).
         """
-        n = self.out_size_px
-        rr, cc = np.meshgrid(np.arange(n, dtype=np.float64), np.arange(n, dtype=np.float64), indexing="ij")
-        src = self.source_of(np.stack([rr.ravel(), cc.ravel()], axis=1))
-        map_row = src[:, 0].reshape(n, n).astype(np.float32)
-        map_col = src[:, 1].reshape(n, n).astype(np.float32)
-        fills = np.broadcast_to(np.asarray(fill, dtype=np.float64), (maps.shape[0],))
-        interp = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
-        out = np.empty((maps.shape[0], n, n), dtype=np.float32)
-        for ch in range(maps.shape[0]):
-            out[ch] = cv2.remap(
-                maps[ch].astype(np.float32), map_col, map_row, interp,
-                borderMode=cv2.BORDER_CONSTANT, borderValue=float(fills[ch]),
-            )
-        return out
+        at = self.sampling()
+        return at.remap(at.crop(maps), fill, nearest=nearest)
 
     def polyline(self, rc_src: np.ndarray) -> np.ndarray:
-        """(K, 2) source polyline -> (K', 2) output polyline through the images of all K vertices.
+        """(K, 2) source polyline -> (K', 2) output polyline through the images of all K vertices (see `polylines`)."""
+        return self.polylines([rc_src])[0]
+
+    def polylines(self, rcs_src: Sequence[np.ndarray]) -> list[np.ndarray]:
+        """(K, 2) source polylines -> (K', 2) output polylines through the images of all their vertices.
 
         Under a warp each segment is densified to <= 0.5 px, mapped, and simplified back to within
         0.1 px (docs/method.md §8): the curve is exact, and the rasteriser does not see a vertex (a disc
         and integer-step headings, docs/method.md §3) every half pixel. Without a warp T is affine and
-        maps segments to segments exactly.
+        maps segments to segments exactly. All polylines go through numpy and shapely at once.
         """
-        rc_src = np.asarray(rc_src, dtype=np.float64)
-        if (self.warp_row is None and self.warp_col is None) or len(rc_src) < 2:
-            return self.output_of(rc_src)
-        seg = np.diff(rc_src, axis=0)
+        rcs = [np.asarray(rc, dtype=np.float64).reshape(-1, 2) for rc in rcs_src]
+        if not rcs:
+            return []
+        sizes = [len(rc) for rc in rcs]
+        if self.warp_row is None and self.warp_col is None or max(sizes) < 2:
+            return np.split(self.output_of(np.concatenate(rcs)), np.cumsum(sizes)[:-1])
+        pts = np.concatenate(rcs)
+        line_of_pt = np.repeat(np.arange(len(rcs)), sizes)
+        starts = line_of_pt[:-1] == line_of_pt[1:]  # a segment per pair of consecutive vertices of one polyline
+        a, b, line = pts[:-1][starts], pts[1:][starts], line_of_pt[:-1][starts]
+        seg = b - a
         pieces = np.maximum(np.ceil(np.hypot(seg[:, 0], seg[:, 1]) / DENSIFY_PX), 1).astype(np.int64)
-        dense = self.output_of(densify(rc_src, DENSIFY_PX))
-        # segment i spans dense[first_i : first_i + pieces_i + 1]; simplify each, endpoints kept
-        first = np.cumsum(pieces) - pieces
-        count = pieces + 1
-        idx = np.repeat(first, count) + np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
-        lines = shapely.linestrings(dense[idx], indices=np.repeat(np.arange(len(seg)), count))
-        coords, owner = shapely.get_coordinates(shapely.simplify(lines, SIMPLIFY_PX), return_index=True)
-        joint = np.r_[False, owner[1:] != owner[:-1]]  # each segment's start repeats the previous end
-        return coords[~joint]
+        # each segment densified on its own, both ends included: a + (b - a) j / pieces, as `densify` does
+        owner = np.repeat(np.arange(len(seg)), pieces + 1)
+        j = np.arange(len(owner)) - np.repeat(np.cumsum(pieces + 1) - pieces - 1, pieces + 1)
+        dense = a[owner] + seg[owner] * (j / pieces[owner])[:, None]
+        end = j == pieces[owner]
+        dense[end] = b  # the next vertex exactly, not a + (b - a)
+        first_seg = np.r_[True, line[1:] != line[:-1]]
+        coords, of = simplify(self.output_of(dense), owner, SIMPLIFY_PX)
+        # each segment's start repeats the previous end, but for the first segment of a polyline
+        joint = np.r_[False, of[1:] != of[:-1]] & ~first_seg[of]
+        coords, of_line = coords[~joint], line[of[~joint]]
+        out = dict(zip(np.unique(of_line).tolist(), np.split(coords, np.flatnonzero(np.diff(of_line)) + 1),
+                       strict=True))
+        return [out[k] if len(rc) >= 2 else self.output_of(rc) for k, rc in enumerate(rcs)]
 
 
 def identity(
@@ -185,6 +239,38 @@ def draw_transform(
     )
 
 
+def simplify(points: np.ndarray, owner: np.ndarray, tolerance_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Douglas-Peucker of the lines `points` (K, 2) grouped by sorted `owner` (K,) -> (coords, owner) as
+    shapely.get_coordinates gives them; a line within the tolerance of its chord becomes its two ends here.
+
+    Plain Douglas-Peucker: each line is one warped segment, a smooth arc that cannot cross itself, where the
+    topology-preserving variant's checks (2.5x its cost) changed no vertex. GEOS sees only the lines that bend
+    more (a few %): most are flat, and a call per line costs more than the distances of all of them.
+    """
+    start = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
+    end = np.r_[start[1:], len(owner)] - 1
+    first, last = np.repeat(start, end - start + 1), np.repeat(end, end - start + 1)
+    a, ab = points[first], points[last] - points[first]
+    len2 = np.maximum((ab * ab).sum(axis=1), 1e-300)
+    r = np.clip(((points - a) * ab).sum(axis=1) / len2, 0.0, 1.0)  # distance to the segment, not the line
+    dist = np.hypot(*(points - a - r[:, None] * ab).T)
+    # a margin for the last bits of rounding: a line that close to the tolerance goes to GEOS
+    flat = np.maximum.reduceat(dist, start) < tolerance_px * (1 - 1e-6)
+    line_of = np.repeat(np.arange(len(start)), end - start + 1)
+    ends = flat[line_of] & ((first == np.arange(len(owner))) | (last == np.arange(len(owner))))
+    coords, of = points[ends], owner[ends]
+    bent = ~flat[line_of]
+    if bent.any():
+        ids, local = np.unique(owner[bent], return_inverse=True)
+        lines = shapely.simplify(shapely.linestrings(points[bent], indices=local), tolerance_px,
+                                 preserve_topology=False)
+        more, more_of = shapely.get_coordinates(lines, return_index=True)
+        coords, of = np.concatenate([coords, more]), np.concatenate([of, ids[more_of]])
+        order = np.argsort(of, kind="stable")  # each line comes whole from one side, its points in order
+        coords, of = coords[order], of[order]
+    return coords, of
+
+
 def densify(rc: np.ndarray, spacing_px: float) -> np.ndarray:
     """Insert points along each segment so consecutive points are at most `spacing_px` apart."""
     rc = np.asarray(rc, dtype=np.float64)
@@ -220,7 +306,7 @@ def jitter(bev: np.ndarray, observed: np.ndarray, rng: np.random.Generator, cfg:
     out = bev.copy()
     out[1] = _jitter_intensity(out[1], rng, cfg)
     out[2:5] = _jitter_rgb(out[2:5], observed, rng, cfg)
-    out[:, ~observed] = UNOBSERVED[:, None]
+    np.copyto(out, UNOBSERVED[:, None, None], where=~observed)
     return out
 
 

@@ -133,7 +133,9 @@ class LearnerConfig(Section):
     torch_threads: int = Field(1, ge=1)
     precision: Precision = "fp32"  # on the CPU; `[learner.cuda]` precision on a GPU
     pin_memory: bool = False  # page-locked host batches: pays only with a GPU
+    keep_heap: bool = True  # the trainer's freed activations stay in its heap (core/malloc.py keep_large_blocks)
     poll_s: float = Field(2.0, gt=0)
+    nice: int = Field(19, ge=0, le=19)  # the learner's own priority: training gets the CPU the live stages leave
     hmac_key_env: str = "DSLP_WEIGHTS_KEY"
     labels: LabelConfig = LabelConfig()
     objective: ObjectiveConfig = ObjectiveConfig()

@@ -86,15 +86,17 @@ class LabelMaker:
         t = self.transform(sample, rng)
         maps = sample.present if self._crop == "present" else sample.full
         counts = sample.present_count if self._crop == "present" else sample.full_count
-        bev = t.remap(stored_bev(maps, counts), UNOBSERVED)
-        observed = t.remap(counts[None], 0.0, nearest=True)[0] > 0  # m from the counts (docs/method.md §2, ours)
+        at = t.sampling()  # only the window of the canvas that the draw reads is decoded
+        hits = at.crop(counts)
+        bev = at.remap(stored_bev(at.crop(maps), hits), UNOBSERVED)
+        observed = at.remap(hits[None], 0.0, nearest=True)[0] > 0  # m from the counts (docs/method.md §2, ours)
         if self._train and self._augment.photometric:
             bev = jitter(bev, observed, rng, self._augment)
         src_grid = Grid(size_px=sample.present.shape[-1], resolution_m=sample.resolution_m)
         polylines = [
-            pixel_to_metric(t.polyline(metric_to_pixel(xy_m.astype(np.float64), src_grid)), self.grid)
-            for xy_m in self._label_polylines(sample)
-            if len(xy_m) >= 2
+            pixel_to_metric(rc, self.grid)
+            for rc in t.polylines([metric_to_pixel(xy_m.astype(np.float64), src_grid)
+                                   for xy_m in self._label_polylines(sample) if len(xy_m) >= 2])
         ]
         target, mask = direction_target(
             polylines, self.grid, width_px=self._width_px, disc_px=self._disc_px,

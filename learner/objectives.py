@@ -78,15 +78,19 @@ def dp_loss(logits: Tensor, target: Tensor, mask: Tensor) -> Tensor:
     """L_DP: per sample, KL(w || w_hat) summed over labelled cells / max(|L|, 1); batch mean (docs/method.md §6).
 
     Args:
-        logits: (B, M, H, W) DP logits.
-        target: (B, M, H, W) pmf w per cell (zeros outside L are fine).
+        logits: (B, M, H, W) DP logits, or (K, M) those of the K labelled cells in `mask.nonzero()` order
+            (the trainer applies the per-cell DP head there only, learner/train.py).
+        target: (B, M, H, W) pmf w per cell; only the cells of L are read.
         mask: (B, H, W) bool L, the labelled cells.
     """
-    log_w_hat = functional.log_softmax(logits, dim=1)
+    # only the labelled cells, a few % of the frame: the softmax over all (B, M, H, W) cost as much as the forward
+    b, i, j = mask.nonzero(as_tuple=True)
+    at = logits if logits.ndim == 2 else logits.permute(0, 2, 3, 1)[b, i, j]
+    log_w_hat = functional.log_softmax(at, dim=1)  # (K, M)
+    w = target.permute(0, 2, 3, 1)[b, i, j].to(log_w_hat.dtype)
     # xlogy makes the w = 0 terms exactly 0
-    kl = (torch.xlogy(target, target) - target * log_w_hat).sum(dim=1)  # (B, H, W)
-    m = mask.to(kl.dtype)
-    per_sample = (kl * m).sum(dim=(1, 2)) / m.sum(dim=(1, 2)).clamp(min=1)
+    kl = (torch.xlogy(w, w) - w * log_w_hat).sum(dim=1)  # (K,)
+    per_sample = kl.new_zeros(len(mask)).index_add_(0, b, kl) / mask.sum(dim=(1, 2)).clamp(min=1)
     return per_sample.mean()
 
 
@@ -103,7 +107,7 @@ def total_loss(
     alpha_value: float = CONST_ALPHA,
     scope: Scope = "frame",
 ) -> LossParts:
-    """L = slp_weight * L_SLP + L_DP (the reference's 300:1, docs/method.md §6)."""
+    """L = slp_weight * L_SLP + L_DP (the reference's 300:1, docs/method.md §6); `dp` as `dp_loss` takes it."""
     l_slp = slp_loss(slp, label, drivable, alpha=alpha, alpha_value=alpha_value, scope=scope)
     l_dp = dp_loss(dp, dp_target, dp_mask)
     return LossParts(slp_weight * l_slp + l_dp, l_slp, l_dp)

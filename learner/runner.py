@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import logging
+import os
 import threading
 from pathlib import Path
 from typing import Any
 
 import torch.distributed as dist
 
+from core.bus import require_secure_bus
 from core.cli_support import on_stop_signals
 from core.config import default_config, dump_toml
 from learner.config import load_learner_settings
@@ -18,11 +20,24 @@ from learner.distributed import start_ranks
 log = logging.getLogger(__name__)
 
 
+def lower_priority(nice: int) -> None:
+    """Run at `nice` or lower priority, before any thread or loader starts (they inherit it; Linux nice is per
+    thread): training is background work beside the robot's live stages (docs/architecture.md, budgets)."""
+    current = os.getpriority(os.PRIO_PROCESS, 0)
+    if nice > current:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    log.info("learner at nice %d", max(nice, current))
+
+
 def run_learner(replay: Path, *, config: Path | None, out: Path, device: str, steps: int | None,
                 exit_after: bool, announce: bool = True, overrides: dict[str, Any] | None = None) -> None:
     """Learn from `replay` on `device` ("cpu" | "cuda") until a signal (or, with `exit_after`, for one round of
     `steps`); under torchrun each rank on its own device."""
     settings = load_learner_settings(default_config(config), overrides)
+    if announce:  # a learner on an open bus would publish weights anyone can forge: refused before anything starts
+        key_env = settings.learner.hmac_key_env
+        require_secure_bus(settings.bus, os.environ.get(key_env, "").encode() or None, key_env)
+    lower_priority(settings.learner.nice)
     ranks = start_ranks(device)  # ConfigError here, at start, where CUDA is asked for and absent
     stop = threading.Event()
     restore = on_stop_signals(stop, "round")

@@ -20,10 +20,12 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch import Tensor, nn
+from torch.nn import functional
 from torch.nn.parallel import DistributedDataParallel
 
 from agent.models.dslp import DslpNet, ModelArgs, network_input
 from core.errors import ConfigError, ReplayError
+from core.malloc import keep_large_blocks
 from learner.config import LearnerConfig
 from learner.distributed import broadcast_state, state_digest
 from learner.objectives import total_loss
@@ -97,6 +99,21 @@ def place(model: DslpNet, device: torch.device) -> DslpNet:
     return model.to(device, memory_format=torch.channels_last)
 
 
+def labelled_forward(net: DslpNet, x: Tensor, dp_mask: Tensor) -> tuple[Tensor, Tensor]:
+    """`net(x)` for the loss: SLP logits (B, 1, N, N) and DP logits (K, M) of the K cells of `dp_mask.nonzero()`.
+
+    The DP head is a 1x1 conv, per cell (docs/method.md §5), and L_DP reads the labelled cells only, a few %
+    of the frame: its head on all N^2 cells and their backward cost a tenth of a CPU step at 128 px and a
+    fifth at 256. Same weights and values; the grid was checked against the net's when the Learner was made.
+    """
+    feats = net.encoder(x)
+    slp = net.slp_head(net.slp_decoder(feats))
+    b, i, j = dp_mask.nonzero(as_tuple=True)
+    cells = net.dp_decoder(feats).permute(0, 2, 3, 1)[b, i, j]  # (K, features)
+    head = net.dp_head
+    return slp, functional.linear(cells, head.weight.flatten(1), head.bias)
+
+
 AUTOCAST = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
@@ -119,6 +136,8 @@ class Learner:
         round_steps: int = 1000,
     ) -> None:
         self._cfg = cfg
+        if cfg.keep_heap:
+            keep_large_blocks()
         self._batches = iter(batches)
         self.device = torch.device(device)
         model = fresh_model(cfg) if model is None else model
@@ -163,11 +182,15 @@ class Learner:
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         self.model.train()
+        x = network_input(batch.bev).contiguous(memory_format=torch.channels_last)
         with self._autocast():
-            out = self.model(network_input(batch.bev).contiguous(memory_format=torch.channels_last))
+            if isinstance(self.model, DistributedDataParallel):  # its gradient sync hangs on its own forward
+                slp, dp = self.model(x)
+            else:
+                slp, dp = labelled_forward(self.model, x, batch.dp_mask)
         # the loss in fp32 whatever the forward ran in: its logs and 36-bin softmax need the precision
         parts = total_loss(
-            out.slp.float(), out.dp.float(), batch.slp_label, batch.drivable, batch.dp_target, batch.dp_mask,
+            slp.float(), dp.float(), batch.slp_label, batch.drivable, batch.dp_target, batch.dp_mask,
             slp_weight=obj.slp_weight, alpha=obj.alpha, alpha_value=self.alpha_value, scope=obj.negative_scope,
         )
         self.optimizer.zero_grad(set_to_none=True)

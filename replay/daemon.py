@@ -33,7 +33,7 @@ from replay.store import Encoded, ReplayWriter
 log = logging.getLogger(__name__)
 
 _QUEUE = 64  # FIFO slots of the sample subscriber; a full FIFO pushes back on the publishers (docs/libraries.md §1)
-_IDLE_S = 0.005  # sleep when nothing arrived (try_recv polling keeps SIGTERM responsive)
+_IDLE_S = 0.02  # sleep when nothing arrived (try_recv polling keeps SIGTERM responsive; 5 ms cost 5 % of a core idle)
 _PREFIX = key(REPLAY_SAMPLES, robot="")
 # a seq this far above its robot's highest stored one is refused: one forged sample of seq 2^63-1 would
 # otherwise pin the robot's highest seq there (the robot resumes from its own spool, replay/client.py)

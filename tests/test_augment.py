@@ -18,6 +18,7 @@ from learner.augment import (
     headings,
     identity,
     jitter,
+    simplify,
 )
 from learner.config import AugmentConfig
 
@@ -195,3 +196,39 @@ def test_warped_polyline_keeps_its_vertices_and_follows_the_curve() -> None:
     assert all(np.isclose(out, v).all(axis=1).any() for v in t.output_of(poly))
     assert shapely.distance(shapely.points(exact), shapely.LineString(out)).max() < 0.1 + 1e-9
     assert len(out) < 40  # not a vertex every half pixel for the rasteriser
+
+
+def test_windowed_remap_reads_what_the_whole_canvas_gave() -> None:
+    """Decoding only the window a draw reads changes no cell: bilinear and nearest, shifted or not."""
+    rng = np.random.default_rng(1)
+    maps = rng.uniform(0, 1, size=(2, 512, 512)).astype(np.float32)
+    for t in [draw_transform(rng, CFG, 512, 0.2, n, res) for n, res in ((128, 0.4), (256, 0.2)) for _ in range(40)]:
+        src = t.source_of(np.stack(np.meshgrid(np.arange(t.out_size_px), np.arange(t.out_size_px),
+                                               indexing="ij"), axis=-1).reshape(-1, 2).astype(np.float64))
+        row, col = (src[:, i].reshape(t.out_size_px, t.out_size_px).astype(np.float32) for i in (0, 1))
+        at = t.sampling()
+        for interp, nearest in ((cv2.INTER_LINEAR, False), (cv2.INTER_NEAREST, True)):
+            whole = np.stack([cv2.remap(m, col, row, interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0.3)
+                              for m in maps])
+            assert np.array_equal(at.remap(at.crop(maps), 0.3, nearest=nearest), whole)
+
+
+def test_flat_lines_skip_geos_with_its_result() -> None:
+    """simplify() equals GEOS's topology-preserving simplify on warped segments, flat and bent alike."""
+    t = random_transforms(1, seed=5)[0]
+    rng = np.random.default_rng(2)
+    lines = [t.output_of(densify(rng.uniform(0, N, size=(2, 2)), 0.5)) for _ in range(300)]
+    lines += [np.array([[0.0, 0.0], [1.0, 0.15], [2.0, 0.0]]), np.array([[0.0, 0.0], [1.0, 0.05], [2.0, 0.0]])]
+    points, owner = np.concatenate(lines), np.repeat(np.arange(len(lines)), [len(x) for x in lines])
+    got, got_of = simplify(points, owner, 0.1)
+    want, want_of = shapely.get_coordinates(shapely.simplify(shapely.linestrings(points, indices=owner), 0.1),
+                                            return_index=True)
+    assert np.array_equal(got, want) and np.array_equal(got_of, want_of)
+
+
+def test_polylines_at_once_equal_one_by_one() -> None:
+    polys = [np.array([[10.0, 10.0], [240.0, 200.0], [240.0, 205.0]]), np.zeros((1, 2)),
+             np.array([[3.0, 4.0], [3.0, 4.0], [90.0, 100.0]]), np.array([[50.0, 20.0], [20.0, 60.0]])]
+    for t in random_transforms(10, seed=3):
+        for one, many in zip([t.polyline(p) for p in polys], t.polylines(polys), strict=True):
+            assert np.array_equal(one, many)

@@ -244,3 +244,15 @@ def test_tile_cell_keys_group_each_tile_and_sum_like_cell_sums() -> None:
     order = np.lexsort((decoded[:, 1], decoded[:, 0]))
     np.testing.assert_array_equal(decoded[order], expect_cells)
     np.testing.assert_allclose(sums.T[order], expect_sums, rtol=1e-6)
+
+
+def test_a_crop_without_the_static_layer_has_the_same_channels() -> None:
+    bev = BevMap(BevConfig(), spill_dir=None)
+    sweep, pts = known_cloud()
+    bev.accumulate(sweep, pts, np.array([KEEP, STATIC, KEEP, KEEP, KEEP, KEEP], np.int8), np.eye(4),
+                   Anchor(0, np.eye(4)))
+    mosaic = bev.mosaic(planar_pose(0.0, 0.0, 0.3), N, RES)
+    full, present = mosaic.layers(), mosaic.layers(static=False)
+    assert present.static is None and full.static.max() > 0
+    np.testing.assert_array_equal(present.maps, full.maps)
+    np.testing.assert_array_equal(present.count, full.count)

@@ -176,6 +176,18 @@ def test_the_agent_refuses_to_start_on_an_open_wide_bus(tmp_path, monkeypatch) -
     assert not (tmp_path / "run").exists()  # refused before anything started
 
 
+def test_the_learner_refuses_to_start_on_an_open_wide_bus(tmp_path) -> None:
+    config = tmp_path / "config.toml"
+    config.write_text(f'[bus]\nhub_endpoint = "tcp/0.0.0.0:{free_port()}"\n')
+    env = {k: v for k, v in os.environ.items() if k != "DSLP_WEIGHTS_KEY"}
+    done = subprocess.run([sys.executable, "-m", "learner.cli", "--replay", str(tmp_path / "replay"), "--config",
+                           str(config), "--out", str(tmp_path / "out")], env=env, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 2, done.stderr
+    assert "DSLP_WEIGHTS_KEY is unset" in done.stderr + done.stdout
+    assert not (tmp_path / "out").exists()  # refused before anything started
+
+
 def test_a_hub_port_held_by_a_process_that_is_no_zenoh_peer_is_refused() -> None:
     with socket.socket() as squatter:
         squatter.bind(("127.0.0.1", 0))

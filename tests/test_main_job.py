@@ -35,6 +35,9 @@ TINY = """
 [viz]
 rerun = "save"
 
+[agent.inference]
+rate_hz = 1.0  # the lockstep drive runs 2-3x faster than real time: 2 Hz of sensor time would be 5 of wall time
+
 [agent.samples]
 region_size_m = 20.0  # a short drive spans several regions, so the learner has held-out ones
 
@@ -45,6 +48,7 @@ steps_per_round = 2
 first_round_steps = 2
 val_max_samples = 4
 publish = "always"  # 2 steps on a handful of samples need not beat the live weights: publish anyway
+nice = 10  # a lockstep drive takes every core it may: at its default 19 the learner would wait for it
 
 [learner.optim]
 batch_size = 2

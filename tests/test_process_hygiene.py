@@ -32,6 +32,7 @@ min_train_samples = 8
 retrain_every_samples = 8
 steps_per_round = 1000
 first_round_steps = 1000
+nice = 10  # a lockstep drive takes every core it may: at its default 19 the learner would wait for it
 
 [learner.optim]
 batch_size = 2

@@ -1,10 +1,11 @@
 """Tracker on scripted detections: crossing tracks keep identity, occlusions coast, parked is static."""
 
 import numpy as np
+from scipy.signal import savgol_filter
 
 from agent.eval.slam import tracker_metrics
 from agent.perception.tracker import Tracker, TrackerConfig
-from agent.perception.trajectories import WorldPath, track_path
+from agent.perception.trajectories import SMOOTH_WINDOW, WorldPath, _smooth, track_path
 from replay.schema import Detection
 
 DT_NS = 100_000_000
@@ -76,3 +77,10 @@ def test_tracker_metrics_count_moving_vehicles_only_and_identity_switches() -> N
               WorldPath(2, "car", stamps[5:8], xy[5:8], np.zeros(3))]
     m = tracker_metrics(tracks, stamps, ego, gt_ids, gt_xy)
     assert m == {"tracked_path_coverage": 0.8, "identity_switches": 1.0, "gt_path_positions": 10.0}
+
+
+def test_smoothing_is_scipys_savitzky_golay_filter() -> None:
+    rng = np.random.default_rng(1)
+    for k in (SMOOTH_WINDOW, SMOOTH_WINDOW + 1, 40):
+        xy = np.cumsum(rng.normal(size=(k, 2)), axis=0) + 500.0
+        np.testing.assert_allclose(_smooth(xy), savgol_filter(xy, SMOOTH_WINDOW, 2, axis=0), atol=1e-9)

@@ -58,3 +58,23 @@ def test_crop_square_turns_with_the_pose() -> None:
 def test_without_ground_truth_nothing_is_scored(tmp_path) -> None:
     maps = make_version_maps(LanesSection(), GRID, tmp_path / "missing.geojson")
     assert isinstance(maps, NullVersionMaps) and maps.close() == []
+
+
+def test_the_live_lane_map_is_scored_for_the_status(tmp_path, monkeypatch) -> None:
+    import dataclasses
+    import time
+
+    from agent.eval import version_maps
+    from agent.lanes.lane_map import MapLane
+
+    monkeypatch.setattr(version_maps, "LIVE_SCORE_S", 0.0)
+    maps = make_version_maps(LanesSection(), GRID, gt_file(tmp_path))
+    lane = MapLane(id=1, xy_m=np.array([[-30.0, 3.0], [30.0, 3.0]]), successors=(), nll_per_m=0.5,
+                   model_version="v1")  # on the GT road, across the crop
+    live = result("v1", 0.0, lane_field=True)
+    maps.add(dataclasses.replace(live, lane_map=(lane,)))
+    deadline = time.monotonic() + 60
+    while (score := maps.latest()) is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert score is not None and score[0] == "the live map" and score[1] > 0.9  # the lane lies on the GT road
+    maps.close()

@@ -14,7 +14,8 @@ from test_inference import SMALL, offer_to, small_net
 from test_weights_manifest import a_manifest
 from zenoh.ext import CacheConfig, declare_advanced_publisher
 
-from agent.weights.check import probe, verify
+from agent.models.dslp import network_input
+from agent.weights.check import compare_with_live, probe, verify
 from agent.weights.manifest import MODEL_ANNOUNCE, Manifest, sign
 from agent.weights.watch import WeightsWatcher
 from core.bus import zenoh_config
@@ -88,6 +89,23 @@ def test_the_probe_runs_on_real_crops_and_passes_a_sound_net() -> None:
     probe(net, m)
     with pytest.raises(WeightsError, match="degenerate"):
         probe(_degenerate("zeros"), m, [crop])
+
+
+def test_a_version_far_from_the_live_models_field_is_refused() -> None:
+    def net(slp_bias: float):
+        n = small_net(1)
+        with torch.no_grad():
+            n.slp_head.bias.add_(slp_bias)
+        return n
+
+    crop = np.random.default_rng(0).random((5, 64, 64)).astype(np.float32)
+    with torch.inference_mode():  # a live model that sees road nearly everywhere
+        live_slp = torch.sigmoid(net(8.0)(network_input(torch.from_numpy(crop)[None])).slp)[0, 0].numpy()
+    m = a_manifest(kind="dslp", version=2, parent=1, model_args=SMALL.to_dict())
+    compare_with_live(net(7.5), m, (crop, live_slp))  # a round's worth of change
+    compare_with_live(net(-30.0), m, None)  # nothing trained is live: nothing to compare with
+    with pytest.raises(WeightsError, match="differs from the live model's"):
+        compare_with_live(net(-30.0), m, (crop, live_slp))  # road nowhere: no round of continual training
 
 
 def test_the_watcher_outlives_bad_announcements_and_keeps_one_lineage(tmp_path) -> None:

@@ -2,6 +2,7 @@
 
 import os
 import signal
+import threading
 import time
 
 import pytest
@@ -103,3 +104,21 @@ def test_a_child_that_dies_silently_is_reported_with_its_exit_code() -> None:
             worker.recv()
     finally:
         worker.stop()
+
+
+
+@pytest.mark.timeout(120)
+def test_a_full_inbox_holds_up_the_sender_instead_of_growing() -> None:
+    worker = Worker("test-full", ignore_the_stop, inbox_size=2)  # the child never reads its inbox
+    try:
+        assert worker.recv() == "up"
+        for x in range(2):
+            worker.send(x)  # the bound: these return at once
+        killer = threading.Timer(1.0, lambda: os.kill(worker.pid, signal.SIGKILL))
+        killer.start()
+        t0 = time.monotonic()
+        with pytest.raises(WorkerError, match="test-full"):  # the third waits for room, until the child is gone
+            worker.send(2)
+        assert time.monotonic() - t0 >= 0.9  # it waited for the kill: nothing was queued beyond the bound
+    finally:
+        worker.stop(timeout_s=1.0)

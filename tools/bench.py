@@ -1,6 +1,6 @@
 """Every docs/architecture.md performance budget measured on this machine, in one command, into docs/benchmarks.md.
 
-    python tools/bench.py [--quick] [--loop 10m] [--only sim,slam,...] [--out docs/benchmarks.md]
+    python tools/bench.py [--quick] [--loop 10m] [--only sim,slam,...] [--baseline REV] [--out docs/benchmarks.md]
 
 Runs the per-stage benchmarks of tools/ one after another (never two at once), each in its own
 process with `--json`, and tabulates median and p95 against the budget, beside the reference-style
@@ -9,11 +9,15 @@ The load average before each step is recorded: on a shared machine every number 
 The hot-swap step drives a real agent and announces a new version every 5 s (tools/bench_swap.py);
 the sustained loop (agent at 10 Hz with inference, replay daemon and learner training at once)
 gives frames skipped, inference lag, its own learner's swaps and memory.
+With `--baseline REV` every step also runs on that commit, checked out in a temporary git worktree
+(its own tool where it has one, else this one), right after the step on this tree: the table then shows
+each figure beside the baseline's, measured in the same run under the same load.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -88,8 +92,15 @@ def model_rows(j: dict) -> list[Row]:
 def lanes_rows(j: dict) -> list[Row]:
     med, p95 = _ms(j["four_way"])
     ref = j["reference_style_four_way_ms"]
-    return [Row("lane graph fit, one 256² field (four-way intersection)", "≤ 50 ms median", med, p95, "ms",
+    rows = [Row("lane graph fit, one 256² field (four-way intersection)", "≤ 50 ms median", med, p95, "ms",
                 med <= 50, f"reference-style per-pair loop: {ref:.0f} ms = {ref / med:.0f}× slower")]
+    if "live_untrained" in j:
+        now, was = j["live_untrained"]["configured"], j["live_untrained"]["border_points_24"]
+        rows.append(Row(f"lane graph fit, an untrained net's 128² field (live grid, {now['border_points']} border "
+                        "points), CPU", "", now["cpu_median_ms"], None, "ms", None,
+                        f"{now['paths']} paths; at 24 border points: {was['cpu_median_ms']:.0f} ms, "
+                        f"{was['paths']} paths"))
+    return rows
 
 
 def replay_rows(j: dict) -> list[Row]:
@@ -161,6 +172,18 @@ def swap_rows(j: dict) -> list[Row]:
                 "step: " + ", ".join(f"{k} {v:.3f}" for k, v in steps.items()))]
 
 
+def cpu_rows(j: dict) -> list[Row]:
+    c = j["cpu_s_per_sim_s"]
+    top = ", ".join(f"{k} {v:.2f}" for k, v in list(j["processes"].items())[:6])
+    threads = ", ".join(f"{k} {v:.2f}" for k, v in list(j["agent_threads"].items())[:4])
+    return [
+        Row(f"agent tree without the simulator, {j['pace']} at 10 Hz", "≤ 0.7 core", c["robot_stages"], None,
+            "CPU-s/sim-s", c["robot_stages"] <= 0.7, f"{top}; over {j['window_sim_s']:.0f} s of simulated time"),
+        Row("agent tree with the simulator", "≤ 1.0 core", c["total"], None, "CPU-s/sim-s", c["total"] <= 1.0,
+            f"simulator {c['simulator']:.2f}; the agent's threads: {threads}"),
+    ]
+
+
 STEPS = [
     Step("sim", "bench_sim.py", ["--frames", "300"], ["--frames", "60"], sim_rows),
     Step("slam", "bench_slam.py", ["--frames", "200", "--repeats", "3"], ["--frames", "60", "--repeats", "1"],
@@ -176,6 +199,7 @@ STEPS = [
     Step("train", "bench_train.py", ["--steps", "3"], ["--steps", "1", "--loader-samples", "5"], train_rows),
     Step("swap", "bench_swap.py", ["--duration", "40s", "--every", "5"], ["--duration", "20s", "--every", "5"],
          swap_rows),
+    Step("cpu", "bench_cpu.py", ["--duration", "3m"], ["--duration", "50s", "--warmup", "15"], cpu_rows),
     Step("loop", "bench_loop.py", ["--duration", "10m"], ["--duration", "2m"], loop_rows),
 ]
 
@@ -195,25 +219,54 @@ def speed_probe_ms() -> float:
     return statistics.median(times)
 
 
-def run_step(step: Step, step_args: list[str]) -> tuple[list[Row], str, float, float, float]:
-    """Run one tool in its own process; its rows, the command, the load average and the speed probe before
-    it, and its wall time."""
+def run_step(step: Step, step_args: list[str], tree: Path = ROOT) -> tuple[list[Row], str, float, float, float]:
+    """Run one tool in its own process on the code of `tree`; its rows, the command, the load average and the
+    speed probe before it, and its wall time."""
+    script = tree / "tools" / step.script
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "result.json"
-        cmd = [sys.executable, f"tools/{step.script}", *step_args, "--json", str(out)]
-        env = os.environ | {"OMP_WAIT_POLICY": "PASSIVE", "PYTHONPATH": str(ROOT)}
+        cmd = [sys.executable, str(script if script.is_file() else ROOT / "tools" / step.script), *step_args,
+               "--json", str(out)]
+        env = os.environ | {"OMP_WAIT_POLICY": "PASSIVE", "PYTHONPATH": str(tree)}  # `tree`'s packages first
         load, probe = os.getloadavg()[0], speed_probe_ms()
         t = time.monotonic()
-        done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
+        done = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True)
         wall = time.monotonic() - t
         if done.returncode != 0 or not out.is_file():
             tail = "\n".join((done.stdout + done.stderr).strip().splitlines()[-15:])
-            raise SystemExit(f"bench: {' '.join(cmd[1:])} failed (exit {done.returncode}):\n{tail}")
+            raise SystemExit(f"bench: {' '.join(cmd[1:])} in {tree} failed (exit {done.returncode}):\n{tail}")
         rows = step.rows(json.loads(out.read_text()))
-    return rows, "python " + " ".join(c for c in cmd[1:-2]), load, probe, wall
+    return rows, "python " + " ".join(Path(c).relative_to(tree).as_posix() if c.startswith(str(tree)) else c
+                                      for c in cmd[1:-2]), load, probe, wall
 
 
-def markdown(results: list[tuple[Step, list[Row], str, float, float, float]], argv: list[str]) -> str:
+@contextlib.contextmanager
+def baseline_tree(rev: str | None):
+    """A temporary detached git worktree of `rev` (None: no baseline), removed afterwards."""
+    if rev is None:
+        yield None
+        return
+    with tempfile.TemporaryDirectory(prefix="dslp-baseline-") as tmp:
+        tree = Path(tmp) / "tree"
+        subprocess.run(["git", "worktree", "add", "--detach", str(tree), rev], cwd=ROOT, check=True,
+                       capture_output=True)
+        try:
+            yield tree
+        finally:
+            subprocess.run(["git", "worktree", "remove", "--force", str(tree)], cwd=ROOT, capture_output=True)
+
+
+def beside(rows: list[Row], base: list[Row] | None) -> list[tuple[Row, Row | None]]:
+    """Each row with the baseline's row of the same name (or at the same place), if any."""
+    if base is None:
+        return [(r, None) for r in rows]
+    named = {b.what: b for b in base}
+    return [(r, named.get(r.what, base[i] if i < len(base) and base[i].unit == r.unit else None))
+            for i, r in enumerate(rows)]
+
+
+def markdown(results: list[tuple[Step, list[tuple[Row, Row | None]], str, float, float, float]], argv: list[str],
+             baseline: str | None) -> str:
     """docs/benchmarks.md: the machine, the table, and the command of every row."""
     mark = {True: "met", False: "**missed**", None: ""}
     lines = [
@@ -223,13 +276,15 @@ def markdown(results: list[tuple[Step, list[Row], str, float, float, float]], ar
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, Python "
         f"{platform.python_version()}. Regenerate with the same command; each row's own command is listed below.",
         "",
-        "| what | budget | median | p95 | unit | | notes |",
-        "| --- | --- | ---: | ---: | --- | --- | --- |",
+        f"| what | budget | median | p95 |{f' baseline {baseline} |' if baseline else ''} unit | | notes |",
+        f"| --- | --- | ---: | ---: |{' ---: |' if baseline else ''} --- | --- | --- |",
     ]
-    for _, rows, *_ in results:
-        for r in rows:
+    for _, pairs, *_ in results:
+        for r, b in pairs:
             p95 = "" if r.p95 is None else f"{r.p95:.3g}"
-            lines.append(f"| {r.what} | {r.budget} | {r.median:.3g} | {p95} | {r.unit} | {mark[r.met]} | {r.note} |")
+            base = "" if not baseline else f" {'' if b is None else f'{b.median:.3g}'} |"
+            lines.append(f"| {r.what} | {r.budget} | {r.median:.3g} | {p95} |{base} {r.unit} | {mark[r.met]} | "
+                         f"{r.note} |")
     probes = [probe for *_, probe, _ in results]
     lines += ["", "## Commands, load and wall time", "",
               f"The speed probe is a fixed one-core workload timed just before each step (`speed_probe_ms` in "
@@ -249,6 +304,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="fewer repetitions and a 2-minute loop (a smoke run)")
     ap.add_argument("--only", default="", help=f"comma-separated subset of {','.join(s.name for s in STEPS)}")
     ap.add_argument("--loop", default=None, help="duration of the sustained loop, e.g. 10m (default 10m, quick 2m)")
+    ap.add_argument("--baseline", default=None, metavar="REV",
+                    help="also run every step on this git commit (e.g. main), in the same run, and show it beside")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "benchmarks.md")
     args = ap.parse_args()
     wanted = {s for s in args.only.split(",") if s} or {s.name for s in STEPS}
@@ -257,19 +314,23 @@ def main() -> None:
         raise SystemExit(f"bench: unknown step(s) {', '.join(sorted(unknown))}; known: "
                          f"{', '.join(s.name for s in STEPS)}")
     results = []
-    for step in (s for s in STEPS if s.name in wanted):
-        step_args = step.quick_args if args.quick else step.args
-        if step.name == "loop" and args.loop:
-            step_args = ["--duration", args.loop]
-        print(f"bench: {step.name} ...", flush=True)
-        rows, cmd, load, probe, wall = run_step(step, step_args)
-        results.append((step, rows, cmd, load, probe, wall))
-        for r in rows:
-            p95 = "" if r.p95 is None else f" (p95 {r.p95:.3g})"
-            verdict = {True: "met", False: "MISSED", None: ""}[r.met]
-            print(f"  {r.what}: {r.median:.3g}{p95} {r.unit}  {r.budget} {verdict}  {r.note}")
+    with baseline_tree(args.baseline) as base_tree:
+        for step in (s for s in STEPS if s.name in wanted):
+            step_args = step.quick_args if args.quick else step.args
+            if step.name == "loop" and args.loop:
+                step_args = ["--duration", args.loop]
+            print(f"bench: {step.name} ...", flush=True)
+            rows, cmd, load, probe, wall = run_step(step, step_args)
+            base = run_step(step, step_args, base_tree)[0] if base_tree is not None else None
+            pairs = beside(rows, base)
+            results.append((step, pairs, cmd, load, probe, wall))
+            for r, b in pairs:
+                p95 = "" if r.p95 is None else f" (p95 {r.p95:.3g})"
+                verdict = {True: "met", False: "MISSED", None: ""}[r.met]
+                was = "" if b is None else f" [baseline {b.median:.3g}]"
+                print(f"  {r.what}: {r.median:.3g}{p95}{was} {r.unit}  {r.budget} {verdict}  {r.note}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(markdown(results, sys.argv[1:]))
+    args.out.write_text(markdown(results, sys.argv[1:], args.baseline))
     print(f"bench: wrote {args.out}")
 
 

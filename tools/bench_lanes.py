@@ -155,7 +155,36 @@ def main() -> None:
                          "p95_ms": round(float(np.percentile(wall, 95)), 2),
                          "cpu_median_ms": round(float(np.median(cpu)), 2)},
             "reference_style_four_way_ms": round(ref_s * 1e3, 1), "reference_pairs": pairs,
+            "live_untrained": time_live_untrained(max(3, args.runs // 6)),
             "load_avg_1m": round(os.getloadavg()[0], 2)}, indent=2) + "\n")
+
+
+def untrained_field(grid: Grid) -> LaneField:
+    """The field an untrained DSLP net (seed 0) gives on a fixed random BEV crop: the live loop's first fields,
+    noisy everywhere, the fit's worst case (its cost grows with the square of the border points)."""
+    import torch
+
+    from agent.live.inference import predict
+    from agent.models.dslp import DslpNet
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    bev = np.random.default_rng(0).uniform(0, 1, (5, grid.size_px, grid.size_px)).astype(np.float32)
+    slp, dp = predict(DslpNet().eval(), bev)
+    return LaneField(slp, dp, np.ones_like(slp, dtype=bool))
+
+
+def time_live_untrained(runs: int) -> dict:
+    """CPU ms of a fit on the live grid's untrained field, at the configured border points and at the former 24."""
+    grid = Grid(128, 0.4)
+    f = untrained_field(grid)
+    out = {}
+    for name, cfg in (("configured", LaneGraphConfig()), ("border_points_24", LaneGraphConfig(max_border_points=24))):
+        fitter = LaneGraphFitter(cfg, grid)
+        cpu = time_fit(fitter, f, runs)[1]
+        out[name] = {"cpu_median_ms": round(float(np.median(cpu)), 1), "border_points": cfg.max_border_points,
+                     "paths": len(fitter.fit(f.slp, f.dp, f.feasible).paths)}
+    return out
 
 
 def acceptance_line(fitter: LaneGraphFitter, f: LaneField, runs: int) -> str:

@@ -2,8 +2,11 @@
 
 Synthetic samples (a 512 px canvas at 0.2 m/px with a few random trajectories) go through the same
 LabelMaker the learner uses (augmentation on), then through Learner.step, for the paper's grid
-(256 px, 0.2 m/px) and the fast profile (128 px, 0.4 m/px), with the net in NCHW and channels_last.
-Times are CPU seconds of this process (one torch thread), so a busy shared machine changes them
+(256 px, 0.2 m/px) and the fast profile (128 px, 0.4 m/px). The trainer as configured (channels_last,
+`[learner] keep_heap`) runs beside the variants it replaced: the heap handed back to the OS after every
+step, and the net in NCHW as well. The variants with the heap handed back run first, since a
+process cannot take keep_heap back; the loader runs with the default heap, as in the learner's loader
+workers. Times are CPU seconds of this process (one torch thread), so a busy shared machine changes them
 less than wall time; still quote medians and the load average:
 
     OMP_WAIT_POLICY=PASSIVE OMP_NUM_THREADS=1 python -m tools.bench_train --batch 16 --steps 3
@@ -22,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from core.malloc import keep_large_blocks
 from learner.augment import UNOBSERVED
 from learner.config import LabelConfig, LearnerConfig
 from learner.labels import LabelMaker
@@ -72,6 +76,12 @@ def step_cpu_s(cfg: LearnerConfig, batch: Batch, steps: int, channels_last: bool
     return float(np.median([cpu_s(learner.step) for _ in range(steps)]))
 
 
+# (report key, label, channels_last, keep_heap): the ones that hand the heap back first
+VARIANTS = (("nchw", "NCHW, heap handed back", False, False),
+            ("heap_returned", "channels_last, heap handed back", True, False),
+            ("channels_last", "channels_last, heap kept (the trainer)", True, True))
+
+
 def _nchw(forward):
     return lambda x: forward(x.contiguous())
 
@@ -89,23 +99,32 @@ def main() -> None:
     rng = np.random.default_rng(0)
     samples = [synthetic_sample(rng) for _ in range(4)]
     print(f"load average {os.getloadavg()[0]:.1f}; CPU seconds of one process, one torch thread")
-    for name in args.profiles:
-        side, res = PROFILES[name]
-        cfg = LearnerConfig(labels=LabelConfig(size_px=side, resolution_m=res))
-        maker = LabelMaker(cfg.labels, cfg.augment, train=True)
-        loads = [cpu_s(lambda s=s, m=maker: m.make(s, rng))
-                 for s in itertools.islice(itertools.cycle(samples), args.loader_samples)]
-        load_s = float(np.median(loads))
-        batch = collate([maker.make(s, rng) for s in itertools.islice(itertools.cycle(samples), args.batch)])
-        print(f"{name} {side}^2 at {res} m/px: loader {1e3 * load_s:.1f} ms/sample ({1 / load_s:.1f} samples/cpu-s)")
-        for channels_last in (False, True):
-            step = step_cpu_s(cfg, batch, args.steps, channels_last)
-            both = args.batch / (step + args.batch * load_s)
-            print(f"  step, batch {args.batch}, {'channels_last' if channels_last else 'NCHW         '}: "
-                  f"{step:.2f} cpu-s, {args.batch / step:.2f} samples/cpu-s; with the loader in the same process "
-                  f"{both:.2f} samples/cpu-s")
-            layout = "channels_last" if channels_last else "nchw"
-            report["profiles"].setdefault(name, {"side": side, "resolution_m": res})[layout] = round(both, 2)
+    loaded: dict[str, tuple[float, Batch]] = {}
+    for keep_heap in (False, True):
+        if keep_heap:  # the trainer's process only: its loader workers keep the default heap (faster for them)
+            keep_large_blocks()
+        for name in args.profiles:
+            side, res = PROFILES[name]
+            cfg = LearnerConfig(labels=LabelConfig(size_px=side, resolution_m=res), keep_heap=keep_heap)
+            entry = report["profiles"].setdefault(name, {"side": side, "resolution_m": res})
+            if name not in loaded:
+                maker = LabelMaker(cfg.labels, cfg.augment, train=True)
+                loads = [cpu_s(lambda s=s, m=maker: m.make(s, rng))
+                         for s in itertools.islice(itertools.cycle(samples), args.loader_samples)]
+                batch = collate([maker.make(s, rng) for s in itertools.islice(itertools.cycle(samples), args.batch)])
+                loaded[name] = float(np.median(loads)), batch
+                print(f"{name} {side}^2 at {res} m/px: loader {1e3 * loaded[name][0]:.1f} ms/sample "
+                      f"({1 / loaded[name][0]:.1f} samples/cpu-s)")
+                entry["loader_ms"] = round(1e3 * loaded[name][0], 2)
+            load_s, batch = loaded[name]
+            for key, label, channels_last, keep in VARIANTS:
+                if keep != keep_heap:
+                    continue
+                step = step_cpu_s(cfg, batch, args.steps, channels_last)
+                both = args.batch / (step + args.batch * load_s)
+                print(f"  {name}, step, batch {args.batch}, {label:39s}: {step:.2f} cpu-s, {args.batch / step:.2f} "
+                      f"samples/cpu-s; with the loader in the same process {both:.2f} samples/cpu-s")
+                entry[key] = round(both, 2)
     if args.json:
         args.json.write_text(json.dumps(report, indent=2) + "\n")
 

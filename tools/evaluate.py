@@ -59,6 +59,7 @@ from agent.lanes.lane_map import LaneMap  # noqa: E402
 from agent.lanes.raster import T_world_grid  # noqa: E402
 from agent.models.dslp import DslpNet, network_input  # noqa: E402
 from agent.models.world_model.net import ROAD_ONE, WorldModelNet, complete, grid_mismatch  # noqa: E402
+from agent.run_dir import read_run_geojson  # noqa: E402
 from agent.weights.manifest import Manifest  # noqa: E402
 from core.cli_support import setup_logging  # noqa: E402
 from core.errors import DslpError, WeightsError  # noqa: E402
@@ -266,11 +267,11 @@ def map_section(run_dir: Path, evaluation: RunEvaluation, area: shapely.Geometry
     gt_path = run_dir / "gt" / "lanes.geojson"
     if not gt_path.exists():
         return {"missing": str(gt_path)}
-    gt = lanes_within(geojson_to_lanes(gt_path.read_text()), area)
+    gt = lanes_within(geojson_to_lanes(read_run_geojson(gt_path)), area)
     out: dict = {"area_m2": float(area.area), "gt_lanes": len(gt.xy_m)}
     run_map = run_dir / "lane_map.geojson"
     if run_map.exists():
-        pred = lanes_within(geojson_to_lanes(run_map.read_text()), area)
+        pred = lanes_within(geojson_to_lanes(read_run_geojson(run_map)), area)
         out["run_lane_map"] = map_entry(pred, gt)
     else:
         out["run_lane_map"] = {"missing": str(run_map)}
@@ -314,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
         reader = ReplayReader(replay)
         samples = spaced_samples(reader, args.spacing_m, args.limit, args.held_out)
         gt_path = args.run_dir / "gt" / "lanes.geojson"
-        world = WorldTruth(geojson_to_lanes(gt_path.read_text()).xy_m) if gt_path.exists() else None
+        world = WorldTruth(geojson_to_lanes(read_run_geojson(gt_path)).xy_m) if gt_path.exists() else None
         world_model = load_world_model(args.world_model) if args.world_model else None
         evaluation = RunEvaluation(model, args.panels, args.worst, world, world_model, input_crop=args.input)
         for sample in samples:

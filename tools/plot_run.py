@@ -21,6 +21,8 @@ matplotlib.use("Agg")  # files only: no display needed
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from agent.run_dir import read_run_geojson  # noqa: E402
+
 
 def read_jsonl(path: Path) -> list[dict]:
     """The JSON objects of a .jsonl file, [] when it is missing; a half-written last line is skipped."""
@@ -39,7 +41,7 @@ def read_lines(path: Path) -> list[np.ndarray]:
     """The LineStrings of a GeoJSON file as (N, 2) arrays, [] when it is missing."""
     if not path.is_file():
         return []
-    features = json.loads(path.read_text()).get("features", [])
+    features = json.loads(read_run_geojson(path)).get("features", [])  # metres, WGS84 files converted back
     return [np.asarray(f["geometry"]["coordinates"], float)[:, :2] for f in features
             if f.get("geometry", {}).get("type") == "LineString"]
 

@@ -25,7 +25,7 @@ class LaneGraphConfig(Section):
     nms_window_m: float = Field(4.8, gt=0)
     min_slp: float = Field(0.05, ge=0, lt=1)  # entry/exit SLP floor
     min_direction_mass: float = Field(0.4, gt=0, lt=1)  # p_out / p_in threshold of the direction test
-    max_border_points: int = Field(24, ge=1)  # ours: entries (and exits) kept per field, strongest SLP first
+    max_border_points: int = Field(16, ge=1)  # ours: entries (and exits) kept per field, strongest SLP first
     min_pair_distance_m: float = Field(9.6, ge=0)
     control_points: int = Field(1000, ge=1)
     control_sigma_frac: float = Field(0.3, gt=0)  # sigma of the control points / frame side

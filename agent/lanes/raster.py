@@ -160,18 +160,24 @@ def direction_target(
     """
     n = grid.size_px
     table = von_mises_table(float(kappa), bins)
-    v = np.zeros((n * n, bins), dtype=np.float32)
     angle_q = np.empty((n, n), dtype=np.int32)
+    drawn = []
     for rc in crop_polylines(polylines_m, grid):
         cells = integer_vertices(rc, grid)
-        if len(cells) < 2:
-            continue
-        q = draw_angles(angle_q, cells, width_px, disc_px)
-        v[q[0]] = np.maximum(v[q[0]], table[q[1]])
-    mask = v.any(axis=1)
-    w = np.zeros_like(v)
-    w[mask] = v[mask] / v[mask].sum(axis=1, keepdims=True)
-    return np.ascontiguousarray(w.T.reshape(bins, n, n)), mask.reshape(n, n)
+        if len(cells) >= 2:
+            drawn.append(draw_angles(angle_q, cells, width_px, disc_px))
+    # the von Mises vectors of the drawn cells only, a few % of the frame
+    labelled = np.unique(np.concatenate([flat for flat, _ in drawn])) if drawn else np.zeros(0, np.int64)
+    v = np.zeros((len(labelled), bins), dtype=np.float32)
+    for flat, q in drawn:
+        at = np.searchsorted(labelled, flat)
+        v[at] = np.maximum(v[at], table[q])
+    keep = v.any(axis=1)
+    w = np.zeros((bins, n * n), dtype=np.float32)
+    w[:, labelled[keep]] = (v[keep] / v[keep].sum(axis=1, keepdims=True)).T
+    mask = np.zeros(n * n, dtype=bool)
+    mask[labelled[keep]] = True
+    return w.reshape(bins, n, n), mask.reshape(n, n)
 
 
 def draw_angles(

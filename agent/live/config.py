@@ -21,10 +21,10 @@ class InferenceConfig(Section):
     resolution_m: float = Field(0.4, gt=0)
     torch_threads: int = Field(1, ge=1)
     device: Literal["cpu", "cuda"] = "cpu"  # where the DSLP net runs; cuda fails at start where there is none
-    lane_map_update_s: float = Field(1.0, gt=0)  # wall seconds between lane-map refits
+    lane_map_update_s: float = Field(2.0, gt=0)  # wall seconds between lane-map refits
     lane_map_max_refits: int = Field(2, ge=1)  # tiles refitted per lane-map update at most (bounds its cost)
-    thread_nice: int = Field(10, ge=0, le=19)  # the inference thread's own nice (Linux nice is per thread)
-    lanes_nice: int = Field(19, ge=0, le=19)  # the lane fit and lane map run in a child process at this nice
+    thread_nice: int = Field(2, ge=0, le=19)  # the inference thread's own nice (Linux nice is per thread)
+    lanes_nice: int = Field(2, ge=0, le=19)  # the lane fit and lane map run in a child process at this nice
     fetch_timeout_s: float = Field(5.0, gt=0)  # a weights query gives up after this
     hmac_key_env: str = "DSLP_WEIGHTS_KEY"  # env var with the weights HMAC key; unset = unsigned weights
 

@@ -148,6 +148,7 @@ class Inference:
         self.failed = 0  # inferences that raised a DslpError (the lane child's, say): skipped, counted
         self.failure: str | None = None  # why the thread ended the run, for summary.json; None while it runs
         self._newest_bev: np.ndarray | None = None  # the last crop inferred on: the weights probe's real input
+        self._reference: tuple[np.ndarray, np.ndarray] | None = None  # the last DSLP input, a trained model's SLP
         self.lag_s: list[float] = []
         self.live: list[dict] = [live_entry(model.version, model.manifest, None)]
         self._thread = threading.Thread(target=self._run, name="inference", daemon=True)
@@ -192,6 +193,10 @@ class Inference:
         """The newest (5, N, N) BEV crop of the live map inferred on (none before the first inference)."""
         bev = self._newest_bev
         return [] if bev is None else [bev]
+
+    def reference(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The newest DSLP input (5, N, N) and the live model's SLP (N, N) on it; None until a trained one ran."""
+        return self._reference
 
     def reanchor(self, T_world_node: dict[int, np.ndarray]) -> None:
         """A loop closure moved these nodes: the lane map follows before the next inference (never during one)."""
@@ -254,6 +259,7 @@ class Inference:
         inp = self.dslp_input.prepare(job.bev, job.observed, job.traj)
         t0 = time.perf_counter()
         slp, dp = predict(model.net, inp.bev)
+        self._reference = (inp.bev, slp) if model.manifest is not None else None
         t1 = time.perf_counter()
         update_map = time.monotonic() - self._last_map_s >= self._cfg.lane_map_update_s
         if update_map:

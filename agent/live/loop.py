@@ -31,6 +31,7 @@ from agent.mapping import Mapping
 from agent.perception.bev.input import live_bev
 from agent.records import Lag, LiveSummary, Status
 from agent.replay_link import ReplayLink
+from agent.run_dir import write_run_geojson
 from agent.sources.base import SourceCounts
 from agent.weights.watch import WeightsWatcher, hmac_key_from_env
 from core.errors import ConfigError
@@ -74,7 +75,8 @@ class LiveLoop:
         current = model.manifest.version if model.manifest else 0
         self.watcher = WeightsWatcher(session, self._offer_dslp, current=current, hmac_key=key,
                                       timeout_s=cfg.fetch_timeout_s, local_dirs=local,
-                                      model_args=model.net.args.to_dict(), crops=self.inference.recent_crops)
+                                      model_args=model.net.args.to_dict(), crops=self.inference.recent_crops,
+                                      reference=self.inference.reference)
         # the world model's own version line, swapped like the DSLP weights; none without it
         self.world_watcher = (WeightsWatcher(session, dslp_input.offer, current=dslp_input.manifest.version,
                                              hmac_key=key, timeout_s=cfg.fetch_timeout_s, local_dirs=local,
@@ -151,7 +153,7 @@ class LiveLoop:
         by_version = self.version_maps.close()
         geojson = self.bus.publish_lane_map(self.inference.final_map())
         self._lanes.close()
-        (self._run_dir / "lane_map.geojson").write_text(geojson)
+        write_run_geojson(self._run_dir / "lane_map.geojson", geojson, self._run_dir)  # WGS84 where geo-referenced
         self.viz.close()
         status = self.status(mapping)
         self.bus.close()

@@ -11,7 +11,7 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import savgol_filter
+from scipy.signal import savgol_coeffs
 
 from agent.slam.poses import yaw_of
 from replay.schema import Trajectory
@@ -19,6 +19,11 @@ from replay.schema import Trajectory
 log = logging.getLogger(__name__)
 
 SMOOTH_WINDOW = 7  # vertices (0.7 s at 10 Hz); Savitzky-Golay, order 2
+_HALF = SMOOTH_WINDOW // 2
+# scipy's savgol_filter(mode="interp") as fixed weights: the centre row inside, the first and last window's
+# quadratic fit evaluated at its own vertices at the ends (`scipy.signal.savgol_filter` itself cost more
+# per call than the smoothing, once per track and finalised sample)
+_WEIGHTS = np.stack([savgol_coeffs(SMOOTH_WINDOW, 2, pos=k, use="dot") for k in range(SMOOTH_WINDOW)])
 
 
 @dataclass(frozen=True, slots=True)
@@ -44,8 +49,18 @@ def track_path(track_id: int, label: str, stamps_ns: list[int], frames: list[int
     T = T_world_base[np.asarray(frames)]
     xy = (np.einsum("kij,kj->ki", T[:, :3, :3], p_base) + T[:, :3, 3])[:, :2]
     if len(xy) >= SMOOTH_WINDOW:
-        xy = savgol_filter(xy, SMOOTH_WINDOW, 2, axis=0)
+        xy = _smooth(xy)
     return WorldPath(track_id, label, np.asarray(stamps_ns, np.int64), xy, _headings(xy))
+
+
+def _smooth(xy: np.ndarray) -> np.ndarray:
+    """(K, 2) Savitzky-Golay smoothed, K >= SMOOTH_WINDOW: what savgol_filter(xy, SMOOTH_WINDOW, 2, axis=0) gives."""
+    out = np.empty_like(xy)
+    windows = np.lib.stride_tricks.sliding_window_view(xy, SMOOTH_WINDOW, axis=0)  # (K - W + 1, 2, W)
+    out[_HALF:len(xy) - _HALF] = windows @ _WEIGHTS[_HALF]
+    out[:_HALF] = _WEIGHTS[:_HALF] @ xy[:SMOOTH_WINDOW]
+    out[len(xy) - _HALF:] = _WEIGHTS[SMOOTH_WINDOW - _HALF:] @ xy[-SMOOTH_WINDOW:]
+    return out
 
 
 def _headings(xy: np.ndarray) -> np.ndarray:

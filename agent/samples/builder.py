@@ -170,9 +170,10 @@ class SampleBuilder:
             self._users[id(mosaics[0].storage)] = len(mosaics)
         return mosaics
 
-    def _layers(self, mosaic: Mosaic) -> BevCrop:
-        """Worker: finish a crop; the last crop of a shared mosaic gives its buffer back."""
-        crop = mosaic.layers()
+    def _layers(self, mosaic: Mosaic, static: bool = False) -> BevCrop:
+        """Worker: finish a crop (the static-vehicle layer only when asked: only the full crop stores it); the
+        last crop of a shared mosaic gives its buffer back."""
+        crop = mosaic.layers(static)
         with self._storage_lock:
             key = id(mosaic.storage)
             self._users[key] -= 1
@@ -194,7 +195,7 @@ class SampleBuilder:
                   window: list[WorldPath]) -> None:
         """Worker: the full crop, the acceptance rule, the trajectories; the sample to the sink."""
         c = self._cfg
-        full = self._layers(mosaic)
+        full = self._layers(mosaic, static=True)
         present = p.present.result()
         if not self._observed_enough(present.count, full.count):
             self.rejected += 1

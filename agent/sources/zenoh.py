@@ -34,6 +34,7 @@ from pydantic import Field
 from scipy.spatial.transform import Rotation
 
 from agent.eval.gt_lanes import GroundTruthLanes, LateLanes
+from agent.run_dir import to_file_form
 from agent.slam.tum import TumWriter
 from agent.sources.base import SourceCounts, SourceSummary
 from agent.sources.inbox import DETECTIONS, LIDAR, Inbox
@@ -265,7 +266,9 @@ class ZenohSource:
         self._lanes.lanes, self._lanes.count = GroundTruthLanes(net, self._T_world_sim), len(net.lanes)
         if self._gt_dir is not None:
             self._gt_dir.mkdir(parents=True, exist_ok=True)
-            (self._gt_dir / "lanes.geojson").write_text(json.dumps(lanes_geojson(net, self._T_world_sim)))
+            # local form: the bus carries no georef (docs/architecture.md, "Run directory")
+            (self._gt_dir / "lanes.geojson").write_text(json.dumps(to_file_form(lanes_geojson(net, self._T_world_sim),
+                                                                                None)))
 
 
 def _checked_sweep(sweep: Sweep) -> Sweep:

@@ -3,6 +3,8 @@
 The probe refuses weights that load and make no sense: a parameter that is not finite or of a magnitude
 no training reaches (a layer of 1e30), and outputs on real crops of the live map (random crops before the
 map has any) that are not finite, out of range, or degenerate (the same everywhere: all-zero weights).
+A DSLP version is then compared with the live trained model on the newest crop: a field that moved more
+than any round of continual training moves it is refused (`compare_with_live`).
 
 The agent verifies every version it is offered here and `learner/weights.py` builds on the same
 `verify`, so the two sides can never disagree (docs/architecture.md, "Weights"). The manifest
@@ -39,6 +41,7 @@ MAX_PARAMETER = 1e4  # |parameter| above this is no trained network's: refused
 MAX_LOGIT = 1e4  # |output logit| above this saturates every probability: refused
 _FLAT = 1e-6  # output std over the crop below this: the network ignores its input (degenerate)
 _PROBE_SEED = 0  # the random crops probed before the live map has any
+MAX_SLP_CHANGE = 0.5  # mean |SLP - live SLP| on the newest crop above this: no round of continual training, refused
 
 
 def _build_dslp(args: dict[str, Any]) -> DslpNet:
@@ -172,6 +175,22 @@ def probe(model: nn.Module, manifest: Manifest, crops: list[np.ndarray] = ()) ->
         problem = NETS[manifest.kind].probe(model, list(crops))
     if problem is not None:
         raise WeightsError(f"weights v{v}: probe inference: {problem}; refusing them")
+
+
+def compare_with_live(model: nn.Module, manifest: Manifest, reference: tuple[np.ndarray, np.ndarray] | None) -> None:
+    """A DSLP version against the live trained model on the newest crop: `reference` is that (5, N, N) input and
+    the live SLP (N, N) on it (None: nothing trained is live yet). A mean |SLP change| over MAX_SLP_CHANGE is no
+    round of continual training from the live weights (one lineage, docs/architecture.md "Weights"): WeightsError."""
+    if manifest.kind != "dslp" or reference is None:
+        return
+    bev, live_slp = reference
+    with torch.inference_mode():
+        slp = torch.sigmoid(model(network_input(torch.from_numpy(bev)[None].float())).slp)[0, 0].numpy()
+    change = float(np.abs(slp - live_slp).mean())
+    if not change <= MAX_SLP_CHANGE:
+        raise WeightsError(f"weights v{manifest.version}: their SLP on the newest crop differs from the live model's "
+                           f"by {change:.3f} on average, over {MAX_SLP_CHANGE}; refusing them")
+    log.info("weights v%d: mean SLP change against the live model on the newest crop %.3f", manifest.version, change)
 
 
 def _check_shapes(version: int, model: nn.Module, state: dict[str, torch.Tensor]) -> None:

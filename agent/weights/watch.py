@@ -29,7 +29,7 @@ import numpy as np
 import zenoh
 from zenoh.ext import HistoryConfig, declare_advanced_subscriber
 
-from agent.weights.check import NETS, Arrival, build, load_model, probe
+from agent.weights.check import NETS, Arrival, build, compare_with_live, load_model, probe
 from agent.weights.manifest import KINDS, SENT_ATTACHMENT, Manifest, check_bytes
 from core.errors import DslpError, WeightsError
 from replay.schema import key
@@ -65,10 +65,12 @@ class WeightsWatcher:
     def __init__(self, session: zenoh.Session, offer: Callable[[Any, Manifest, Arrival], None], *,
                  current: int, hmac_key: bytes | None, timeout_s: float, local_dirs: Sequence[Path] = (),
                  kind: str = "dslp", model_args: dict | None = None,
-                 crops: Callable[[], Sequence[np.ndarray]] = tuple) -> None:
+                 crops: Callable[[], Sequence[np.ndarray]] = tuple,
+                 reference: Callable[[], tuple[np.ndarray, np.ndarray] | None] = lambda: None) -> None:
         """`model_args`: those of the live network, for the first spare (None: build one when a version comes);
-        `crops`: recent (5, N, N) BEV crops of the live map, for the probe (agent/weights/check.py `probe`)."""
-        self._crops = crops
+        `crops`: recent (5, N, N) BEV crops of the live map, for the probe (agent/weights/check.py `probe`);
+        `reference`: the newest DSLP input and the live trained model's SLP on it, for `compare_with_live`."""
+        self._crops, self._reference = crops, reference
         self._session, self._offer, self._key, self._timeout_s = session, offer, hmac_key, timeout_s
         self._kind = KINDS[kind]
         self._kind_name = kind
@@ -154,6 +156,7 @@ class WeightsWatcher:
             model = load_model(blob, manifest, spare)
             t1 = time.monotonic()
             probe(model, manifest, list(self._crops()))
+            compare_with_live(model, manifest, self._reference())
             phases |= {"load": t1 - t0, "probe": time.monotonic() - t1}
         except (DslpError, zenoh.ZError, RuntimeError, OSError, ValueError) as e:  # torch's load errors too
             log.warning("%s weights refused, the current ones stay: %s", self._kind.label, e)

@@ -62,7 +62,7 @@ class BevCrop:
 
     maps: np.ndarray  # (5, H, W) uint8 k/255 (replay/schema.py to_unit_u8): r, eps, R, G, B
     count: np.ndarray  # (H, W) float32, road + other points per cell
-    static: np.ndarray  # (H, W) uint8 k/255, P(static vehicle)
+    static: np.ndarray | None  # (H, W) uint8 k/255, P(static vehicle); None when not asked for (`Mosaic.layers`)
 
 
 def classify_points(points_lidar: np.ndarray, detections: tuple[Detection, ...], moving: np.ndarray,
@@ -393,11 +393,14 @@ class Mosaic:
         """The flat float32 array holding `sums` (the `out` given to `BevMap.mosaic`, or a new one)."""
         return self.sums.base if self.sums.base is not None else self.sums
 
-    def layers(self) -> BevCrop:
-        """The crop: the sums resampled (nearest) and turned into the layers; reads nothing of the map."""
+    def layers(self, static: bool = True) -> BevCrop:
+        """The crop: the sums resampled (nearest) and turned into the layers; reads nothing of the map.
+
+        `static=False` leaves the static-vehicle layer out (a sample's present crop never stores it).
+        """
         n = self.size_px
-        s = np.empty((len(SUMS), n, n), np.float32)
-        for ch, dst in zip(self.sums, s, strict=True):
+        s = np.empty((len(SUMS) if static else len(SUMS) - 1, n, n), np.float32)
+        for ch, dst in zip(self.sums, s, strict=False):  # n_static is the last of SUMS
             cv2.warpAffine(ch, self.M, (n, n), dst=dst, flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
                            borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
         return self._channels(s)
@@ -405,7 +408,7 @@ class Mosaic:
     def _channels(self, s: np.ndarray) -> BevCrop:
         """The layers from the sums, straight to k/255: cv2's saturating round replaces numpy's clip, rint and
         cast, and no float layer is kept, much faster than deriving floats first (two 512 px crops a frame)."""
-        n_road, n_static = s[0], s[6]
+        n_road = s[0]
         n = n_road + s[1]
         road1 = n_road + 1.0
         maps = np.empty((5, *n.shape), np.uint8)
@@ -419,7 +422,10 @@ class Mosaic:
         per_point = 1.0 / np.maximum(n, 1.0)
         for c in range(3):
             maps[2 + c] = cv2.convertScaleAbs(s[3 + c] * per_point)  # mean colour, already 0..255
-        static = cv2.convertScaleAbs(n_static / np.maximum(n_static + n, 1.0), alpha=255.0)
+        static = None
+        if len(s) == len(SUMS):
+            n_static = s[6]
+            static = cv2.convertScaleAbs(n_static / np.maximum(n_static + n, 1.0), alpha=255.0)
         return BevCrop(maps, n, static)
 
 

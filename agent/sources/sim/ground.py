@@ -49,19 +49,22 @@ class GroundRaster:
         edge_m = np.empty(len(xy), np.float32)
         if not len(xy):
             return material, edge_m
-        ij = np.floor(xy / self._tile_m).astype(np.int64)
-        lo = ij.min(axis=0)
-        span = ij.max(axis=0) - lo + 1
-        key = (ij[:, 0] - lo[0]) * span[1] + (ij[:, 1] - lo[1])  # a sweep touches a handful of tiles
-        for k in np.flatnonzero(np.bincount(key, minlength=int(span[0] * span[1]))):
+        # per column, contiguous: reductions over an (N, 2) array's axis 0 and its row gathers took most of
+        # the lookup (the lidar asks for every ray's ground point)
+        x, y = np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1])
+        ti, tj = np.floor(x / self._tile_m).astype(np.int64), np.floor(y / self._tile_m).astype(np.int64)
+        col = np.clip(((x - ti * self._tile_m) / self._res).astype(np.int64), 0, TILE_PX - 1)
+        row = np.clip(TILE_PX - 1 - ((y - tj * self._tile_m) / self._res).astype(np.int64), 0, TILE_PX - 1)
+        pixel = row * TILE_PX + col
+        i0, j0 = int(ti.min()), int(tj.min())
+        span_j = int(tj.max()) - j0 + 1
+        key = (ti - i0) * span_j + (tj - j0)  # a sweep touches a handful of tiles
+        for k in np.flatnonzero(np.bincount(key)):
             sel = np.flatnonzero(key == k)
-            i, j = int(lo[0] + k // span[1]), int(lo[1] + k % span[1])
-            mats, dist = self._tile(i, j)
-            local = xy[sel] - (i * self._tile_m, j * self._tile_m)
-            col = np.clip((local[:, 0] / self._res).astype(np.int64), 0, TILE_PX - 1)
-            row = np.clip(TILE_PX - 1 - (local[:, 1] / self._res).astype(np.int64), 0, TILE_PX - 1)
-            material[sel] = mats[row, col]
-            edge_m[sel] = dist[row, col]
+            mats, dist = self._tile(i0 + int(k) // span_j, j0 + int(k) % span_j)
+            at = pixel[sel]
+            material[sel] = mats.ravel()[at]
+            edge_m[sel] = dist.ravel()[at]
         return material, edge_m
 
     def tile(self, i: int, j: int) -> np.ndarray:

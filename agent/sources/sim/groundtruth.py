@@ -1,19 +1,36 @@
 """Ground truth for evaluation (never for training): lanes with successors and the drivable area.
 
-Everything is exported in the run's world frame (the robot's first pose), docs/architecture.md, "Run directory".
+Everything is exported in the run's world frame (the robot's first pose), docs/architecture.md, "Run directory";
+where the net has a map projection the files are written in WGS84 with georef.json beside them (agent/run_dir.py).
 """
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from xml.etree import ElementTree
 
 import numpy as np
 import shapely
 from shapely import affinity
 from shapely.geometry import mapping
 
+from agent.run_dir import Georef, to_file_form, write_georef
 from agent.sources.sim.network import Lane, RoadNetwork
+
+
+def net_georef(world: str, net_path: Path, T_world_net: np.ndarray) -> Georef | None:
+    """The run frame's georef from the net's `<location>`, or None for a net without a projection (generated towns)."""
+    for _, elem in ElementTree.iterparse(net_path, events=("start",)):  # <location> precedes the first edge
+        if elem.tag == "location":
+            proj = elem.get("projParameter", "!")
+            if proj == "!":
+                return None
+            offset = tuple(float(v) for v in elem.get("netOffset", "0,0").split(","))
+            return Georef.from_net(world, proj, offset, np.linalg.inv(T_world_net))
+        if elem.tag in ("edge", "junction"):
+            break
+    return None
 
 
 def to_world(xy: np.ndarray, T_world_net: np.ndarray) -> np.ndarray:
@@ -60,8 +77,12 @@ def drivable_geojson(road_area: shapely.Geometry, T_world_net: np.ndarray) -> di
             "features": [{"type": "Feature", "geometry": mapping(world), "properties": {"kind": "drivable"}}]}
 
 
-def write_ground_truth(gt_dir: Path, net: RoadNetwork, road_area: shapely.Geometry, T_world_net: np.ndarray) -> None:
-    """Write gt/lanes.geojson and gt/drivable.geojson."""
+def write_ground_truth(gt_dir: Path, net: RoadNetwork, road_area: shapely.Geometry, T_world_net: np.ndarray,
+                       georef: Georef | None) -> None:
+    """Write gt/lanes.geojson and gt/drivable.geojson, and georef.json beside gt/ where the world has one."""
     gt_dir.mkdir(parents=True, exist_ok=True)
-    (gt_dir / "lanes.geojson").write_text(json.dumps(lanes_geojson(net, T_world_net)))
-    (gt_dir / "drivable.geojson").write_text(json.dumps(drivable_geojson(road_area, T_world_net)))
+    if georef is not None:
+        write_georef(gt_dir.parent, georef)  # first: a reader of the run directory finds it with the files
+    (gt_dir / "lanes.geojson").write_text(json.dumps(to_file_form(lanes_geojson(net, T_world_net), georef)))
+    (gt_dir / "drivable.geojson").write_text(json.dumps(to_file_form(drivable_geojson(road_area, T_world_net),
+                                                                     georef)))

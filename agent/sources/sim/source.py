@@ -27,7 +27,7 @@ from agent.sources.sim.config import SimConfig
 from agent.sources.sim.detections import Boxes, Detector
 from agent.sources.sim.driver import DrivingStats
 from agent.sources.sim.ground import GroundRaster
-from agent.sources.sim.groundtruth import write_ground_truth
+from agent.sources.sim.groundtruth import net_georef, write_ground_truth
 from agent.sources.sim.network import RoadNetwork
 from agent.sources.sim.raycast import Lidar, WallIndex, Walls, box_walls
 from agent.sources.sim.scene import PARKED_SIZE_M, build_scene
@@ -75,7 +75,8 @@ class SimSource:
         self._gt_dir = gt_dir
         self._gt_poses = TumWriter(gt_dir / "poses.tum") if gt_dir is not None else None
         if gt_dir is not None:
-            write_ground_truth(gt_dir, self.net, self.scene.road_area, self.T_world_net)
+            write_ground_truth(gt_dir, self.net, self.scene.road_area, self.T_world_net,
+                               net_georef(cfg.world, self.world.net_path, self.T_world_net))
         self.stats = SimStats()
         self._seq = 0
         self._wall_t0: float | None = None
