@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 import psutil  # noqa: E402
 
-from tools.bench_loop import bench_config  # noqa: E402
+from tools.bench_loop import bench_config, role, tree  # noqa: E402
 
 SAMPLE_EVERY_S = 1.0
 SIMULATOR = ("dslp-sim",)  # the simulator worker (SUMO runs inside it, libsumo): a robot does not run it
@@ -54,30 +54,14 @@ multiprocessing.process.BaseProcess._bootstrap = _bootstrap
 '''
 
 
-def process_name(proc: psutil.Process) -> str:
-    """The process's role: its kernel name for named children, else agent / replay / learner from its command."""
-    name = proc.name()
-    if name.startswith("dslp-"):
-        return name
-    cmd = " ".join(proc.cmdline())
-    for role, module in (("replay", "replay.cli"), ("learner", "learner.cli"), ("agent", "agent.cli")):
-        if module in cmd:
-            return role
-    return name
-
-
 def snapshot(root: psutil.Process) -> dict[str, float]:
     """CPU seconds so far of each process ("name pid") and each of the agent's threads ("agent/thread tid")."""
     out: dict[str, float] = {}
-    try:
-        procs = [root, *root.children(recursive=True)]
-    except psutil.NoSuchProcess:
-        return out
-    for p in procs:
+    for p in tree(root):
         try:
             with p.oneshot():
                 t = p.cpu_times()
-                name = process_name(p)
+                name = role(p)
                 out[f"{name} {p.pid}"] = t.user + t.system
                 if p.pid == root.pid:
                     for th in p.threads():

@@ -87,23 +87,30 @@ def swap_report(versions_live: list[dict]) -> dict:
 
 
 def role(proc: psutil.Process) -> str:
-    """agent, replay or learner, from the command line of a process in the run's tree."""
+    """A process's role in the run's tree: its kernel name where it has a dslp- one (tools/bench_cpu.py names
+    them), else agent, replay or learner from its command line."""
+    if (name := proc.name()).startswith("dslp-"):
+        return name
     cmd = " ".join(proc.cmdline())
     for name, module in (("replay", "replay.cli"), ("learner", "learner.cli"), ("agent", "agent.cli"),
-                         ("multiprocessing child", "multiprocessing")):  # the agent's loop-closure process
+                         ("multiprocessing child", "multiprocessing")):  # the agent's spawned children
         if module in cmd:
             return name
     return proc.name()
 
 
+def tree(root: psutil.Process) -> list[psutil.Process]:
+    """`root` and all its descendants; none once it is gone."""
+    try:
+        return [root, *root.children(recursive=True)]
+    except psutil.NoSuchProcess:
+        return []
+
+
 def rss_by_process(root: psutil.Process) -> dict[str, float]:
     """Resident memory (MiB) of the agent and each descendant, keyed "role pid" (forked ones share pages)."""
     out: dict[str, float] = {}
-    try:
-        procs = [root, *root.children(recursive=True)]
-    except psutil.NoSuchProcess:
-        return out
-    for p in procs:
+    for p in tree(root):
         try:
             out[f"{role(p)} {p.pid}"] = round(p.memory_info().rss / 2**20, 1)
         except psutil.NoSuchProcess:
