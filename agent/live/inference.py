@@ -4,8 +4,8 @@ between inferences.
 The frame loop `offer`s a prepared crop at `[agent.inference] rate_hz` of sensor time and never
 waits: the one-slot mailbox keeps the newest job and counts the ones it overwrote as skips. The
 thread runs the DSLP net, has the lanes (agent/live/lane_worker.py, a child process in the live agent)
-fit the local lane graph (docs/method.md §9) and fuse the field into the global lane map (refit about
-once a second), and hands an `InferenceResult` to its sink.
+fit the local lane graph (docs/method.md §9) and fuse the field into the global lane map (refit every
+`[agent.inference] lane_map_update_s`, after the graph is answered), and hands an `InferenceResult` to its sink.
 `offer_weights` (from the weights worker) swaps one reference to a verified model; the thread takes
 that reference once at the start of each inference, so an inference always runs on one set of weights
 and a new version is live from the next inference on, without waiting for the one in progress to end
