@@ -2,7 +2,6 @@
 
 import os
 import re
-import shutil
 import subprocess
 import sys
 import time
@@ -16,6 +15,7 @@ from rerun.chunk import RrdReader
 
 from agent.status_view import read_learner_progress
 from tests.support import free_port, private_bus_toml
+from tools.browser import Browser, chromium
 
 ROOT = Path(__file__).resolve().parents[1]
 RERUN = Path(sys.executable).with_name("rerun")
@@ -86,12 +86,11 @@ def test_learner_progress_comes_from_its_log(tmp_path) -> None:
     assert (p.round, p.step, p.steps, p.outcome) == (0, 10, None, "published v1")
 
 
-@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_viz_serve_is_shown_in_a_headless_browser(tmp_path) -> None:
-    """`--viz serve` seen by rerun's own web viewer in headless chromium (software WebGL, no display)."""
-    browser = shutil.which("chromium") or shutil.which("chromium-browser")
-    if browser is None:
+    """`--viz serve` seen live by rerun's own web viewer in headless chromium (software WebGL, no display)."""
+    binary = chromium()
+    if binary is None:
         pytest.skip("needs chromium on PATH (Debian: apt-get install chromium)")
     grpc, web = free_port(), free_port()
     config = tmp_path / "config.toml"
@@ -110,16 +109,15 @@ def test_viz_serve_is_shown_in_a_headless_browser(tmp_path) -> None:
         while f"serving on {url}" not in (tmp_path / "agent.log").read_text():
             assert agent.poll() is None and time.monotonic() < deadline, (tmp_path / "agent.log").read_text()[-2000:]
             time.sleep(1)
-        time.sleep(20)  # a few frames and a BEV image on the server
         page = f"http://127.0.0.1:{web}/?url={urllib.parse.quote(url, safe='')}&renderer=webgl"
-        shot = tmp_path / "dashboard.png"
-        proc = subprocess.run([browser, "--headless=new", "--no-sandbox", "--use-angle=swiftshader",
-                               "--enable-unsafe-swiftshader", "--window-size=1600,1000",
-                               "--virtual-time-budget=240000", f"--screenshot={shot}", page],
-                              capture_output=True, text=True, timeout=400)
-        assert proc.returncode == 0 and shot.exists(), proc.stderr[-2000:]
-        pixels = np.asarray(Image.open(shot).convert("L"), np.float32)
-        assert pixels.std() > 10  # the viewer's panels, not a blank page
+        with Browser(binary) as browser:
+            browser.open(page)
+            loading = np.asarray(Image.open(browser.screenshot(tmp_path / "loading.png")).convert("L"), np.float32)
+            time.sleep(45)  # the viewer loads its bundle, connects, and draws the frames streamed meanwhile
+            shown = np.asarray(Image.open(browser.screenshot(tmp_path / "dashboard.png")).convert("L"), np.float32)
+        # the viewer's panels with the run in them: far from a blank or loading page, and changed since it opened
+        assert shown.std() > 25, f"screenshot std {shown.std():.1f}: the viewer shows nothing (see {tmp_path})"
+        assert np.abs(shown - loading).mean() > 5
     finally:
         for child in (viewer, agent):
             child.terminate()

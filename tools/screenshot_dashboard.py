@@ -1,8 +1,8 @@
 """Screenshot of the rerun dashboard of a recording, for the README: the web viewer in headless chromium.
 
-Serves `recording.rrd` with `rerun --serve-web` on loopback, points headless chromium (software
-WebGL through SwiftShader; no display and no GPU needed) at it, and saves what the viewer shows
-after `--wait-s` of loading. Needs a `chromium` on PATH (Debian: `apt-get install chromium`).
+Serves `recording.rrd` with `rerun --serve-web` on loopback, points headless chromium at it
+(tools/browser.py: software WebGL, no display and no GPU needed) and saves what the viewer shows
+after `--wait-s` of real time. Needs a `chromium` on PATH (Debian: `apt-get install chromium`).
 
     python tools/screenshot_dashboard.py RUN_DIR/recording.rrd --out docs/dashboard.png
 """
@@ -10,8 +10,6 @@ after `--wait-s` of loading. Needs a `chromium` on PATH (Debian: `apt-get instal
 from __future__ import annotations
 
 import argparse
-import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -19,19 +17,16 @@ import urllib.parse
 import urllib.request
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from tools.browser import Browser, chromium, free_port  # noqa: E402
+
 
 def rerun_binary() -> Path:
     """The viewer binary itself (the `rerun` script runs it as a child, which a SIGTERM to the script would orphan)."""
     import rerun_cli
 
     return Path(rerun_cli.__file__).with_name("rerun")
-
-
-def free_port() -> int:
-    """A loopback TCP port nobody listens on now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_http(url: str, timeout_s: float) -> None:
@@ -52,11 +47,11 @@ def main() -> int:
     parser.add_argument("rrd", type=Path, help="a recording (e.g. RUN_DIR/recording.rrd)")
     parser.add_argument("--out", type=Path, default=Path("docs/dashboard.png"))
     parser.add_argument("--size", default="1600,1000", help="window width,height in px")
-    parser.add_argument("--wait-s", type=float, default=150.0, help="virtual time the viewer gets to load "
+    parser.add_argument("--wait-s", type=float, default=150.0, help="seconds the viewer gets to load "
                         "(a 130 MB recording took about 90 s on a busy 2-core machine)")
     args = parser.parse_args()
-    browser = shutil.which("chromium") or shutil.which("chromium-browser")
-    if browser is None:
+    binary = chromium()
+    if binary is None:
         print("no chromium on PATH: install it (Debian: apt-get install chromium)", file=sys.stderr)
         return 2
     grpc, web = free_port(), free_port()
@@ -68,17 +63,14 @@ def main() -> int:
         source = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe="")
         url = f"http://127.0.0.1:{web}/?url={source}&renderer=webgl"
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        shot = subprocess.run([browser, "--headless=new", "--no-sandbox", "--use-angle=swiftshader",
-                               "--enable-unsafe-swiftshader", f"--window-size={args.size}",
-                               f"--virtual-time-budget={int(args.wait_s * 1000)}",
-                               f"--screenshot={args.out.resolve()}", url],
-                              capture_output=True, text=True, timeout=args.wait_s + 300)
+        width, height = (int(v) for v in args.size.split(","))
+        with Browser(binary, (width, height)) as browser:
+            browser.open(url)
+            time.sleep(args.wait_s)
+            browser.screenshot(args.out.resolve())
     finally:
         viewer.terminate()
         viewer.wait(10)
-    if shot.returncode != 0 or not args.out.exists():
-        print(f"chromium failed ({shot.returncode}): {shot.stderr[-2000:]}", file=sys.stderr)
-        return 1
     print(f"wrote {args.out}")
     return 0
 
