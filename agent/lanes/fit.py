@@ -9,7 +9,7 @@ import numpy as np
 
 from agent.lanes.config import LaneGraphConfig, PixelParams
 from agent.lanes.entries import BorderPoints, find_border_points
-from agent.lanes.graph import LaneGraph, LanePath, resample
+from agent.lanes.graph import LaneGraph, LanePath, pointwise, resample
 from agent.lanes.paths import FieldCosts, PathSearch, cubic, resample_equal_arc, score_points
 from agent.lanes.raster import Grid, bin_centres, metric_to_pixel, pixel_heading, pixel_to_metric
 from agent.lanes.ridge import snap_to_ridge
@@ -56,7 +56,7 @@ class LaneGraphFitter:
         feasible = np.asarray(feasible, dtype=bool)
         masked = np.where(feasible, slp, 0).astype(np.float32)
         dp = np.ascontiguousarray(dp, dtype=np.float32)
-        return FieldCosts(masked.ravel(), dp.ravel(), feasible.ravel(), n, dp.shape[0])
+        return FieldCosts(masked.ravel(), dp.ravel(), feasible.ravel(), n, dp.shape[0], bool(feasible.all()))
 
     def _score(self, polylines_m: list[np.ndarray], costs: FieldCosts) -> tuple[np.ndarray, np.ndarray]:
         """(S, length m) of sample-frame polylines, each scored like a path (docs/method.md §9, Pairs and paths).
@@ -75,6 +75,10 @@ class LaneGraphFitter:
     def _to_pixel(self, xy_m: np.ndarray) -> np.ndarray:
         """Sample-frame metres -> (row, col) on this fitter's grid."""
         return metric_to_pixel(xy_m, self.grid)
+
+    def _to_metric(self, rc: np.ndarray) -> np.ndarray:
+        """(row, col) on this fitter's grid -> sample-frame metres."""
+        return pixel_to_metric(rc, self.grid)
 
     def _best_paths(self, border: BorderPoints, dp: np.ndarray, costs: FieldCosts) -> list[LanePath]:
         """Pair entries and exits, search, then drop by S-bar, u-turns and direction support (docs/method.md §9 (b))."""
@@ -140,7 +144,7 @@ class LaneGraphFitter:
         if not polylines_m:
             return np.zeros(0, dtype=bool)
         step_m = self.grid.resolution_m  # ~1 px, as unsupported_m wants
-        rc = [self._to_pixel(resample(xy, step_m)) for xy in polylines_m]
+        rc = pointwise(self._to_pixel, [resample(xy, step_m) for xy in polylines_m])
         t = max(len(p) for p in rc)
         # padded by repeating the last vertex: zero-length segments add no length to any stretch
         padded = np.stack([np.concatenate([p, np.repeat(p[-1:], t - len(p), axis=0)]) for p in rc])
@@ -150,14 +154,14 @@ class LaneGraphFitter:
         """(K_i, 2) sample-frame metres every edge_step_m of the kept curves (K of (T_i, 2) px), moved
         onto their lanes (ours, ridge.py)."""
         cfg, res = self.cfg, self.grid.resolution_m
-        xy = [resample(pixel_to_metric(rc, self.grid), cfg.edge_step_m) for rc in dense_rc]
+        xy = [resample(p, cfg.edge_step_m) for p in pointwise(self._to_metric, list(dense_rc))]
         if cfg.ridge_iterations == 0:
             return xy
         rc = snap_to_ridge(
-            [self._to_pixel(p) for p in xy], slp, dp, half_width_px=cfg.ridge_half_width_m / res,
+            pointwise(self._to_pixel, xy), slp, dp, half_width_px=cfg.ridge_half_width_m / res,
             smooth_px=cfg.ridge_smooth_m / res, iterations=cfg.ridge_iterations, half_bins=cfg.support_half_bins,
         )  # fmt: skip
-        return [resample(pixel_to_metric(p, self.grid), cfg.edge_step_m) for p in rc]
+        return [resample(p, cfg.edge_step_m) for p in pointwise(self._to_metric, rc)]
 
     def _supported(self, border: BorderPoints, dp: np.ndarray) -> BorderPoints:
         """Ours: only border points whose DP supports some heading into (entries) or out of (exits) the frame.

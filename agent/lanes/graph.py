@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -85,7 +86,10 @@ class LaneGraph:
 
 def arc_lengths(xy: np.ndarray) -> np.ndarray:
     """(K,) cumulative arc length of a (K, 2) polyline, from 0."""
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    dx, dy = xy[1:, 0] - xy[:-1, 0], xy[1:, 1] - xy[:-1, 1]
+    s = np.zeros(max(len(xy), 1))
+    s[1:] = np.cumsum(np.sqrt(dx * dx + dy * dy))  # np.linalg.norm(np.diff(xy, axis=0), axis=1), bit for bit
+    return s
 
 
 def resample(xy: np.ndarray, step: float) -> np.ndarray:
@@ -96,7 +100,16 @@ def resample(xy: np.ndarray, step: float) -> np.ndarray:
     targets = np.arange(0.0, s[-1], step)
     if s[-1] - targets[-1] > 1e-9:
         targets = np.append(targets, s[-1])
-    return np.stack([np.interp(targets, s, xy[:, 0]), np.interp(targets, s, xy[:, 1])], axis=1)
+    out = np.empty((len(targets), 2))
+    out[:, 0], out[:, 1] = np.interp(targets, s, xy[:, 0]), np.interp(targets, s, xy[:, 1])
+    return out
+
+
+def pointwise(fn: Callable[[np.ndarray], np.ndarray], lines: list[np.ndarray]) -> list[np.ndarray]:
+    """[fn(xy) for xy in lines] for an fn of each point alone (the pixel/metre conversions), in one call."""
+    if not lines:
+        return []
+    return np.split(fn(np.concatenate(lines)), np.cumsum([len(xy) for xy in lines])[:-1])
 
 
 def cut(xy: np.ndarray, s0: float, s1: float) -> np.ndarray:

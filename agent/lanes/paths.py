@@ -38,6 +38,7 @@ class FieldCosts:
     feasible: np.ndarray  # (N*N,) bool
     n: int
     bins: int
+    everywhere: bool  # F is the whole frame: a point inside the frame is feasible
 
 
 @dataclass(frozen=True, slots=True)
@@ -233,10 +234,23 @@ def _concat(cands: list[tuple[np.ndarray, ...]]) -> tuple[np.ndarray, ...]:
 def _fine_feasible(ctrl: np.ndarray, costs: FieldCosts) -> np.ndarray:
     """Feasibility of (K, 4, 2) cubics at <= 1 px spacing: |B'(t)| <= 3 max |P_i+1 - P_i| px per unit t.
 
-    Each curve gets its own number of samples; all samples go through one flat gather.
+    Each curve gets its own number of samples; all samples go through one flat gather. Where F is the
+    whole frame, a curve whose control polygon lies in the frame does too (convex hull): only the
+    others are sampled.
     """
     if len(ctrl) == 0:
         return np.zeros(0, dtype=bool)
+    if not costs.everywhere:
+        return _sampled_feasible(ctrl, costs)
+    ok = ((ctrl >= 0) & (ctrl <= costs.n - 1)).all(axis=(1, 2))  # in the frame with its control polygon
+    rest = np.flatnonzero(~ok)
+    if len(rest):
+        ok[rest] = _sampled_feasible(ctrl[rest], costs)
+    return ok
+
+
+def _sampled_feasible(ctrl: np.ndarray, costs: FieldCosts) -> np.ndarray:
+    """_fine_feasible of (K >= 1, 4, 2) cubics from their samples."""
     steps = np.ceil(3 * np.linalg.norm(np.diff(ctrl, axis=1), axis=2).max(axis=1)).astype(np.int64) + 2
     owner = np.repeat(np.arange(len(ctrl)), steps)
     start = np.cumsum(steps) - steps
@@ -254,12 +268,16 @@ def _cells(r: np.ndarray, c: np.ndarray, n: int) -> np.ndarray:
 
 def _in_f(r: np.ndarray, c: np.ndarray, costs: FieldCosts) -> np.ndarray:
     """(K,) True where every one of the (K, T) points, all inside the frame, lies in F."""
+    if costs.everywhere:
+        return np.ones(r.shape[0], dtype=bool)
     return costs.feasible[_cells(r, c, costs.n)].all(axis=-1)
 
 
 def _all_feasible(r: np.ndarray, c: np.ndarray, costs: FieldCosts) -> np.ndarray:
     """(K,) True where every one of the (K, T) points lies in F (and inside the frame)."""
     inside = ((r > -0.5) & (r < costs.n - 0.5) & (c > -0.5) & (c < costs.n - 0.5)).all(axis=-1)
+    if costs.everywhere:
+        return inside
     cells = _cells(np.clip(r, 0, costs.n - 1), np.clip(c, 0, costs.n - 1), costs.n)
     return inside & costs.feasible[cells].all(axis=-1)
 
@@ -287,7 +305,8 @@ def _best_per_group(group: np.ndarray, score: np.ndarray, k: int) -> np.ndarray:
     key = score.astype(np.float64)
     order = np.argsort(key + group * (key.max() - key.min() + 1.0))  # by group, then score
     g = group[order]
-    first = np.searchsorted(g, g)  # start of each element's group in the sorted order
+    starts = np.flatnonzero(np.concatenate([[True], g[1:] != g[:-1]]))
+    first = np.repeat(starts, np.diff(np.append(starts, len(g))))  # start of each element's group in that order
     return np.sort(order[np.arange(len(g)) - first < k])
 
 

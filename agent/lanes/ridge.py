@@ -17,7 +17,7 @@ import logging
 import numpy as np
 from scipy.ndimage import map_coordinates
 
-from agent.lanes.raster import heading_to_bin, pixel_heading
+from agent.lanes.support import heading_bins, headings, mass_at, window_table
 
 log = logging.getLogger(__name__)
 
@@ -53,19 +53,18 @@ def snap_to_ridge(
     half = max(0, int(round(smooth_px / max(spacing, 1e-6))) // 2)
     near = np.clip(idx[:, None] + np.arange(-half, half + 1)[None, :], first[:, None], last[:, None])  # (V, W)
     offsets = np.arange(-half_width_px, half_width_px + 1e-9, _OFFSET_STEP_PX)  # (O,)
-    window = np.arange(-half_bins, half_bins + 1)
-    flat_dp = dp.ravel()
+    table = window_table(dp, half_bins, iterations * len(pts) * len(offsets))
     for _ in range(iterations):
         tangent = pts[nxt] - pts[prev]
         tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
         normal = np.stack([tangent[:, 1], -tangent[:, 0]], axis=1)  # (V, 2), to the right of travel
-        q = np.clip(pts[:, None, :] + offsets[None, :, None] * normal[:, None, :], 0, n - 1)  # (V, O, 2)
-        s = map_coordinates(slp, [q[..., 0].ravel(), q[..., 1].ravel()], order=1, prefilter=False)
-        b = heading_to_bin(pixel_heading(tangent), bins)  # (V,)
-        cell = np.rint(q).astype(np.int64)
-        flat = (cell[..., 0] * n + cell[..., 1]).ravel()  # (V O,)
-        planes = np.repeat((b[:, None] + window) % bins * (n * n), len(offsets), axis=0)  # (V O, 2k + 1)
-        mass = flat_dp[planes + flat[:, None]].sum(axis=1)
+        # (V, O) rows and cols of the window's samples
+        qr = np.clip(pts[:, :1] + offsets[None, :] * normal[:, :1], 0, n - 1)
+        qc = np.clip(pts[:, 1:] + offsets[None, :] * normal[:, 1:], 0, n - 1)
+        s = map_coordinates(slp, [qr.ravel(), qc.ravel()], order=1, prefilter=False)
+        b = heading_bins(headings(tangent[:, 0], tangent[:, 1]), bins)  # (V,)
+        flat = (np.rint(qr).astype(np.int64) * n + np.rint(qc).astype(np.int64)).ravel()  # (V O,)
+        mass = mass_at(dp, half_bins, np.repeat(b, len(offsets)), flat, table)
         w = (s * mass).reshape(len(pts), len(offsets))
         total = w.sum(axis=1)
         shift = np.where(total > 0, (w @ offsets) / np.maximum(total, 1e-12), 0.0)

@@ -17,7 +17,7 @@ import numpy as np
 from scipy.cluster.hierarchy import ClusterNode, linkage, to_tree
 
 from agent.lanes.config import LaneGraphConfig
-from agent.lanes.graph import LaneEdge, LaneNode, LanePath, arc_lengths, cut, resample
+from agent.lanes.graph import LaneEdge, LaneNode, LanePath, arc_lengths, cut, pointwise, resample
 
 log = logging.getLogger(__name__)
 
@@ -41,10 +41,12 @@ class _Builder:
 
     def scored_edges(self, score: EdgeScores) -> tuple[LaneEdge, ...]:
         """The edges, all scored in one call."""
-        nll, length = score([xy for _, _, xy in self.edges])
+        lines = [xy for _, _, xy in self.edges]
+        nll, length = score(lines)
+        rc = pointwise(self.to_pixel, lines)
         return tuple(
-            LaneEdge(i, src, dst, xy, self.to_pixel(xy), float(ln), float(s), float(s / max(ln, 1e-9)))
-            for i, ((src, dst, xy), s, ln) in enumerate(zip(self.edges, nll, length, strict=True))
+            LaneEdge(i, src, dst, xy, px, float(ln), float(s), float(s / max(ln, 1e-9)))
+            for i, ((src, dst, xy), px, s, ln) in enumerate(zip(self.edges, rc, nll, length, strict=True))
         )
 
 

@@ -25,7 +25,7 @@ import logging
 import numpy as np
 
 from agent.lanes.graph import arc_lengths
-from agent.lanes.raster import heading_to_bin, pixel_heading
+from agent.lanes.support import heading_bins, headings, mass_at, window_table
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +54,9 @@ def trace_paths(
         return []
     n = slp.shape[0]
     base, valid = _vertices(polylines_rc, step_px)  # (P, V, 2), (P, V)
+    order = np.argsort(-valid.sum(axis=1), kind="stable")  # longest first: the paths still going are a prefix
+    base, valid = base[order], valid[order]
+    count = valid.sum(axis=1)  # vertices per path, descending
     p_count, v_count = valid.shape
     tangent = np.gradient(base, axis=1)
     tangent /= np.maximum(np.linalg.norm(tangent, axis=2, keepdims=True), 1e-12)
@@ -78,18 +81,20 @@ def trace_paths(
     best = np.repeat(start[:, :, None], d_count, axis=2)  # any first step
     back = np.zeros((p_count, v_count, o_count, d_count), np.int8)  # the previous step's index
     for i in range(v_count - 1):
-        prev = np.stack([_shift(best, s) for s in (-1, 0, 1)], axis=-1)  # (P, O, D, 3): previous step d + s
+        g = int(np.count_nonzero(count > i + 1))  # the paths with a vertex i + 1; the others keep their state
+        prev = [_shift(best[:g], s) for s in (-1, 0, 1)]  # (G, O, D) each: the previous step was d + s
         if i > 0:  # the step that arrived at o (heading[:, i - 1] from its source offset) vs the next one
-            arrived = heading[:, i - 1][:, src, np.arange(d_count)]  # (P, O, D)
-            came = np.stack([_shift(arrived, s, fill=0.0) for s in (-1, 0, 1)], axis=-1)  # where prev is inf
-            turn = np.abs((heading[:, i, :, :, None] - came + np.pi) % (2 * np.pi) - np.pi)
-            prev = np.where(turn <= max_turn, prev, np.inf)
-        arg = np.argmin(prev, axis=-1)
-        low = np.take_along_axis(prev, arg[..., None], axis=-1)[..., 0] + pair[:, i]  # (P, O, D)
-        new = np.where(src_ok, low[:, src, np.arange(d_count)], np.inf) + unary[:, i + 1, :, None]
-        go = valid[:, i + 1, None, None]
-        back[:, i + 1] = np.where(go, arg[:, src, np.arange(d_count)] - 1, 0)
-        best = np.where(go, new, best)
+            arrived = heading[:g, i - 1][:, src, np.arange(d_count)]  # (G, O, D)
+            for j, s in enumerate((-1, 0, 1)):  # where prev is inf, came is filled
+                turn = _turn(heading[:g, i], _shift(arrived, s, fill=0.0))
+                prev[j] = np.where(turn <= max_turn, prev[j], np.inf)
+        low, arg = prev[0], np.zeros(prev[0].shape, np.int8)  # the first lowest of the three, as argmin
+        for j in (1, 2):
+            lower = prev[j] < low
+            low, arg = np.where(lower, prev[j], low), np.where(lower, np.int8(j), arg)
+        low = low + pair[:g, i]  # (G, O, D)
+        back[:g, i + 1] = arg[:, src, np.arange(d_count)] - 1
+        best[:g] = np.where(src_ok, low[:, src, np.arange(d_count)], np.inf) + unary[:g, i + 1, :, None]
     end = np.where((np.abs(offsets) <= _END_PX)[None, :, None], best, np.inf)
     o, d = np.unravel_index(end.reshape(p_count, -1).argmin(axis=1), (o_count, d_count))
     found = np.isfinite(end.reshape(p_count, -1).min(axis=1))  # else no trace within the bounds: keep the input
@@ -100,7 +105,8 @@ def trace_paths(
         o = np.where(move, o - steps[d], o)
         d = np.where(move, d + back[np.arange(p_count), i, chosen[:, i], d], d)
     traced = np.take_along_axis(q, chosen[:, :, None, None].repeat(2, axis=3), axis=2)[:, :, 0]
-    return [t[m] if ok else b[m] for t, b, m, ok in zip(traced, base, valid, found, strict=True)]
+    out = [t[m] if ok else b[m] for t, b, m, ok in zip(traced, base, valid, found, strict=True)]
+    return [out[k] for k in np.argsort(order)]  # in input order
 
 
 def _vertices(polylines_rc: list[np.ndarray], step_px: float) -> tuple[np.ndarray, np.ndarray]:
@@ -123,14 +129,21 @@ def _step_costs(
     and that heading (rad)."""
     o_count = q.shape[2]
     dst = np.clip(np.arange(o_count)[:, None] + steps[None, :], 0, o_count - 1)  # (O, D)
-    d = q[:, 1:, dst] - q[:, :-1, :, None]  # (P, V - 1, O, D, 2)
-    theta = pixel_heading(d)
-    b = heading_to_bin(theta, dp.shape[0])
+    qr, qc = np.ascontiguousarray(q[..., 0]), np.ascontiguousarray(q[..., 1])  # gathers of 8-byte items
+    theta = headings(qr[:, 1:, dst] - qr[:, :-1, :, None], qc[:, 1:, dst] - qc[:, :-1, :, None])
+    b = heading_bins(theta, dp.shape[0])
     cells = flat[:, :-1, :, None]
-    bins, plane = dp.shape[0], dp.shape[1] * dp.shape[2]
-    flat_dp = dp.ravel()
-    mass = sum(flat_dp[(b + j) % bins * plane + cells] for j in range(-half_bins, half_bins + 1))
+    mass = mass_at(dp, half_bins, b, cells, window_table(dp, half_bins, b.size))
     return -np.log(mass + EPS), theta  # steps off the offset range are clipped here and never chosen
+
+
+def _turn(heading: np.ndarray, came: np.ndarray) -> np.ndarray:
+    """|(heading - came + pi) mod 2 pi - pi| of headings in [0, 2 pi], bit for bit, without np.mod's fmod:
+    x = heading - came + pi lies in [-pi, 3 pi], where x - 2 pi is exact (Sterbenz) and x + 2 pi is
+    what np.mod rounds to."""
+    x = heading - came + np.pi
+    x = np.where(x >= 2 * np.pi, x - 2 * np.pi, x)
+    return np.abs(np.where(x < 0, x + 2 * np.pi, x) - np.pi)
 
 
 def _shift(a: np.ndarray, s: int, fill: float = np.inf) -> np.ndarray:
