@@ -18,7 +18,7 @@ import numpy as np
 from agent.eval.slam import ate_rmse_segments, false_closures, tracker_metrics
 from agent.eval.truth_log import TruthLog
 from agent.perception.bev.map import BevMap, classify_points
-from agent.perception.detection import make_detector
+from agent.perception.detection import frame_ground, make_detector
 from agent.perception.tracker import Tracker
 from agent.perception.trajectories import WorldPath, ego_path, track_path
 from agent.records import MappingSummary, TruthScores
@@ -55,6 +55,7 @@ class Mapping:
         self.graph = PoseGraph(cfg.pose_graph, self._closer)
         self.continuity = Continuity(cfg.continuity)
         self._segment = Growable((), np.int32)  # per registered frame: its segment between pose jumps
+        self._detection_cfg = cfg.detection  # its ground settings give the frame's ground grid
         self.detector = make_detector(cfg.detection)  # the source's boxes or the lidar's ([agent.detection])
         self.tracker = Tracker(cfg.tracker)
         self.bev = BevMap(cfg.bev, run_dir / "bev_spill")
@@ -64,6 +65,11 @@ class Mapping:
         self.skipped = 0
         self.moved: dict[int, np.ndarray] = {}  # {node: new T_world_node} of the last closure (the lane map follows)
         self._truth = TruthLog(TRACK_EVAL_RANGE_M)
+
+    @property
+    def loop_closer_restarts(self) -> int:
+        """Loop-closure processes started in place of one that died (agent/slam/loop_closure.py)."""
+        return self._closer.restarts if self._closer is not None else 0
 
     def step(self, frame: Frame, registered: Registered | None = None) -> dict[str, float]:
         """Process one frame; returns the seconds each stage took (empty if the frame was skipped).
@@ -104,7 +110,9 @@ class Mapping:
             self.tracker.shift(self.graph.world_pose(anchor) @ np.linalg.inv(T_before))
         T_world_base = self.graph.world_pose(anchor)
         t2 = time.perf_counter()
-        detections = self.detector.boxes(frame, odom.points_base, T_world_base)
+        # the ground once a frame, for the lidar detector and the BEV's lidar layers (docs/method.md §2)
+        ground = frame_ground(self._detection_cfg, odom.points_base)
+        detections = self.detector.boxes(frame, odom.points_base, T_world_base, ground)
         step = self.tracker.update(idx, frame.stamp_ns, detections, T_world_base @ frame.T_base_lidar,
                                    frame.T_base_lidar)
         t3 = time.perf_counter()
@@ -113,7 +121,8 @@ class Mapping:
         p_lidar = odom.points_base @ T_lidar_base[:3, :3].T + T_lidar_base[:3, 3]
         cls = classify_points(p_lidar, tuple(detections[i] for i in tracked), step.moving[tracked],
                               self._box_margin_m)
-        self.bev.accumulate(frame.sweep, odom.points_base, cls, T_world_base, anchor)
+        height_m = odom.points_base[:, 2] - ground.at(odom.points_base[:, :2])
+        self.bev.accumulate(frame.sweep, odom.points_base, cls, T_world_base, anchor, height_m)
         self.bev.rebuild(T_world_base[:2, 3], self.graph.T_world_node)  # what closures made stale, a budget a frame
         if idx % EVICT_EVERY == 0:
             self.bev.evict(T_world_base[:2, 3], self.graph.T_world_node)

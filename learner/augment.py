@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import shapely
 
-from agent.perception.bev.input import UNOBSERVED
+from agent.perception.bev.input import CAMERA, EPS, INTENSITY, UNOBSERVED
 from learner.config import AugmentConfig
 
 log = logging.getLogger(__name__)
@@ -298,15 +298,31 @@ _LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 
 
 def jitter(bev: np.ndarray, observed: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
-    """Photometric augmentation of a (5, N, N) float32 BEV in [0, 1]; the road channel is never touched.
+    """Photometric augmentation of a (9, N, N) float32 BEV in [0, 1]; the road and ground layers, height and
+    density are never touched.
 
-    Intensity: 1-3 operations, then clip; RGB: brightness, contrast, saturation, then a 3-px
-    Gaussian blur; finally unobserved cells get their fill values back (docs/method.md §8).
+    Intensity, eps and the lidar's intensity under one draw (one lidar's calibration): 1-3 operations, then
+    clip; RGB: brightness, contrast, saturation, then a 3-px Gaussian blur; finally unobserved cells get their
+    fill values back (docs/method.md §8).
     """
     out = bev.copy()
-    out[1] = _jitter_intensity(out[1], rng, cfg)
+    both = _jitter_intensity(np.ascontiguousarray(out[[EPS, INTENSITY]].transpose(1, 2, 0)), rng, cfg)  # (N, N, 2)
+    out[EPS], out[INTENSITY] = both[..., 0], both[..., 1]
     out[2:5] = _jitter_rgb(out[2:5], observed, rng, cfg)
     np.copyto(out, UNOBSERVED[:, None, None], where=~observed)
+    return out
+
+
+def camera_dropped(rng: np.random.Generator, cfg: AugmentConfig) -> bool:
+    """Whether this training sample loses its camera layers (`camera_dropout`); draws nothing when it is 0."""
+    return cfg.camera_dropout > 0 and bool(rng.random() < cfg.camera_dropout)
+
+
+def drop_camera(bev: np.ndarray) -> np.ndarray:
+    """A copy of a (9, N, N) BEV with r, eps, R, G, B at their unobserved fill everywhere: what a robot without
+    a camera stores (docs/method.md §8, "Ours: camera dropout")."""
+    out = bev.copy()
+    out[CAMERA] = UNOBSERVED[CAMERA, None, None]
     return out
 
 
@@ -316,6 +332,7 @@ def _sharpen(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 def _jitter_intensity(eps: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
+    """(N, N, C) intensity layers, each under the same draw."""
     for op in rng.choice(4, size=rng.integers(1, 4), p=_INTENSITY_OPS):
         if op == 0:
             eps = _sharpen(eps, rng)

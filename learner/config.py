@@ -64,6 +64,7 @@ class AugmentConfig(Section):
     intensity_scale_range: tuple[float, float] = (0.6, 1.4)
     colour_jitter: float = Field(0.5, ge=0, lt=1)
     rgb_blur_sigma_max_px: float = Field(2.0, gt=0)
+    camera_dropout: float = Field(0.0, ge=0, le=1)  # per training sample: the camera's layers read as unobserved
 
     @model_validator(mode="after")
     def _ordered_range(self) -> AugmentConfig:

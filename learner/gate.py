@@ -29,6 +29,7 @@ from agent.lanes.fit import LaneGraphFitter
 from agent.lanes.graph import Lanes
 from agent.lanes.raster import Grid
 from agent.models.dslp import DslpNet, network_input
+from agent.perception.bev.input import road_evidence
 from learner.config import LearnerConfig
 from learner.dataset import HeldOutExample, spread
 from learner.labels import Example
@@ -100,7 +101,7 @@ class GraphScorer:
             out = model(network_input(torch.from_numpy(h.bev)[None].to(device)))
             slp = torch.sigmoid(out.slp)[0, 0].float().cpu().numpy()  # (N, N)
             dp = torch.softmax(out.dp, dim=1)[0].float().cpu().numpy()  # (M, N, N)
-            pred = self._fitter.fit(slp, dp, h.bev[0] >= FEASIBLE_ROAD).lanes()
+            pred = self._fitter.fit(slp, dp, road_evidence(h.bev) >= FEASIBLE_ROAD).lanes()
             for prefix, truth in (("graph", trajectory_lanes(h.trajectories)), ("gt_graph", gt_lanes(h.gt_lanes))):
                 for name, value in self._scores(pred, truth, h.drivable).items():
                     rows.setdefault(f"{prefix}_{name}", []).append(value)

@@ -16,9 +16,9 @@ import cv2
 import numpy as np
 
 from agent.lanes.raster import Grid, direction_target, metric_to_pixel, pixel_to_metric, slp_label
-from agent.perception.bev.input import UNOBSERVED, stored_bev
+from agent.perception.bev.input import UNOBSERVED, road_evidence, stored_bev
 from core.errors import DslpError
-from learner.augment import Transform, draw_transform, identity, jitter
+from learner.augment import Transform, camera_dropped, draw_transform, drop_camera, identity, jitter
 from learner.config import AugmentConfig, LabelConfig
 from replay.schema import Sample
 from replay.validate import Refusal, refusal
@@ -32,7 +32,7 @@ __all__ = ["Example", "LabelMaker", "stored_bev"]
 class Example:
     """One training or evaluation example, all on the output grid (heading-up unless augmented)."""
 
-    bev: np.ndarray  # (5, N, N) float32 in [0, 1], docs/method.md §2; the model sees network_input(bev)
+    bev: np.ndarray  # (9, N, N) float32 in [0, 1], docs/method.md §2; the model sees network_input(bev)
     slp_label: np.ndarray  # (N, N) uint8 {0, 1}, Y of docs/method.md §3
     dp_target: np.ndarray  # (M, N, N) float32 pmf w on L, 0 elsewhere (docs/method.md §4)
     dp_mask: np.ndarray  # (N, N) bool L, cells with at least one trajectory angle
@@ -92,6 +92,8 @@ class LabelMaker:
         observed = at.remap(hits[None], 0.0, nearest=True)[0] > 0  # m from the counts (docs/method.md §2, ours)
         if self._train and self._augment.photometric:
             bev = jitter(bev, observed, rng, self._augment)
+        if self._train and camera_dropped(rng, self._augment):
+            bev = drop_camera(bev)
         src_grid = Grid(size_px=sample.present.shape[-1], resolution_m=sample.resolution_m)
         polylines = [
             pixel_to_metric(rc, self.grid)
@@ -107,7 +109,7 @@ class LabelMaker:
             slp_label=slp_label(polylines, self.grid),
             dp_target=target.astype(np.float32, copy=False),
             dp_mask=mask,
-            drivable=observed & (bev[0] > 0.5),
+            drivable=observed & (road_evidence(bev) > 0.5),
         )
 
     def _label_polylines(self, sample: Sample) -> list[np.ndarray]:

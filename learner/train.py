@@ -40,7 +40,7 @@ log = logging.getLogger(__name__)
 class Batch(NamedTuple):
     """A stack of examples as tensors; shapes as in `Example` with a leading batch axis B."""
 
-    bev: Tensor  # (B, 5, N, N) float32 in [0, 1]
+    bev: Tensor  # (B, 9, N, N) float32 in [0, 1], replay/schema.py LAYERS
     slp_label: Tensor  # (B, N, N) float32 {0, 1}
     dp_target: Tensor  # (B, M, N, N) float32
     dp_mask: Tensor  # (B, N, N) bool

@@ -13,7 +13,9 @@ from typing import Annotated
 
 import numpy as np
 
-SCHEMA_VERSION = 2  # 2: BEV layers and counts stored as uint8 (a 512² sample fell from 6.8 to 3.4 MB)
+SCHEMA_VERSION = 3  # 3: nine BEV layers, the lidar's four after the camera's five (docs/method.md §2)
+# the stored BEV layers in order (docs/method.md §2): the camera's r, eps, R, G, B, then the lidar's
+LAYERS = ("r", "eps", "R", "G", "B", "ground", "intensity", "height", "density")
 
 
 @dataclass(frozen=True, slots=True)
@@ -116,8 +118,8 @@ class Sample:
     region: str  # spatial region key, for held-out splits and eviction
     resolution_m: float  # m/px
     T_world_sample: Annotated[np.ndarray, Array("float64", (4, 4))]  # sample frame in the world
-    present: Annotated[np.ndarray, Array("uint8", (5, None, None))]  # (5, N, N) docs/method.md §2 x 255, seen up to t_s
-    full: Annotated[np.ndarray, Array("uint8", (5, None, None))]  # (5, N, N) x 255, past and future window
+    present: Annotated[np.ndarray, Array("uint8", (9, None, None))]  # (9, N, N) LAYERS x 255, seen up to t_s
+    full: Annotated[np.ndarray, Array("uint8", (9, None, None))]  # (9, N, N) x 255, past and future window
     present_count: Annotated[np.ndarray, Array("uint8", (None, None))]  # (N, N) lidar points per cell, saturating
     full_count: Annotated[np.ndarray, Array("uint8", (None, None))]  # (N, N)
     static_vehicles: Annotated[np.ndarray, Array("uint8", (None, None))]  # (N, N) P(static vehicle) x 255

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from replay.layout import MAX_KEY_BYTES, region_key, sample_key
-from replay.schema import Sample
+from replay.schema import LAYERS, Sample
 
 ROBOT_ID = re.compile(r"[A-Za-z0-9_\-]{1,64}")  # fullmatch: no '/', no NUL, no trailing newline
 REGION = re.compile(r"[A-Za-z0-9_.\-]{1,128}(/[A-Za-z0-9_.\-]{1,128})?")  # "run120/3_-1" (region_of), or "3_-1"
@@ -92,7 +92,7 @@ def _layers(s: Sample) -> Refusal | None:
     n = s.present.shape[-1]
     if n == 0:
         return Refusal("empty", "the BEV layers have zero size")
-    want = {"present": (5, n, n), "full": (5, n, n), "present_count": (n, n), "full_count": (n, n),
+    want = {"present": (len(LAYERS), n, n), "full": (len(LAYERS), n, n), "present_count": (n, n), "full_count": (n, n),
             "static_vehicles": (n, n)}
     for name, shape in want.items():
         if getattr(s, name).shape != shape:

@@ -26,8 +26,8 @@ def make_sample(robot_id: str = "r1", seq: int = 0, region: str = "0_0", n: int 
                       np.zeros(3, np.float32))
     return Sample(
         robot_id=robot_id, seq=seq, stamp_ns=1_000 * seq, region=region, resolution_m=0.2,
-        T_world_sample=np.eye(4), present=rng.integers(0, 256, (5, n, n), dtype=np.uint8),
-        full=rng.integers(0, 256, (5, n, n), dtype=np.uint8),
+        T_world_sample=np.eye(4), present=rng.integers(0, 256, (9, n, n), dtype=np.uint8),
+        full=rng.integers(0, 256, (9, n, n), dtype=np.uint8),
         present_count=rng.integers(0, 9, (n, n), dtype=np.uint8),
         full_count=rng.integers(0, 9, (n, n), dtype=np.uint8), static_vehicles=np.zeros((n, n), np.uint8),
         trajectories=(traj,),

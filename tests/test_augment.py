@@ -13,14 +13,20 @@ from learner.augment import (
     UNOBSERVED,
     Transform,
     Warp,
+    camera_dropped,
     densify,
     draw_transform,
+    drop_camera,
     headings,
     identity,
     jitter,
     simplify,
 )
-from learner.config import AugmentConfig
+from learner.config import AugmentConfig, LabelConfig
+from learner.labels import LabelMaker
+from learner.world_model.data import PairMaker
+from learner.world_model.synthetic import synthetic_sample
+from replay.schema import LAYERS
 
 N = 256
 CFG = AugmentConfig()
@@ -165,20 +171,53 @@ def test_draws_follow_the_method() -> None:
 
 def test_jitter_leaves_road_alone_and_refills_unobserved_cells() -> None:
     rng = np.random.default_rng(6)
-    bev = rng.uniform(size=(5, 64, 64)).astype(np.float32)
+    bev = rng.uniform(size=(9, 64, 64)).astype(np.float32)
     observed = rng.uniform(size=(64, 64)) > 0.3
+    kept = [LAYERS.index(k) for k in ("r", "ground", "height", "density")]  # never jittered
     for _ in range(20):
         out = jitter(bev, observed, rng, CFG)
-        assert np.array_equal(out[0, observed], bev[0, observed])
+        assert np.array_equal(out[kept][:, observed], bev[kept][:, observed])
         assert (out >= 0).all() and (out <= 1).all()
         assert np.array_equal(out[:, ~observed], np.repeat(UNOBSERVED[:, None], (~observed).sum(), axis=1))
-    assert not np.array_equal(out[1:, observed], bev[1:, observed])
+    for k in ("eps", "R", "G", "B", "intensity"):
+        assert not np.array_equal(out[LAYERS.index(k), observed], bev[LAYERS.index(k), observed])
+
+
+def test_eps_and_the_lidar_intensity_share_one_draw() -> None:
+    bev = np.random.default_rng(1).uniform(size=(9, 32, 32)).astype(np.float32)
+    bev[6] = bev[1]
+    out = jitter(bev, np.ones((32, 32), bool), np.random.default_rng(2), CFG)
+    assert np.array_equal(out[1], out[6]) and not np.array_equal(out[1], bev[1])
+
+
+def test_camera_dropout_sets_exactly_the_camera_layers_to_their_fill() -> None:
+    bev = np.random.default_rng(3).uniform(size=(9, 16, 16)).astype(np.float32)
+    out = drop_camera(bev)
+    np.testing.assert_array_equal(out[:5], np.broadcast_to(UNOBSERVED[:5, None, None], (5, 16, 16)))
+    np.testing.assert_array_equal(out[5:], bev[5:])
+    assert UNOBSERVED[:5].tolist() == pytest.approx([0.5, 0.0266, 0.0, 0.0, 0.0], abs=1e-4)
+    rng = np.random.default_rng(0)
+    assert not any(camera_dropped(rng, CFG) for _ in range(100))  # off by default ...
+    assert rng.random() == np.random.default_rng(0).random()  # ... and then it draws nothing
+    always = AugmentConfig(camera_dropout=1.0, geometric=False, photometric=False)
+    labels = LabelConfig(size_px=128, resolution_m=0.4)
+    grid = LabelMaker(labels, always, train=False).grid
+    sample = synthetic_sample(np.random.default_rng(4), grid)
+    for train in (True, False):  # training examples only
+        ex = LabelMaker(labels, always, train=train).make(sample, np.random.default_rng(5))
+        assert np.all(ex.bev[:5] == UNOBSERVED[:5, None, None]) == train
+        assert np.any(ex.bev[5:] != UNOBSERVED[5:, None, None])  # the lidar's layers stay
+    pair = PairMaker(grid, always, train=True, condition="present").make(sample, np.random.default_rng(5))
+    for x in (pair.present, pair.full):  # present and full alike
+        np.testing.assert_array_equal(x[:5], np.broadcast_to(UNOBSERVED[:5, None, None], x[:5].shape))
+    untouched = PairMaker(grid, always, train=False, condition="present").make(sample, np.random.default_rng(5))
+    np.testing.assert_array_equal(untouched.present[5:], pair.present[5:])
 
 
 def test_intensity_scale_is_symmetric() -> None:
     # on a constant intensity only the scale operation changes anything
     rng = np.random.default_rng(7)
-    bev = np.full((5, 8, 8), 0.5, np.float32)
+    bev = np.full((9, 8, 8), 0.5, np.float32)
     observed = np.ones((8, 8), bool)
     values = np.array([jitter(bev, observed, rng, CFG)[1, 4, 4] for _ in range(2000)])
     scaled = values[~np.isclose(values, 0.5, atol=1e-6)] / 0.5

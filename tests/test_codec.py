@@ -36,7 +36,7 @@ def make_sample(n: int = 8) -> schema.Sample:
                              np.zeros(4, np.float32))
     return schema.Sample(
         robot_id="r1", seq=9, stamp_ns=5, region="0_0", resolution_m=0.2, T_world_sample=np.eye(4),
-        present=np.full((5, n, n), 128, np.uint8), full=np.zeros((5, n, n), np.uint8),
+        present=np.full((9, n, n), 128, np.uint8), full=np.zeros((9, n, n), np.uint8),
         present_count=np.ones((n, n), np.uint8), full_count=np.ones((n, n), np.uint8),
         static_vehicles=np.zeros((n, n), np.uint8), trajectories=(traj,),
         gt_lanes=(schema.LanePolyline("e1_0", np.ones((3, 2), np.float32)),),
@@ -177,7 +177,7 @@ def bev_like(n: int = 64) -> schema.Sample:
     """A sample whose layers compress as BEV crops do: zero where unseen, noisy values where seen."""
     rng = np.random.default_rng(1)
     seen = rng.random((n, n)) < 0.5
-    noisy = np.where(seen, rng.integers(90, 160, (5, n, n)), 0).astype(np.uint8)
+    noisy = np.where(seen, rng.integers(90, 160, (9, n, n)), 0).astype(np.uint8)
     return dataclasses.replace(make_sample(n), present=noisy, full=noisy[::-1].copy(),
                                present_count=np.where(seen, 3, 0).astype(np.uint8),
                                static_vehicles=rng.integers(0, 256, (n, n), dtype=np.uint8))
@@ -220,9 +220,9 @@ def test_corrupt_or_bomb_lz4_blocks_are_refused() -> None:
         with pytest.raises(CodecError, match=match):
             codec.decode(msgpack.packb(msg, use_bin_type=True), schema.Sample)
     # a block that inflates to fewer bytes than the shape needs
-    small = np.zeros((5, 64, 32), np.uint8)
+    small = np.zeros((9, 64, 32), np.uint8)
     msg["body"]["present"] = msgpack.ExtType(2, head + lz4.block.compress(small, store_size=False))
-    with pytest.raises(CodecError, match="needs 20480 bytes, message has 10240"):
+    with pytest.raises(CodecError, match="needs 36864 bytes, message has 18432"):
         codec.decode(msgpack.packb(msg, use_bin_type=True), schema.Sample)
     # a few bytes that claim to inflate past the message limit are refused before any inflating
     huge = msgpack.packb(["uint8", [codec.MAX_MESSAGE_BYTES + 1]])

@@ -52,7 +52,7 @@ def make_sample(seq: int, T: np.ndarray, T_stored: np.ndarray | None = None) -> 
     half = GRID.extent_m / 2
     inside = crop_lanes(local, np.array([-half, -half]), np.array([half, half]))
     road = draw_polylines(local.xy_m, GRID, width_px=16)
-    bev = np.zeros((5, GRID.size_px, GRID.size_px), np.float32)
+    bev = np.zeros((9, GRID.size_px, GRID.size_px), np.float32)
     bev[0] = np.where(road, 0.9, 0.1)
     bev[1] = 0.027
     bev[2:] = np.where(road, 0.35, 0.6)

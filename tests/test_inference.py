@@ -48,7 +48,7 @@ def make_inference(model: LiveModel, results: list) -> Inference:
 
 def job(seq: int) -> Job:
     rng = np.random.default_rng(seq)
-    bev = rng.random((5, GRID_PX, GRID_PX)).astype(np.float32)
+    bev = rng.random((9, GRID_PX, GRID_PX)).astype(np.float32)
     return Job(seq, seq * 100_000_000, np.eye(4), bev, time.monotonic())
 
 
@@ -66,7 +66,7 @@ def wait_for(cond, timeout_s: float = 30.0) -> None:
 
 def canvas_sample(rng: np.random.Generator, canvas: int = 512) -> tuple[np.ndarray, np.ndarray, Sample]:
     """Random BEV layers and counts on a stored canvas, and the sample that stores them."""
-    channels = rng.random((5, canvas, canvas)).astype(np.float32)
+    channels = rng.random((9, canvas, canvas)).astype(np.float32)
     count = rng.integers(0, 3, (canvas, canvas)).astype(np.float32)
     sample = Sample(robot_id="r1", seq=0, stamp_ns=0, region="0_0", resolution_m=0.2, T_world_sample=np.eye(4),
                     present=to_unit_u8(channels), full=to_unit_u8(channels), present_count=saturating_u8(count),
@@ -93,7 +93,7 @@ def test_a_fast_profile_live_crop_is_the_learners_unaugmented_crop() -> None:
     c = np.s_[128:384, 128:384]  # the live crop is taken at 0.2 m/px, twice the net's side
     live = live_bev(BevCrop(to_unit_u8(channels[:, c[0], c[1]]), count[c], np.zeros((256, 256), np.uint8)),
                     factor=2)
-    assert live.shape == (5, 128, 128)
+    assert live.shape == (9, 128, 128)
     np.testing.assert_allclose(live, expected, atol=1e-6)
 
 
@@ -150,7 +150,7 @@ def test_start_weights_from_a_directory_take_its_newest_version(tmp_path) -> Non
 def test_the_net_infers_on_the_configured_device(tmp_path) -> None:
     device = inference_device(CFG)
     model = live_model(small_net(1), WeightsDir(tmp_path).save(small_net(1), parent=None, step=1), device)
-    slp, dp = predict(model.net, np.random.default_rng(0).random((5, GRID_PX, GRID_PX), dtype=np.float32))
+    slp, dp = predict(model.net, np.random.default_rng(0).random((9, GRID_PX, GRID_PX), dtype=np.float32))
     assert next(model.net.parameters()).device == device and slp.shape == (GRID_PX, GRID_PX)
     assert isinstance(dp, np.ndarray) and np.allclose(dp.sum(axis=0), 1.0, atol=1e-5)
 

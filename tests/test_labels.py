@@ -8,6 +8,7 @@ import torch
 
 from agent.lanes.raster import Grid, bin_centres, direction_target, slp_label
 from agent.models.dslp import DslpNet, ModelArgs
+from agent.perception.bev.input import road_evidence
 from learner.augment import UNOBSERVED
 from learner.config import AugmentConfig, LabelConfig, LearnerConfig, OptimConfig
 from learner.labels import LabelMaker
@@ -42,7 +43,8 @@ def synthetic_sample(side: int = 128, seed: int = 0) -> Sample:
     maps[0][obs] = 0.2
     maps[0][c : c + 25, :][obs[c : c + 25, :]] = 0.9  # road rows south of the ego
     maps[0][:, c : c + 25][obs[:, c : c + 25]] = 0.9  # road columns east of the ego
-    maps[1:][:, obs] = rng.uniform(0, 1, size=(4, obs.sum()))
+    maps[1:5][:, obs] = rng.uniform(0, 1, size=(4, obs.sum()))
+    maps[5:][:, obs] = np.array([0.9, 0.3, 0.02, 0.6])[:, None]  # the lidar's: flat ground, returns in every cell
     maps = to_unit_u8(maps)
     return Sample(
         robot_id="r1", seq=seed, stamp_ns=0, region="0_0", resolution_m=0.2, T_world_sample=np.eye(4),
@@ -85,7 +87,7 @@ def test_labels_rotate_with_the_map() -> None:
         assert cells.sum() > 100 and off.max() <= 0.6 * 2 * math.pi / 36, (phi, off.max())
         assert ex.slp_label.sum() > 0 and ex.dp_mask.sum() > 0
         # the unobserved corners rotated in from outside the stored crop are unobserved
-        assert not ex.drivable[~(ex.bev[0] > 0.5)].any()
+        assert not ex.drivable[~(road_evidence(ex.bev) > 0.5)].any()
 
 
 def test_augmented_examples_are_consistent() -> None:
@@ -94,7 +96,7 @@ def test_augmented_examples_are_consistent() -> None:
     rng = np.random.default_rng(3)
     for _ in range(5):
         ex = maker.make(sample, rng)
-        assert ex.bev.shape == (5, 128, 128) and ex.dp_target.shape == (36, 128, 128)
+        assert ex.bev.shape == (9, 128, 128) and ex.dp_target.shape == (36, 128, 128)
         assert ex.bev.min() >= 0 and ex.bev.max() <= 1
         sums = ex.dp_target.sum(axis=0)
         assert np.allclose(sums[ex.dp_mask], 1, atol=1e-5) and (sums[~ex.dp_mask] == 0).all()

@@ -40,7 +40,7 @@ def _drive(bev: BevMap) -> None:
                   np.array([0.9, 0.2, 0.8, 0.1], np.float32))
     cls = np.array([0, 0, 0, 1], np.int8)
     for node, x in ((0, 0.0), (1, 600.0)):
-        bev.accumulate(sweep, pts, cls, planar_pose(x, 0.0, 0.0), Anchor(node, np.eye(4)))
+        bev.accumulate(sweep, pts, cls, planar_pose(x, 0.0, 0.0), Anchor(node, np.eye(4)), pts[:, 2])
 
 
 def test_far_tiles_spilled_to_disk_come_back_identical(tmp_path) -> None:

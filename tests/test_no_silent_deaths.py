@@ -98,7 +98,7 @@ def test_a_sample_that_fails_to_finalise_is_counted_and_the_builder_carries_on()
     stamps = np.arange(frames, dtype=np.int64) * STEP_NS
     for i in range(frames):
         sweep, pts = ground_sweep(float(i))
-        bev.accumulate(sweep, pts, np.zeros(len(pts), np.int8), poses[i], Anchor(0, poses[i]))
+        bev.accumulate(sweep, pts, np.zeros(len(pts), np.int8), poses[i], Anchor(0, poses[i]), pts[:, 2])
         ego = WorldPath(-1, "ego", stamps[: i + 1], np.stack(poses[: i + 1])[:, :2, 3], np.zeros(i + 1))
         builder.advance(i, int(stamps[i]), float(i), poses[i], bev, poses.__getitem__, lambda t0, t1, e=ego: [e])
     builder.close()  # raised what the worker raised before, ending the drive

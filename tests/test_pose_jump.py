@@ -17,7 +17,7 @@ from agent.lanes.graph import Lanes
 from agent.lanes.segments import SegmentedLaneMap
 from agent.live.inference import LiveModel
 from agent.mapping import Mapping
-from agent.perception.bev.map import BevMap
+from agent.perception.bev.map import SUMS, BevMap
 from agent.slam.continuity import ContinuityConfig, PoseLimits
 from agent.slam.loop_closure import LoopResult
 from agent.slam.poses import planar_pose
@@ -48,8 +48,9 @@ class JumpingSource:
 
 
 def bev_points(bev: BevMap) -> float:
-    """Points summed into the BEV map's tiles (road, other and static-vehicle counts)."""
-    return sum(float(bev.tiles.get(k)["sums"][[0, 1, 6]].sum()) for k in bev.tiles.keys())
+    """Points summed into the BEV map's tiles (kept returns and static-vehicle counts)."""
+    counted = [SUMS.index("n"), SUMS.index("n_static")]
+    return sum(float(bev.tiles.get(k)["sums"][counted].sum()) for k in bev.tiles.keys())
 
 
 def test_limits_pass_driving_and_catch_a_jump() -> None:

@@ -214,4 +214,4 @@ def test_verify_catches_a_corrupt_lz4_block(tmp_path) -> None:
     env.close()
     problems = verify(tmp_path)
     assert problems[0] == "samples: ('r1', 9): bytes differ from those stored (CRC-32)"
-    assert problems[1].startswith("samples: ('r1', 9) does not decode: array uint8(5, 64, 64): corrupt LZ4 block")
+    assert problems[1].startswith("samples: ('r1', 9) does not decode: array uint8(9, 64, 64): corrupt LZ4 block")

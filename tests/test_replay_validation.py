@@ -55,7 +55,7 @@ def poisoned(kind: str, seq: int = 0):
         case "not_square":
             return dataclasses.replace(s, present=s.present[:, :, :8].copy())
         case "zero_size":
-            z = np.zeros((5, 0, 0), np.uint8)
+            z = np.zeros((9, 0, 0), np.uint8)
             return dataclasses.replace(s, present=z, full=z, present_count=z[0], full_count=z[0],
                                        static_vehicles=z[0])
         case "trajectory_lengths":

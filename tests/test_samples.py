@@ -47,7 +47,7 @@ def drive(frames: int):
     counts = []
     for i in range(frames):
         sweep, pts = ground_sweep(float(i))
-        bev.accumulate(sweep, pts, np.zeros(len(pts), np.int8), poses[i], Anchor(0, poses[i]))
+        bev.accumulate(sweep, pts, np.zeros(len(pts), np.int8), poses[i], Anchor(0, poses[i]), pts[:, 2])
         def paths(t0, t1, i=i):
             ego = WorldPath(-1, "ego", stamps[: i + 1], np.stack(poses[: i + 1])[:, :2, 3], np.zeros(i + 1))
             k = car.stamps_ns <= stamps[i]
@@ -64,7 +64,7 @@ def test_finalisation_waits_for_the_horizon_and_holds_past_and_future() -> None:
     assert counts[19] == 0 and counts[20] == 1  # opened at 10 m, finalised after 10 m more
     assert builder.finalised == len(sink.samples) == 6
     s = sink.samples[0]
-    assert s.stamp_ns == 10 * STEP_NS and s.present.shape == (5, CANVAS, CANVAS) and s.region == "run0/0_0"
+    assert s.stamp_ns == 10 * STEP_NS and s.present.shape == (9, CANVAS, CANVAS) and s.region == "run0/0_0"
     ego = next(t for t in s.trajectories if t.track_id == -1)
     car = next(t for t in s.trajectories if t.track_id == 3)
     assert ego.t_s.min() < 0 < ego.t_s.max() and car.t_s.min() < 0 < car.t_s.max()

@@ -23,7 +23,7 @@ class SyntheticExample:
     """A road band across the frame with one eastbound lane in its middle (the fields of labels.Example)."""
 
     def __init__(self, rng: np.random.Generator, row: int) -> None:
-        self.bev = rng.uniform(0.0, 1.0, size=(5, N, N)).astype(np.float32)
+        self.bev = rng.uniform(0.0, 1.0, size=(9, N, N)).astype(np.float32)
         self.bev[0] = 0.2
         self.bev[0, row - 4 : row + 5] = 0.9
         self.slp_label = np.zeros((N, N), np.uint8)

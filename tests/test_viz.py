@@ -26,7 +26,7 @@ RERUN = Path(sys.executable).with_name("rerun")
 def result(seq: int) -> InferenceResult:
     n = 16
     lane = MapLane(0, np.array([[0.0, 0.0], [5.0, 1.0]]), (), 0.3, "v1")
-    return InferenceResult(Job(seq, seq * 10**8, np.eye(4), np.zeros((5, n, n), np.float32), 0.0),
+    return InferenceResult(Job(seq, seq * 10**8, np.eye(4), np.zeros((9, n, n), np.float32), 0.0),
                            np.full((n, n), 0.7, np.float32), np.full((36, n, n), 1 / 36, np.float32),
                            LaneGraph(Grid(n, 0.2), (), (), ()), [lane], (lane,), "v1", {"dslp_ms": 1.0})
 

@@ -2,6 +2,7 @@
 
 import hashlib
 import json
+import re
 from dataclasses import replace
 
 import pytest
@@ -12,6 +13,7 @@ from agent.weights.check import NETS, verify
 from agent.weights.manifest import KINDS, Manifest, sign
 from core.errors import WeightsError
 from learner.weights import WeightsDir, weights_bytes
+from replay.schema import LAYERS
 
 torch.set_num_threads(1)
 SMALL = ModelArgs(encoder="1x8,1x8,1x16", decoder="1x8,1x8,1x8", features=8)
@@ -21,7 +23,7 @@ def trained_like(args: ModelArgs = SMALL, seed: int = 0) -> DslpNet:
     """A net with non-default parameters and BatchNorm statistics."""
     torch.manual_seed(seed)
     net = DslpNet(args)
-    net.train()(torch.randn(2, 5, 8, 8))  # moves the running statistics
+    net.train()(torch.randn(2, args.in_channels, 8, 8))  # moves the running statistics
     return net.eval()
 
 
@@ -36,7 +38,7 @@ def test_round_trip_and_versions(tmp_path) -> None:
     assert manifest == m1 and manifest.metrics == {"nll_dp": 1.5} and manifest.model_args == SMALL.to_dict()
     for k, v in net.state_dict().items():
         assert torch.equal(loaded.state_dict()[k], v), k
-    x = torch.randn(1, 5, 8, 8)
+    x = torch.randn(1, 9, 8, 8)
     with torch.inference_mode():
         assert torch.equal(loaded(x).dp, net(x).dp)
     assert not loaded.training
@@ -79,7 +81,22 @@ def test_shapes_must_fit_the_model_args(tmp_path) -> None:
     with pytest.raises(WeightsError, match="do not fit their model args"):
         verify(store.read_bytes(1), other)
     with pytest.raises(WeightsError, match="do not build a DSLP net"):
-        verify(store.read_bytes(1), replace(manifest, model_args={"encoder": 3}))
+        verify(store.read_bytes(1), replace(manifest, model_args={"encoder": 3, "inputs": list(LAYERS)}))
+
+
+def test_weights_of_other_input_layers_are_refused_with_both_lists_and_the_fix(tmp_path) -> None:
+    store = WeightsDir(tmp_path)
+    five = replace(SMALL, in_channels=5, inputs=LAYERS[:5])  # the camera's layers alone
+    manifest = store.save(trained_like(five), parent=None, step=1)
+    agent = re.escape(str(list(LAYERS)))
+    with pytest.raises(WeightsError, match=rf"read the BEV layers \['r', 'eps', 'R', 'G', 'B'\], this agent's BEV has "
+                                           rf"{agent}: train or pretrain them on samples of this dslp version"):
+        verify(store.read_bytes(1), manifest)
+    # weights from before the lidar layers: five channels and no input list
+    old = replace(manifest, model_args={k: v for k, v in manifest.model_args.items() if k != "inputs"})
+    with pytest.raises(WeightsError, match=rf"name no input layers \(5 channels: r, eps, R, G, B, from before the "
+                                           rf"lidar layers\), this agent's BEV has {agent}: train or pretrain"):
+        verify(store.read_bytes(1), old)
 
 
 def test_non_finite_weights_fail_the_probe(tmp_path) -> None:

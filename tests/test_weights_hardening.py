@@ -84,7 +84,7 @@ def test_the_probe_refuses_degenerate_weights(tmp_path, kind) -> None:
 def test_the_probe_runs_on_real_crops_and_passes_a_sound_net() -> None:
     net = small_net(1)
     m = a_manifest(kind="dslp", version=1, parent=None, model_args=SMALL.to_dict())
-    crop = np.random.default_rng(0).random((5, 64, 64)).astype(np.float32)
+    crop = np.random.default_rng(0).random((9, 64, 64)).astype(np.float32)
     probe(net, m, [crop])
     probe(net, m)
     with pytest.raises(WeightsError, match="degenerate"):
@@ -98,7 +98,7 @@ def test_a_version_far_from_the_live_models_field_is_refused() -> None:
             n.slp_head.bias.add_(slp_bias)
         return n
 
-    crop = np.random.default_rng(0).random((5, 64, 64)).astype(np.float32)
+    crop = np.random.default_rng(0).random((9, 64, 64)).astype(np.float32)
     with torch.inference_mode():  # a live model that sees road nearly everywhere
         live_slp = torch.sigmoid(net(8.0)(network_input(torch.from_numpy(crop)[None])).slp)[0, 0].numpy()
     m = a_manifest(kind="dslp", version=2, parent=1, model_args=SMALL.to_dict())
@@ -119,10 +119,12 @@ def test_the_watcher_outlives_bad_announcements_and_keeps_one_lineage(tmp_path) 
         live: list = []
         inference_like = type("Sink", (), {"offer_weights": lambda self, model, arrival: live.append(model)})()
         watcher = WeightsWatcher(agent_s, offer_to(inference_like), current=0, hmac_key=None, timeout_s=5.0,
-                                 crops=lambda: [np.random.default_rng(1).random((5, 64, 64)).astype(np.float32)])
+                                 crops=lambda: [np.random.default_rng(1).random((9, 64, 64)).astype(np.float32)])
         rogue = declare_advanced_publisher(learner_s, MODEL_ANNOUNCE, cache=CacheConfig(max_samples=1))
         bad = [json.loads(v1.to_json()) | {"version": None}, json.loads(v1.to_json()) | {"metrics": [1]},
-               json.loads(v1.to_json()) | {"model_args": {"encoder": 3}}, [1], "{"]
+               json.loads(v1.to_json()) | {"model_args": {"encoder": 3}}, [1], "{",
+               # weights from before the lidar layers: no input list
+               json.loads(v1.to_json()) | {"model_args": {k: v for k, v in v1.model_args.items() if k != "inputs"}}]
         for item in bad:
             rogue.put(item if isinstance(item, str) else json.dumps(item))
             n = len(watcher.refused)

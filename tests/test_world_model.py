@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from agent.models.world_model.mixture import MAX_ROAD_LOG_SCALE, MIN_LOG_SCALE, N_COEFFS, quantise, split_head
+from agent.models.world_model.mixture import HEAD_PARAMETERS, MAX_ROAD_LOG_SCALE, MIN_LOG_SCALE, quantise, split_head
 from agent.models.world_model.net import (
     ROAD_ONE,
     WorldModelArgs,
@@ -40,14 +40,14 @@ def with_road(net: WorldModelNet, mean: float, log_scale: float) -> WorldModelNe
         head = net.decoder.head
         head.weight[k : 2 * k].zero_()  # parameter-major layout: block 1 is the means of channel r
         head.bias[k : 2 * k].fill_(mean)
-        head.weight[6 * k : 7 * k].zero_()  # block 6 is the log-scales of channel r
-        head.bias[6 * k : 7 * k].fill_(log_scale)
+        head.weight[10 * k : 11 * k].zero_()  # block 1 + 9 is the log-scales of channel r
+        head.bias[10 * k : 11 * k].fill_(log_scale)
     return net
 
 
 def inputs(b: int = 1):
     torch.manual_seed(1)
-    bev = torch.rand(b, 5, N, N)
+    bev = torch.rand(b, 9, N, N)
     observed = torch.zeros(b, N, N, dtype=torch.bool)
     observed[:, N // 2 :] = True
     traj = torch.zeros(b, N, N, dtype=torch.bool)
@@ -60,17 +60,17 @@ def test_shapes_of_the_training_and_inference_passes() -> None:
     bev, observed, traj = inputs(2)
     x_full, full_observed = full_input(bev, observed, 2)
     x_cond = condition(bev, observed, traj, 2)
-    assert x_full.shape == (2, 5, n, n) and full_observed.shape == (2, n, n) and x_cond.shape == (2, 6, n, n)
+    assert x_full.shape == (2, 9, n, n) and full_observed.shape == (2, n, n) and x_cond.shape == (2, 10, n, n)
     out = net(x_full, x_cond)
     assert out.mixture.logits.shape == (2, 3, n, n)
-    assert out.mixture.means.shape == out.mixture.log_scales.shape == (2, 5, 3, n, n)
-    assert out.mixture.coeffs.shape == (2, 7, 3, n, n)
+    assert out.mixture.means.shape == out.mixture.log_scales.shape == (2, 9, 3, n, n)
+    assert out.mixture.coeffs.shape == (2, 11, 3, n, n)
     assert len(out.layers) == 3  # one per stochastic layer, coarsest first
     assert [d.prior.mean.shape[-1] for d in out.layers] == [2, 4, 8]  # n / 2^l
     assert all(d.full.mean.shape == d.partial.log_std.shape == (2, 4, *d.prior.mean.shape[-2:]) for d in out.layers)
     with torch.inference_mode():
         sample = net.sample(net.encode(x_cond))
-    assert sample.shape == (2, 5, n, n) and sample.min() >= 0 and sample.max() <= 1
+    assert sample.shape == (2, 9, n, n) and sample.min() >= 0 and sample.max() <= 1
     assert torch.allclose(sample * 255, torch.round(sample * 255), atol=1e-4)  # quantised to k/255
 
 
@@ -101,7 +101,7 @@ def test_the_model_grid_follows_the_crop_resolution() -> None:
 
 def reduction_case():
     """A 4 x 4 crop in 2 x 2 blocks: all seen, 3 of 4 road | half seen, 1 of 2 road | unseen | a quarter seen, road."""
-    bev = torch.zeros(1, 5, 4, 4)
+    bev = torch.zeros(1, 9, 4, 4)
     bev[0, 0] = torch.tensor([[0.9, 0.8, 0.7, 0.2], [0.6, 0.3, 0.3, 0.1], [0.9, 0.9, 0.9, 0.2], [0.9, 0.9, 0.4, 0.9]])
     bev[0, 1] = 0.2
     bev[0, 1, 0, 0] = 0.6
@@ -131,19 +131,19 @@ def test_condition_paints_trajectories_and_keeps_the_share() -> None:
     traj = torch.zeros(1, 4, 4, dtype=torch.bool)
     traj[0, 3, 0] = True  # dilated 3 x 3 it reaches only the unseen block (1, 0)
     x = condition(bev, observed, traj, 2)
-    assert x.shape == (1, 6, 2, 2)
+    assert x.shape == (1, 10, 2, 2)
     assert x[0, 0].tolist() == [[1.0, -1.0], [1.0, 1.0]]  # r := 1 in the painted block, unseen before
-    assert torch.equal(x[0, 5], reduce(bev, observed, 2)[1][0])  # m: the observed share, not the painted road
-    assert torch.equal(x[0, 1:5], reduce(bev, observed, 2)[0][0, 1:])
+    assert torch.equal(x[0, 9], reduce(bev, observed, 2)[1][0])  # m: the observed share, not the painted road
+    assert torch.equal(x[0, 1:9], reduce(bev, observed, 2)[0][0, 1:])
 
 
 def test_composite_keeps_the_observation_and_fills_the_rest() -> None:
     bev, observed = reduction_case()
     traj = torch.zeros(1, 4, 4, dtype=torch.bool)
     traj[0, 0, 3] = True
-    sample = torch.arange(20, dtype=torch.float32).view(1, 5, 2, 2) / 20
+    sample = torch.arange(36, dtype=torch.float32).view(1, 9, 2, 2) / 36
     x_hat = composite(sample, bev, observed, traj)
-    assert x_hat.shape == (1, 5, 4, 4)
+    assert x_hat.shape == (1, 9, 4, 4)
     road = (bev[0, 0] > 0.5) | torch.tensor([[0, 0, 1, 1], [0, 0, 1, 1], [0, 0, 0, 0], [0, 0, 0, 0]], dtype=torch.bool)
     up = sample[0].repeat_interleave(2, 1).repeat_interleave(2, 2)
     assert torch.equal(x_hat[0, 0][observed[0]], road[observed[0]].float())  # the decision, trajectories as road
@@ -187,7 +187,7 @@ def test_sampler_without_trajectories_and_numpy_entry() -> None:
                    generator=torch.Generator().manual_seed(0))
     again = complete(tiny(), bev[0].numpy(), observed[0].numpy(), none[0].numpy(), tries=3,
                      generator=torch.Generator().manual_seed(0))
-    assert out.bev.shape == (5, N, N) and out.bev.dtype == np.float32 and out.tries == 1
+    assert out.bev.shape == (9, N, N) and out.bev.dtype == np.float32 and out.tries == 1
     assert np.array_equal(out.bev, again.bev)  # seeded: the same draw
     with pytest.raises(ValueError, match="tries"):
         complete_batch(tiny(), bev, observed, none, tries=0)
@@ -195,9 +195,9 @@ def test_sampler_without_trajectories_and_numpy_entry() -> None:
 
 def test_the_road_scale_is_capped_and_the_others_only_floored() -> None:
     k = 2
-    out = torch.zeros(1, k * (1 + 5 + 5 + N_COEFFS), 1, 3)
-    out[:, 6 * k : 11 * k, 0, 0] = 20.0  # every log-scale far above the cap
-    out[:, 6 * k : 11 * k, 0, 1] = -20.0  # and far below the floor
-    scales = split_head(out, k).log_scales  # (1, 5, K, 1, 3)
+    out = torch.zeros(1, k * HEAD_PARAMETERS, 1, 3)
+    out[:, 10 * k : 19 * k, 0, 0] = 20.0  # every log-scale far above the cap
+    out[:, 10 * k : 19 * k, 0, 1] = -20.0  # and far below the floor
+    scales = split_head(out, k).log_scales  # (1, 9, K, 1, 3)
     assert torch.all(scales[:, 0, :, 0, 0] == MAX_ROAD_LOG_SCALE) and torch.all(scales[:, 1:, :, 0, 0] == 20.0)
     assert torch.all(scales[..., 0, 1] == MIN_LOG_SCALE) and torch.all(scales[..., 0, 2] == 0.0)

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from agent.lanes.raster import Grid
-from agent.models.world_model.mixture import N_COEFFS, road_probability, sample_mixture, split_head
+from agent.models.world_model.mixture import HEAD_PARAMETERS, road_probability, sample_mixture, split_head
 from agent.models.world_model.net import WorldModelArgs, WorldModelNet
 from learner.config import AugmentConfig
 from learner.world_model.data import PairMaker
@@ -28,7 +28,7 @@ def pairs(seed: int, count: int) -> list:
 def test_road_probability_is_the_share_of_road_draws() -> None:
     torch.manual_seed(0)
     k = 3
-    mix = split_head(torch.randn(1, k * (11 + N_COEFFS), 2, 2) * 2, k)
+    mix = split_head(torch.randn(1, k * HEAD_PARAMETERS, 2, 2) * 2, k)
     g = torch.Generator().manual_seed(1)
     draws = torch.stack([sample_mixture(mix, g)[0, 0] > 0.5 for _ in range(4000)]).float().mean(0)
     p = road_probability(mix)[0]

@@ -30,7 +30,7 @@ def tiny(seed: int) -> WorldModelNet:
 
 def crop():
     rng = np.random.default_rng(0)
-    bev = rng.random((5, N, N)).astype(np.float32)
+    bev = rng.random((9, N, N)).astype(np.float32)
     observed = np.zeros((N, N), bool)
     observed[N // 2 :] = True
     traj = np.zeros((N, N), bool)
@@ -56,7 +56,7 @@ def test_completed_input_loads_its_own_line_and_swaps_between_completions(tmp_pa
     bev, observed, traj = crop()
     torch.manual_seed(5)
     inp = live.prepare(bev, observed, traj)
-    assert inp.bev.shape == (5, N, N) and 1 <= inp.tries <= 3
+    assert inp.bev.shape == (9, N, N) and 1 <= inp.tries <= 3
     assert np.array_equal(inp.feasible, inp.bev[0] >= ROAD_ONE) and np.array_equal(inp.drivable, inp.bev[0] > 0)
     assert np.all(inp.feasible[observed] == ((bev[0] > 0.5) | _dilated(traj))[observed])  # x kept where seen
     m2 = store.save(tiny(1), parent=1, step=2)

@@ -7,7 +7,7 @@ import pytest
 import torch
 from torch.distributions import Normal, kl_divergence
 
-from agent.models.world_model.mixture import Mixture
+from agent.models.world_model.mixture import N_COEFFS, Mixture
 from agent.models.world_model.net import Gaussian, WorldModelArgs, WorldModelNet, condition, full_input
 from learner.world_model.objectives import (
     distortion,
@@ -25,19 +25,21 @@ LEVELS = torch.arange(256) * (2 / 255) - 1  # the 256 values of [-1, 1]
 def one_channel_mixture(channel: int, k: int = 3, seed: int = 0) -> Mixture:
     """A mixture over 256 cells in a row where every channel but `channel` is a point mass at -1."""
     g = torch.Generator().manual_seed(seed)
-    means = torch.full((1, 5, k, 1, 256), -1.0)
-    log_scales = torch.full((1, 5, k, 1, 256), -12.0)
+    means = torch.full((1, 9, k, 1, 256), -1.0)
+    log_scales = torch.full((1, 9, k, 1, 256), -12.0)
     means[:, channel] = torch.rand(k, 1, 1, generator=g) * 2 - 1
     log_scales[:, channel] = torch.rand(k, 1, 1, generator=g) * 2 - 4
-    coeffs = torch.zeros(1, 7, k, 1, 256)
+    coeffs = torch.zeros(1, N_COEFFS, k, 1, 256)
     if channel == 2:  # R | r, B, G: its mean moves with the (fixed) earlier channels
-        coeffs[:, 4:] = torch.tensor([0.5, -0.3, 0.8]).view(1, 3, 1, 1, 1)
+        coeffs[:, 4:7] = torch.tensor([0.5, -0.3, 0.8]).view(1, 3, 1, 1, 1)
+    if channel == 6:  # intensity | ground
+        coeffs[:, 8] = 0.7
     return Mixture(torch.randn(1, k, 1, 1, generator=g).expand(1, k, 1, 256), means, log_scales, coeffs)
 
 
-@pytest.mark.parametrize("channel", [0, 1, 2, 3, 4])
+@pytest.mark.parametrize("channel", range(9))
 def test_each_channel_is_a_pmf_over_the_256_levels(channel: int) -> None:
-    x = torch.full((1, 5, 1, 256), -1.0)
+    x = torch.full((1, 9, 1, 256), -1.0)
     x[0, channel, 0] = LEVELS
     p = log_likelihood(one_channel_mixture(channel), x).exp()
     assert p.shape == (1, 1, 256)
@@ -48,7 +50,7 @@ def test_point_masses_at_the_edges() -> None:
     mix = one_channel_mixture(0)
     mix.means[:, 0] = 1.0
     mix.log_scales[:, 0] = -12.0
-    x = torch.full((1, 5, 1, 256), -1.0)
+    x = torch.full((1, 9, 1, 256), -1.0)
     x[0, 0] = 1.0
     assert log_likelihood(mix, x).abs().max().item() < 1e-4  # all mass on the highest level
 
@@ -69,7 +71,7 @@ def test_gaussian_kl_matches_torch() -> None:
 def tiny_pass(seed: int = 0, latents: tuple[int, ...] = (1, 1)):
     torch.manual_seed(seed)
     net = WorldModelNet(WorldModelArgs(scale=1, widths=(8, 8), latents=latents, z_channels=2, mixtures=2))
-    bev = torch.rand(2, 5, 8, 8)
+    bev = torch.rand(2, 9, 8, 8)
     observed = torch.zeros(2, 8, 8, dtype=torch.bool)
     observed[:, :4] = True
     x_full, _ = full_input(bev, torch.ones_like(observed), 1)
@@ -81,7 +83,7 @@ def test_elbo_plus_posterior_matching_adds_up() -> None:
     _, out, x_full = tiny_pass()
     full_obs = torch.ones(2, 8, 8, dtype=torch.bool)
     parts = world_model_loss(out, x_full, full_obs, pm_weight=1.0)
-    n_dims = 8 * 8 * 5
+    n_dims = 8 * 8 * 9
     kl_p = sum(gaussian_kl(d.full, d.prior) for d in out.layers) / n_dims
     kl_m = sum(gaussian_kl(d.full, d.partial) for d in out.layers) / n_dims
     dist = -log_likelihood(out.mixture, x_full).sum(dim=(1, 2)) / n_dims
@@ -107,7 +109,7 @@ def head_grads(weight: float, free_nats: float = 0.0) -> dict[str, float]:
 def test_kl_warmup_weights_the_pull_on_q_theta_only() -> None:
     _, out, x_full = tiny_pass()
     full_obs = torch.ones(2, 8, 8, dtype=torch.bool)
-    kl_p, kl_m = kl_terms(out.layers, 8 * 8 * 5)
+    kl_p, kl_m = kl_terms(out.layers, 8 * 8 * 9)
     warm = world_model_loss(out, x_full, full_obs, kl_weight=0.25, road_weight=0.0)
     cold = world_model_loss(out, x_full, full_obs, road_weight=0.0)
     assert warm.kl_prior.item() == cold.kl_prior.item() and warm.total.item() == cold.total.item()
@@ -125,7 +127,7 @@ def test_at_full_weight_without_free_bits_the_gradient_is_l_wm() -> None:
     for objective in (True, False):
         net, out, x_full = tiny_pass()
         parts = world_model_loss(out, x_full, torch.ones(2, 8, 8, dtype=torch.bool), road_weight=0.0)
-        kl_p, kl_m = kl_terms(out.layers, 8 * 8 * 5)  # both sides undetached: L_WM's own gradient
+        kl_p, kl_m = kl_terms(out.layers, 8 * 8 * 9)  # both sides undetached: L_WM's own gradient
         (parts.objective if objective else parts.distortion + (kl_p + kl_m).mean()).backward()
         grads.append(torch.cat([p.grad.flatten() for p in net.parameters() if p.grad is not None]))
     assert torch.allclose(grads[0], grads[1], atol=1e-6)
@@ -146,7 +148,7 @@ def test_free_bits_stop_the_pull_below_the_floor() -> None:
 
 def test_road_term_is_the_road_channels_marginal_nll() -> None:
     mix = one_channel_mixture(0)  # every other channel is a point mass at -1, so log p(x) = log p(r)
-    x = torch.full((1, 5, 1, 256), -1.0)
+    x = torch.full((1, 9, 1, 256), -1.0)
     x[0, 0, 0] = LEVELS
     observed = torch.ones(1, 1, 256, dtype=torch.bool)
     assert road_nll(mix, x, observed).item() == pytest.approx(-log_likelihood(mix, x).mean().item(), abs=1e-4)
@@ -166,7 +168,7 @@ def test_distortion_is_masked_and_normalised_per_observed_dimension() -> None:
     mask[:, 2:5, 1:7] = True  # 18 cells
     d = distortion(out.mixture, x_full, mask)
     ll = log_likelihood(out.mixture, x_full)
-    assert torch.allclose(d, -(ll * mask).sum(dim=(1, 2)) / (18 * 5))
+    assert torch.allclose(d, -(ll * mask).sum(dim=(1, 2)) / (18 * 9))
     changed = x_full.clone()
     changed[:, :, 6:] = -changed[:, :, 6:]  # edit only unobserved cells
     assert torch.allclose(distortion(out.mixture, changed, mask), d)
@@ -175,7 +177,7 @@ def test_distortion_is_masked_and_normalised_per_observed_dimension() -> None:
 
 def test_posterior_matching_pulls_on_both_encoders() -> None:
     net, out, x_full = tiny_pass()
-    _, kl_match = kl_terms(out.layers, 8 * 8 * 5)
+    _, kl_match = kl_terms(out.layers, 8 * 8 * 9)
     kl_match.mean().backward()
     grad_full = sum(p.grad.abs().sum() for n, p in net.named_parameters() if "q_full" in n and p.grad is not None)
     grad_partial = sum(p.grad.abs().sum() for n, p in net.named_parameters() if "q_partial" in n and p.grad is not None)

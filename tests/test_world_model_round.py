@@ -38,7 +38,7 @@ def test_a_round_trains_saves_and_completes(tmp_path) -> None:
     assert (m1.kind, m1.version, m1.step) == ("world_model", 1, 2) and rounds.learner.global_step == 2
     assert WeightsDir(tmp_path / "weights").versions() == []  # the DSLP line is untouched
     batch = next(rounds.dslp_batches(keys, seed=0))
-    assert batch.bev.shape == (2, 5, 128, 128)
+    assert batch.bev.shape == (2, 9, 128, 128)
     assert torch.equal(batch.drivable, batch.bev[:, 0] > 0)  # D = {r_hat > 0} (docs/method.md §6)
     reader = ReplayReader(path)
     val = rounds.validation_examples(reader, keys)  # the gate sees x_hat, as DSLP trains on it

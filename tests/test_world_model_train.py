@@ -46,7 +46,7 @@ def test_pairs_condition_on_the_present_trajectories_only() -> None:
     rng = np.random.default_rng(0)
     present = PairMaker(GRID, AugmentConfig(), train=False, condition="present").make(sample, rng)
     everything = PairMaker(GRID, AugmentConfig(), train=False, condition="all").make(sample, rng)
-    assert present.present.shape == present.full.shape == (5, 32, 32)
+    assert present.present.shape == present.full.shape == (9, 32, 32)
     assert np.all(everything.traj >= present.traj)
     # t <= t_s: the ego's cells end at the centre; with "all" they run on to the top edge
     assert present.traj[17:].sum() > 0 and present.traj[:15].sum() == 0 and everything.traj[:15].sum() > 0
@@ -54,7 +54,7 @@ def test_pairs_condition_on_the_present_trajectories_only() -> None:
     assert np.array_equal(present.observed, sample.present_count > 0)  # identity crop on the same grid
     batch = next(pair_batches(samples(4, 5), PairMaker(GRID, AugmentConfig(), train=True, condition="present"),
                               2, np.random.default_rng(1)))
-    assert batch.present.shape == (2, 5, 32, 32) and batch.traj.dtype == torch.bool
+    assert batch.present.shape == (2, 9, 32, 32) and batch.traj.dtype == torch.bool
 
 
 def test_a_few_steps_lower_the_loss() -> None:
@@ -124,11 +124,11 @@ def test_dslp_trains_on_completions() -> None:
     completer = Completer(WorldModelNet(TINY), grid, condition="present", tries=2,
                           generator=torch.Generator().manual_seed(0))
     done = completer.complete(samples(5, 1)[0])
-    assert done.present.shape == (5, 128, 128) and done.resolution_m == 0.4 and np.all(done.present_count == 1)
-    assert done.full.shape == (5, 128, 128) and done.static_vehicles.shape == (128, 128)
+    assert done.present.shape == (9, 128, 128) and done.resolution_m == 0.4 and np.all(done.present_count == 1)
+    assert done.full.shape == (9, 128, 128) and done.static_vehicles.shape == (128, 128)
     maker = LabelMaker(labels, AugmentConfig(), train=True)
     batch = next(completed_batches(samples(6, 2), completer, maker, 2, np.random.default_rng(0)))
-    assert batch.bev.shape == (2, 5, 128, 128)
+    assert batch.bev.shape == (2, 9, 128, 128)
     assert torch.equal(batch.drivable, batch.bev[:, 0] > 0)  # D = {r_hat > 0} (docs/method.md §6)
 
 

@@ -132,6 +132,12 @@ def main() -> None:
             f"  {name:32s} wall median {np.median(wall):6.1f} ms  p95 {np.percentile(wall, 95):6.1f} ms"
             f"  CPU median {np.median(cpu):6.1f} ms  ({len(graph.paths)} paths, {len(graph.edges)} edges)"
         )
+    live = Grid(128, 0.4)
+    wall, cpu = time_fit(LaneGraphFitter(cfg, live), untrained_field(live), max(3, args.runs // 4))
+    print(
+        f"  {'untrained net, 128^2 at 0.4 m/px':32s} wall median {np.median(wall):6.1f} ms"
+        f"  p95 {np.percentile(wall, 95):6.1f} ms  CPU median {np.median(cpu):6.1f} ms  (the live grid's worst case)"
+    )
     for every in (1, 5):
         acc, upd = time_lane_map(fitter, max(6, args.runs // 2) * every, every)
         print(
@@ -169,8 +175,9 @@ def untrained_field(grid: Grid) -> LaneField:
 
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    bev = np.random.default_rng(0).uniform(0, 1, (5, grid.size_px, grid.size_px)).astype(np.float32)
-    slp, dp = predict(DslpNet().eval(), bev)
+    net = DslpNet().eval()
+    bev = np.random.default_rng(0).uniform(0, 1, (net.args.in_channels, grid.size_px, grid.size_px))
+    slp, dp = predict(net, bev.astype(np.float32))
     return LaneField(slp, dp, np.ones_like(slp, dtype=bool))
 
 

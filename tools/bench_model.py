@@ -44,7 +44,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     net = DslpNet(ModelArgs()).eval()
-    x = torch.randn(1, 5, args.side, args.side).clamp(-1, 1)
+    x = torch.randn(1, net.args.in_channels, args.side, args.side).clamp(-1, 1)
     variants = {
         "eager fp32 NCHW, autograd on": (net, x, False),
         "inference_mode, NCHW": (net, x, True),

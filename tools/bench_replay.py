@@ -50,7 +50,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from core.config import BusConfig, dump_toml  # noqa: E402
 from replay import codec  # noqa: E402
 from replay.config import ReplayConfig, ReplaySettings
-from replay.schema import Sample, Trajectory, to_unit_u8  # noqa: E402
+from replay.schema import LAYERS, Sample, Trajectory, to_unit_u8  # noqa: E402
 from replay.store import Encoded, ReplayReader, ReplayWriter  # noqa: E402
 
 N_PX = 256
@@ -65,10 +65,11 @@ def bev_sample(seq: int, rng: np.random.Generator, n_traj: int = 10) -> Sample:
     seen = disc & (rng.random((N_PX, N_PX)) < 0.6)
 
     def bev(mask: np.ndarray) -> np.ndarray:
-        b = np.zeros((5, N_PX, N_PX), np.float32)
+        b = np.zeros((len(LAYERS), N_PX, N_PX), np.float32)
         b[0] = np.where(mask, np.clip(0.8 * road + 0.1 + rng.normal(0, 0.05, mask.shape), 0, 1), 0.5)
         b[1] = np.where(mask, 0.3 * rng.random(mask.shape) + 0.2 * road, 0)
-        b[2:] = np.where(mask, np.clip(0.4 + rng.normal(0, 0.05, (3, *mask.shape)), 0, 1), 0)
+        b[2:5] = np.where(mask, np.clip(0.4 + rng.normal(0, 0.05, (3, *mask.shape)), 0, 1), 0)
+        b[5:] = np.where(mask, rng.random((4, *mask.shape)), 0)
         return to_unit_u8(b)
 
     count = np.where(seen, rng.integers(1, 20, seen.shape), 0).astype(np.uint8)

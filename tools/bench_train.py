@@ -40,7 +40,9 @@ def synthetic_sample(rng: np.random.Generator, side: int = 512, tracks: int = 8)
     maps = np.tile(UNOBSERVED[:, None, None], (1, side, side)).astype(np.float32)
     rr, cc = np.mgrid[:side, :side]
     observed = np.hypot(rr - side / 2, cc - side / 2) < side * 0.35
-    maps[:, observed] = rng.uniform(0, 1, size=(5, observed.sum()))
+    maps[:5, observed] = rng.uniform(0, 1, size=(5, observed.sum()))
+    # the lidar's layers from their own generator, so a sample draws from `rng` as with the camera's alone
+    maps[5:, observed] = np.random.default_rng(side).uniform(0, 1, size=(len(maps) - 5, observed.sum()))
     maps = to_unit_u8(maps)
     count = (observed * rng.integers(1, 20, size=(side, side))).astype(np.uint8)
     trajectories = []

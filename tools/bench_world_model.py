@@ -73,7 +73,7 @@ def main() -> None:
     report: dict = {"side": args.side, "threads": {}}
     net = load_world_model(args.weights)[0].eval() if args.weights else WorldModelNet(WorldModelArgs()).eval()
     n = args.side
-    bev = torch.rand(1, 5, n, n)
+    bev = torch.rand(1, net.args.map_channels, n, n)
     observed = torch.zeros(1, n, n, dtype=torch.bool)
     observed[:, n // 2 :] = True
     traj = torch.zeros(1, n, n, dtype=torch.bool)

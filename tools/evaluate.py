@@ -59,6 +59,7 @@ from agent.lanes.lane_map import LaneMap  # noqa: E402
 from agent.lanes.raster import T_world_grid  # noqa: E402
 from agent.models.dslp import DslpNet, network_input  # noqa: E402
 from agent.models.world_model.net import ROAD_ONE, WorldModelNet, complete, grid_mismatch  # noqa: E402
+from agent.perception.bev.input import road_evidence
 from agent.run_dir import read_run_geojson  # noqa: E402
 from agent.weights.manifest import Manifest  # noqa: E402
 from core.cli_support import setup_logging  # noqa: E402
@@ -96,7 +97,7 @@ def load_world_model(path: Path) -> WorldModelNet:
 
 
 def predict(model: DslpNet, bev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(SLP (N, N), DP (M, N, N)) float32 probabilities of the model on one BEV (5, N, N) in [0, 1]."""
+    """(SLP (N, N), DP (M, N, N)) float32 probabilities of the model on one BEV (9, N, N) in [0, 1]."""
     with torch.inference_mode():
         out = model(network_input(torch.from_numpy(np.ascontiguousarray(bev, np.float32))[None]))
         return torch.sigmoid(out.slp)[0, 0].numpy(), torch.softmax(out.dp, dim=1)[0].numpy()
@@ -197,7 +198,7 @@ class RunEvaluation:
             return
         self.poses.append(sample.T_world_sample)
         ex = self.maker.make(sample, np.random.default_rng(0))
-        feasible = ex.bev[0] >= 0.5  # F: observed road or unobserved (docs/method.md §9, no world model)
+        feasible = road_evidence(ex.bev) >= 0.5  # F: observed road or unobserved (docs/method.md §9, no world model)
         truth = sample_truth(gt, ex.drivable, self.grid)
         scene = classify(truth.gt_xy_m, self.grid.extent_m)
         self.groups.append([scene.kind, "all"] + (["multi_lane"] if scene.multi_lane else []))
@@ -239,7 +240,7 @@ class RunEvaluation:
         (docs/method.md §9 and 12; the ablation of docs/method.md §11), seeded per sample.
         """
         ex = self.net_maker.make(sample, np.random.default_rng(0))
-        bev, feasible = ex.bev, ex.bev[0] >= 0.5
+        bev, feasible = ex.bev, road_evidence(ex.bev) >= 0.5
         if completed:
             pair = self.pairs.make(sample, np.random.default_rng(0))
             bev = complete(self.world_model, pair.present, pair.observed, pair.traj,

@@ -31,9 +31,9 @@ def draw(sample: Sample, out: Path) -> None:
     """Write the figure: present and full (road, intensity, RGB), counts, static layer."""
     n = sample.present.shape[1]
     panels = [("present r", sample.present[0], "gray"), ("present eps", sample.present[1], "magma"),
-              ("present RGB", np.moveaxis(sample.present[2:], 0, -1), None),
+              ("present RGB", np.moveaxis(sample.present[2:5], 0, -1), None),
               ("full r + trajectories", sample.full[0], "gray"), ("full eps", sample.full[1], "magma"),
-              ("full RGB", np.moveaxis(sample.full[2:], 0, -1), None),
+              ("full RGB", np.moveaxis(sample.full[2:5], 0, -1), None),
               ("present count", np.log1p(sample.present_count.astype(np.float32)), "viridis"),
               ("full count", np.log1p(sample.full_count.astype(np.float32)), "viridis"),
               ("static vehicles", sample.static_vehicles, "Reds")]

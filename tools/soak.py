@@ -7,14 +7,17 @@ versions come every minute or two) on a private loopback bus, and meanwhile:
   store; SIGKILL the learner once a version of it is live and start it again on the same output (it
   resumes from its checkpoint);
   SIGKILL the daemon and run it for a while with a "full disk" (`min_free_disk_mib` beyond the disk),
-  so nothing is stored or acked and the agent's spool fills, then again normally;
+  so nothing is stored or acked and the agent's spool fills, then again normally; and between those,
+  SIGKILL one of the agent's worker children (`dslp-lanes`, `dslp-loops`, `dslp-odometry` in turn, found
+  by their kernel names), which the agent starts again (core/worker.py), at most `MAX_RESTARTS` each;
 - floods the bus with garbage, truncated and nonsensical samples (NaN poses, 600-char region keys, a
   seq of 2^63-1) and ill-typed weights announcements.
 
 At the end it reports (JSON, and `--report PATH`): samples built, stored, acked and lost, duplicates
 stored, refusals by reason, whether the agent drove to the end, the versions that went live after
-each learner restart, and the agent's memory over the run. The disk under the agent's spool itself
-is not filled here (tests/test_replay_client_faults.py does that with RLIMIT_FSIZE).
+each learner restart, the worker children killed and restarted, and the agent's memory over the run.
+The disk under the agent's spool itself is not filled here (tests/test_replay_client_faults.py does
+that with RLIMIT_FSIZE).
 """
 
 from __future__ import annotations
@@ -40,13 +43,16 @@ sys.path.insert(0, str(ROOT))
 
 from core.bus import zenoh_config  # noqa: E402
 from core.config import BusConfig  # noqa: E402
+from core.worker import MAX_RESTARTS  # noqa: E402
 from learner.weights import WeightsDir  # noqa: E402
 from replay import codec  # noqa: E402
-from replay.schema import MODEL_ANNOUNCE, REPLAY_SAMPLES, STATUS, Sample, Trajectory, key  # noqa: E402
+from replay.schema import LAYERS, MODEL_ANNOUNCE, REPLAY_SAMPLES, STATUS, Sample, Trajectory, key  # noqa: E402
 from replay.store import ReplayReader  # noqa: E402
 from replay.verify import verify  # noqa: E402
 
 log = logging.getLogger("soak")
+
+WORKERS = ("dslp-lanes", "dslp-loops", "dslp-odometry")  # the agent's children it restarts, killed in turn
 
 TINY = """
 [agent.samples]
@@ -90,7 +96,7 @@ def nonsense(seq: int, kind: str) -> bytes:
         robot_seq = 2**63 - 1
     elif kind == "garbage":
         return os.urandom(64)
-    layers = np.zeros((5, n, n), np.uint8)
+    layers = np.zeros((len(LAYERS), n, n), np.uint8)
     s = Sample("r1", robot_seq, 0, region, 0.2, pose, layers, layers, layers[0], layers[0], layers[0],
                (Trajectory(1, "car", np.zeros((3, 2), np.float32), np.zeros(3, np.float32), np.zeros(3, np.float32)),))
     blob = codec.encode(s)
@@ -115,6 +121,9 @@ class Soak:
         self.helpers: list[subprocess.Popen] = []
         self.events: list[dict] = []
         self.restarts: list[dict] = []  # learner restarts: base version, first live version after, seconds
+        self.agent_pid: int | None = None
+        self.worker_kills = dict.fromkeys(WORKERS, 0)
+        self._worker_turn = 0
         self.rss: list[float] = []
         self.flooded = 0
         self._stop = threading.Event()
@@ -128,10 +137,11 @@ class Soak:
                                      connect=[])) as session:
             status = session.declare_subscriber(key(STATUS, robot="r1"), self._on_status)
             agent = self._start(cmd, "agent")
+            self.agent_pid = agent.pid
             flood = threading.Thread(target=self._flood, args=(session,), daemon=True)
             flood.start()
             t0 = time.monotonic()
-            faults = ("kill_daemon", "kill_learner", "full_disk")
+            faults = ("kill_daemon", "kill_worker", "kill_learner", "kill_worker", "full_disk", "kill_worker")
             next_fault, i = t0 + self.args.fault_every, 0
             signal.signal(signal.SIGTERM, lambda *_: agent.send_signal(signal.SIGTERM))  # end the drive, then report
             try:
@@ -224,6 +234,22 @@ class Soak:
                               "seconds_to_live": None})
         self._event(f"learner started (pid {proc.pid}), resuming from v{base.version if base else 0}")
 
+    def kill_worker(self) -> None:
+        name = WORKERS[self._worker_turn % len(WORKERS)]
+        self._worker_turn += 1
+        if self.worker_kills[name] >= MAX_RESTARTS:  # one more death would end the run, by design
+            self._event(f"{name} kept: killed {MAX_RESTARTS} times already, the restarts a run allows")
+            return
+        try:
+            pids = [p.pid for p in psutil.Process(self.agent_pid).children() if p.name() == name]
+        except psutil.NoSuchProcess:
+            return
+        if not pids:  # between a death and its restart
+            self._event(f"{name} not running now; not killed")
+            return
+        self.worker_kills[name] += 1
+        self._kill(pids[0], name)
+
     def _watch_restarts(self) -> None:
         live = self.status.get("model_version", "untrained")
         v = 0 if live == "untrained" else int(live[1:])
@@ -278,7 +304,8 @@ class Soak:
             "store_conflicts": state.conflicts, "store_verify_problems": verify(self.run_dir / "replay"),
             "flood_messages": self.flooded, "weights_refused": len(summary.get("versions_refused", [])),
             "versions_live": [e["version"] for e in summary.get("versions_live", [])],
-            "learner_restarts": self.restarts, "events": self.events,
+            "learner_restarts": self.restarts, "worker_kills": self.worker_kills,
+            "worker_restarts": summary.get("worker_restarts"), "events": self.events,
             "agent_rss_mib": {"first": round(self.rss[0], 1) if self.rss else None,
                               "max": round(max(self.rss), 1) if self.rss else None,
                               "last": round(self.rss[-1], 1) if self.rss else None},

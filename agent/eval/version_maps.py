@@ -11,14 +11,17 @@ extra map is held. A pose jump splits a version's map like the live one (agent/l
 segment is scored in the area of its own crops, and all segments pooled. Every `LIVE_SCORE_S` the live
 lane map itself (as the lane worker last fitted it) is scored the same way in the area all crops
 covered, so the status shows the map the robot has now. Simulation only: without gt/lanes.geojson there
-is nothing to score against.
+is nothing to score against. A scorer that dies is started again (core/worker.py `restart`) and given the
+jobs it had not answered, so no score is lost.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
+from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -34,7 +37,9 @@ from agent.lanes.lane_map import LaneMap, MapLane
 from agent.lanes.raster import Grid
 from agent.lanes.segments import SegmentedLaneMap
 from agent.live.inference import InferenceResult
+from agent.perception.bev.input import road_evidence
 from agent.run_dir import read_run_geojson
+from core.errors import WorkerError
 from core.worker import Child, Worker
 
 log = logging.getLogger(__name__)
@@ -99,6 +104,8 @@ class VersionMaps:
         self._done: list[tuple[str, int]] = []  # (version, inferences) of each map sent to be scored, in order
         self._scores: list[dict] = []  # the scorer's answers received so far, in the same order
         self._scorer: Worker | None = None  # started with the first map to score
+        self._unanswered: deque[tuple] = deque()  # jobs sent, in order, not yet scored: a new scorer gets them again
+        self._lock = threading.Lock()  # the inference thread sends, the frame loop receives: one restarts the scorer
         self._live_lanes: tuple[MapLane, ...] | None = None  # the live lane map, as it last changed
         self._new_crops: list[shapely.Polygon] = []  # crops since the last live score, of every version
         self._seen: shapely.Geometry = shapely.Polygon()  # the area all earlier crops covered
@@ -113,9 +120,10 @@ class VersionMaps:
             self._retire()
             self._current = _VersionMap(version, SegmentedLaneMap(self._cfg.map, self._fitter))
         job = result.job
-        feasible = job.bev[0] >= 0.5  # the same F and observed mask as the live map (agent/live/inference.py)
+        road = road_evidence(job.bev)  # the same F and observed mask as the live map (agent/live/inference.py)
+        feasible = road >= 0.5
         self._current.lane_map.accumulate(job.segment, result.slp, result.dp, feasible, job.T_world_base,
-                                          observed=(job.bev[0] > 0.5) | ~feasible, model_version=version)
+                                          observed=(road > 0.5) | ~feasible, model_version=version)
         square = crop_square(job.T_world_base, self._grid.extent_m)
         self._current.crops.setdefault(job.segment, []).append(square)
         self._new_crops.append(square)
@@ -130,12 +138,11 @@ class VersionMaps:
     def latest(self) -> tuple[str, float] | None:
         """(which map, GEO F1) of the newest score so far, without waiting (the status' lane F1): the live
         map's, else that of the newest retired version's map."""
-        scorer = self._scorer
-        if scorer is None:
+        if self._scorer is None:
             return None
         while True:
             try:
-                self._take(scorer.recv(timeout_s=0))
+                self._take(self._recv(timeout_s=0))
             except TimeoutError:
                 break
         if self._live is not None:
@@ -144,6 +151,11 @@ class VersionMaps:
             if score.get("geo_f1") is not None:
                 return f"{version}'s map", score["geo_f1"]
         return None
+
+    @property
+    def restarts(self) -> int:
+        """Scorers started in place of one that died."""
+        return self._scorer.restarts if self._scorer is not None else 0
 
     def _take(self, reply: tuple[str, dict]) -> None:
         kind, score = reply
@@ -155,7 +167,30 @@ class VersionMaps:
     def _send(self, job: tuple) -> None:
         if self._scorer is None:
             self._scorer = Worker("dslp-scorer", _score, self._gt, nice=_NICE)
-        self._scorer.send(job)
+        with self._lock:
+            self._unanswered.append(job)
+            try:
+                self._scorer.send(job)
+            except WorkerError as e:
+                self._restart(e)
+
+    def _recv(self, timeout_s: float | None = None) -> tuple[str, dict]:
+        """The scorer's next answer; one that died is restarted first (WorkerError once too many died)."""
+        with self._lock:
+            while True:
+                try:
+                    reply = self._scorer.recv(timeout_s)
+                except WorkerError as e:
+                    self._restart(e)
+                    continue
+                self._unanswered.popleft()
+                return reply
+
+    def _restart(self, e: WorkerError) -> None:
+        self._scorer.restart(str(e).splitlines()[0])
+        for job in self._unanswered:
+            self._scorer.send(job)
+        log.info("dslp-scorer: the new scorer got the %d jobs the old one had not answered", len(self._unanswered))
 
     def close(self) -> list[dict]:
         """Score the last version's map and wait for the others; entries in the order versions went live."""
@@ -164,7 +199,7 @@ class VersionMaps:
             return []
         try:
             while len(self._scores) < len(self._done):
-                self._take(self._scorer.recv())
+                self._take(self._recv())
             return [{"version": v, "inferences": n} | score
                     for (v, n), score in zip(self._done, self._scores, strict=True)]
         finally:
@@ -191,6 +226,7 @@ class NullVersionMaps:
     """Without ground truth (a real robot, KITTI): nothing to score."""
 
     has_truth = False
+    restarts = 0  # no scorer process
 
     def add(self, result: InferenceResult) -> None:
         """Nothing."""

@@ -22,6 +22,7 @@ import numpy as np
 from agent.lanes.raster import Grid, draw_polylines
 from agent.live.config import WorldModelConfig
 from agent.models.world_model.net import ROAD_ONE, WorldModelNet, complete, grid_mismatch
+from agent.perception.bev.input import road_evidence
 from agent.perception.trajectories import WorldPath, to_sample
 from agent.weights.check import Arrival, live_entry, read_verified
 from agent.weights.manifest import Manifest
@@ -34,7 +35,7 @@ log = logging.getLogger(__name__)
 class DslpInput:
     """One DSLP input and the sets the graph fit and the lane map use."""
 
-    bev: np.ndarray  # (5, N, N) float32 in [0, 1], sample frame: x, or x_hat with the world model
+    bev: np.ndarray  # (9, N, N) float32 in [0, 1], sample frame: x, or x_hat with the world model
     feasible: np.ndarray  # (N, N) bool F (docs/method.md §9)
     drivable: np.ndarray  # (N, N) bool D (docs/method.md §6)
     tries: int  # world-model top-down passes; 0 without the world model
@@ -47,8 +48,9 @@ class PartialInput:
     versions_live: tuple[dict, ...] = ()
 
     def prepare(self, bev: np.ndarray, observed: np.ndarray | None, traj: np.ndarray | None) -> DslpInput:
-        """x as it is; F = observed road or unobserved, D = observed road (quantised r is never the 0.5 fill)."""
-        return DslpInput(bev, bev[0] >= 0.5, bev[0] > 0.5, 0)
+        """x as it is; F = observed road or unobserved, D = observed road (`road_evidence`)."""
+        road = road_evidence(bev)
+        return DslpInput(bev, road >= 0.5, road > 0.5, 0)
 
 
 class CompletedInput:
@@ -88,7 +90,7 @@ class CompletedInput:
                  entry["announce_to_live_s"], entry["phases_s"])
 
     def prepare(self, bev: np.ndarray, observed: np.ndarray | None, traj: np.ndarray | None) -> DslpInput:
-        """x_hat of the present crop bev (5, N, N), observed and traj (N, N) bool (docs/method.md §12, Inference)."""
+        """x_hat of the present crop bev (9, N, N), observed and traj (N, N) bool (docs/method.md §12, Inference)."""
         if observed is None or traj is None:
             raise ValueError("the world model needs the crop's observation mask and trajectory cells")
         with self._lock:

@@ -16,17 +16,21 @@ from torch import Tensor, nn
 from torch.nn import functional
 
 from agent.lanes.raster import DIRECTION_BINS
+from replay.schema import LAYERS
 
 log = logging.getLogger(__name__)
 
 _BLOCK = re.compile(r"^(\d+)x(\d+)$")
+ROAD, EPS, GROUND, INTENSITY = (LAYERS.index(k) for k in ("r", "eps", "ground", "intensity"))
 
 
 @dataclass(frozen=True, slots=True)
 class ModelArgs:
-    """Architecture of the DSLP U-Net; the defaults are the reference configuration (1,379,221 params)."""
+    """Architecture of the DSLP U-Net; the defaults are the reference configuration on our nine input layers
+    (1,379,797 params; the paper's five give 1,379,221)."""
 
-    in_channels: int = 5  # r, eps, R, G, B (docs/method.md §2)
+    in_channels: int = len(LAYERS)  # docs/method.md §2
+    inputs: tuple[str, ...] = LAYERS  # the BEV layers in input order: weights read only the layers they learnt
     encoder: str = "1x16,1x16,1x32,1x32,1x64,1x64,1x128,1x256"  # "LxF" per resolution block
     decoder: str = "1x64,1x64,1x32,1x32,1x16,1x16,1x8,1x8"  # same for each of the two decoders
     features: int = 32  # channels of the decoder output the heads see
@@ -36,14 +40,18 @@ class ModelArgs:
     grid_px: int = 256
     resolution_m: float = 0.2
 
+    def __post_init__(self) -> None:
+        if self.in_channels != len(self.inputs):
+            raise ValueError(f"in_channels {self.in_channels} but {len(self.inputs)} input layers {self.inputs}")
+
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-able fields, for the weights manifest."""
-        return asdict(self)
+        """Plain JSON fields (lists, not tuples), for the weights manifest."""
+        return asdict(self) | {"inputs": list(self.inputs)}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelArgs:
-        """Inverse of `to_dict`; unknown or missing keys raise TypeError."""
-        return cls(**data)
+        """Inverse of `to_dict`; unknown keys raise TypeError."""
+        return cls(**{k: tuple(v) if k == "inputs" else v for k, v in data.items()})
 
     @property
     def multiple_px(self) -> int:
@@ -138,7 +146,7 @@ class Decoder(nn.Module):
 
 
 class DslpNet(nn.Module):
-    """The DSLP U-Net: x_in (B, 5, N, N) in [-1, 1] -> SLP and DP logits at N x N."""
+    """The DSLP U-Net: x_in (B, 9, N, N) in [-1, 1] -> SLP and DP logits at N x N."""
 
     def __init__(self, args: ModelArgs = ModelArgs()) -> None:
         super().__init__()
@@ -161,10 +169,14 @@ class DslpNet(nn.Module):
 
 
 def network_input(bev: Tensor) -> Tensor:
-    """BEV (B, 5, N, N) in [0, 1] -> x_in in [-1, 1], with eps := 0.5 where r <= 0.5 (docs/method.md §2)."""
-    road, eps = bev[:, 0:1], bev[:, 1:2]
-    eps = torch.where(road <= 0.5, torch.full_like(eps, 0.5), eps)
-    return torch.cat([road, eps, bev[:, 2:]], dim=1) * 2.0 - 1.0
+    """BEV (B, 9, N, N) in [0, 1] -> x_in in [-1, 1], with eps := 0.5 where r <= 0.5 and intensity := 0.5
+    where ground <= 0.5 (docs/method.md §2)."""
+    half = torch.full_like(bev[:, :1], 0.5)
+    x = bev.clone()
+    x[:, EPS : EPS + 1] = torch.where(bev[:, ROAD : ROAD + 1] <= 0.5, half, bev[:, EPS : EPS + 1])
+    x[:, INTENSITY : INTENSITY + 1] = torch.where(bev[:, GROUND : GROUND + 1] <= 0.5, half,
+                                                  bev[:, INTENSITY : INTENSITY + 1])
+    return x * 2.0 - 1.0
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -1,7 +1,8 @@
 """Vehicle boxes from the lidar alone, for sources that send no detections (docs/architecture.md, stage 4).
 
 One sweep, deskewed and in the base frame, in four steps: the ground is a height grid (each cell's
-lowest return, then the lowest over a window wider than a car, so a car's roof never counts as ground);
+lowest return, then the lowest over a window wider than a car, so a car's roof never counts as ground:
+agent/perception/ground.py, shared with the BEV map);
 points between `clearance_m` and `max_height_m` above it are obstacles; obstacle cells that lie in the
 static map (world cells where a return ever stood higher than any vehicle: facades, trees, poles) are
 dropped; the rest are clustered as connected cells of a bird's-eye occupancy grid (scipy.ndimage.label),
@@ -20,6 +21,7 @@ import numpy as np
 from pydantic import Field, model_validator
 from scipy import ndimage
 
+from agent.perception.ground import GroundGrid, estimate_ground
 from core.config import Section
 from replay.schema import Detection, Frame
 
@@ -27,7 +29,6 @@ log = logging.getLogger(__name__)
 
 EIGHT = np.ones((3, 3), bool)  # 8-connected cells
 EVICT_EVERY = 50  # frames between static-map evictions
-NEAR_GROUND_M = 10.0  # the ground the robot stands on: the height grid within this radius
 
 
 class DetectionConfig(Section):
@@ -69,17 +70,26 @@ class DetectionConfig(Section):
         return self
 
 
+def frame_ground(cfg: DetectionConfig, points_base: np.ndarray) -> GroundGrid:
+    """The ground grid of one sweep ((N, 3) deskewed, base frame) with the detector's ground settings."""
+    return estimate_ground(points_base, reach_m=cfg.max_range_m, min_range_m=cfg.min_range_m,
+                           cell_m=cfg.ground_cell_m, window_m=cfg.ground_window_m, max_slope=cfg.max_ground_slope)
+
+
 class BoxSource(Protocol):
     """Verb: `boxes` of one frame, lidar frame at its stamp."""
 
-    def boxes(self, frame: Frame, points_base: np.ndarray, T_world_base: np.ndarray) -> tuple[Detection, ...]:
-        """The frame's vehicle boxes; points_base: (N, 3) its deskewed points in the base frame."""
+    def boxes(self, frame: Frame, points_base: np.ndarray, T_world_base: np.ndarray,
+              ground: GroundGrid | None = None) -> tuple[Detection, ...]:
+        """The frame's vehicle boxes; points_base: (N, 3) its deskewed points in the base frame; `ground`:
+        their `frame_ground` when the caller has it (else it is estimated here, if needed)."""
 
 
 class SensorBoxes:
     """The boxes the source sent with the frame."""
 
-    def boxes(self, frame: Frame, points_base: np.ndarray, T_world_base: np.ndarray) -> tuple[Detection, ...]:
+    def boxes(self, frame: Frame, points_base: np.ndarray, T_world_base: np.ndarray,
+              ground: GroundGrid | None = None) -> tuple[Detection, ...]:
         """The frame's own detections."""
         return frame.detections
 
@@ -90,14 +100,15 @@ class AutoBoxes:
     def __init__(self, lidar: LidarDetector) -> None:
         self._lidar: LidarDetector | None = lidar
 
-    def boxes(self, frame: Frame, points_base: np.ndarray, T_world_base: np.ndarray) -> tuple[Detection, ...]:
+    def boxes(self, frame: Frame, points_base: np.ndarray, T_world_base: np.ndarray,
+              ground: GroundGrid | None = None) -> tuple[Detection, ...]:
         """The frame's detections, or the lidar's while the source has sent none."""
         if frame.detections and self._lidar is not None:
             log.info("detections: the source sends its own from frame %d on; lidar detection off", frame.seq)
             self._lidar = None
         if self._lidar is None:
             return frame.detections
-        return self._lidar.boxes(frame, points_base, T_world_base)
+        return self._lidar.boxes(frame, points_base, T_world_base, ground)
 
 
 def make_detector(cfg: DetectionConfig) -> BoxSource:
@@ -152,18 +163,20 @@ class LidarDetector:
         self.static = StaticMap(cfg.static_cell_m)
         self._frames = 0
 
-    def boxes(self, frame: Frame, points_base: np.ndarray, T_world_base: np.ndarray) -> tuple[Detection, ...]:
+    def boxes(self, frame: Frame, points_base: np.ndarray, T_world_base: np.ndarray,
+              ground: GroundGrid | None = None) -> tuple[Detection, ...]:
         """The vehicle boxes of one frame in its lidar frame."""
         T_lidar_base = np.linalg.inv(frame.T_base_lidar)
-        return tuple(_moved(b, T_lidar_base) for b in self.detect(points_base, T_world_base))
+        return tuple(_moved(b, T_lidar_base) for b in self.detect(points_base, T_world_base, ground))
 
-    def detect(self, points_base: np.ndarray, T_world_base: np.ndarray) -> list[Detection]:
+    def detect(self, points_base: np.ndarray, T_world_base: np.ndarray,
+               ground: GroundGrid | None = None) -> list[Detection]:
         """Vehicle boxes in the base frame from (N, 3) deskewed base-frame points."""
         cfg = self._cfg
         r = np.hypot(points_base[:, 0], points_base[:, 1])
         p = points_base[(r >= cfg.min_range_m) & (r <= cfg.max_range_m)]
-        ground = self._ground(p)
-        h = p[:, 2] - ground(p[:, :2])
+        ground = ground if ground is not None else frame_ground(cfg, points_base)
+        h = p[:, 2] - ground.at(p[:, :2])
         p_world = p[:, :2] @ T_world_base[:2, :2].T + T_world_base[:2, 3]
         # static map: returns above every vehicle mark their world cells for good
         self.static.add(p_world[h >= cfg.max_height_m])
@@ -173,27 +186,6 @@ class LidarDetector:
         obstacle = (h > cfg.clearance_m) & (h < cfg.max_height_m)
         obstacle[obstacle] = ~self.static.contains(p_world[obstacle])
         return [box for pts in self._clusters(p[obstacle]) if (box := self._fit(pts, ground)) is not None]
-
-    def _ground(self, p: np.ndarray):
-        """The ground height at any base-frame xy: the lowest return over a window around its cell."""
-        cfg = self._cfg
-        n = int(math.ceil(2 * cfg.max_range_m / cfg.ground_cell_m)) + 1
-        ij = np.clip(np.floor((p[:, :2] + cfg.max_range_m) / cfg.ground_cell_m).astype(np.int64), 0, n - 1)
-        lowest = np.full(n * n, np.inf)
-        np.minimum.at(lowest, ij[:, 0] * n + ij[:, 1], p[:, 2])
-        window = max(1, int(round(cfg.ground_window_m / cfg.ground_cell_m)) | 1)
-        grid = ndimage.minimum_filter(lowest.reshape(n, n), size=window, mode="nearest")
-        # a roof hides the street behind it: no ground rises faster than max_ground_slope from the robot's
-        centre = (np.arange(n) + 0.5) * cfg.ground_cell_m - cfg.max_range_m
-        dist = np.hypot(centre[:, None], centre[None, :])
-        near = np.isfinite(grid) & (dist < NEAR_GROUND_M)
-        z_robot = float(np.median(grid[near])) if near.any() else 0.0
-        grid = np.minimum(np.where(np.isfinite(grid), grid, z_robot), z_robot + 0.5 + cfg.max_ground_slope * dist)
-
-        def at(xy: np.ndarray) -> np.ndarray:
-            k = np.clip(np.floor((xy + cfg.max_range_m) / cfg.ground_cell_m).astype(np.int64), 0, n - 1)
-            return grid[k[:, 0], k[:, 1]]
-        return at
 
     def _clusters(self, p: np.ndarray) -> list[np.ndarray]:
         """Obstacle points grouped by connected cells of the BEV occupancy grid (after `join_cells` dilation)."""
@@ -215,13 +207,13 @@ class LidarDetector:
         return [c for c in clusters
                 if len(c) >= (cfg.min_points if np.hypot(*c[:, :2].mean(axis=0)) < cfg.far_m else cfg.min_points_far)]
 
-    def _fit(self, pts: np.ndarray, ground) -> Detection | None:
+    def _fit(self, pts: np.ndarray, ground: GroundGrid) -> Detection | None:
         """The cluster's oriented box (base frame), or None when it fails the vehicle-size test."""
         cfg = self._cfg
         (cx, cy), (side_a, side_b), angle_deg = cv2.minAreaRect(pts[:, :2].astype(np.float32))
         yaw = math.radians(angle_deg) + (math.pi / 2 if side_b > side_a else 0.0)  # side_a lies along angle_deg
         length, width = max(side_a, side_b), min(side_a, side_b)
-        bottom = float(ground(np.array([[cx, cy]]))[0])
+        bottom = float(ground.at(np.array([[cx, cy]]))[0])
         height = float(pts[:, 2].max()) - bottom
         sized = (cfg.length_m[0] <= length <= cfg.length_m[1] and width <= cfg.max_width_m
                  and cfg.height_m[0] <= height <= cfg.height_m[1])

@@ -80,7 +80,7 @@ class _Pending:
     frame_idx: int
     stamp_ns: int
     odometer_m: float
-    present: Future  # -> BevCrop, the present layers (5, canvas, canvas) uint8 and counts up to t_s
+    present: Future  # -> BevCrop, the present layers (9, canvas, canvas) uint8 and counts up to t_s
 
 
 class SampleBuilder:

@@ -33,6 +33,7 @@ from agent.models.dslp import DslpNet, ModelArgs, network_input
 from agent.models.world_model.net import WorldModelArgs, WorldModelNet, complete_batch
 from agent.weights.manifest import KINDS, Manifest, check_bytes
 from core.errors import WeightsError
+from replay.schema import LAYERS
 
 log = logging.getLogger(__name__)
 
@@ -45,13 +46,21 @@ MAX_SLP_CHANGE = 0.5  # mean |SLP - live SLP| on the newest crop above this: no 
 
 
 def _build_dslp(args: dict[str, Any]) -> DslpNet:
-    return DslpNet(ModelArgs.from_dict(args))
+    fix = (f"this agent's BEV has {list(LAYERS)}: train or pretrain them on samples of this dslp version "
+           "(docs/method.md §2)")
+    if "inputs" not in args:
+        raise WeightsError(f"these DSLP weights name no input layers ({args.get('in_channels')} channels: r, eps, "
+                           f"R, G, B, from before the lidar layers), {fix}")
+    model_args = ModelArgs.from_dict(args)
+    if model_args.inputs != LAYERS:
+        raise WeightsError(f"these DSLP weights read the BEV layers {list(model_args.inputs)}, {fix}")
+    return DslpNet(model_args)
 
 
 def _probe_dslp(model: DslpNet, crops: list[np.ndarray]) -> str | None:
     side = model.args.multiple_px * max(1, 64 // model.args.multiple_px)
     bev = (torch.from_numpy(np.stack(crops[-1:])).float() if crops  # the newest: a probe costs one inference
-           else torch.rand(2, 5, side, side, generator=torch.Generator().manual_seed(_PROBE_SEED)))
+           else torch.rand(2, len(LAYERS), side, side, generator=torch.Generator().manual_seed(_PROBE_SEED)))
     out = model(network_input(bev))
     for name, logits in (("SLP", out.slp), ("DP", out.dp)):
         if not torch.isfinite(logits).all():
@@ -64,13 +73,17 @@ def _probe_dslp(model: DslpNet, crops: list[np.ndarray]) -> str | None:
 
 
 def _build_world_model(args: dict[str, Any]) -> WorldModelNet:
+    if args.get("map_channels") != len(LAYERS):
+        raise WeightsError(f"this world model models {args.get('map_channels')} BEV layers, this agent's BEV has "
+                           f"{len(LAYERS)} ({list(LAYERS)}): train it on samples of this dslp version")
     return WorldModelNet(WorldModelArgs.from_dict(args))
 
 
 def _probe_world_model(model: WorldModelNet, _crops: list[np.ndarray]) -> str | None:
     side = model.args.multiple_px
     cells = torch.zeros(1, side, side, dtype=torch.bool)
-    x_hat, _, _ = complete_batch(model, torch.full((1, 5, side, side), 0.5), cells, cells, tries=1)
+    x_hat, _, _ = complete_batch(model, torch.full((1, model.args.map_channels, side, side), 0.5), cells, cells,
+                                 tries=1)
     return None if bool(torch.isfinite(x_hat).all()) else "completions are not finite"
 
 
@@ -162,7 +175,7 @@ def load_model(blob: bytes, manifest: Manifest, spare: nn.Module | None = None) 
 
 
 def probe(model: nn.Module, manifest: Manifest, crops: list[np.ndarray] = ()) -> None:
-    """Parameters finite and in range, then an inference on `crops` ((5, N, N) float32 BEV in [0, 1] from the
+    """Parameters finite and in range, then an inference on `crops` ((9, N, N) float32 BEV in [0, 1] from the
     live map; seeded random ones without) whose outputs are finite, in range and not degenerate; else WeightsError."""
     v = manifest.version
     for name, p in model.named_parameters():
@@ -178,7 +191,7 @@ def probe(model: nn.Module, manifest: Manifest, crops: list[np.ndarray] = ()) ->
 
 
 def compare_with_live(model: nn.Module, manifest: Manifest, reference: tuple[np.ndarray, np.ndarray] | None) -> None:
-    """A DSLP version against the live trained model on the newest crop: `reference` is that (5, N, N) input and
+    """A DSLP version against the live trained model on the newest crop: `reference` is that (9, N, N) input and
     the live SLP (N, N) on it (None: nothing trained is live yet). A mean |SLP change| over MAX_SLP_CHANGE is no
     round of continual training from the live weights (one lineage, docs/architecture.md "Weights"): WeightsError."""
     if manifest.kind != "dslp" or reference is None:

@@ -68,7 +68,7 @@ class WeightsWatcher:
                  crops: Callable[[], Sequence[np.ndarray]] = tuple,
                  reference: Callable[[], tuple[np.ndarray, np.ndarray] | None] = lambda: None) -> None:
         """`model_args`: those of the live network, for the first spare (None: build one when a version comes);
-        `crops`: recent (5, N, N) BEV crops of the live map, for the probe (agent/weights/check.py `probe`);
+        `crops`: recent (9, N, N) BEV crops of the live map, for the probe (agent/weights/check.py `probe`);
         `reference`: the newest DSLP input and the live trained model's SLP on it, for `compare_with_live`."""
         self._crops, self._reference = crops, reference
         self._session, self._offer, self._key, self._timeout_s = session, offer, hmac_key, timeout_s

@@ -21,7 +21,7 @@ from torch import Tensor
 
 from agent.lanes.raster import Grid, draw_polylines, metric_to_pixel, pixel_to_metric
 from agent.models.world_model.net import WorldModelNet, complete_batch
-from learner.augment import UNOBSERVED, Transform, draw_transform, identity
+from learner.augment import UNOBSERVED, Transform, camera_dropped, draw_transform, drop_camera, identity
 from learner.config import AugmentConfig
 from learner.labels import LabelMaker, stored_bev
 from learner.train import Batch, sample_batches
@@ -36,10 +36,10 @@ Condition = Literal["present", "all"]
 class Pair:
     """One world-model training pair on the training grid (heading-up unless augmented)."""
 
-    present: np.ndarray  # (5, N, N) float32 in [0, 1], docs/method.md §2
+    present: np.ndarray  # (9, N, N) float32 in [0, 1], docs/method.md §2
     observed: np.ndarray  # (N, N) bool m of the present crop, from its counts
     traj: np.ndarray  # (N, N) bool 1-px cells of the conditioning trajectories
-    full: np.ndarray  # (5, N, N) float32 in [0, 1]
+    full: np.ndarray  # (9, N, N) float32 in [0, 1]
     full_observed: np.ndarray  # (N, N) bool, cells observed in x_full
 
 
@@ -75,6 +75,7 @@ class PairMaker:
 
     def __init__(self, grid: Grid, augment: AugmentConfig, *, train: bool, condition: Condition) -> None:
         self._augment = augment
+        self._dropout = train  # camera dropout on training pairs (`[learner.augment] camera_dropout`)
         self._train = train and augment.geometric
         self._condition = condition
         self.grid = grid  # the training grid (`[learner.labels]` size_px and resolution_m)
@@ -85,8 +86,11 @@ class PairMaker:
         return draw_transform(rng, self._augment, *src) if self._train else identity(*src)
 
     def make(self, sample: Sample, rng: np.random.Generator) -> Pair:
-        """The pair of `sample` under a fresh draw from `rng`."""
-        return self.make_with(sample, self.transform(sample, rng))
+        """The pair of `sample` under a fresh draw from `rng`; a training pair may lose its camera layers."""
+        pair = self.make_with(sample, self.transform(sample, rng))
+        if self._dropout and camera_dropped(rng, self._augment):
+            pair = dataclasses.replace(pair, present=drop_camera(pair.present), full=drop_camera(pair.full))
+        return pair
 
     def make_with(self, sample: Sample, t: Transform) -> Pair:
         """The pair of `sample` under the draw `t`."""

@@ -4,7 +4,7 @@
 
 with z ~ q_theta, all on the model's reduced grid (agent/models/world_model/net.py). The distortion is the negative
 log-likelihood of the factorised discretised logistic mixture, masked to the cells observed in x_full
-and normalised by (observed cells x 5) (ours: x_full is itself partial); n_dims = H W 5. The
+and normalised by (observed cells x 9) (ours: x_full is itself partial); n_dims = H W 9. The
 posterior-matching KL is not detached, so it pulls on q_theta too.
 
 Ours, against the posterior collapse that made every completion a coin flip: training back-
@@ -14,8 +14,8 @@ propagates `objective`. It differs from L_WM in two ways, and each is a no-op at
   a warm-up and floored per layer at free_nats per latent dimension (free bits, as in IAF): below the
   floor it does not pull at all. The prior and q_phi always learn from the full KL to a detached
   q_theta. At kl_weight 1 and free_nats 0 the gradient is L_WM's.
-- road_weight adds the road channel's own NLL. The road is ~5 % of the distortion (one binary channel
-  of five, next to continuous colour and intensity), and on a fixed batch of four pairs even a
+- road_weight adds the road channel's own NLL. The road is a small share of the distortion (one binary
+  channel of nine, next to continuous colour, intensity and the lidar layers), and on a fixed batch of four pairs even a
   deterministic autoencoder (no KL at all) left road at chance after 600 steps, while with this term z
   carries the road within ~150 steps (docs/world_model.md).
 Pure functions on batched tensors; every term is a per-sample value, the losses their batch means.
@@ -31,12 +31,12 @@ import torch
 from torch import Tensor
 from torch.nn import functional
 
-from agent.models.world_model.mixture import LEVELS, Mixture, R, conditional_means
+from agent.models.world_model.mixture import CHANNELS, LEVELS, Mixture, R, conditional_means
 from agent.models.world_model.net import Gaussian, LayerDists, TrainOutput
 
 log = logging.getLogger(__name__)
 
-MAP_CHANNELS = 5
+MAP_CHANNELS = CHANNELS  # replay/schema.py LAYERS
 _EDGE = 0.999  # x below -EDGE is the lowest level, above +EDGE the highest (PixelCNN++)
 _MIN_DELTA = 1e-5  # below this bin mass, use the density at the bin centre times the bin width
 
@@ -69,14 +69,14 @@ def _level_log_probs(x: Tensor, means: Tensor, log_scales: Tensor) -> Tensor:
 
 
 def log_likelihood(mix: Mixture, x: Tensor) -> Tensor:
-    """(B, N, N) log p(x) per cell, summed over the five channels, x (B, 5, N, N) on the 256 levels in [-1, 1]."""
+    """(B, N, N) log p(x) per cell, summed over the nine channels, x (B, 9, N, N) on the 256 levels in [-1, 1]."""
     log_probs = _level_log_probs(x, conditional_means(mix, x), mix.log_scales)
     joint = log_probs.sum(dim=1) + functional.log_softmax(mix.logits, dim=1)  # (B, K, N, N)
     return torch.logsumexp(joint, dim=1)
 
 
 def distortion(mix: Mixture, x: Tensor, observed: Tensor) -> Tensor:
-    """(B,) -log p(x|z) over the cells observed in x_full, per dimension: / (observed cells x 5)."""
+    """(B,) -log p(x|z) over the cells observed in x_full, per dimension: / (observed cells x 9)."""
     nll = -(log_likelihood(mix, x) * observed).sum(dim=(1, 2))
     return nll / (observed.sum(dim=(1, 2)).clamp(min=1) * MAP_CHANNELS)
 
@@ -131,7 +131,7 @@ def world_model_loss(
 
     Args:
         out: the training pass on (x*_full, x_cond).
-        x_full: (B, 5, n, n) target on the 256 levels in [-1, 1] (`agent.world_model.full_input`).
+        x_full: (B, 9, n, n) target on the 256 levels in [-1, 1] (`agent.world_model.full_input`).
         full_observed: (B, n, n) bool, cells observed in x_full (the same function's second output).
         pm_weight: w_pm of the posterior-matching term (1 in the reference).
         kl_weight: weight of both KLs' pull on q_theta (1 = L_WM; below 1 only during the warm-up).

@@ -4,8 +4,8 @@ A random road network around the ego: a gently curving main road through the ego
 up to two crossing or T-joining side roads, drawn as thick polylines. The ego drives the main road's
 right lane; x_present is what lidar saw within a radius of its past poses, x_full adds its next
 `future_m` metres. An oncoming car, tracked ahead of the ego, gives a present trajectory in cells
-the ego has not seen. Channel values follow docs/method.md §2: a Beta-like road posterior, bright lane
-markings, grey asphalt, a per-sample verge colour, and the unobserved fill elsewhere.
+the ego has not seen. Layer values follow docs/method.md §2: a Beta-like road posterior, bright lane
+markings, grey asphalt, a per-sample verge colour, flat ground, and the unobserved fill elsewhere.
 """
 
 from __future__ import annotations
@@ -17,8 +17,9 @@ import cv2
 import numpy as np
 
 from agent.lanes.raster import Grid, metric_to_pixel
+from agent.perception.bev.map import BevConfig
 from learner.augment import UNOBSERVED
-from replay.schema import Sample, Trajectory, to_unit_u8
+from replay.schema import LAYERS, Sample, Trajectory, to_unit_u8
 
 log = logging.getLogger(__name__)
 
@@ -81,17 +82,20 @@ def synthetic_sample(rng: np.random.Generator, grid: Grid, *, seq: int = 0, futu
     seen_present = _discs(ego[y <= 0], radius, grid)
     seen_full = seen_present | _discs(ego[(y > 0) & (y <= future_m)], radius, grid)
 
-    full = np.empty((5, n, n), np.float32)
+    full = np.empty((len(LAYERS), n, n), np.float32)
     full[0] = np.where(road_b, 0.85, 0.15) + rng.normal(0, 0.05, (n, n))
     full[1] = np.where(marks_b, 0.9, np.where(road_b, 0.05, 0.3)) + rng.normal(0, 0.03, (n, n))
     rgb = np.where(road_b[None], np.array([0.35, 0.35, 0.37], np.float32)[:, None, None],
                    VERGES[rng.integers(len(VERGES))][:, None, None])
-    full[2:] = rgb + rng.normal(0, 0.03, (3, n, n))
+    full[2:5] = rgb + rng.normal(0, 0.03, (3, n, n))
+    counts = rng.integers(1, 20, (n, n)).astype(np.uint8)
+    # the lidar's layers of a flat world: all ground, intensity as eps, no height
+    full[5], full[6], full[7] = 0.9, full[1], 0.0
+    full[8] = 1.0 - np.exp(-counts / BevConfig().density_scale)
     full = np.clip(full, 0, 1)
     full[:, ~seen_full] = UNOBSERVED[:, None]
     present = full.copy()
     present[:, ~seen_present] = UNOBSERVED[:, None]
-    counts = rng.integers(1, 20, (n, n)).astype(np.uint8)
     return Sample(
         robot_id="synthetic", seq=seq, stamp_ns=seq * 10**9, region=f"synthetic-{seq}",
         resolution_m=grid.resolution_m, T_world_sample=np.eye(4),

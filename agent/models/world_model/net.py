@@ -1,8 +1,8 @@
 """The predictive world model: a small hierarchical VAE that completes partial BEV observations (docs/method.md §12).
 
 Pure torch: the agent runs it, the learner trains it (learner/world_model/objectives.py). Two
-bottom-up encoders with one architecture, q_theta on the full world x*_full (5 channels) and q_phi
-on the partial observation x (5 channels + mask m); one top-down path whose stochastic layers each
+bottom-up encoders with one architecture, q_theta on the full world x*_full (the nine BEV layers) and q_phi
+on the partial observation x (nine layers + mask m); one top-down path whose stochastic layers each
 have a prior head and one posterior head per encoder; a head to the discretised logistic mixture of
 agent/models/world_model/mixture.py. `complete_batch` is the agent's rejection sampler.
 
@@ -31,7 +31,18 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional
 
-from agent.models.world_model.mixture import N_COEFFS, Mixture, R, quantise, sample_mixture, split_head
+from agent.models.world_model.mixture import (
+    CHANNELS,
+    EPS,
+    GROUND,
+    HEAD_PARAMETERS,
+    INTENSITY,
+    Mixture,
+    R,
+    quantise,
+    sample_mixture,
+    split_head,
+)
 from core.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -46,7 +57,7 @@ MAX_TRIES = 10  # rejection sampling: up to 10 top-down passes per completion (d
 class WorldModelArgs:
     """Architecture of the world model; it travels with every weights file (like agent.model.ModelArgs)."""
 
-    map_channels: int = 5  # r, eps, R, G, B (docs/method.md §2); q_phi sees one more, the mask m
+    map_channels: int = CHANNELS  # replay/schema.py LAYERS (docs/method.md §2); q_phi sees one more, the mask m
     scale: int = 8  # the model works at N / scale px of CELL_M: `grid_scale` of the crop (8 at 0.2 m/px, 4 at 0.4)
     widths: tuple[int, ...] = (32, 48, 64, 64)  # channels of level l, at N / (scale 2^l) px
     latents: tuple[int, ...] = (2, 3, 4, 3)  # stochastic layers of level l (12: docs/method.md §12 asks 8-16)
@@ -225,7 +236,7 @@ class TopDown(nn.Module):
         self.narrow = nn.ModuleList(nn.Conv2d(w[i + 1], w[i], 1) for i in range(len(w) - 1))
         self.k = args.mixtures
         self.out = nn.Conv2d(w[0], w[0], 3, padding=1)
-        self.head = nn.Conv2d(w[0], args.mixtures * (1 + 5 + 5 + N_COEFFS), 1)
+        self.head = nn.Conv2d(w[0], args.mixtures * HEAD_PARAMETERS, 1)
 
     def run(self, acts: list[Tensor], step: Callable[[LatentLayer, Tensor, int], Tensor]) -> Mixture:
         """Top-down over the levels, coarsest first; `step(layer, h, level)` advances one stochastic layer."""
@@ -246,7 +257,7 @@ class WorldModelNet(nn.Module):
         super().__init__()
         self.args = args
         self.enc_full = BottomUp(args, args.map_channels)  # q_theta
-        self.enc_partial = BottomUp(args, args.map_channels + 1)  # q_phi, 5 + m
+        self.enc_partial = BottomUp(args, args.map_channels + 1)  # q_phi, the layers + m
         self.decoder = TopDown(args)
 
     def _check(self, x: Tensor) -> None:
@@ -256,7 +267,7 @@ class WorldModelNet(nn.Module):
                              f"world-model args: the crop side must be a multiple of {self.args.multiple_px} px")
 
     def forward(self, x_full: Tensor, x_cond: Tensor) -> TrainOutput:
-        """Training: x_full (B, 5, n, n) from `full_input` and x_cond (B, 6, n, n) from `condition`."""
+        """Training: x_full (B, 9, n, n) from `full_input` and x_cond (B, 10, n, n) from `condition`."""
         self._check(x_full)
         acts_full, acts_partial = self.enc_full(x_full), self.enc_partial(x_cond)
         layers: list[LayerDists] = []
@@ -274,20 +285,21 @@ class WorldModelNet(nn.Module):
         return self.enc_partial(x_cond)
 
     def sample(self, acts: list[Tensor], generator: torch.Generator | None = None) -> Tensor:
-        """One top-down pass with z ~ q_phi and a draw from p(x|z): (B, 5, n, n) in [0, 1], quantised k/255."""
+        """One top-down pass with z ~ q_phi and a draw from p(x|z): (B, 9, n, n) in [0, 1], quantised k/255."""
         mixture = self.decoder.run(acts, lambda layer, h, level: layer.sample_step(h, acts[level], generator))
         return sample_mixture(mixture, generator)
 
 
 def reduce(bev: Tensor, observed: Tensor, scale: int) -> tuple[Tensor, Tensor]:
-    """Area-reduce a BEV to the model grid: x (B, 5, n, n) in [-1, 1] on the 256 levels, observed share (B, n, n).
+    """Area-reduce a BEV to the model grid: x (B, 9, n, n) in [-1, 1] on the 256 levels, observed share (B, n, n).
 
     A reduced cell is road (1) when most of its observed cells have r > 0.5, else 0, and 0.5 where
-    nothing was seen; eps and RGB are the means over the observed cells, with eps := 0.5 where
-    r <= 0.5 and the fill values where nothing was seen (docs/method.md §2).
+    nothing was seen; the other layers are the means over the observed cells, with eps := 0.5 where
+    r <= 0.5, intensity := 0.5 where ground <= 0.5, ground 0.5 and the rest 0 where nothing was seen
+    (docs/method.md §2).
 
     Args:
-        bev: (B, 5, N, N) in [0, 1], N = n * scale.
+        bev: (B, 9, N, N) in [0, 1], N = n * scale.
         observed: (B, N, N) bool m, from the counts.
     """
     m = observed[:, None].to(bev.dtype)
@@ -295,14 +307,18 @@ def reduce(bev: Tensor, observed: Tensor, scale: int) -> tuple[Tensor, Tensor]:
     road = (bev[:, R : R + 1] > 0.5).to(bev.dtype)
     mean = functional.avg_pool2d(torch.cat([road, bev[:, 1:]], dim=1) * m, scale) / share.clamp(min=1e-6)
     seen = share > 0
-    r = torch.where(seen, (mean[:, :1] > 0.5).to(bev.dtype), torch.full_like(share, 0.5))
-    eps = torch.where(r > 0.5, mean[:, 1:2], torch.full_like(share, 0.5))
-    rgb = torch.where(seen, mean[:, 2:], torch.zeros_like(mean[:, 2:]))
-    return quantise(torch.cat([r, eps, rgb], dim=1) * 2 - 1), share[:, 0]
+    half = torch.full_like(share, 0.5)
+    x = torch.where(seen, mean, torch.zeros_like(mean))
+    x[:, R : R + 1] = torch.where(seen, (mean[:, R : R + 1] > 0.5).to(bev.dtype), half)
+    x[:, GROUND : GROUND + 1] = torch.where(seen, mean[:, GROUND : GROUND + 1], half)
+    x[:, EPS : EPS + 1] = torch.where(x[:, R : R + 1] > 0.5, mean[:, EPS : EPS + 1], half)
+    x[:, INTENSITY : INTENSITY + 1] = torch.where(x[:, GROUND : GROUND + 1] > 0.5, mean[:, INTENSITY : INTENSITY + 1],
+                                                  half)
+    return quantise(x * 2 - 1), share[:, 0]
 
 
 def full_input(bev_full: Tensor, full_observed: Tensor, scale: int) -> tuple[Tensor, Tensor]:
-    """x*_full on the model grid (q_theta's input and the distortion target, (B, 5, n, n)) and its
+    """x*_full on the model grid (q_theta's input and the distortion target, (B, 9, n, n)) and its
     observed cells (B, n, n) bool: those with at least half their area seen."""
     x, share = reduce(bev_full, full_observed, scale)
     return x, share >= 0.5
@@ -314,11 +330,11 @@ def dilate3(cells: Tensor) -> Tensor:
 
 
 def condition(bev: Tensor, observed: Tensor, traj: Tensor, scale: int) -> Tensor:
-    """q_phi's input (B, 6, n, n): the reduced maps with r := 1 where the trajectory cells dilated 3 x 3
+    """q_phi's input (B, 10, n, n): the reduced maps with r := 1 where the trajectory cells dilated 3 x 3
     fall, then the observed share as m (docs/method.md §12, Inference 1).
 
     Args:
-        bev: (B, 5, N, N) present BEV in [0, 1].
+        bev: (B, 9, N, N) present BEV in [0, 1].
         observed: (B, N, N) bool m, from the counts (docs/method.md §2).
         traj: (B, N, N) bool cells of the trajectories observed up to t_s (undilated).
     """
@@ -329,8 +345,8 @@ def condition(bev: Tensor, observed: Tensor, traj: Tensor, scale: int) -> Tensor
 
 
 def composite(sample: Tensor, bev: Tensor, observed: Tensor, traj: Tensor) -> Tensor:
-    """x_hat (B, 5, N, N) in [0, 1]: the observation where x saw the cell (road as its decision, the
-    dilated trajectory cells as road), the upsampled sample (B, 5, n, n) elsewhere (module docstring)."""
+    """x_hat (B, 9, N, N) in [0, 1]: the observation where x saw the cell (road as its decision, the
+    dilated trajectory cells as road), the upsampled sample (B, 9, n, n) elsewhere (module docstring)."""
     up = functional.interpolate(sample, size=bev.shape[-2:], mode="nearest")
     road = ((bev[:, R] > 0.5) | dilate3(traj)).to(bev.dtype)
     seen = torch.cat([road[:, None], bev[:, 1:]], dim=1)
@@ -358,7 +374,7 @@ def complete_batch(
 
     Encodes once, then repeats the top-down pass for the samples not yet accepted, up to `tries`
     times; a sample is accepted when r_hat = 1 on every trajectory cell, otherwise it keeps its best try.
-    Inputs as in `condition`. Returns x_hat (B, 5, N, N) in [0, 1] (`composite`), coverage (B,) and
+    Inputs as in `condition`. Returns x_hat (B, 9, N, N) in [0, 1] (`composite`), coverage (B,) and
     tries used (B,) int.
     """
     if tries < 1:
@@ -384,7 +400,7 @@ def complete_batch(
 class Completion:
     """One completed world x_hat, the DSLP input when the world model is on."""
 
-    bev: np.ndarray  # (5, N, N) float32 in [0, 1], sample frame; quantised k/255 where x saw nothing
+    bev: np.ndarray  # (9, N, N) float32 in [0, 1], sample frame; quantised k/255 where x saw nothing
     coverage: float  # share of trajectory cells with r_hat = 1; 1.0 = accepted
     tries: int  # top-down passes it took
 
@@ -398,7 +414,7 @@ def complete(
     tries: int = MAX_TRIES,
     generator: torch.Generator | None = None,
 ) -> Completion:
-    """Complete one present crop: bev (5, N, N) in [0, 1], observed and traj (N, N) bool; see `complete_batch`."""
+    """Complete one present crop: bev (9, N, N) in [0, 1], observed and traj (N, N) bool; see `complete_batch`."""
     x_hat, cov, used = complete_batch(
         model,
         torch.from_numpy(np.asarray(bev, dtype=np.float32))[None],

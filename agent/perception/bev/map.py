@@ -1,9 +1,13 @@
 """The BEV map: world-frame tiles of per-cell sums, re-rendered from node rasters after a closure.
 
-Cells hold sums (`SUMS`); the five channels of docs/method.md §2 are derived only when cropping:
-r = (n_road + 1)/(n + 2), eps = sigmoid(a (i_bar - b)) with i_bar = sum intensity / (n_road + 1),
-RGB = running mean / 255; plus the observation count n = n_road + n_other and the static-vehicle
-layer n_static / (n_static + n). Crops come out as samples store them (uint8 k/255). Every sweep
+Cells hold sums (`SUMS`); the nine layers of docs/method.md §2 (replay/schema.py `LAYERS`) are derived
+only when cropping. The camera's, over the n_cam points the camera labelled: r = (n_road + 1)/(n_cam + 2),
+eps = sigmoid(a (i_bar - b)) with i_bar = sum road intensity / (n_road + 1), RGB = mean colour / 255.
+The lidar's, over all n kept returns, n_ground of them within `ground_clearance_m` of the ground:
+ground = (n_ground + 1)/(n + 2), intensity = sigmoid(a (i_g - b)) with i_g = sum ground intensity /
+(n_ground + 1), height = mean height above the ground / max_height_m, density = 1 - exp(-n / density_scale).
+Plus the observation count n and the static-vehicle layer n_static / (n_static + n). A cell without
+points gets each layer's fill from the same formulas. Crops come out as samples store them (uint8 k/255). Every sweep
 also goes into its pose-graph node's raster (node frame, half the cell size), from which the tiles
 a closure moved are rebuilt (docs/architecture.md, stage 5).
 """
@@ -24,11 +28,12 @@ from pydantic import Field
 from agent.perception.bev.store import SpillStore
 from agent.slam.pose_graph import Anchor
 from core.config import Section
-from replay.schema import Detection, Sweep, from_unit_u8
+from replay.schema import LAYERS, Detection, Sweep, from_unit_u8
 
 log = logging.getLogger(__name__)
 
-SUMS = ("n_road", "n_other", "intensity_road", "red", "green", "blue", "n_static")
+SUMS = ("n_road", "n_cam", "intensity_road", "red", "green", "blue",  # the camera's
+        "n", "n_ground", "intensity_ground", "height", "n_static")  # the lidar's; n_static last
 KEEP, STATIC, MOVING = 0, 1, 2
 _LOCAL_BITS = 20  # a cell within a tile of up to 1024 px, tile indices of up to ±2**19 (27,000 km at 0.2 m x 256)
 _LOCAL_MASK = (1 << _LOCAL_BITS) - 1
@@ -41,6 +46,8 @@ class BevConfig(Section):
     resolution_m: float = Field(0.2, gt=0)
     tile_px: int = Field(256, ge=16, le=1 << (_LOCAL_BITS // 2))
     max_height_m: float = 3.0
+    ground_clearance_m: float = Field(0.2, gt=0)  # a return this near the ground height is a ground return
+    density_scale: float = Field(8.0, gt=0)  # returns per cell at which density reaches 1 - 1/e
     road_threshold: float = Field(0.5, gt=0, lt=1)
     # recalibrated for the simulated lidar: asphalt returns ~0.02-0.07, paint ~0.3-0.8; slope x
     # midpoint stays 3.6 so that i_bar = 0 still gives 0.027 (docs/method.md §2)
@@ -58,10 +65,10 @@ class BevConfig(Section):
 
 @dataclass(frozen=True, slots=True)
 class BevCrop:
-    """A heading-up crop as samples store it: the five channels, the observation count, the static-vehicle layer."""
+    """A heading-up crop as samples store it: the nine layers, the observation count, the static-vehicle layer."""
 
-    maps: np.ndarray  # (5, H, W) uint8 k/255 (replay/schema.py to_unit_u8): r, eps, R, G, B
-    count: np.ndarray  # (H, W) float32, road + other points per cell
+    maps: np.ndarray  # (9, H, W) uint8 k/255 (replay/schema.py to_unit_u8), replay/schema.py LAYERS
+    count: np.ndarray  # (H, W) float32, kept lidar returns per cell (static vehicles' apart)
     static: np.ndarray | None  # (H, W) uint8 k/255, P(static vehicle); None when not asked for (`Mosaic.layers`)
 
 
@@ -100,12 +107,15 @@ class BevMap:
         self._mosaic_buf = np.empty(0, np.float32)  # storage of this thread's crops (`crop_layers`)
 
     def accumulate(self, sweep: Sweep, points_base: np.ndarray, point_class: np.ndarray,
-                   T_world_base: np.ndarray, anchor: Anchor) -> None:
-        """Add one deskewed sweep (base frame) to the tiles and to its node's raster."""
-        keep = np.isfinite(sweep.road_prob) & (points_base[:, 2] <= self._cfg.max_height_m)
-        keep &= point_class != MOVING  # moving vehicles never enter the map (docs/method.md §2)
-        kept = np.flatnonzero(keep)  # once, for the six arrays indexed by it
-        p, vals = points_base[kept], self._point_sums(sweep, kept, point_class[kept])
+                   T_world_base: np.ndarray, anchor: Anchor, height_m: np.ndarray) -> None:
+        """Add one deskewed sweep (base frame) to the tiles and to its node's raster.
+
+        Args:
+            height_m: (N,) each point's height above the ground (agent/perception/ground.py).
+        """
+        keep = (points_base[:, 2] <= self._cfg.max_height_m) & (point_class != MOVING)  # docs/method.md §2
+        kept = np.flatnonzero(keep)  # once, for the arrays indexed by it
+        p, vals = points_base[kept], self._point_sums(sweep, kept, point_class[kept], height_m[kept])
         xy_world = p[:, :2] @ T_world_base[:2, :2].T + T_world_base[:2, 3]
         self._splat(xy_world, vals, self._node_tiles.setdefault(anchor.node_id, set()))
         # node raster: half-size cells in the node frame, summed per sweep
@@ -233,7 +243,7 @@ class BevMap:
             job.current = None
 
     def crop(self, T_world_center: np.ndarray, size_px: int, res_m: float) -> np.ndarray:
-        """(5, size_px, size_px) float32 heading-up channels around a pose (docs/method.md §1), k/255."""
+        """(9, size_px, size_px) float32 heading-up layers around a pose (docs/method.md §1), k/255."""
         return from_unit_u8(self.crop_layers(T_world_center, size_px, res_m).maps)
 
     def crop_layers(self, T_world_center: np.ndarray, size_px: int, res_m: float) -> BevCrop:
@@ -264,16 +274,23 @@ class BevMap:
         self._node_cells(n)  # fold its pending sweeps in
         self.nodes.evict(lambda k: k == n)
 
-    def _point_sums(self, sweep: Sweep, index: np.ndarray, cls: np.ndarray) -> np.ndarray:
-        """(N, 7) float32 per point of `index`, in `SUMS` order."""
+    def _point_sums(self, sweep: Sweep, index: np.ndarray, cls: np.ndarray, height_m: np.ndarray) -> np.ndarray:
+        """(N, 11) float32 per point of `index`, in `SUMS` order; `height_m` (N,) above the ground."""
         kept = cls == KEEP
-        road = (sweep.road_prob[index] >= self._cfg.road_threshold) & kept
+        road_prob = sweep.road_prob[index]
+        labelled = np.isfinite(road_prob) & kept  # the camera saw it
+        road = labelled & (road_prob >= self._cfg.road_threshold)
+        ground = kept & (np.abs(height_m) <= self._cfg.ground_clearance_m)
+        intensity = sweep.intensity[index]
         out = np.empty((len(cls), len(SUMS)), np.float32)
-        out[:, 0], out[:, 1] = road, ~road & kept
-        out[:, 2] = sweep.intensity[index] * road
+        out[:, 0], out[:, 1] = road, labelled
+        out[:, 2] = intensity * road
         out[:, 3:6] = sweep.rgb[index]
-        out[~kept, 3:6] = 0.0
-        out[:, 6] = cls == STATIC
+        out[~labelled, 3:6] = 0.0
+        out[:, 6], out[:, 7] = kept, ground
+        out[:, 8] = intensity * ground
+        out[:, 9] = height_m * kept
+        out[:, 10] = cls == STATIC
         return out
 
     def _splat(self, xy_world: np.ndarray, vals: np.ndarray, footprint: set, only: set | None = None,
@@ -302,7 +319,7 @@ class BevMap:
             entry["sums"].reshape(len(SUMS), T * T)[:, keys[a:b] & _LOCAL_MASK] += sums[:, a:b]
 
     def _node_cells(self, n: int) -> tuple[np.ndarray, np.ndarray] | None:
-        """(keys (K, 2), sums (K, 7)) of node n in its own frame, folding in pending sweeps."""
+        """(keys (K, 2), sums (K, 11)) of node n in its own frame, folding in pending sweeps."""
         entry = self.nodes.get(n)
         parts = self._pending.pop(n, [])
         if not parts:  # folded already: its keys are unique (re-folding a finished node for every rebuild that
@@ -351,12 +368,11 @@ class BevMap:
         lo = np.floor(every.min(0) / cell).astype(np.int64) - 1  # world cell (i, j) of the mosaic origin
         hi = np.floor(every.max(0) / cell).astype(np.int64) + 2
         sums = self._copy_sums(lo, hi, out)
-        c = self._cfg
         shift = np.array([0.0, 0.0, -lo[1], 0.0, 0.0, -lo[0]]).reshape(2, 3)
-        return [Mosaic(sums, M + shift, size_px, c.intensity_slope, c.intensity_midpoint) for M in maps]
+        return [Mosaic(sums, M + shift, size_px, self._cfg) for M in maps]
 
     def _copy_sums(self, lo: np.ndarray, hi: np.ndarray, out: np.ndarray | None) -> np.ndarray:
-        """(7, hi_i - lo_i, hi_j - lo_j) sums of the world cells [lo, hi), zeros where unmapped.
+        """(11, hi_i - lo_i, hi_j - lo_j) sums of the world cells [lo, hi), zeros where unmapped.
 
         Written into `out` when it is large enough: a fresh 15 MB mosaic a crop, zeroed and then mostly
         overwritten, cost as much as the warps. Each cell is written once.
@@ -382,11 +398,10 @@ class BevMap:
 class Mosaic:
     """The map cells under a crop, copied out of the tiles, and what it takes to finish the crop."""
 
-    sums: np.ndarray  # (7, ni, nj) float32 `SUMS` of world cells; rows follow world x cells, columns y
+    sums: np.ndarray  # (11, ni, nj) float32 `SUMS` of world cells; rows follow world x cells, columns y
     M: np.ndarray  # (2, 3) crop pixel (col, row) -> mosaic (col, row), for cv2's WARP_INVERSE_MAP
     size_px: int
-    intensity_slope: float
-    intensity_midpoint: float
+    cfg: BevConfig  # the layers' constants
 
     @property
     def storage(self) -> np.ndarray:
@@ -408,25 +423,36 @@ class Mosaic:
     def _channels(self, s: np.ndarray) -> BevCrop:
         """The layers from the sums, straight to k/255: cv2's saturating round replaces numpy's clip, rint and
         cast, and no float layer is kept, much faster than deriving floats first (two 512 px crops a frame)."""
-        n_road = s[0]
-        n = n_road + s[1]
+        cfg = self.cfg
+        maps = np.empty((len(LAYERS), *s.shape[1:]), np.uint8)
+        n_road, n_cam, n, n_ground = s[0], s[1], s[6], s[7]
         road1 = n_road + 1.0
-        maps = np.empty((5, *n.shape), np.uint8)
-        maps[0] = cv2.convertScaleAbs(road1 / (n + 2.0), alpha=255.0)  # r
-        x = s[2] / road1  # i_bar, then 1 + exp(-a (i_bar - b)) in place
-        x -= self.intensity_midpoint
-        x *= -self.intensity_slope
-        np.exp(x, out=x)
-        x += 1.0
-        maps[1] = cv2.convertScaleAbs(1.0 / x, alpha=255.0)  # eps
-        per_point = 1.0 / np.maximum(n, 1.0)
+        maps[0] = cv2.convertScaleAbs(road1 / (n_cam + 2.0), alpha=255.0)  # r
+        maps[1] = self._sigmoid_u8(s[2] / road1)  # eps of i_bar
+        per_labelled = 1.0 / np.maximum(n_cam, 1.0)
         for c in range(3):
-            maps[2 + c] = cv2.convertScaleAbs(s[3 + c] * per_point)  # mean colour, already 0..255
+            maps[2 + c] = cv2.convertScaleAbs(s[3 + c] * per_labelled)  # mean colour, already 0..255
+        ground1 = n_ground + 1.0
+        maps[5] = cv2.convertScaleAbs(ground1 / (n + 2.0), alpha=255.0)  # ground
+        maps[6] = self._sigmoid_u8(s[8] / ground1)  # intensity of i_g
+        height = s[9] / np.maximum(n, 1.0)
+        np.maximum(height, 0.0, out=height)  # convertScaleAbs takes |x|: below the ground reads 0; above 1 saturates
+        maps[7] = cv2.convertScaleAbs(height, alpha=255.0 / cfg.max_height_m)  # height
+        empty = np.exp(n * (-1.0 / cfg.density_scale))
+        maps[8] = cv2.convertScaleAbs(1.0 - empty, alpha=255.0)  # density
         static = None
         if len(s) == len(SUMS):
-            n_static = s[6]
+            n_static = s[10]
             static = cv2.convertScaleAbs(n_static / np.maximum(n_static + n, 1.0), alpha=255.0)
         return BevCrop(maps, n, static)
+
+    def _sigmoid_u8(self, x: np.ndarray) -> np.ndarray:
+        """sigmoid(a (x - b)) as k/255, computed in place in x (a, b: the intensity calibration)."""
+        x -= self.cfg.intensity_midpoint
+        x *= -self.cfg.intensity_slope
+        np.exp(x, out=x)
+        x += 1.0
+        return cv2.convertScaleAbs(1.0 / x, alpha=255.0)
 
 
 @dataclass(slots=True)
@@ -435,7 +461,7 @@ class _NodePart:
 
     node: int
     xy: np.ndarray  # (K, 2) world xy of the cells
-    sums: np.ndarray  # (K, 7) their sums
+    sums: np.ndarray  # (K, 11) their sums
     done: int = 0  # cells rendered so far
     touched: set = field(default_factory=set)  # tiles they landed in
 

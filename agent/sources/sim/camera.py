@@ -3,7 +3,8 @@
 Real pipelines project lidar points into images and read a segmentation there (docs/method.md
 §2). We model the result: the true surface colour with shading and noise, and a road probability
 that is wrong more often far away and near road edges. Points outside the rig's field of view (or
-too far) carry no colour (0) and no road value (NaN).
+too far) carry no colour (0) and no road value (NaN); so does every point of a robot without a camera
+(`enabled = false`).
 """
 
 from __future__ import annotations
@@ -46,4 +47,6 @@ class CameraModel:
         confidence = rng.uniform(0.6, 0.98, n)  # a calibrated-looking softmax score for the chosen class
         prob = np.where(says_road, confidence, 1 - confidence)
         road_prob = np.where(seen, prob, np.nan).astype(np.float32)
+        if not cfg.enabled:  # after the draws, so the rest of the frame is the same with and without a camera
+            return np.zeros_like(rgb), np.full(n, np.nan, np.float32)
         return rgb, road_prob

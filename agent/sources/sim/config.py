@@ -35,6 +35,7 @@ class LidarConfig(Section):
 class CameraConfig(Section):
     """`[agent.sim.camera]`: cameras + a road segmenter, as per-point colour and P(road)."""
 
+    enabled: bool = True  # false: a lidar-only robot, no colour and no road value on any point
     fov_deg: float = Field(360.0, gt=0, le=360)
     max_range_m: float = Field(60.0, gt=0)
     error_rate_near: float = Field(0.02, ge=0, le=0.5)
