@@ -156,7 +156,7 @@ def _build(settings: AgentSettings, run_dir: Path, stop: threading.Event, durati
         learners = LearnerLink(session, learner, link.store_path, run_dir)
         built.callback(learners.close)
         live = LiveLoop(settings, session, run_dir, weights, stop, learners=learners, replay=link,
-                        source_counts=source.counts)
+                        source_counts=source.counts, odometry_restarts=lambda: frames.restarts)
         built.pop_all()  # built: `_finish` takes over
     return _Stages(source, frames, metrics, session, link, mapping, learners, live, view, restore)
 
@@ -233,7 +233,8 @@ def _finish(stages: _Stages, progress: _Progress, stop: threading.Event, error: 
         wall_time_s=round(time.monotonic() - progress.wall_start, 3), rss_mib=progress.rss_mib(),
         points_per_sweep_median=int(np.median(points)) if len(points) else 0, timings=progress.timings.summary(),
         stopped_by="error" if closing.error else ("signal" if stop.is_set() else "duration"), error=closing.error,
-        mapping=mapping, live=live, learner=learner, replay=replay)
+        mapping=mapping, live=live, learner=learner, replay=replay,
+        worker_restarts=stages.live.worker_restarts(stages.mapping))
 
 
 class _TreeRss:

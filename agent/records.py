@@ -64,6 +64,7 @@ class Status:
     world_model_versions_live: tuple[Entry, ...]
     learner: LearnerState
     replay: ReplayState
+    worker_restarts: Mapping[str, int] = dataclasses.field(default_factory=dict)  # child -> restarts (core/worker.py)
 
     def to_json(self) -> dict[str, object]:
         """The JSON object, in field order."""
@@ -206,6 +207,7 @@ class RunSummary:
     live: LiveSummary | None
     learner: LearnerOutcome | None
     replay: ReplayOutcome | None
+    worker_restarts: Mapping[str, int] = dataclasses.field(default_factory=dict)  # child -> restarts (core/worker.py)
 
     @property
     def frames(self) -> int:
@@ -217,7 +219,7 @@ class RunSummary:
         out = {**self.source.to_json(), "sim_time_s": self.sim_time_s, "wall_time_s": self.wall_time_s,
                "rss_mib": self.rss_mib, "points_per_sweep_median": self.points_per_sweep_median,
                "timings": {k: dataclasses.asdict(v) for k, v in self.timings.items()},
-               "stopped_by": self.stopped_by, "error": self.error}
+               "stopped_by": self.stopped_by, "error": self.error, "worker_restarts": dict(self.worker_restarts)}
         for part in (self.mapping, self.live, self.learner, self.replay):
             if part is not None:
                 out |= part.to_json()

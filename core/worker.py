@@ -10,10 +10,15 @@ itself with no extra thread, for a strict request/reply. An exception that ends 
 the parent's next `recv`: a `DslpError` is raised as itself, caused by a `WorkerError` holding the
 child's traceback; anything else as that `WorkerError`. `stop` asks the child to end (its `recv`
 returns None, `stopping` turns true), reads what it still sends so that it can exit, then kills it.
+`restart` starts a fresh child with the same target in place of one that died, at most `MAX_RESTARTS`
+times a run; the owner decides what the new child has lost (docs/reliability.md, "No silent deaths").
+The child's kernel name is the worker's name (`ps -o comm`, psutil's `name()`: tools/soak.py finds
+the children by it).
 """
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import math
 import multiprocessing as mp
@@ -33,6 +38,8 @@ log = logging.getLogger(__name__)
 
 POLL_S = 0.1  # how often a blocked side looks at the other side's health or at the stop flag
 INBOX_SIZE = 64  # messages a parent may leave unread in a queue child's inbox (a 32-beam sweep is ~0.5 MB)
+MAX_RESTARTS = 5  # children one worker may start in place of dead ones in a run; the next death ends the run
+_PR_SET_NAME = 15  # prctl(2): the calling thread's kernel name, at most 15 bytes
 
 
 @dataclass(frozen=True, slots=True)
@@ -138,14 +145,14 @@ class Child:
 
 
 class Worker:
-    """A child process running `target(child, *args)`; verbs: `send`, `recv`, `stop`."""
+    """A child process running `target(child, *args)`; verbs: `send`, `recv`, `stop`, `restart`."""
 
     def __init__(self, name: str, target: Callable[..., None], *args: Any, nice: int = 0, pipe: bool = False,
                  outbox_size: int = 0, inbox_size: int = INBOX_SIZE) -> None:
         """Start the child; it runs until its target returns or `stop`.
 
         Args:
-            name: the process's name, also in log lines and errors ("dslp-sim").
+            name: the process's name, also its kernel name and in log lines and errors ("dslp-sim").
             target: a module-level function, imported in the child after the process hygiene.
             nice: added to the child's niceness (a lower priority than the parent's).
             pipe: one duplex pipe instead of two queues (no feeder threads: for a strict request/reply).
@@ -153,8 +160,14 @@ class Worker:
             inbox_size: queues only: messages our `send` may leave unread before it waits for the child; bounded,
                 so a child that falls behind holds up its sender instead of growing the memory.
         """
-        ctx = mp.get_context("spawn")
         self.name = name
+        self.restarts = 0  # children started in place of one that died (`restart`)
+        self._spec = (pickle.dumps((target, args)), nice, pipe, outbox_size, inbox_size)
+        self._start()
+
+    def _start(self) -> None:
+        spec, nice, pipe, outbox_size, inbox_size = self._spec
+        ctx = mp.get_context("spawn")
         self._stopping = ctx.Event()
         if pipe:
             mine, theirs = ctx.Pipe()
@@ -162,11 +175,13 @@ class Worker:
         else:
             inbox, outbox = ctx.Queue(maxsize=inbox_size), ctx.Queue(maxsize=outbox_size)
             self._end, child_end = _Queues(outbox, inbox), _Queues(inbox, outbox)
-        self._proc = ctx.Process(target=_main, name=name, daemon=True,
-                                 args=(os.getpid(), nice, pickle.dumps((target, args)), child_end, self._stopping))
+        self._proc = ctx.Process(target=_main, name=self.name, daemon=True,
+                                 args=(os.getpid(), self.name, nice, spec, child_end, self._stopping))
         self._proc.start()
         if pipe:
             theirs.close()  # the child's end is then its alone: our reads see EOF when it is gone
+        else:  # the child's outbox is written by the child alone: one killed in the middle of a message then
+            outbox._writer.close()  # reads as EOF, where our read of the rest would wait for ever
 
     @property
     def pid(self) -> int | None:
@@ -245,6 +260,18 @@ class Worker:
         self._end.close()
         return left
 
+    def restart(self, why: str) -> None:
+        """Start a fresh child running the same target in place of this one, which died (`why`, the error that
+        said so); one still running is killed first. Raises WorkerError instead once `MAX_RESTARTS` were spent."""
+        self.stop(timeout_s=1.0)  # joins the dead one (kills one that still runs) and closes our ends
+        if self.restarts >= MAX_RESTARTS:
+            raise WorkerError(f"the {self.name} process died again after {self.restarts} restarts, the most a run "
+                              f"allows: {why}")
+        self.restarts += 1
+        log.warning("%s: starting a new %s process, restart %d of at most %d this run", why, self.name,
+                    self.restarts, MAX_RESTARTS)
+        self._start()
+
     def _drain(self) -> list:
         try:
             msg = self._end.get(POLL_S)
@@ -271,8 +298,11 @@ class Worker:
                            "see its log above")
 
 
-def _main(parent_pid: int, nice: int, spec: bytes, end: _Queues | _Pipe, stopping) -> None:
+def _main(parent_pid: int, name: str, nice: int, spec: bytes, end: _Queues | _Pipe, stopping) -> None:
     """The child process: its hygiene first, then the target; the exception that ends it goes to the parent."""
+    libc = ctypes.CDLL(None)
+    if hasattr(libc, "prctl"):  # Linux: `ps` and psutil then tell the children apart
+        libc.prctl(_PR_SET_NAME, name.encode()[:15], 0, 0, 0)
     leave_group_signals_to_parent()  # the parent stops us in order (`stop`)
     exit_with_parent(parent_pid)  # blocked on a read, we would outlive a parent killed outright
     if nice:

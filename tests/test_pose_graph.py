@@ -176,17 +176,24 @@ def test_nearby_older_nodes_are_proposed_with_planar_guesses() -> None:
     np.testing.assert_allclose(T, np.linalg.inv(graph.T_world_node(0)) @ graph.T_world_node(19), atol=1e-6)
 
 
-def test_sweeps_for_a_dead_detection_process_are_not_queued(caplog, monkeypatch) -> None:
-    closer = LoopCloser(LoopClosureConfig())
-    sent: list = []
+def test_a_dead_detection_process_is_restarted_and_finds_revisits_among_the_maps_after_it(town) -> None:
+    closer = LoopCloser(LoopClosureConfig(), local_map_range_m=100.0)
     try:
+        for points, T_node_base in sweeps(town, planar_pose(0.0, 0.0, 0.0), [0.0, 2.0], seed=9):
+            closer.add_frame(0, points, T_node_base)
         os.kill(closer._worker.pid, signal.SIGKILL)
         while closer._worker.is_alive():
             time.sleep(0.01)
-        monkeypatch.setattr(closer._worker, "send", sent.append)
-        for _ in range(3):
-            closer.add_frame(0, np.zeros((10, 3)), np.eye(4))
+        for points, T_node_base in sweeps(town, planar_pose(0.0, 0.0, 0.0), [4.0, 6.0], seed=11):
+            closer.add_frame(0, points, T_node_base)  # a new process; map 0's first sweeps died with the old one
+        closer.submit(0)  # so it is never submitted
+        assert closer.restarts == 1 and closer.pending == 0
+        for i, x in enumerate((0.0, 20.0, 40.0, 60.0, 80.0, 1.0), start=1):  # the last map revisits the first
+            for points, T_node_base in sweeps(town, planar_pose(x, 0.0, 0.0), [x + 2.0 * k for k in range(5)], seed=i):
+                closer.add_frame(i, points, T_node_base)
+            closer.submit(i)
+        results = closer.drain(timeout_s=60.0)
     finally:
         closer.close()
-    errors = [r for r in caplog.records if "loop-closure process exited" in r.getMessage()]
-    assert len(errors) == 1 and sent == []
+    assert closer.pending == 0 and closer.restarts == 1
+    assert [(r.ref_id, r.query_id) for r in results if r.accepted] == [(1, 6)]

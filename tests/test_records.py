@@ -32,12 +32,13 @@ SUMMARY_KEYS = [
     "inference_lag_s", "lane_map_by_version", "learner", "samples_unacked", "samples_dropped",
     # added with pose continuity and the simulated ego's safety driver
     "driving", "pose_jumps", "segments", "loop_closures_refused_across_jumps", "jumps", "ate_rmse_segments_m",
+    "worker_restarts",  # added with the restart of dead worker children
 ]  # fmt: skip
 STATUS_KEYS = [
     "robot_id", "wall_s", "frames", "frame_hz", "inferences", "inference_hz", "inference_lag_s",
     "frames_skipped_by_inference", "samples", "loop_closures", "distance_m", "model_version", "start_weights",
     "versions_live", "versions_refused", "source", "world_model_version", "world_model_versions_live", "learner",
-    "replay",
+    "replay", "worker_restarts",
 ]  # fmt: skip
 VERSION = {"version": "untrained", "sha256": "", "live_unix_s": 1.5, "source": "start", "phases_s": {}}
 LEARNER = LearnerState("up", 1, 4242, None)

@@ -1,6 +1,8 @@
 """Lane-map scores per model version: each version's own map against ground truth in the area it covered."""
 
 import json
+import os
+import signal
 
 import numpy as np
 import pytest
@@ -21,7 +23,7 @@ def result(version: str, x: float, lane_field: bool) -> InferenceResult:
     slp, dp, _ = field_at(T)
     if not lane_field:
         slp = np.zeros_like(slp)
-    bev = np.ones((5, N, N), np.float32)  # road observed everywhere
+    bev = np.ones((9, N, N), np.float32)  # road observed everywhere
     return InferenceResult(Job(0, 0, T, bev, 0.0), slp, dp, LaneGraph(GRID, (), (), ()), [], None, version, {})
 
 
@@ -78,3 +80,14 @@ def test_the_live_lane_map_is_scored_for_the_status(tmp_path, monkeypatch) -> No
         time.sleep(0.1)
     assert score is not None and score[0] == "the live map" and score[1] > 0.9  # the lane lies on the GT road
     maps.close()
+
+
+def test_a_scorer_killed_with_maps_to_score_is_restarted_and_scores_them_all(tmp_path) -> None:
+    maps = make_version_maps(LanesSection(), GRID, gt_file(tmp_path))
+    maps.add(result("", 0.0, lane_field=False))
+    maps.add(result("v1", 20.0, lane_field=True))  # the untrained map goes to the scorer
+    os.kill(maps._scorer.pid, signal.SIGKILL)
+    maps.add(result("v2", 20.0, lane_field=True))  # so does v1's, to the dead one
+    entries = maps.close()
+    assert [e["version"] for e in entries] == ["untrained", "v1", "v2"] and maps.restarts == 1
+    assert entries[2]["geo_precision"] > 0.95  # scored by the new scorer like any other

@@ -5,10 +5,11 @@ import signal
 import threading
 import time
 
+import psutil
 import pytest
 
 from core.errors import ConfigError, WorkerError
-from core.worker import Child, Worker
+from core.worker import MAX_RESTARTS, Child, Worker
 
 
 def add_offset(child: Child, offset: int) -> None:
@@ -105,6 +106,51 @@ def test_a_child_that_dies_silently_is_reported_with_its_exit_code() -> None:
     finally:
         worker.stop()
 
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("pipe", [False, True], ids=["queues", "pipe"])
+def test_a_dead_child_is_restarted_with_its_target_and_counted_until_the_restarts_are_spent(pipe: bool) -> None:
+    worker = Worker("test-restart", add_offset, 10, pipe=pipe)
+    try:
+        worker.send(0)
+        assert worker.recv() == 10  # up: it named itself before its target ran
+        assert psutil.Process(worker.pid).name() == "test-restart"  # the kernel name tools/soak.py looks for
+        for n in range(1, MAX_RESTARTS + 1):
+            old = worker.pid
+            os.kill(old, signal.SIGKILL)
+            with pytest.raises(WorkerError, match="exited"):
+                worker.send(n)  # a pipe may refuse it already
+                worker.recv()
+            worker.restart("killed by the test")
+            assert worker.pid != old and worker.restarts == n
+            worker.send(n)
+            assert worker.recv() == n + 10  # the same target and arguments, in a new process
+        os.kill(worker.pid, signal.SIGKILL)
+        with pytest.raises(WorkerError, match=f"died again after {MAX_RESTARTS} restarts.*killed by the test"):
+            worker.restart("killed by the test")
+        assert not worker.is_alive() and worker.restarts == MAX_RESTARTS
+    finally:
+        worker.stop()
+
+
+def send_a_big_message(child: Child) -> None:
+    child.send("writing")
+    child.send(b"x" * (64 << 20))  # the pipe takes 64 KiB of it until the parent reads
+    while True:
+        time.sleep(0.05)
+
+
+@pytest.mark.timeout(60)
+def test_a_child_killed_in_the_middle_of_a_message_is_reported_instead_of_waited_for() -> None:
+    worker = Worker("test-half", send_a_big_message)
+    try:
+        assert worker.recv() == "writing"
+        time.sleep(0.5)  # its feeder thread is writing the big one
+        os.kill(worker.pid, signal.SIGKILL)
+        with pytest.raises(WorkerError, match=r"test-half process exited \(code -9\)"):
+            worker.recv()  # the rest of the message never comes
+    finally:
+        worker.stop()
 
 
 @pytest.mark.timeout(120)

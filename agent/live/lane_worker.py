@@ -12,7 +12,11 @@ raised in the parent as a WorkerError, and the child serves on (the inference th
 frame and counts it). The child answers a field with its local graph first and fuses the field into the
 lane map after the answer, refitting one tile at a time and yielding to the next field when one waits:
 a lane-map update never adds to the frame -> lane graph lag, and the map it changed goes out with the
-next answer. `LocalLanes` is the same contract in process, for tests and tools.
+next answer. A child that dies (killed, out of memory) is started again (core/worker.py `restart`, at most
+`MAX_RESTARTS` a run): the call in flight fails like a field that could not be fitted (skipped, counted by the
+inference thread), and the lane map starts empty in the new child, the lanes fused before are gone from it
+(its evidence lives in the child alone; docs/reliability.md). `LocalLanes` is the same contract in process,
+for tests and tools.
 """
 
 from __future__ import annotations
@@ -130,6 +134,11 @@ class LaneWorker:
             self.close()
             raise
 
+    @property
+    def restarts(self) -> int:
+        """Children started in place of one that died."""
+        return self._worker.restarts
+
     def fit(self, field: Field, update_map: bool) -> Fitted:
         """The field's graph now; the map the previous field changed, if any (this one is fused after)."""
         fitted = self._call("fit", field, update_map)
@@ -150,12 +159,26 @@ class LaneWorker:
         self._worker.stop(timeout_s)
 
     def _call(self, verb: str, *args):
-        """One round trip; the child's error raised here (in the inference thread, which stops the agent)."""
-        self._worker.send((verb, args))
-        reply = self._worker.recv()
+        """One round trip; the child's error raised here (in the inference thread, which skips the frame).
+        A child gone meanwhile is restarted with an empty lane map: a field in flight is lost (the call
+        fails), any other call is made again on the new child."""
+        try:
+            reply = self._round_trip(verb, args)
+        except WorkerError as e:  # it died, or an error that is no field's fault ended it: a new child serves on
+            self._worker.restart(str(e).splitlines()[0])  # WorkerError once the restarts are spent
+            self._worker.recv()  # its "ready"
+            log.warning("dslp-lanes: the new child starts with an empty lane map (the lanes fused so far are lost)")
+            if verb == "fit":  # the field may be what ended it: not offered to the new child
+                raise WorkerError("dslp-lanes: the field in flight was lost with the child that died; a new "
+                                  "one serves on") from e
+            reply = self._round_trip(verb, args)
         if isinstance(reply, CallFailed):
             raise WorkerError(f"dslp-lanes: {verb} failed: {reply.error}; the lane child carries on")
         return reply
+
+    def _round_trip(self, verb: str, args: tuple):
+        self._worker.send((verb, args))
+        return self._worker.recv()
 
 
 def _serve(child: Child, cfg: dict, grid: Grid, max_refits: int) -> None:

@@ -45,10 +45,13 @@ class LiveLoop:
 
     def __init__(self, settings: AgentSettings, session: zenoh.Session, run_dir: Path, weights: Path | None,
                  stop: threading.Event, *, learners: LearnerLink, replay: ReplayLink,
-                 source_counts: Callable[[], SourceCounts] = SourceCounts) -> None:
-        """`source_counts`: the source's counters (frames, dropped, points...) for the status."""
+                 source_counts: Callable[[], SourceCounts] = SourceCounts,
+                 odometry_restarts: Callable[[], int] = lambda: 0) -> None:
+        """`source_counts`: the source's counters (frames, dropped, points...) for the status;
+        `odometry_restarts`: how often the odometry child was restarted (agent/slam/odometry_worker.py)."""
         cfg = settings.agent.inference
         self._source_counts = source_counts
+        self._odometry_restarts = odometry_restarts
         self._cfg, self._run_dir = cfg, run_dir
         self._learners, self._replay = learners, replay
         self._robot = settings.agent.robot_id
@@ -141,7 +144,12 @@ class LiveLoop:
             versions_live=tuple(inf.live), versions_refused=self.watcher.refused_total, source=self._source_counts(),
             world_model_version=inf.dslp_input.version or None,
             world_model_versions_live=tuple(inf.dslp_input.versions_live),
-            learner=self._learners.state(), replay=self._replay.state())
+            learner=self._learners.state(), replay=self._replay.state(), worker_restarts=self.worker_restarts(mapping))
+
+    def worker_restarts(self, mapping: Mapping) -> dict[str, int]:
+        """Restarts of each child that is restarted when it dies (core/worker.py `restart`), by process name."""
+        return {"dslp-odometry": self._odometry_restarts(), "dslp-loops": mapping.loop_closer_restarts,
+                "dslp-lanes": self._lanes.restarts, "dslp-scorer": self.version_maps.restarts}
 
     def close(self, mapping: Mapping) -> LiveSummary:
         """Stop the watcher and the thread, write lane_map.geojson, close viz and bus; the summary's part."""

@@ -10,6 +10,9 @@ lines, tree rings, a grid of look-alike blocks) give few ORB inliers on true rev
 false ones, so the nearby-node proposals carry most closures there. Memory stays bounded: only the
 newest `max_maps` local maps are kept, and the map-closures database, which never forgets a map
 (docs/libraries.md §5), is rebuilt from them when it holds twice as many.
+A detection process that dies is started again (core/worker.py `restart`): its local maps and the
+candidates it had not answered are lost, so no closure reaches back before the restart; the maps
+built after it close loops among themselves as before (docs/reliability.md).
 
 A street walled by one continuous facade on each side (central Helsinki's perimeter blocks) lets two
 local maps overlap well at any shift along it, so overlap alone accepted a closure metres off there.
@@ -125,16 +128,24 @@ class LoopCloser:
     def __init__(self, cfg: LoopClosureConfig, local_map_range_m: float = 60.0) -> None:
         """`local_map_range_m`: points kept in a local map built from frames (`add_frame`), around its node."""
         self._worker = Worker("dslp-loops", _serve, cfg.model_dump(), local_map_range_m)
-        self._dead_logged = False
+        self._newest_fed = -1  # the newest map id a sweep was sent for
+        self._lost_through = -1  # maps up to this id were being built by a process that died: never submitted
         self.pending = 0
+
+    @property
+    def restarts(self) -> int:
+        """Detection processes started in place of one that died."""
+        return self._worker.restarts
 
     def add_frame(self, map_id: int, points_base: np.ndarray, T_node_base: np.ndarray) -> None:
         """Integrate one sweep (N, 3) into local map `map_id`, built in the detection process: map-closures'
         voxel map holds the GIL at every sweep, time the frame loop cannot spare on 2 cores."""
         if not self._worker.is_alive():  # its queue would grow by a sweep a frame with nobody reading it
-            self._gone(f"the loop-closure process exited (code {self._worker.exitcode})")
+            self._restart(f"the dslp-loops process exited (code {self._worker.exitcode})")
+        if map_id <= self._lost_through:  # the new process would build it from its last sweeps alone
             return
-        self._worker.send(("frame", map_id, np.asarray(points_base, np.float32), np.asarray(T_node_base, np.float64)))
+        self._newest_fed = max(self._newest_fed, map_id)
+        self._send(("frame", map_id, np.asarray(points_base, np.float32), np.asarray(T_node_base, np.float64)))
 
     def submit(self, map_id: int, points: np.ndarray | None = None,
                guesses: dict[int, np.ndarray] | None = None) -> None:
@@ -144,9 +155,11 @@ class LoopCloser:
         Args:
             guesses: older map id -> (4, 4) T_ref_query from the pose graph, to verify as well.
         """
+        if points is None and map_id <= self._lost_through:
+            return  # its sweeps died with the process that built it
         pts = None if points is None else np.asarray(points, np.float32)
-        self._worker.send(("map", map_id, pts, dict(guesses or {})))
-        self.pending += 1
+        if self._send(("map", map_id, pts, dict(guesses or {}))):
+            self.pending += 1
 
     def poll(self, timeout_s: float = 0.0) -> list[LoopResult]:
         """Results ready now; with timeout_s > 0, wait that long for the next message first."""
@@ -157,8 +170,8 @@ class LoopCloser:
                 item = self._worker.recv(wait)
             except TimeoutError:
                 return out
-            except WorkerError as e:  # the frame loop goes on without loop closures
-                self._gone(str(e))
+            except WorkerError as e:  # it died: a new one takes the next maps
+                self._restart(str(e).splitlines()[0])
                 return out
             wait = 0.0
             if item is None:  # the process finished one map
@@ -180,10 +193,21 @@ class LoopCloser:
         """Stop the detection process; results not polled by now are dropped."""
         self._worker.stop(timeout_s=5.0)
 
-    def _gone(self, why: str) -> None:
-        if not self._dead_logged:
-            log.error("%s; no more loop closures this run", why)
-            self._dead_logged = True
+    def _send(self, msg: tuple) -> bool:
+        """Hand the process a message; False when it had died (it is restarted, the message is dropped)."""
+        try:
+            self._worker.send(msg)
+            return True
+        except WorkerError as e:
+            self._restart(str(e).splitlines()[0])
+            return False
+
+    def _restart(self, why: str) -> None:
+        """A new detection process in place of the dead one (WorkerError once too many died); what it lost."""
+        self._worker.restart(why)
+        log.warning("loop closure: the new process starts with no local maps; %d submitted maps are lost, and the "
+                    "maps up to %d are never submitted", self.pending, self._newest_fed)
+        self.pending, self._lost_through = 0, self._newest_fed
 
 
 class _Database:

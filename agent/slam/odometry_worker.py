@@ -7,6 +7,11 @@ realtime drives dropped sweeps. Here a feeder thread takes each frame
 from the source the moment it exists and sends its sweep to the child (core/worker.py); the frame loop receives the
 frame with its `OdometryStep` once registered, while it was busy with the frame before. The steps
 are exactly those of `Odometry.register` in order, so a run's poses do not change.
+
+A child that dies is started again (core/worker.py `restart`): the frames sent to it and not answered are
+skipped (counted like sparse sweeps), and the new kiss-icp starts a new odometry frame and local map, a
+pose jump (agent/slam/continuity.py) that the first step after the restart reports as a failed
+registration, so the run splits there.
 """
 
 from __future__ import annotations
@@ -16,11 +21,11 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from agent.slam.odometry import Odometry, OdometryConfig, OdometryStep
+from agent.slam.odometry import Odometry, OdometryConfig, OdometryHealth, OdometryStep
 from core.errors import SensorError, WorkerError
 from core.worker import Child, Worker
 from replay.schema import Frame
@@ -57,7 +62,10 @@ class OdometryProcess:
                  is_last: Callable[[Frame], bool] = lambda frame: False) -> None:
         """`depth`: frames sent ahead of the frame loop at most; `is_last(frame)` ends feeding after that frame."""
         self._worker = Worker("dslp-odometry", _serve, cfg.model_dump())  # two queues: sends return at once
-        self._frames: queue.Queue = queue.Queue(maxsize=depth)  # sent, not yet handed to the frame loop
+        self._frames: queue.Queue = queue.Queue(maxsize=depth)  # (frame, child it was sent to), not yet handed on
+        self._child = 0  # counts the children: a frame sent to one that died gets no answer
+        self._fresh = False  # a new child's first step is still to come: it reports the pose jump
+        self._lock = threading.Lock()  # a send and a restart do not interleave
         self._is_last = is_last
         self._stop = threading.Event()
         self._error: BaseException | None = None
@@ -67,10 +75,16 @@ class OdometryProcess:
     def __iter__(self) -> Iterator[Registered]:
         # feeding starts with the frame loop: the simulator's realtime clock starts at its first frame
         self._thread.start()
-        while (frame := self._frames.get()) is not _END:
-            yield Registered(frame, *self._result(frame.seq))
+        while (item := self._frames.get()) is not _END:
+            frame, child = item
+            yield Registered(frame, *self._result(frame.seq, child))
         if self._error is not None:
             raise self._error
+
+    @property
+    def restarts(self) -> int:
+        """Children started in place of one that died."""
+        return self._worker.restarts
 
     def close(self) -> None:
         """Stop feeding, then the child (a registration in progress is finished first)."""
@@ -86,10 +100,12 @@ class OdometryProcess:
         try:
             for frame in frames:
                 s = frame.sweep
-                self._worker.send(_Sweep(frame.seq, frame.stamp_ns, frame.T_base_lidar, s.points, s.point_time_s))
+                with self._lock:
+                    self._worker.send(_Sweep(frame.seq, frame.stamp_ns, frame.T_base_lidar, s.points, s.point_time_s))
+                    child = self._child
                 while not self._stop.is_set():
                     try:
-                        self._frames.put(frame, timeout=0.1)
+                        self._frames.put((frame, child), timeout=0.1)
                         break
                     except queue.Full:
                         continue
@@ -101,13 +117,38 @@ class OdometryProcess:
             if not self._stop.is_set():
                 self._frames.put(_END)
 
-    def _result(self, seq: int) -> tuple[OdometryStep | SensorError, float]:
-        kind, payload, cpu_ms = self._get(seq)
-        return (SensorError(payload) if kind == "skip" else payload), cpu_ms
+    def _result(self, seq: int, child: int) -> tuple[OdometryStep | SensorError, float]:
+        if child != self._child:
+            return SensorError(f"frame {seq} was sent to the odometry process that died"), 0.0
+        try:
+            answer = self._worker.recv()
+        except WorkerError as e:  # it died, or an error other than a sparse sweep ended it
+            self._restart(str(e).splitlines()[0])
+            return SensorError(f"frame {seq} was lost with the odometry process that died"), 0.0
+        kind, payload, cpu_ms = self._check(answer, seq)
+        if kind == "skip":
+            return SensorError(payload), cpu_ms
+        if self._fresh:
+            self._fresh = False
+            payload = replace(payload, health=replace(payload.health or OdometryHealth(1.0, 0.0, 0.0),
+                                                      failed="the odometry process restarted: a new odometry frame"))
+        return payload, cpu_ms
+
+    def _restart(self, why: str) -> None:
+        """A new child in place of the dead one (WorkerError once too many died); the frames in flight are lost."""
+        with self._lock:
+            self._worker.restart(why)
+            self._child += 1
+            self._get(-1)  # its "ready": kiss-icp imported
+        self._fresh = True
 
     def _get(self, seq: int) -> tuple[str, object, float]:
         """The child's next answer, which must be for frame `seq` (-1: the start-up "ready"); its failure raises."""
-        kind, got, payload, cpu_ms = self._worker.recv()
+        return self._check(self._worker.recv(), seq)
+
+    @staticmethod
+    def _check(answer: tuple, seq: int) -> tuple[str, object, float]:
+        kind, got, payload, cpu_ms = answer
         if got != seq:
             raise WorkerError(f"the odometry process answered frame {got} for frame {seq}")
         return kind, payload, cpu_ms
