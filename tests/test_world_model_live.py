@@ -12,6 +12,7 @@ from agent.live.completion import CompletedInput, PartialInput, load_world_model
 from agent.live.config import WorldModelConfig
 from agent.models.dslp import DslpNet
 from agent.models.world_model.net import ROAD_ONE, WorldModelArgs, WorldModelNet
+from agent.perception.bev.input import road_evidence
 from agent.perception.trajectories import WorldPath
 from agent.weights.check import Arrival
 from core.errors import WeightsError
@@ -42,7 +43,8 @@ def test_partial_input_is_x_with_the_no_world_model_sets() -> None:
     bev, observed, traj = crop()
     inp = PartialInput().prepare(bev, observed, traj)
     assert inp.bev is bev and inp.tries == 0
-    assert np.array_equal(inp.feasible, bev[0] >= 0.5) and np.array_equal(inp.drivable, bev[0] > 0.5)
+    road = road_evidence(bev)  # the camera's r where it saw the cell, else the ground share (docs/method.md §2)
+    assert np.array_equal(inp.feasible, road >= 0.5) and np.array_equal(inp.drivable, road > 0.5)
 
 
 def test_completed_input_loads_its_own_line_and_swaps_between_completions(tmp_path) -> None:
