@@ -48,7 +48,7 @@ steps_per_round = 2
 first_round_steps = 2
 val_max_samples = 4
 publish = "always"  # 2 steps on a handful of samples need not beat the live weights: publish anyway
-nice = 10  # a lockstep drive takes every core it may: at its default 19 the learner would wait for it
+nice = 0  # a lockstep drive takes every core it may: below it the learner waited minutes for a version
 
 [learner.optim]
 batch_size = 2

@@ -113,11 +113,16 @@ def test_viz_serve_is_shown_in_a_headless_browser(tmp_path) -> None:
         with Browser(binary) as browser:
             browser.open(page)
             loading = np.asarray(Image.open(browser.screenshot(tmp_path / "loading.png")).convert("L"), np.float32)
-            time.sleep(45)  # the viewer loads its bundle, connects, and draws the frames streamed meanwhile
-            shown = np.asarray(Image.open(browser.screenshot(tmp_path / "dashboard.png")).convert("L"), np.float32)
-        # the viewer's panels with the run in them: far from a blank or loading page, and changed since it opened
+            # the viewer loads its bundle, connects, and draws the frames streamed meanwhile: its panels with the
+            # run in them are far from a blank or loading page
+            deadline = time.monotonic() + 180
+            while True:
+                time.sleep(5)
+                shown = np.asarray(Image.open(browser.screenshot(tmp_path / "dashboard.png")).convert("L"), np.float32)
+                if (shown.std() > 25 and np.abs(shown - loading).mean() > 5) or time.monotonic() > deadline:
+                    break
         assert shown.std() > 25, f"screenshot std {shown.std():.1f}: the viewer shows nothing (see {tmp_path})"
-        assert np.abs(shown - loading).mean() > 5
+        assert np.abs(shown - loading).mean() > 5, f"the viewer never left its loading page (see {tmp_path})"
     finally:
         for child in (viewer, agent):
             child.terminate()
