@@ -60,8 +60,9 @@ def run(
     out: Annotated[Path | None, typer.Option(help="run directory (default: runs/<timestamp>)")] = None,
     pace: Annotated[str | None, typer.Option(help="realtime | lockstep | capped (lockstep, never ahead of real "
                                                   "time); default: \\[agent.sim] pace")] = None,
-    weights: Annotated[Path | None, typer.Option(help="vNNNNNN.safetensors or a learner's weights dir (its newest); "
-                                                      "default: an untrained net")] = None,
+    weights: Annotated[str | None, typer.Option(help="prior (the packaged pretrained net) | untrained | "
+                                                     "vNNNNNN.safetensors or a learner's weights dir (its newest); "
+                                                     "default: prior when one is packaged, else untrained")] = None,
     learner: Annotated[bool, typer.Option("--learner/--no-learner", help="start a learner child (DIR/learner/) "
                                                                          "when none answers on the bus")] = True,
     viz: Annotated[str | None, typer.Option(help="the rerun dashboard: off | save (DIR/recording.rrd) | serve "
@@ -92,6 +93,7 @@ def run(
         from agent.learner_link import LearnerPlan
         from agent.pipeline import run_agent
         from agent.status_view import make_status_view
+        from agent.weights.prior import weights_choice
 
         path = default_config(config)
         settings = load_agent_settings(path, overrides)
@@ -100,10 +102,15 @@ def run(
             from agent.sources.sim.worlds import check_world
 
             check_world(settings.agent.sim.world)
-        plan = LearnerPlan(path, tuple(sets or ())) if learner else None
-        run_dir, summary = run_agent(settings, out=out, duration_s=duration_s, weights=weights, learner=plan,
+        start = weights_choice(weights)
+        # the learner child's rounds start from the weights the agent starts from (one lineage)
+        plan = LearnerPlan(path, tuple(sets or ()), init=start) if learner else None
+        run_dir, summary = run_agent(settings, out=out, duration_s=duration_s, weights=start, learner=plan,
                                      view=make_status_view(console))
         print_summary(summary, run_dir)
+        if summary.stopped_by == "error":  # a thread or child that ended the run: not a success for scripts
+            console.print(f"[red]the run ended on an error:[/] {summary.error} (summary.json `error`)")
+            raise typer.Exit(1)
 
 
 def print_summary(summary: RunSummary, run_dir: Path) -> None:

@@ -41,12 +41,15 @@ class LearnerPlan:
 
     config: Path | None  # the config.toml the agent read; the child reads its [learner] and [bus] there
     sets: tuple[str, ...] = ()  # the agent's --set items; the child takes those for its own tables
+    init: Path | None = None  # the weights the agent started from: the child's first version (None: untrained)
 
 
-def learner_command(store: Path, out_dir: Path, config: Path | None, sets: tuple[str, ...] = ()) -> list[str]:
+def learner_command(store: Path, out_dir: Path, config: Path | None, sets: tuple[str, ...] = (),
+                    init: Path | None = None) -> list[str]:
     """The `dslp-learner` command line of the child (also how to restart it by hand)."""
     cmd = [sys.executable, "-m", "learner.cli", "--replay", str(store), "--out", str(out_dir)]
     cmd += [arg for item in sets if item.split(".")[0] in ("learner", "bus") for arg in ("--set", item)]
+    cmd += ["--init", str(init)] if init is not None else []
     return cmd + (["--config", str(config)] if config is not None else [])
 
 
@@ -87,7 +90,7 @@ class LearnerLink:
             log.warning("no learner started: the replay daemon is not this agent's and [replay] path is empty, "
                         "so the store's location is unknown; run `dslp-learner --replay PATH` where it is")
         else:
-            self.child = self._start(learner_command(store, run_dir / "learner", plan.config, plan.sets))
+            self.child = self._start(learner_command(store, run_dir / "learner", plan.config, plan.sets, plan.init))
 
     @property
     def weights_dir(self) -> Path | None:

@@ -27,6 +27,9 @@ def learn(
     exit_after: Annotated[bool, typer.Option(
         "--exit", help="train one round now, publish it if it passes validation, then exit (batch mode)")] = False,
     no_bus: Annotated[bool, typer.Option("--no-bus", help="do not announce on zenoh (offline training)")] = False,
+    init: Annotated[str | None, typer.Option(
+        help="prior (the packaged pretrained net) | a vNNNNNN.safetensors or weights dir: the first version of a "
+             "new learner (ignored once OUT/weights holds one); default: an untrained net")] = None,
     sets: SetOpt = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
     version: Annotated[bool, version_option("dslp-learner")] = False,
@@ -38,7 +41,7 @@ def learn(
         from learner.runner import run_learner
 
         run_learner(replay, config=config, out=out, device=device, steps=steps, exit_after=exit_after,
-                    announce=not no_bus, overrides=parse_sets(sets))
+                    announce=not no_bus, overrides=parse_sets(sets), init=init)
 
 
 def main() -> None:

@@ -16,6 +16,8 @@ from core.config import default_config, dump_toml
 from learner.config import load_learner_settings
 from learner.daemon import LearnerDaemon
 from learner.distributed import start_ranks
+from learner.init import start_from
+from learner.weights import WeightsDir
 
 log = logging.getLogger(__name__)
 
@@ -30,9 +32,10 @@ def lower_priority(nice: int) -> None:
 
 
 def run_learner(replay: Path, *, config: Path | None, out: Path, device: str, steps: int | None,
-                exit_after: bool, announce: bool = True, overrides: dict[str, Any] | None = None) -> None:
+                exit_after: bool, announce: bool = True, overrides: dict[str, Any] | None = None,
+                init: str | None = None) -> None:
     """Learn from `replay` on `device` ("cpu" | "cuda") until a signal (or, with `exit_after`, for one round of
-    `steps`); under torchrun each rank on its own device."""
+    `steps`); under torchrun each rank on its own device. `init`: `--init` (learner/init.py)."""
     settings = load_learner_settings(default_config(config), overrides)
     if announce:  # a learner on an open bus would publish weights anyone can forge: refused before anything starts
         key_env = settings.learner.hmac_key_env
@@ -44,6 +47,11 @@ def run_learner(replay: Path, *, config: Path | None, out: Path, device: str, st
     out.mkdir(parents=True, exist_ok=True)
     if ranks.rank == 0:  # as loaded: a restart on the other device picks its own values
         (out / "config.toml").write_text(dump_toml(settings))
+        if init is not None:
+            start_from(init, WeightsDir(out / "weights", hmac_key=os.environ.get(settings.learner.hmac_key_env,
+                                                                                  "").encode() or None))
+    if ranks.distributed:  # every rank resumes from the version rank 0 may just have written
+        dist.barrier()
     cfg = settings.learner.on_device(ranks.device.type)
     log.info("training on %s: batches of %d, %d loader workers, %d threads, %s%s", ranks.device, cfg.optim.batch_size,
              cfg.loader_workers, cfg.torch_threads, cfg.precision, ", pinned memory" if cfg.pin_memory else "")

@@ -36,6 +36,7 @@ from agent.models.device import torch_device
 from agent.models.dslp import DslpNet, network_input
 from agent.weights.check import Arrival, live_entry, load_weights
 from agent.weights.manifest import Manifest
+from agent.weights.prior import is_prior, load_prior
 from core.errors import DslpError, WeightsError
 
 log = logging.getLogger(__name__)
@@ -51,7 +52,7 @@ class Job:
     seq: int  # frame index
     stamp_ns: int
     T_world_base: np.ndarray  # (4, 4) float64 optimised pose at the frame; the field's sample frame
-    bev: np.ndarray  # (5, N, N) float32 in [0, 1], prepared by agent/perception/bev/input.py `live_bev`
+    bev: np.ndarray  # (9, N, N) float32 in [0, 1], prepared by agent/perception/bev/input.py `live_bev`
     offered_s: float  # time.monotonic() when offered
     observed: np.ndarray | None = None  # (N, N) bool m from the crop's counts; the world model needs it
     traj: np.ndarray | None = None  # (N, N) bool trajectory cells observed up to now; the world model needs it
@@ -100,13 +101,14 @@ def make_live_model(weights: Path | None, hmac_key: bytes | None, device: torch.
         net = DslpNet().eval()
         log.info("inference starts from an untrained DSLP net (random init, seed 0) on %s", device)
         return LiveModel(net.to(device, memory_format=torch.channels_last), "", None)
-    net, manifest = load_weights(weights, hmac_key=hmac_key)
+    # the packaged prior is package data, trusted as the code is: unsigned, whatever DSLP_WEIGHTS_KEY says
+    net, manifest = load_prior(weights) if is_prior(weights) else load_weights(weights, hmac_key=hmac_key)
     log.info("inference starts from weights v%d (%s) on %s", manifest.version, weights, device)
     return live_model(net, manifest, device)
 
 
 def predict(net: DslpNet, bev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(5, N, N) BEV in [0, 1] -> SLP (N, N) and DP (M, N, N) float32 (docs/method.md §5), on the net's device."""
+    """(9, N, N) BEV in [0, 1] -> SLP (N, N) and DP (M, N, N) float32 (docs/method.md §5), on the net's device."""
     device = next(net.parameters()).device
     x = network_input(torch.from_numpy(bev)[None].to(device)).contiguous(memory_format=torch.channels_last)
     with torch.inference_mode():
@@ -190,12 +192,12 @@ class Inference:
                  entry["phases_s"])
 
     def recent_crops(self) -> list[np.ndarray]:
-        """The newest (5, N, N) BEV crop of the live map inferred on (none before the first inference)."""
+        """The newest (9, N, N) BEV crop of the live map inferred on (none before the first inference)."""
         bev = self._newest_bev
         return [] if bev is None else [bev]
 
     def reference(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """The newest DSLP input (5, N, N) and the live model's SLP (N, N) on it; None until a trained one ran."""
+        """The newest DSLP input (9, N, N) and the live model's SLP (N, N) on it; None until a trained one ran."""
         return self._reference
 
     def reanchor(self, T_world_node: dict[int, np.ndarray]) -> None:

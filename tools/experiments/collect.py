@@ -37,7 +37,7 @@ def drive_config(town: Town, profile: Profile) -> str:
     """The agent config of one drive: its robot id, sample spacing, rare inference, a private bus, no dashboard."""
     # the untrained net's online inference only costs CPU here: once every 10 s of sensor time
     return (f'[agent]\nrobot_id = "{town.name}"\n\n[agent.samples]\nspacing_m = {profile.spacing_m}\n\n'
-            f'[agent.inference]\nrate_hz = 0.1\n\n[viz]\nrerun = "off"\n\n' + private_bus_toml())
+            f'[agent.inference]\nrate_hz = 0.1\n\n[viz]\nrerun = "off"\n\n' + private_bus_toml() + town.sim_toml)
 
 
 def drives_dir(profile: Profile, runs: Path) -> Path:

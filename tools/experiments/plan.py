@@ -16,6 +16,7 @@ class Town:
 
     world: str  # grid | spider | random (generated), helsinki | finland | adlershof (real OSM/SUMO)
     seed: int
+    sim_toml: str = ""  # extra agent config of the drive, e.g. [agent.sim.traffic] keys (tools/pretrain's towns)
 
     @property
     def name(self) -> str:
