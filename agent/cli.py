@@ -48,6 +48,19 @@ def bag_flags(bag: Path | None, lidar_topic: str | None, detections_topic: str |
             "agent.rosbag.detections_topic": detections_topic}
 
 
+def kitti_flags(kitti: Path | None, sequence: str | None) -> dict[str, str]:
+    """The config keys --kitti DIR --sequence NN set (DIR/sequences/NN, checked); one without the other is an error."""
+    if kitti is None:
+        if sequence is not None:
+            raise typer.BadParameter("--sequence goes with --kitti")
+        return {}
+    if sequence is None:
+        raise typer.BadParameter("--kitti needs --sequence NN (the folder DIR/sequences/NN)")
+    from agent.sources.kitti import sequence_dir
+
+    return {"agent.source": "kitti", "agent.kitti.sequence_dir": str(sequence_dir(kitti, sequence))}
+
+
 @app.command()
 def run(
     config: ConfigOpt = None,
@@ -78,6 +91,10 @@ def run(
                                                          "only one)")] = None,
     detections_topic: Annotated[str | None, typer.Option(help="with --bag: the vision_msgs/Detection3DArray topic "
                                                               "(default: the bag's only one, if any)")] = None,
+    kitti: Annotated[Path | None, typer.Option(help="drive a KITTI odometry sequence instead of the simulator: the "
+                                                   "dataset root (DIR/sequences/NN/velodyne/*.bin, times.txt; "
+                                                   "optional DIR/poses/NN.txt)")] = None,
+    sequence: Annotated[str | None, typer.Option(help="with --kitti: the sequence number, e.g. 00 or 7")] = None,
     sets: SetOpt = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
 ) -> None:
@@ -87,7 +104,10 @@ def run(
     flags = {"agent.sim.world": world, "agent.sim.seed": seed, "agent.sim.pace": pace, "viz.rerun": viz,
              "viz.address": viz_address, "viz.port": viz_port}
     flags |= bag_flags(bag, lidar_topic, detections_topic)
+    if bag is not None and kitti is not None:
+        raise typer.BadParameter("--bag and --kitti each replace the simulator: give one")
     with exit_on_errors("dslp-agent"):
+        flags |= kitti_flags(kitti, sequence)
         overrides = parse_sets(sets) | {k: v for k, v in flags.items() if v is not None}
         from agent.config import load_agent_settings
         from agent.learner_link import LearnerPlan

@@ -106,7 +106,7 @@ def test_two_agents_feed_one_store_and_two_ranks_train_what_both_run(tmp_path) -
                 conf.write_text(f'{bus}\n[agent]\nrobot_id = "{robot}"\n\n[replay]\npath = "{store}"\n' + TINY)
                 cmd = [sys.executable, "-m", "agent.cli", "run", "--config", str(conf), "--world", "grid", "--seed",
                        str(seed), "--duration", "600s", "--pace", "lockstep", "--out", str(tmp_path / robot),
-                       "--no-learner"]
+                       "--no-learner", "--weights", "untrained"]
                 procs[robot] = start(cmd, env, tmp_path / f"{robot}.log")
             cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port",
                    str(free_port()), "-m", "learner.cli", "--replay", str(store), "--config", str(learner_conf),

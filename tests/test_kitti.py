@@ -5,29 +5,22 @@ import numpy as np
 from agent.slam.odometry import Odometry, OdometryConfig
 from agent.slam.poses import pose_distance
 from agent.sources.kitti import KittiConfig, KittiSource
-from tests.synthetic_town import MOUNT_HEIGHT, cast, make_town, straight
+from agent.sources.kitti_writer import KittiWriter
+from tests.synthetic_town import MOUNT_HEIGHT, T_BASE_LIDAR, cast, make_town, straight
 
 
 def write_sequence(root, n: int) -> np.ndarray:
-    """n scans along a gentle curve in the KITTI layout; returns the (n, 4, 4) lidar poses."""
+    """n scans along a gentle curve in a KITTI folder with its own poses.txt; returns the (n, 4, 4) lidar poses."""
     town, pose_at = make_town(seed=5), straight(8.0, yaw_rate=0.05)
-    (root / "velodyne").mkdir(parents=True)
-    Tr = np.eye(4)
-    Tr[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]  # velodyne -> camera axes, as in KITTI
-    poses = []
+    writer, poses = KittiWriter(root, root / "poses.txt"), []
     for k in range(n):
         sweep, _ = cast(town, pose_at, k * 0.1, seed=k)
-        raw = np.column_stack([sweep.points, sweep.intensity]).astype(np.float32)
-        raw.tofile(root / "velodyne" / f"{k:06d}.bin")
-        T = pose_at(k * 0.1 + 0.05)
+        T = pose_at(sweep.stamp_ns * 1e-9) @ T_BASE_LIDAR
         T[2, 3] += MOUNT_HEIGHT
+        writer.write(sweep.stamp_ns, sweep.points, sweep.intensity, T)
         poses.append(T)
-    poses = np.stack(poses)
-    T_cam = Tr @ poses @ np.linalg.inv(Tr)
-    np.savetxt(root / "poses.txt", T_cam[:, :3, :].reshape(n, 12))
-    np.savetxt(root / "times.txt", np.arange(n) * 0.1)
-    (root / "calib.txt").write_text("Tr: " + " ".join(map(str, Tr[:3].ravel())) + "\n")
-    return poses
+    writer.close()
+    return np.stack(poses)
 
 
 def test_kitti_layout_yields_frames_that_odometry_tracks(tmp_path) -> None:

@@ -41,7 +41,8 @@ def test_agent_swaps_weights_publishes_lane_graphs_and_records(tmp_path) -> None
                       parent=None, step=1)
     out = tmp_path / "run"
     cmd = [sys.executable, "-c", "from agent.cli import main; main()", "run", "--config", str(config), "--world",
-           "grid", "--seed", "1", "--duration", "20s", "--pace", "lockstep", "--out", str(out)]
+           "grid", "--seed", "1", "--duration", "20s", "--pace", "lockstep", "--weights", "untrained", "--out",
+           str(out)]
     env = dict(os.environ, HOME=str(tmp_path / "home"), OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE")
     with zenoh.open(zenoh_config(BusConfig(hub_endpoint=endpoint), listen=[endpoint], connect=[])) as session:
         graphs = session.declare_subscriber(key(LANE_GRAPH, robot="r1"))

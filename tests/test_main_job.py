@@ -108,7 +108,7 @@ def test_main_job_learns_survives_faults_and_records(tmp_path) -> None:
     out, agent_log = tmp_path / "run", tmp_path / "agent.log"
     env = dict(os.environ, HOME=str(tmp_path / "home"), OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE")
     cmd = [sys.executable, "-m", "agent.cli", "run", "--config", str(config), "--world", "grid", "--seed", "1",
-           "--duration", "600s", "--pace", "lockstep", "--out", str(out)]
+           "--duration", "600s", "--pace", "lockstep", "--weights", "untrained", "--out", str(out)]
     helpers: list[subprocess.Popen] = []
     with zenoh.open(zenoh_config(BusConfig(hub_endpoint=endpoint), listen=[endpoint], connect=[])) as session:
         agent = start(cmd, env, agent_log)

@@ -29,7 +29,8 @@ def piped_run(tmp_path_factory):
     config.write_text(private_bus_toml())
     out = root / "run"
     cmd = [sys.executable, "-c", "from agent.cli import main; main()", "run", "--config", str(config), "--world",
-           "grid", "--duration", "30s", "--pace", "capped", "--viz", "save", "--no-learner", "--out", str(out)]
+           "grid", "--duration", "30s", "--pace", "capped", "--viz", "save", "--no-learner", "--weights",
+           "untrained", "--out", str(out)]
     proc = subprocess.run(cmd, env=dict(os.environ, HOME=str(root / "home"), OMP_NUM_THREADS="1"),
                           capture_output=True, text=True, timeout=540)
     assert proc.returncode == 0, proc.stderr[-3000:]

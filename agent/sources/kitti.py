@@ -1,6 +1,8 @@
-"""A source for the KITTI odometry layout: velodyne/*.bin sweeps, times.txt, poses.txt, calib.txt.
+"""A source for the KITTI odometry layout: velodyne/*.bin sweeps, times.txt, poses, calib.txt.
 
-For measuring odometry and loop closures on public data a user has. The base frame is the lidar
+For measuring odometry and loop closures on public data a user has. The official layout is
+ROOT/sequences/NN/{velodyne/*.bin, times.txt, calib.txt} with the ground truth in ROOT/poses/NN.txt
+(`sequence_dir`); a folder with its own poses.txt also reads. The base frame is the lidar
 frame; KITTI's camera-frame ground truth is moved into it with calib.txt's `Tr` (identity without
 the file) and expressed relative to the first pose, the run's world frame (docs/architecture.md, "Run directory").
 Per-point times come from the azimuth, as the sweep is cut behind the sensor.
@@ -18,10 +20,31 @@ from pydantic import Field
 
 from agent.sources.base import SourceCounts, SourceSummary
 from core.config import Section
-from core.errors import SensorError
+from core.errors import ConfigError, SensorError
 from replay.schema import Frame, SimTruth, Sweep
 
 log = logging.getLogger(__name__)
+
+LAYOUT = "ROOT/sequences/NN/{velodyne/*.bin, times.txt, optional calib.txt}, optional ROOT/poses/NN.txt"
+
+
+def sequence_dir(root: Path, sequence: str) -> Path:
+    """ROOT/sequences/NN for sequence "NN" (digits; "0" -> "00"), checked to hold scans."""
+    if not sequence.isdigit():
+        raise ConfigError(f"--sequence {sequence!r}: a KITTI sequence is a number, e.g. 00 or 7")
+    path = root / "sequences" / f"{int(sequence):02d}"
+    if not any((path / "velodyne").glob("*.bin")):
+        raise ConfigError(f"--kitti {root}: no {path / 'velodyne'}/*.bin; the KITTI odometry layout is {LAYOUT}")
+    return path
+
+
+def poses_file(seq_dir: Path) -> Path | None:
+    """The ground truth of a sequence folder: its poses.txt, else the official ROOT/poses/NN.txt; None without."""
+    official = seq_dir.parent.parent / "poses" / f"{seq_dir.name}.txt"
+    for path in (seq_dir / "poses.txt", official if seq_dir.parent.name == "sequences" else None):
+        if path is not None and path.is_file():
+            return path
+    return None
 
 
 class KittiConfig(Section):
@@ -103,8 +126,8 @@ class KittiSource:
                      truth=truth)
 
     def _ground_truth(self) -> np.ndarray | None:
-        poses = self._dir / "poses.txt"
-        if not poses.is_file():
+        poses = poses_file(self._dir)
+        if poses is None:
             return None
         rows = np.atleast_2d(np.loadtxt(poses))
         if rows.shape != (len(self._scans), 12):
