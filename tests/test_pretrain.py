@@ -199,5 +199,7 @@ def test_status_and_a_run_with_no_time_left_only_report(tmp_path, monkeypatch):
     for args in (["status"], ["run", "--hours", "0", "--target-samples", "10"]):
         result = CliRunner().invoke(app, [*args, "--cache", str(tmp_path / "cache")])
         assert result.exit_code == 0, result.output
-        assert "collected  0 of" in result.output and "next       collect" in result.output
+        # the lineage's samples are the shipped prior's (if one is packaged); none in this cache
+        assert "samples in the lineage; here 0 in 0 drives" in result.output, result.output
+        assert "next       collect" in result.output
     assert not (tmp_path / "cache" / "drives").exists()
