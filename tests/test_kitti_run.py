@@ -22,29 +22,14 @@ from core.bus import zenoh_config
 from core.config import BusConfig
 from replay.schema import LAYERS, to_unit_u8
 from replay.store import ReplayReader
+from tests.agent_process import Watch, start, stop, tiny_learner, version
 from tests.support import private_bus_toml
-from tests.test_main_job import Watch, start, stop, version
 
 ROOT = Path(__file__).resolve().parents[1]
-# a learner that trains 2 steps on batches of 2 once 8 samples train, and publishes every round; held-out
-# places of 20 m and no geometric augmentation keep the split's guard band short, so a 150 m drive has both
-TINY = """
-[learner]
-min_train_samples = 8
-retrain_every_samples = 8
-steps_per_round = 2
-first_round_steps = 2
-val_max_samples = 4
-val_region_m = 20.0
-gate_graph_samples = 0
-publish = "always"
-nice = 0
-
+# held-out places of 20 m and no geometric augmentation keep the split's guard band short, so a 150 m drive has both
+AUGMENT = """
 [learner.augment]
 geometric = false
-
-[learner.optim]
-batch_size = 2
 """
 
 
@@ -78,7 +63,7 @@ def test_a_kitti_sequence_runs_the_whole_loop_from_the_lidar_alone(tmp_path) -> 
     bus_toml = private_bus_toml()
     endpoint = bus_toml.split('"')[1]
     config = tmp_path / "config.toml"
-    config.write_text(bus_toml + TINY)
+    config.write_text(bus_toml + tiny_learner("val_region_m = 20.0", "gate_graph_samples = 0") + AUGMENT)
     out, agent_log = tmp_path / "run", tmp_path / "agent.log"
     cmd = [sys.executable, "-m", "agent.cli", "run", "--config", str(config), "--kitti", str(tmp_path / "kitti"),
            "--sequence", "0", "--weights", "untrained", "--out", str(out)]

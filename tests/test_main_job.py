@@ -14,7 +14,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -24,14 +23,13 @@ from rerun.chunk import RrdReader
 from core.bus import zenoh_config
 from core.config import BusConfig
 from learner.weights import WeightsDir
-from replay.schema import LANE_GRAPH, STATUS, key
 from replay.store import ReplayReader
 from replay.verify import verify
+from tests.agent_process import Watch, start, stop, tiny_learner, version
 from tests.support import private_bus_toml
 
 RERUN = Path(sys.executable).with_name("rerun")
-# a learner that trains 2 steps on batches of 2 whenever 8 new samples arrived, and publishes every round
-TINY = """
+EXTRA = """
 [viz]
 rerun = "save"
 
@@ -40,63 +38,7 @@ rate_hz = 1.0  # the lockstep drive runs 2-3x faster than real time: 2 Hz of sen
 
 [agent.samples]
 region_size_m = 20.0  # a short drive spans several regions, so the learner has held-out ones
-
-[learner]
-min_train_samples = 8
-retrain_every_samples = 8
-steps_per_round = 2
-first_round_steps = 2
-val_max_samples = 4
-publish = "always"  # 2 steps on a handful of samples need not beat the live weights: publish anyway
-nice = 0  # a lockstep drive takes every core it may: below it the learner waited minutes for a version
-
-[learner.optim]
-batch_size = 2
 """
-
-
-class Watch:
-    """The agent's status and lane graphs as the test sees them."""
-
-    def __init__(self, session: zenoh.Session, proc: subprocess.Popen, log: Path) -> None:
-        self._status = session.declare_subscriber(key(STATUS, robot="r1"))
-        # lane graphs are copied out as they arrive, so none waits in a zenoh receive buffer until the end
-        self.graphs: list[bytes] = []
-        self._graph_sub = session.declare_subscriber(key(LANE_GRAPH, robot="r1"),
-                                                     lambda smp: self.graphs.append(smp.payload.to_bytes()))
-        self._proc, self._log = proc, log
-        self.last: dict = {}
-
-    def until(self, what: str, pred, timeout_s: float = 600.0) -> dict:
-        """The first status that satisfies `pred` (the agent must stay up meanwhile)."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            assert self._proc.poll() is None, f"agent exited while waiting for {what}: {self._log.read_text()[-3000:]}"
-            smp = self._status.try_recv()
-            if smp is None:
-                time.sleep(0.1)
-                continue
-            self.last = json.loads(smp.payload.to_string())
-            if pred(self.last):
-                return self.last
-        raise AssertionError(f"no status with {what} within {timeout_s} s; last: {self.last}")
-
-
-def version(status: dict) -> int:
-    return 0 if status["model_version"] == "untrained" else int(status["model_version"][1:])
-
-
-def start(cmd: list[str], env: dict, log: Path) -> subprocess.Popen:
-    with log.open("ab") as out:
-        return subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT)
-
-
-def stop(proc: subprocess.Popen) -> int:
-    proc.send_signal(signal.SIGTERM)
-    try:
-        return proc.wait(timeout=120)
-    finally:
-        proc.kill()
 
 
 @pytest.mark.timeout(1800)
@@ -104,7 +46,7 @@ def test_main_job_learns_survives_faults_and_records(tmp_path) -> None:
     bus_toml = private_bus_toml()
     endpoint = bus_toml.split('"')[1]
     config = tmp_path / "config.toml"
-    config.write_text(bus_toml + TINY)
+    config.write_text(bus_toml + EXTRA + tiny_learner())
     out, agent_log = tmp_path / "run", tmp_path / "agent.log"
     env = dict(os.environ, HOME=str(tmp_path / "home"), OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE")
     cmd = [sys.executable, "-m", "agent.cli", "run", "--config", str(config), "--world", "grid", "--seed", "1",
