@@ -13,10 +13,11 @@ import zenoh
 
 from agent.sources.ros2_zenoh import Ros2ZenohConfig, Ros2ZenohSource, topic_key
 from agent.sources.ros_messages import DETECTION3D_ARRAY, POINTCLOUD2, ros_typestore
+from agent.sources.rosbag_writer import cloud, detection_array
 from core.bus import open_session
 from core.config import BusConfig
 from core.errors import SensorError
-from tests.rosbag_support import car_ahead, cloud, detection_array
+from tests.rosbag_support import car_ahead
 from tests.support import free_port
 from tests.synthetic_town import frames_along, make_town, straight
 

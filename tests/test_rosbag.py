@@ -20,9 +20,10 @@ from agent.mapping import Mapping
 from agent.sources.factory import make_source
 from agent.sources.ros_messages import DETECTION3D_ARRAY, POINTCLOUD2
 from agent.sources.rosbag import RosbagConfig, RosbagSource, pick_topic
+from agent.sources.rosbag_writer import PERIOD_NS, write_bag
 from core.config import BusConfig
 from core.errors import SensorError
-from tests.rosbag_support import PERIOD_NS, car_ahead, write_bag
+from tests.rosbag_support import car_ahead
 from tests.support import private_bus_toml
 from tests.synthetic_town import frames_along, make_town, straight
 from tests.test_odometry import ListSink, relative_to_first

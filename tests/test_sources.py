@@ -12,11 +12,11 @@ from agent.sources.factory import make_source
 from agent.sources.kitti import KittiSource, KittiSummary
 from agent.sources.ros2_zenoh import Ros2ZenohSource, Ros2ZenohSummary
 from agent.sources.rosbag import RosbagSource, RosbagSummary
+from agent.sources.rosbag_writer import write_bag
 from agent.sources.sim.process import SimProcess, SimSummary
 from agent.sources.zenoh import ZenohSource, ZenohSummary
 from core.config import BusConfig
 from core.errors import SensorError
-from tests.rosbag_support import write_bag
 from tests.support import free_port
 from tests.synthetic_town import frames_along, make_town, straight
 from tests.test_kitti import write_sequence
