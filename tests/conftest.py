@@ -16,7 +16,16 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption("--runslow", action="store_true", help="also run tests marked slow")
 
 
+# the files that run the agent and its daemons as processes for a minute or more go to the two workers first, longest
+# first, so that no long one starts when the other worker has nothing left
+LONG_FILES = ("test_main_job.py", "test_operator_view.py", "test_process_hygiene.py", "test_kitti_run.py",
+              "test_zenoh_run.py", "test_fleet.py", "test_live_loop.py", "test_agent_run.py", "test_worker_restarts.py",
+              "test_lidar_only_run.py", "test_georef.py", "test_learner_daemon.py", "test_rosbag.py")
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(LONG_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the same order in every worker
     if config.getoption("--runslow"):
         return
     skip = pytest.mark.skip(reason="slow: run with --runslow")
