@@ -32,6 +32,7 @@ log = logging.getLogger(__name__)
 
 _TICK_S = 0.05  # worker period
 _RESEND_PER_TICK = 16  # re-sends per tick, so a reconnect does not flood the bus
+_ERROR_LOG_EVERY_S = 10.0  # the worker's caught errors are all counted, and logged at most once in this long
 
 
 class ReplayClient:
@@ -60,6 +61,7 @@ class ReplayClient:
         self.resent = 0  # re-sends
         self.lost = 0  # samples given up before the spool held them (outbox full, unwritable spool, unencodable)
         self.errors = 0  # errors the worker caught and carried on after
+        self._error_logged_s = -_ERROR_LOG_EVERY_S
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._run, name="replay-client", daemon=True)
         self._worker.start()
@@ -141,8 +143,11 @@ class ReplayClient:
                 self._stop.set()
                 return
             self.errors += 1
-            log.error("replay client: %s failed (%s: %s); %d errors so far, carrying on", step.__name__,
-                      type(e).__name__, e, self.errors)
+            now = time.monotonic()
+            if now - self._error_logged_s >= _ERROR_LOG_EVERY_S:  # a full disk fails every tick: one line per period
+                self._error_logged_s = now
+                log.error("replay client: %s failed (%s: %s); %d errors so far, carrying on", step.__name__,
+                          type(e).__name__, e, self.errors)
 
     def _spool_outbox(self) -> None:
         batch = []
