@@ -47,7 +47,6 @@ class OptimConfig(Section):
     grad_clip_norm: float = Field(35.0, gt=0)
     lr_power: float = Field(0.0, ge=0)  # 0 = constant within a round
     lr_floor_ratio: float = Field(0.1, gt=0, le=1)
-    warmup_steps: int = Field(0, ge=0)  # a fresh Adam's lr ramps up over its first steps (docs/method.md §7, ours)
 
 
 class AugmentConfig(Section):

@@ -122,19 +122,6 @@ def round_lr(base_lr: float, i: int, steps: int, power: float, floor_ratio: floa
     return base_lr * max((1 - min(i, steps) / steps) ** power, floor_ratio)
 
 
-def warmup_factor(optimizer: torch.optim.Optimizer, warmup_steps: int) -> float:
-    """(k + 1) / warmup_steps for an Adam that has taken k < warmup_steps steps, else 1 (docs/method.md §7, ours).
-
-    k is Adam's own step count, so the warm-up follows the moment estimates: it restarts with a fresh
-    optimiser (weights loaded without their state, such as the prior) and not with a resumed or
-    rolled-back one."""
-    if warmup_steps == 0:
-        return 1.0
-    states = iter(optimizer.state.values())
-    k = int(next(states, {}).get("step", 0))
-    return min(1.0, (k + 1) / warmup_steps)
-
-
 class Learner:
     """Trains a DSLP net on batches; `step()` once, `run(num_steps)` for a round."""
 
@@ -191,8 +178,7 @@ class Learner:
         except StopIteration:
             raise ReplayError("the batch source ran out: feed the learner an endless sample stream") from None
         opt, obj = self._cfg.optim, self._cfg.objective
-        lr = round_lr(opt.lr, self._round_i, self._round_steps, opt.lr_power, opt.lr_floor_ratio) \
-            * warmup_factor(self.optimizer, opt.warmup_steps)
+        lr = round_lr(opt.lr, self._round_i, self._round_steps, opt.lr_power, opt.lr_floor_ratio)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         self.model.train()

@@ -63,19 +63,6 @@ def test_schedule_and_clipping_follow_the_config() -> None:
     assert grads.norm().item() <= 1e-3 * (1 + 1e-5)
 
 
-def test_a_fresh_adam_warms_up_and_a_restored_one_carries_on() -> None:
-    cfg = LearnerConfig.model_validate({"optim": {"lr": 0.01, "warmup_steps": 4}})
-    learner = Learner(cfg, batches(), model=DslpNet(SMALL), step=100)
-    assert [s.lr for s in learner.run(6)] == pytest.approx([0.0025, 0.005, 0.0075, 0.01, 0.01, 0.01])
-    # the optimiser state goes with the weights: a learner given both (a resumed one) does not warm up again
-    state = learner.optimizer.state_dict()
-    resumed = Learner(cfg, batches(), model=learner.model, step=106)
-    resumed.optimizer.load_state_dict(state)
-    assert [s.lr for s in resumed.run(2)] == pytest.approx([0.01, 0.01])
-    fresh = Learner(cfg, batches(), model=learner.model, step=108)  # the same weights with a fresh Adam
-    assert [s.lr for s in fresh.run(2)] == pytest.approx([0.0025, 0.005])
-
-
 def test_round_lr() -> None:
     assert round_lr(1e-3, 0, 100, 0.9, 0.1) == pytest.approx(1e-3)
     assert round_lr(1e-3, 50, 100, 0.9, 0.1) == pytest.approx(1e-3 * 0.5**0.9)
