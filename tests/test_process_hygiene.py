@@ -37,7 +37,9 @@ nice = 10  # a lockstep drive takes every core it may: at its default 19 the lea
 [learner.optim]
 batch_size = 2
 """
-GONE_WITHIN_S = 10.0
+# the learner's forkserver and resource tracker, started just before the kill, most likely notice their parent's end
+# only once their own start-up (importing torch) is done: on 2 cores beside another end-to-end test, over 10 s
+GONE_WITHIN_S = 30.0
 
 
 def loader_workers(learner_pid: int) -> list[psutil.Process]:
