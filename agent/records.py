@@ -181,10 +181,11 @@ class LearnerOutcome:
 
 @dataclass(frozen=True, slots=True)
 class ReplayOutcome:
-    """The replay link's part of the summary: samples never acked by the daemon."""
+    """The replay link's part of the summary: samples never acked by the daemon, and the client's errors."""
 
     samples_unacked: int
     samples_dropped: int
+    replay_client_errors: int  # errors its worker caught and carried on after (an unwritable spool: each tick)
 
     def to_json(self) -> dict[str, object]:
         """The entries."""

@@ -49,7 +49,7 @@ class ReplayLink:
         deadline = time.monotonic() + drain_s
         while self.client.pending and time.monotonic() < deadline:
             time.sleep(0.05)
-        stats = ReplayOutcome(self.client.pending, self.client.dropped)
+        stats = ReplayOutcome(self.client.pending, self.client.dropped, self.client.errors)
         self.client.close()
         if self.child is not None:
             stop_daemon(self.child)

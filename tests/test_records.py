@@ -33,6 +33,7 @@ SUMMARY_KEYS = [
     # added with pose continuity and the simulated ego's safety driver
     "driving", "pose_jumps", "segments", "loop_closures_refused_across_jumps", "jumps", "ate_rmse_segments_m",
     "worker_restarts",  # added with the restart of dead worker children
+    "replay_client_errors",  # added with the soak's full spool disk
 ]  # fmt: skip
 STATUS_KEYS = [
     "robot_id", "wall_s", "frames", "frame_hz", "inferences", "inference_hz", "inference_lag_s",
@@ -57,7 +58,7 @@ def _summary(**parts) -> RunSummary:
     fields = {"source": source, "sim_time_s": 15.0, "wall_time_s": 17.0, "rss_mib": 703.0,
               "points_per_sweep_median": 30015, "timings": {"lidar": StageTiming(30.5, 49.4)},
               "stopped_by": "duration", "error": None, "mapping": mapping, "live": live,
-              "learner": LearnerOutcome(LEARNER, "/run/learner/learner.log"), "replay": ReplayOutcome(0, 0)}
+              "learner": LearnerOutcome(LEARNER, "/run/learner/learner.log"), "replay": ReplayOutcome(0, 0, 0)}
     return RunSummary(**(fields | parts))
 
 

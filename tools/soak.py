@@ -7,7 +7,10 @@ versions come every minute or two) on a private loopback bus, and meanwhile:
   store; SIGKILL the learner once a version of it is live and start it again on the same output (it
   resumes from its checkpoint);
   SIGKILL the daemon and run it for a while with a "full disk" (`min_free_disk_mib` beyond the disk),
-  so nothing is stored or acked and the agent's spool fills, then again normally; and between those,
+  so nothing is stored or acked and the agent's spool fills, then again normally; fill the disk under
+  the agent's spool itself (a tmpfs of `--spool-disk-mib` the soak mounts for it) with a file until
+  writes fail while the daemon is down, hold it full for a fault period, then delete the file and start
+  the daemon again; and between those,
   SIGKILL one of the agent's worker children (`dslp-lanes`, `dslp-loops`, `dslp-odometry` in turn, found
   by their kernel names), which the agent starts again (core/worker.py), at most `MAX_RESTARTS` each;
 - floods the bus with garbage, truncated and nonsensical samples (NaN poses, 600-char region keys, a
@@ -16,8 +19,9 @@ versions come every minute or two) on a private loopback bus, and meanwhile:
 At the end it reports (JSON, and `--report PATH`): samples built, stored, acked and lost, duplicates
 stored, refusals by reason, whether the agent drove to the end, the versions that went live after
 each learner restart, the worker children killed and restarted, and the agent's memory over the run.
-The disk under the agent's spool itself is not filled here (tests/test_replay_client_faults.py does
-that with RLIMIT_FSIZE).
+Mounting the spool's tmpfs needs root (or CAP_SYS_ADMIN); without it the soak says so, keeps the spool in
+the run directory and skips that fault (tests/test_replay_client_faults.py fills a spool's disk without
+root, with RLIMIT_FSIZE).
 """
 
 from __future__ import annotations
@@ -83,6 +87,17 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def mount_tmpfs(path: Path, mib: int) -> str | None:
+    """A tmpfs of `mib` MiB mounted at `path`; None, or why it could not be mounted."""
+    path.mkdir(parents=True, exist_ok=True)
+    try:
+        out = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={mib}m", "tmpfs", str(path)],
+                             capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        return str(e)
+    return None if out.returncode == 0 else (out.stderr.strip() or f"mount exited with {out.returncode}")
+
+
 def nonsense(seq: int, kind: str) -> bytes:
     """A sample of r1 that decodes and makes no sense, or bytes that do not decode."""
     n = 16
@@ -111,8 +126,13 @@ class Soak:
         self.dir = Path(args.out).resolve()
         self.dir.mkdir(parents=True, exist_ok=True)
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.spool_disk = self.dir / "spool_disk"
+        self.spool_disk_error = mount_tmpfs(self.spool_disk, args.spool_disk_mib)
+        if self.spool_disk_error is not None:
+            log.warning("the spool's own disk will not be filled: mounting a %d MiB tmpfs at %s failed (%s); run "
+                        "the soak as root for that fault", args.spool_disk_mib, self.spool_disk, self.spool_disk_error)
         self.config = self.dir / "config.toml"
-        self.config.write_text(f'[bus]\nhub_endpoint = "{self.endpoint}"\n' + TINY)
+        self.config.write_text(self._config_text())
         self.run_dir = self.dir / "run"
         self.env = dict(os.environ, OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE", PYTHONPATH=str(ROOT))
         self.status: dict = {}
@@ -128,6 +148,13 @@ class Soak:
         self.flooded = 0
         self._stop = threading.Event()
 
+    def _config_text(self, **replay: object) -> str:
+        """The agent's and the helpers' config: the private bus, the tiny learner, [replay] with `replay` added."""
+        if self.spool_disk_error is None:
+            replay = {"spool_path": str(self.spool_disk / "replay_spool.lmdb"), **replay}
+        table = "".join(f"{k} = {json.dumps(v)}\n" for k, v in replay.items())
+        return f'[bus]\nhub_endpoint = "{self.endpoint}"\n' + TINY + "\n[replay]\n" + table
+
     def run(self) -> dict:
         duration_s = parse_duration(self.args.duration)
         cmd = [sys.executable, "-m", "agent.cli", "run", "--config", str(self.config), "--world", self.args.world,
@@ -141,7 +168,10 @@ class Soak:
             flood = threading.Thread(target=self._flood, args=(session,), daemon=True)
             flood.start()
             t0 = time.monotonic()
-            faults = ("kill_daemon", "kill_worker", "kill_learner", "kill_worker", "full_disk", "kill_worker")
+            # the spool's disk is filled first, while its file holds only the few pages of a daemon that keeps
+            # up: later outages reuse the pages the earlier ones grew it to (LMDB), and might never hit the wall
+            faults = ("fill_spool_disk", "kill_worker", "kill_daemon", "kill_worker", "kill_learner", "kill_worker",
+                      "full_disk", "kill_worker")
             next_fault, i = t0 + self.args.fault_every, 0
             signal.signal(signal.SIGTERM, lambda *_: agent.send_signal(signal.SIGTERM))  # end the drive, then report
             try:
@@ -167,6 +197,8 @@ class Soak:
                     p.send_signal(signal.SIGTERM)
                 helper_codes = [p.wait(timeout=120) for p in self.helpers]
                 status.undeclare()
+                if self.spool_disk_error is None:
+                    subprocess.run(["umount", str(self.spool_disk)], check=False)
         return self._report(code, helper_codes, time.monotonic() - t0)
 
     def _start(self, cmd: list[str], name: str) -> subprocess.Popen:
@@ -210,11 +242,31 @@ class Soak:
 
     def full_disk(self) -> None:
         full = self.dir / "replay_full_disk.toml"  # nothing is stored, nothing acked: the agent spools
-        full.write_text(self.config.read_text() + "\n[replay]\nmin_free_disk_mib = 1099511627776\n")
+        full.write_text(self._config_text(min_free_disk_mib=1 << 40))
         self._kill(self.daemon_pid, "replay daemon")
         self._serve(full)
         time.sleep(self.args.fault_every / 2)
         self._kill(self.daemon_pid, "replay daemon (full disk)")
+        self._serve(self.config)
+
+    def fill_spool_disk(self) -> None:
+        if self.spool_disk_error is not None:
+            self._event(f"spool disk not filled: {self.spool_disk_error}")
+            return
+        # the daemon stays down for twice a full-disk phase, so the spool must outgrow the pages its file already
+        # holds (LMDB reuses those): its writes then fail for real
+        self._kill(self.daemon_pid, "replay daemon")
+        filler = self.spool_disk / "filler"
+        with filler.open("wb") as f:
+            try:
+                while True:
+                    f.write(bytes(1 << 20))
+                    f.flush()
+            except OSError as e:  # ENOSPC: the spool's next write fails too
+                self._event(f"spool disk full ({e.strerror}, {filler.stat().st_size >> 20} MiB of filler)")
+        time.sleep(self.args.fault_every)
+        filler.unlink()
+        self._event("spool disk freed")
         self._serve(self.config)
 
     def kill_learner(self) -> None:
@@ -299,6 +351,8 @@ class Soak:
             "dropped_frames": summary.get("dropped_frames"),
             "samples_built": built, "samples_stored": len(seqs), "samples_unacked_at_end": unacked,
             "samples_dropped_from_spool": dropped, "missing_seqs": missing[:50],
+            "replay_client_errors": summary.get("replay_client_errors"),
+            "spool_disk": "filled" if self.spool_disk_error is None else f"not filled: {self.spool_disk_error}",
             "acked_samples_lost": max(len(missing) - (unacked or 0) - (dropped or 0), 0),
             "duplicate_seqs_stored": len(seqs) - len(set(seqs)), "store_resends_deduplicated": state.duplicates,
             "store_conflicts": state.conflicts, "store_verify_problems": verify(self.run_dir / "replay"),
@@ -322,6 +376,8 @@ def main() -> None:
     p.add_argument("--fault-every", type=float, default=60.0, help="seconds between faults")
     p.add_argument("--restart-after", type=float, default=5.0, help="seconds a killed process stays down")
     p.add_argument("--flood-hz", type=float, default=20.0, help="malformed messages per second")
+    p.add_argument("--spool-disk-mib", type=int, default=512,
+                   help="size of the tmpfs mounted for the agent's spool, which a fault fills (needs root)")
     p.add_argument("--report", default="", help="also write the report JSON here")
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
