@@ -196,7 +196,8 @@ def test_status_and_a_run_with_no_time_left_only_report(tmp_path, monkeypatch):
     from tools.pretrain.__main__ import app
 
     monkeypatch.chdir(tmp_path)  # `run` works from the repository root; the test's cwd comes back after
-    for args in (["status"], ["run", "--hours", "0", "--target-samples", "10"]):
+    # a target no shipped lineage reaches: a converged prior's lineage would otherwise be complete
+    for args in (["status"], ["run", "--hours", "0", "--target-samples", "1000000"]):
         result = CliRunner().invoke(app, [*args, "--cache", str(tmp_path / "cache")])
         assert result.exit_code == 0, result.output
         # the lineage's samples are the shipped prior's (if one is packaged); none in this cache
