@@ -257,11 +257,10 @@ class Soak:
         # holds (LMDB reuses those): its writes then fail for real
         self._kill(self.daemon_pid, "replay daemon")
         filler = self.spool_disk / "filler"
-        with filler.open("wb") as f:
+        with filler.open("wb", buffering=0) as f:  # unbuffered: nothing left to flush (and fail) at close
             try:
                 while True:
                     f.write(bytes(1 << 20))
-                    f.flush()
             except OSError as e:  # ENOSPC: the spool's next write fails too
                 self._event(f"spool disk full ({e.strerror}, {filler.stat().st_size >> 20} MiB of filler)")
         time.sleep(self.args.fault_every)
