@@ -5,8 +5,8 @@
 The same config and options as `dslp-agent run` build the same world (`[agent.sim]`). Each frame is
 streamed into the bag as it is simulated (agent/sources/rosbag_writer.py): the sweeps on /points as
 PointCloud2 with Ouster-style per-point times (`t`, ns), the simulated detector's boxes on /detections
-as Detection3DArray, and the lidar mount on /tf_static; the camera's colours and road values, the
-ground truth and the lanes are left out, as a recorded bag has none. Needs the `[ros]` extra.
+as Detection3DArray, and the lidar mount on /tf_static. The camera is off (a recorded bag has no road
+values), and the ground truth and the lanes are left out. Needs the `[ros]` extra.
 """
 
 from __future__ import annotations
@@ -62,7 +62,10 @@ def main() -> None:
     args = ap.parse_args()
     setup_logging(args.verbose)
     overrides = {k: v for k, v in {"agent.sim.world": args.world, "agent.sim.seed": args.seed,
-                                   "agent.sim.pace": "lockstep"}.items() if v is not None}
+                                   "agent.sim.pace": "lockstep",
+                                   # a bag carries no camera values, so the simulator renders none (and its
+                                   # drive is the one of `dslp-agent run --set agent.sim.camera.enabled=false`)
+                                   "agent.sim.camera.enabled": False}.items() if v is not None}
     if args.out.exists():
         raise SystemExit(f"bag_from_sim: {args.out} exists: pick another OUT")
     try:

@@ -170,8 +170,10 @@ class SimSource:
         boxes = self._boxes(vehicles)
         detections = self._detector.detect(boxes, hits.owner, np.linalg.inv(T_lidar_end), rng)
         t4 = time.perf_counter()
-        sweep = Sweep(self._stamp_ns(), hits.points_lidar, hits.point_time_s, intensity.astype(np.float32),
-                      hits.ring, rgb, road_prob)
+        # the sweep as a lidar driver publishes it: float32 coordinates and per-point times in whole ns, so
+        # a recorded bag of this drive carries the very values the in-process run sees (docs/libraries.md §4)
+        sweep = Sweep(self._stamp_ns(), hits.points_lidar.astype(np.float32).astype(np.float64),
+                      np.rint(hits.point_time_s * 1e9) * 1e-9, intensity.astype(np.float32), hits.ring, rgb, road_prob)
         frame = Frame(self._seq, self._stamp_ns(), sweep, detections, self.T_base_lidar, self._truth(boxes, vehicles))
         self._seq += 1
         self.stats.frames += 1
