@@ -4,7 +4,7 @@ import numpy as np
 
 from agent.perception.bev.map import BevConfig, BevMap
 from agent.perception.trajectories import WorldPath
-from agent.samples.builder import SampleBuilder, SamplesConfig
+from agent.samples.builder import SampleBuilder, SamplesConfig, span_m
 from agent.slam.pose_graph import Anchor
 from agent.slam.poses import planar_pose
 from replay.codec import decode, encode
@@ -36,8 +36,8 @@ def ground_sweep(x_ego: float) -> tuple[Sweep, np.ndarray]:
                  np.full((n, 3), 80, np.uint8), road), pts
 
 
-def drive(frames: int):
-    """Ego along +x at 1 m per frame; a car overtakes at y = +2 m (left of the ego)."""
+def drive(frames: int, parked: WorldPath | None = None):
+    """Ego along +x at 1 m per frame; a car overtakes at y = +2 m (left of the ego); `parked` tracked too."""
     bev, sink = BevMap(BevConfig(), spill_dir=None), ListSink()
     builder = SampleBuilder(SamplesConfig(), "r1", sink)
     poses = [planar_pose(float(i), 0.0, 0.0) for i in range(frames)]
@@ -51,7 +51,8 @@ def drive(frames: int):
         def paths(t0, t1, i=i):
             ego = WorldPath(-1, "ego", stamps[: i + 1], np.stack(poses[: i + 1])[:, :2, 3], np.zeros(i + 1))
             k = car.stamps_ns <= stamps[i]
-            return [ego, WorldPath(3, "car", car.stamps_ns[k], car.xy_m[k], car.heading_rad[k])]
+            return [ego, WorldPath(3, "car", car.stamps_ns[k], car.xy_m[k], car.heading_rad[k]),
+                    *([] if parked is None else [parked])]
         builder.advance(i, int(stamps[i]), float(i), poses[i], bev, poses.__getitem__, paths)
         builder.flush()  # the samples this frame started are made on the builder's worker
         counts.append(len(sink.samples))
@@ -76,6 +77,17 @@ def test_finalisation_waits_for_the_horizon_and_holds_past_and_future() -> None:
     ahead = np.s_[CANVAS // 2 - 140:CANVAS // 2 - 110, CANVAS // 2 - 5:CANVAS // 2 + 5]  # 22-28 m ahead
     assert s.present_count[ahead].max() == 0 and s.full_count[ahead].min() > 0
     assert decode(encode(s), expect=Sample).trajectories[0].track_id == s.trajectories[0].track_id
+
+
+def test_a_parked_cars_wandering_track_labels_nothing() -> None:
+    rng = np.random.default_rng(0)
+    stamps = np.arange(26, dtype=np.int64) * STEP_NS
+    wander = np.array([12.0, -3.0]) + rng.uniform(-1.5, 1.5, (26, 2))  # boxes completed from whatever faces show
+    parked = WorldPath(4, "car", stamps, wander, rng.uniform(-np.pi, np.pi, 26))
+    _, sink, _ = drive(26, parked)
+    ids = {t.track_id for s in sink.samples for t in s.trajectories}
+    assert ids == {-1, 3}
+    assert span_m(np.array([[0.0, 0.0], [3.0, 1.0], [1.0, 4.0]])) == 5.0 and span_m(np.zeros((0, 2))) == 0.0
 
 
 def test_polylines_lie_on_the_road_raster() -> None:

@@ -46,6 +46,7 @@ class SamplesConfig(Section):
     resolution_m: float = Field(0.2, gt=0)
     min_observed_fraction: float = Field(0.01, ge=0, le=1)
     region_size_m: float = Field(100.0, gt=0)
+    min_track_span_m: float = Field(5.0, ge=0)  # a vehicle's trajectory in a sample spans at least this
 
     @model_validator(mode="after")
     def _canvas_holds_grid(self) -> SamplesConfig:
@@ -203,7 +204,8 @@ class SampleBuilder:
         half_m = c.canvas_px * c.resolution_m / 2
         trajectories: list[Trajectory] = []
         for path in window:
-            trajectories += to_sample(path, T_world_sample, p.stamp_ns, t0_ns, now_ns, half_m)
+            trajectories += [t for t in to_sample(path, T_world_sample, p.stamp_ns, t0_ns, now_ns, half_m)
+                             if path.track_id < 0 or span_m(t.xy_m) >= c.min_track_span_m]
         x, y = T_world_sample[:2, 3]
         self._sink.put(Sample(
             robot_id=self._robot_id, seq=self._first_seq + self.finalised, stamp_ns=p.stamp_ns,
@@ -225,3 +227,12 @@ class SampleBuilder:
         future = full_count[grid] > present_count[grid]
         return bool((present_count[grid] > 0).sum() >= need and (full_count[grid] > 0).sum() >= need
                     and future.sum() >= need)
+
+
+def span_m(xy: np.ndarray) -> float:
+    """The diagonal of a polyline's (K, 2) bounding box: how far the vehicle got within the sample.
+
+    A parked car's box wanders by metres as the robot passes it (the lidar detector completes whichever
+    faces it sees, docs/method.md §3), so its "moving" track lies beside the lane and would teach one there.
+    """
+    return float(np.linalg.norm(np.ptp(xy, axis=0))) if len(xy) else 0.0
