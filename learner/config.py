@@ -129,6 +129,7 @@ class LearnerConfig(Section):
     publish: Literal["gated", "always"] = "gated"  # always: every validated round goes live (experiment curves)
     gate_tolerance: float = Field(0.01, ge=0, lt=1)  # a candidate's loss must be this share below the live one's
     gate_graph_tolerance: float = Field(0.0, ge=0, le=1)  # ... and its graphs' GEO F1 at most this below theirs
+    gate_loss_slack: float = Field(0.25, ge=0)  # graphs decide; the loss may be at most this share above the live one
     gate_graph_samples: int = Field(48, ge=0)  # held-out samples whose fitted lane graphs the gate scores
     loader_workers: int = Field(1, ge=0)
     torch_threads: int = Field(1, ge=1)

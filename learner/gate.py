@@ -9,8 +9,13 @@ trajectories, so a real robot without ground truth is gated the same way:
   field of up to `gate_graph_samples` of those samples, GEO-scored (agent/eval/map_metrics.py) against
   the sample's trajectories inside its frame. Where the world has ground-truth lanes (simulation) the
   graphs are scored against them too, for the record only (`gt_` metrics).
-The candidate goes live only if its loss is more than `gate_tolerance` below the live weights' and its
-graphs' GEO F1 at most `gate_graph_tolerance` below theirs.
+Where both have graph scores, the graphs decide: the candidate goes live if its graphs' GEO F1 is above
+the live weights' (or no more than `gate_graph_tolerance` below it with a loss `gate_tolerance` below
+theirs), and its loss is at most `gate_loss_slack` above theirs. The slack only stops a collapsed or
+diverged round (a net that predicts no lanes had twice the live loss): in the 20-minute runs of
+docs/results/lidar_only.md the graph score moved with the graphs' score against the ground-truth lanes
+in every round, the loss against it in two of five (rounds better on the true lanes with a loss 2 % and
+11 % higher). Without graph scores the loss alone must be `gate_tolerance` below the live one.
 """
 
 from __future__ import annotations
@@ -147,11 +152,20 @@ def passes_gate(new: dict[str, float], live: dict[str, float], cfg: LearnerConfi
         return GateDecision(True, "[learner] publish = 'always'")
     if not math.isfinite(live_loss):
         return GateDecision(False, "the live weights have no validation loss to compare with")
-    if not loss < live_loss * (1 - cfg.gate_tolerance):
-        return GateDecision(False, f"validation loss {loss:.4f} is not {cfg.gate_tolerance:.1%} below "
-                                   f"the live {live_loss:.4f}")
+    lower_loss = loss < live_loss * (1 - cfg.gate_tolerance)
     f1, live_f1 = new.get("graph_geo_f1", math.nan), live.get("graph_geo_f1", math.nan)
-    if math.isfinite(f1) and math.isfinite(live_f1) and f1 < live_f1 - cfg.gate_graph_tolerance:
+    if not (math.isfinite(f1) and math.isfinite(live_f1)):
+        if not lower_loss:
+            return GateDecision(False, f"validation loss {loss:.4f} is not {cfg.gate_tolerance:.1%} below "
+                                       f"the live {live_loss:.4f}")
+        return GateDecision(True, f"validation loss {loss:.4f} < live {live_loss:.4f} (no graph scores)")
+    if f1 < live_f1 - cfg.gate_graph_tolerance:
         return GateDecision(False, f"lane-graph GEO F1 {f1:.3f} is below the live {live_f1:.3f}")
-    return GateDecision(True, f"validation loss {loss:.4f} < live {live_loss:.4f}, graph GEO F1 "
-                              f"{f1:.3f} vs live {live_f1:.3f}")
+    if loss > live_loss * (1 + cfg.gate_loss_slack):
+        return GateDecision(False, f"validation loss {loss:.4f} is more than {cfg.gate_loss_slack:.0%} above "
+                                   f"the live {live_loss:.4f}")
+    if not (f1 > live_f1 or lower_loss):
+        return GateDecision(False, f"lane-graph GEO F1 {f1:.3f} is not above the live {live_f1:.3f} and the "
+                                   f"validation loss {loss:.4f} is not {cfg.gate_tolerance:.1%} below {live_loss:.4f}")
+    return GateDecision(True, f"graph GEO F1 {f1:.3f} vs live {live_f1:.3f}, validation loss {loss:.4f} vs "
+                              f"live {live_loss:.4f}")
