@@ -14,8 +14,8 @@ the live weights' (or no more than `gate_graph_tolerance` below it with a loss `
 theirs), and its loss is at most `gate_loss_slack` above theirs. The slack only stops a collapsed or
 diverged round (a net that predicts no lanes had twice the live loss): in the 20-minute runs of
 docs/results/lidar_only.md the graph score moved with the graphs' score against the ground-truth lanes
-in every round, the loss against it in two of five (rounds better on the true lanes with a loss 2 % and
-11 % higher). Without graph scores the loss alone must be `gate_tolerance` below the live one.
+in all seven rounds, the loss against it in three (rounds better on the true lanes with a loss 2-11 %
+higher). Without graph scores the loss alone must be `gate_tolerance` below the live one.
 """
 
 from __future__ import annotations
