@@ -42,6 +42,8 @@ class OptimConfig(Section):
 
     batch_size: int = Field(16, gt=0)
     lr: float = Field(2e-3, gt=0)  # ours: short continual rounds (50 steps: val loss 46.9 vs 51.7 at 1e-3, poly 0.9)
+    settled_after_steps: int = Field(1000, ge=0)  # weights with this many steps behind them train at settled_lr:
+    settled_lr: float = Field(2e-4, gt=0)  # fine-tuning a pretrained net at lr undid it (docs/method.md §7)
     betas: tuple[float, float] = (0.9, 0.999)
     weight_decay: float = Field(1e-4, ge=0)
     grad_clip_norm: float = Field(35.0, gt=0)
@@ -129,7 +131,7 @@ class LearnerConfig(Section):
     publish: Literal["gated", "always"] = "gated"  # always: every validated round goes live (experiment curves)
     gate_tolerance: float = Field(0.01, ge=0, lt=1)  # a candidate's loss must be this share below the live one's
     gate_graph_tolerance: float = Field(0.0, ge=0, le=1)  # ... and its graphs' GEO F1 at most this below theirs
-    gate_loss_slack: float = Field(0.25, ge=0)  # graphs decide; the loss may be at most this share above the live one
+    gate_loss_slack: float = Field(0.10, ge=0)  # graphs decide; the loss may be at most this share above the live one
     gate_graph_samples: int = Field(48, ge=0)  # held-out samples whose fitted lane graphs the gate scores
     loader_workers: int = Field(1, ge=0)
     torch_threads: int = Field(1, ge=1)

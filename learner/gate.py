@@ -11,11 +11,12 @@ trajectories, so a real robot without ground truth is gated the same way:
   graphs are scored against them too, for the record only (`gt_` metrics).
 Where both have graph scores, the graphs decide: the candidate goes live if its graphs' GEO F1 is above
 the live weights' (or no more than `gate_graph_tolerance` below it with a loss `gate_tolerance` below
-theirs), and its loss is at most `gate_loss_slack` above theirs. The slack only stops a collapsed or
-diverged round (a net that predicts no lanes had twice the live loss): in the 20-minute runs of
+theirs), and its loss is at most `gate_loss_slack` above theirs. In the 20-minute runs of
 docs/results/lidar_only.md the graph score moved with the graphs' score against the ground-truth lanes
 in all seven rounds, the loss against it in three (rounds better on the true lanes with a loss 2-11 %
-higher). Without graph scores the loss alone must be `gate_tolerance` below the live one.
+higher); in first rounds on a hundred samples the graph score rose in every round, those that were worse
+on the true lanes included, and those had a loss 8-124 % above the live one's. Without graph scores the
+loss alone must be `gate_tolerance` below the live one.
 """
 
 from __future__ import annotations

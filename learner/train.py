@@ -26,7 +26,7 @@ from torch.nn.parallel import DistributedDataParallel
 from agent.models.dslp import DslpNet, ModelArgs, network_input
 from core.errors import ConfigError, ReplayError
 from core.malloc import keep_large_blocks
-from learner.config import LearnerConfig
+from learner.config import LearnerConfig, OptimConfig
 from learner.distributed import broadcast_state, state_digest
 from learner.objectives import total_loss
 
@@ -122,6 +122,15 @@ def round_lr(base_lr: float, i: int, steps: int, power: float, floor_ratio: floa
     return base_lr * max((1 - min(i, steps) / steps) ** power, floor_ratio)
 
 
+def base_lr(opt: OptimConfig, step: int) -> float:
+    """The rate of a round from weights `step` steps old: `lr` while young, `settled_lr` from settled_after_steps.
+
+    A pretrained net (the prior has thousands of steps) fine-tuned at the young rate on a new robot's first
+    hundred samples forgot its lanes (docs/method.md §7, ours).
+    """
+    return opt.settled_lr if step >= opt.settled_after_steps else opt.lr
+
+
 class Learner:
     """Trains a DSLP net on batches; `step()` once, `run(num_steps)` for a round."""
 
@@ -165,6 +174,7 @@ class Learner:
         self.alpha_value = cfg.objective.alpha_value  # "mean": the daemon sets the data's own each round
         self._round_steps = round_steps
         self._round_i = 0
+        self._base_lr = base_lr(opt, step)
 
     def feed(self, batches: Iterable[Batch]) -> None:
         """Train on `batches` from now on (a new round's sample mix)."""
@@ -178,7 +188,7 @@ class Learner:
         except StopIteration:
             raise ReplayError("the batch source ran out: feed the learner an endless sample stream") from None
         opt, obj = self._cfg.optim, self._cfg.objective
-        lr = round_lr(opt.lr, self._round_i, self._round_steps, opt.lr_power, opt.lr_floor_ratio)
+        lr = round_lr(self._base_lr, self._round_i, self._round_steps, opt.lr_power, opt.lr_floor_ratio)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         self.model.train()
@@ -209,6 +219,7 @@ class Learner:
     def start_round(self, num_steps: int) -> None:
         """Plan the schedule of a round of exactly `num_steps` steps (docs/method.md §7, ours)."""
         self._round_steps, self._round_i = num_steps, 0
+        self._base_lr = base_lr(self._cfg.optim, self.global_step)  # a round keeps the rate it started at
 
     def run(self, num_steps: int, on_step: Callable[[StepStats], None] | None = None) -> list[StepStats]:
         """A round of `num_steps` steps; `on_step` sees each step's stats (progress display)."""

@@ -38,10 +38,10 @@ def test_the_gate_needs_a_candidate_better_than_live_weights_that_have_metrics()
     assert not refused.passed and "GEO F1" in refused.reason
     lenient = LearnerConfig(gate_graph_tolerance=0.05)
     assert passes_gate({"loss": 0.5, "graph_geo_f1": 0.10}, {"loss": 1.0, "graph_geo_f1": 0.12}, lenient).passed
-    # the graphs decide: better graphs with a somewhat higher loss go live, a collapsed round does not
-    assert passes_gate({"loss": 1.11, "graph_geo_f1": 0.18}, {"loss": 1.0, "graph_geo_f1": 0.12}, GATED).passed
-    collapsed = passes_gate({"loss": 2.1, "graph_geo_f1": 0.13}, {"loss": 1.0, "graph_geo_f1": 0.12}, GATED)
-    assert not collapsed.passed and "25% above" in collapsed.reason
+    # the graphs decide: better graphs with a slightly higher loss go live, a round whose loss rose further does not
+    assert passes_gate({"loss": 1.06, "graph_geo_f1": 0.18}, {"loss": 1.0, "graph_geo_f1": 0.12}, GATED).passed
+    worse = passes_gate({"loss": 1.14, "graph_geo_f1": 0.18}, {"loss": 1.0, "graph_geo_f1": 0.12}, GATED)
+    assert not worse.passed and "10% above" in worse.reason
     tie = passes_gate({"loss": 1.0, "graph_geo_f1": 0.12}, {"loss": 1.0, "graph_geo_f1": 0.12}, GATED)
     assert not tie.passed and "not above" in tie.reason
     assert passes_gate({"loss": 0.9, "graph_geo_f1": 0.12}, {"loss": 1.0, "graph_geo_f1": 0.12}, GATED).passed

@@ -10,7 +10,7 @@ import torch
 from agent.models.dslp import DslpNet, ModelArgs
 from core.errors import ConfigError, ReplayError
 from learner.config import LabelConfig, LearnerConfig, LearnerSettings, load_learner_settings
-from learner.train import Learner, collate, fresh_model, round_lr
+from learner.train import Learner, base_lr, collate, fresh_model, round_lr
 
 torch.set_num_threads(1)
 REPO_CONFIG = Path(__file__).resolve().parents[1] / "config.toml"
@@ -61,6 +61,15 @@ def test_schedule_and_clipping_follow_the_config() -> None:
     # the gradients the optimiser used were clipped to the global norm
     grads = torch.cat([p.grad.flatten() for p in learner.model.parameters()])
     assert grads.norm().item() <= 1e-3 * (1 + 1e-5)
+
+
+def test_weights_with_many_steps_behind_them_train_at_the_settled_rate() -> None:
+    cfg = LearnerConfig.model_validate({"optim": {"lr": 0.01, "settled_lr": 0.001, "settled_after_steps": 102}})
+    learner = Learner(cfg, batches(), model=DslpNet(SMALL), step=100)
+    young = learner.run(3)  # a round keeps the rate it started at, although it ends past the threshold
+    settled = learner.run(2)
+    assert [s.lr for s in young + settled] == pytest.approx([0.01] * 3 + [0.001] * 2)
+    assert base_lr(cfg.optim, 101) == 0.01 and base_lr(cfg.optim, 102) == 0.001
 
 
 def test_round_lr() -> None:
