@@ -57,6 +57,7 @@ def learner_settings(run: RowRun, round_no: int) -> LearnerSettings:
         "learner.publish": "always",  # experiments keep every validated round; the gate guards a live robot
         "learner.loader_workers": 0,  # one core per row: two rows train side by side on 2 cores
         "learner.min_train_samples": 8,
+        "learner.optim.settled_after_steps": p.rounds * p.steps,  # a row trains at one rate, however long
         "learner.val_region_share": HELD_OUT_SHARE,
         "learner.labels.size_px": p.size_px,
         "learner.labels.resolution_m": p.resolution_m,
