@@ -4,7 +4,8 @@ Runs `dslp-agent run` (default: grid world, `--pace capped`, no learner) on a pr
 samples the CPU times (user + system) of the agent, each of its threads and every descendant once a
 second, and reports CPU-seconds per simulated second over the steady part of the drive (after
 `--warmup` of simulated time, up to the last sample with every process alive), grouped as
-"simulator" (a robot does not pay it) and "robot stages" (everything else), plus the total.
+"simulator" (the simulator and the ground-truth scorer: a robot pays neither) and "robot stages"
+(everything else), plus the total.
 CPU times, not wall time: a shared machine slows the run down but changes these numbers much less.
 
 Processes and threads are named by a `sitecustomize` hook put on the run's PYTHONPATH (the bench's
@@ -34,7 +35,9 @@ import psutil  # noqa: E402
 from tools.bench_loop import bench_config, role, tree  # noqa: E402
 
 SAMPLE_EVERY_S = 1.0
-SIMULATOR = ("dslp-sim",)  # the simulator worker (SUMO runs inside it, libsumo): a robot does not run it
+# the simulator worker (SUMO runs inside it, libsumo) and the scorer of the live map against the simulator's ground
+# truth (started only where the run has GT lanes, agent/eval/version_maps.py): a robot runs neither
+SIMULATOR = ("dslp-sim", "dslp-scorer")
 # the hook every Python process of the run imports at start-up (PYTHONPATH): kernel names for threads and children
 SITECUSTOMIZE = '''
 import ctypes, multiprocessing.process, threading
