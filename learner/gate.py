@@ -13,10 +13,11 @@ Where both have graph scores, the graphs decide: the candidate goes live if its 
 the live weights' (or no more than `gate_graph_tolerance` below it with a loss `gate_tolerance` below
 theirs), and its loss is at most `gate_loss_slack` above theirs. In the 20-minute runs of
 docs/results/lidar_only.md the graph score moved with the graphs' score against the ground-truth lanes
-in all seven rounds, the loss against it in three (rounds better on the true lanes with a loss 2-11 %
-higher); in first rounds on a hundred samples the graph score rose in every round, those that were worse
-on the true lanes included, and those had a loss 8-124 % above the live one's. Without graph scores the
-loss alone must be `gate_tolerance` below the live one.
+in all but one of fifteen rounds (that one ahead by 0.010, within the noise of 48 samples), the loss
+against it in three (rounds better on the true lanes with a loss 2-11 % higher); in first rounds on a
+hundred samples the graph score rose in every round, those worse on the true lanes included, and those
+had a loss 7.6-124 % above the live one's (the better ones at most 11 %). Without graph scores the loss
+alone must be `gate_tolerance` below the live one.
 """
 
 from __future__ import annotations

@@ -48,7 +48,7 @@ class Recipe:
         "learner.val_region_share": 0.2,  # the training towns' held-out places: the validation curve
         "learner.val_max_samples": 128,  # a smoother curve than the continual default of 64
         "learner.augment.camera_dropout": 0.5,  # robots whose camera is off or blind still get lanes
-        "learner.optim.settled_after_steps": 20_000,  # the prior's rate stays [learner.optim] lr throughout
+        "learner.optim.settled_after_steps": 20_000,  # = max_steps: one rate, [learner.optim] lr, throughout
     })
 
     def profile(self) -> Profile:
